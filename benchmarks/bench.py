@@ -97,11 +97,14 @@ def bench_dtype(dtype_name, batches, steps, reps, log):
             res["batched"].append({"batch": b, "error": type(exc).__name__ + ": " + str(exc)[:200]})
             log(f"[{dtype_name}] batch {b}: {type(exc).__name__}")
             break
-        peak = np.asarray(batched(ks)[0])
+        peak, _, status = (np.asarray(x) for x in batched(ks))
+        div = (status & fj.NONFINITE) != 0
         entry = {"batch": b, "seconds": sec, "first_call_s": first, "steps_per_s": b * steps / sec,
-                 "peak_force_max_N": float(np.nanmax(peak))}
+                 "divergent_runs": int(div.sum()),
+                 "peak_force_max_N": float(np.max(peak[~div])) if (~div).any() else None}
         res["batched"].append(entry)
-        log(f"[{dtype_name}] batch {b:6d}: {entry['steps_per_s']:.3g} steps/s ({sec:.3f} s)")
+        log(f"[{dtype_name}] batch {b:6d}: {entry['steps_per_s']:.3g} steps/s ({sec:.3f} s; "
+            f"{entry['divergent_runs']} runs flagged NONFINITE)")
 
     # value_and_grad through the rollout w.r.t. every gain, smooth projection
     smooth = params.replace(barrier=params.barrier.replace(smoothing=jnp.asarray(1e-2, dtype)))
@@ -322,6 +325,8 @@ def main(argv=None):
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--latency-calls", type=int, default=10_000)
     ap.add_argument("--mjx-steps", type=int, default=300, help="horizon of the MJX baseline (it is slow on a CPU)")
+    ap.add_argument("--mjx-batches", default=None, help="batch sizes of the MJX baseline (default: those of --batches, "
+                    "up to 65536 on a GPU and 16 on a CPU)")
     ap.add_argument("--skip", default="", help="comma list of: projection,latency,baseline,mjx")
     args = ap.parse_args(argv)
 
@@ -355,7 +360,8 @@ def main(argv=None):
         save()
     if "mjx" not in skip:
         # vmapped MJX on a CPU is slower than unbatched (126 vs 512 steps/s at batch 16): keep it small there
-        mjx_batches = [b for b in batches if b <= (65536 if gpu else 16)]
+        mjx_batches = ([int(b) for b in args.mjx_batches.split(",")] if args.mjx_batches else
+                       [b for b in batches if b <= (65536 if gpu else 16)])
         r["baseline_mjx"] = bench_mjx(mjx_batches, args.mjx_steps, log)
     save()
     md = to_markdown(r)

@@ -70,6 +70,8 @@ from .controller import (
 from .rollout import INTEGRATORS, STATIC_ARGNAMES, JOINT_LIMIT, NONFINITE, SINGULAR_JACOBIAN, STATUS_BITS, Trajectory, rollout
 from .validation import ValidationError
 from .scenarios import CONTROLLERS, SCENARIOS, Scenario, downward_reference, make_params, paper_scenario
-from .metrics import summarize
+from .metrics import Measures, rollout_measures, summarize
+from .batch import ContactBatch, StiffnessDistribution, batch_rollout, contact_batch, mismatched_stiffness
+from .params_io import load_params
 
 __version__ = "0.1.0"

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 from .environment import PlaneContact
 from .fccbf import METRICS, BarrierParams, fccbf_constraint, project_halfspace, projection_direction
 from .impedance import ImpedanceGains, Reference, impedance_torque
-from .linalg import cholesky_factor, cholesky_solve_factored, dot, lu_factor, lu_rcond, lu_solve, lu_solve_transpose, mtv
+from .linalg import cholesky_factor, cholesky_solve_factored, dot, lu_factor, lu_rcond, lu_solve, lu_solve_transpose, mm, mtv, mv
 from .ndob import ObserverParams, ObserverState, observer_estimate, observer_init, observer_update
 from .task import TaskState
 
@@ -55,13 +55,24 @@ class ControllerConfig:
     (NDOB estimate; the measurement passed to the step is ignored).
     ``metric``: the QP's metric, ``"task"`` (default) or ``"torque"`` (the
     paper's literal norm); see :mod:`fccbf_jax.fccbf`.
+    ``singular_damping`` (``lambda_max``, 0 = off, the paper's exact ``J^-1``)
+    and ``singular_rcond``: near a singularity (LU pivot ratio ``r`` of ``J``
+    below ``singular_rcond``) every ``J^-1 v`` becomes the damped
+    least-squares ``(J^T J + lambda^2 I)^-1 J^T v`` (and ``J^-T`` likewise),
+    ``lambda = lambda_max (1 - r / singular_rcond)``; away from it nothing changes.
     """
 
     safety_filter: bool = True
     force_source: Literal["sensor", "observer"] = "sensor"
     metric: Literal["task", "torque"] = "task"
+    singular_damping: float = 0.0
+    singular_rcond: float = 0.01
 
     def __post_init__(self):
+        if not (self.singular_damping >= 0 and self.singular_rcond > 0):
+            raise ValueError(
+                f"singular_damping must be >= 0 and singular_rcond > 0, got {self.singular_damping}, {self.singular_rcond}"
+            )
         if self.force_source not in FORCE_SOURCES:
             raise ValueError(f"force_source must be one of {FORCE_SOURCES}, got {self.force_source!r}")
         if self.metric not in METRICS:
@@ -117,6 +128,21 @@ class ControlOutput(NamedTuple):
     jacobian_rcond: jax.Array
 
 
+def _jacobian_solves(config: ControllerConfig, jac, jac_lu):
+    """``v -> J^-1 v`` and ``v -> J^-T v``, damped near singularities if configured."""
+    exact = lambda v: lu_solve(jac_lu, v)  # noqa: E731
+    exact_t = lambda v: lu_solve_transpose(jac_lu, v)  # noqa: E731
+    if config.singular_damping <= 0:
+        return exact, exact_t
+    w = jnp.clip(1.0 - lu_rcond(jac_lu) / config.singular_rcond, 0.0, 1.0)
+    lam2 = (config.singular_damping * w) ** 2
+    dls = cholesky_factor(mm(jac.T, jac) + lam2 * jnp.eye(jac.shape[-1], dtype=jac.dtype))
+    damped = w > 0
+    solve = lambda v: jnp.where(damped, cholesky_solve_factored(dls, mtv(jac, v)), exact(v))  # noqa: E731
+    solve_t = lambda v: jnp.where(damped, mv(jac, cholesky_solve_factored(dls, v)), exact_t(v))  # noqa: E731
+    return solve, solve_t
+
+
 def controller_init(params: ControllerParams, config: ControllerConfig, ts: TaskState) -> ControllerState:
     return ControllerState(observer=observer_init(params.observer, ts.qd))
 
@@ -137,7 +163,7 @@ def controller_step(
     ``dt``: sample time (s), for the observer.
     """
     jac_lu = lu_factor(ts.jacobian)
-    jac_solve = lambda v: lu_solve(jac_lu, v)  # noqa: E731
+    jac_solve, jac_solve_t = _jacobian_solves(config, ts.jacobian, jac_lu)
     mass_chol = cholesky_factor(ts.mass)  # one factorisation serves the filter and the observer
     mass_solve = lambda v: cholesky_solve_factored(mass_chol, v)  # noqa: E731
     zeros3 = jnp.zeros(3, ts.pose.dtype)
@@ -148,7 +174,7 @@ def controller_step(
         tau_ext = mtv(ts.jacobian, f_ext)
     else:
         tau_ext = observer_estimate(params.observer, state.observer, ts.qd)
-        f_ext = lu_solve_transpose(jac_lu, tau_ext)
+        f_ext = jac_solve_t(tau_ext)
         force = f_ext[:3]
 
     tau_nominal = impedance_torque(params.impedance, ref, ts, f_ext, tau_ext, jac_solve)

@@ -17,19 +17,24 @@ import jax.numpy as jnp
 __all__ = ["mv", "mtv", "mm", "dot", "cross", "LU", "lu_factor", "lu_solve", "lu_solve_transpose", "lu_rcond", "solve", "Cholesky", "cholesky_factor", "cholesky_solve_factored", "cholesky_solve"]
 
 
+# Products are broadcast multiplies and sums, not einsum: a dot_general is its
+# own kernel on a GPU (no fusion with its neighbours); these fuse. Measured on
+# one H100, float32, batch 262144: 1.03e8 vs 8.0e7 steps/s with einsum.
+
+
 def mv(a: jax.Array, x: jax.Array) -> jax.Array:
     """``a @ x`` for a (stack of) small matrices."""
-    return jnp.einsum("...ij,...j->...i", a, x)
+    return jnp.sum(a * x[..., None, :], axis=-1)
 
 
 def mtv(a: jax.Array, x: jax.Array) -> jax.Array:
     """``a.T @ x`` for a matrix ``a`` and vector ``x``."""
-    return jnp.einsum("...ij,...i->...j", a, x)
+    return jnp.sum(a * x[..., :, None], axis=-2)
 
 
 def mm(a: jax.Array, b: jax.Array) -> jax.Array:
     """``a @ b`` for (stacks of) small matrices."""
-    return jnp.einsum("...ij,...jk->...ik", a, b)
+    return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
 
 
 def dot(x: jax.Array, y: jax.Array) -> jax.Array:

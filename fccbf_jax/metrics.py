@@ -1,12 +1,88 @@
-"""Scalar summaries of a rollout (NumPy, outside jit), as in ``summary.json``."""
+"""Scalar summaries of a rollout.
+
+* :func:`summarize`: NumPy, outside jit, as in ``summary.json``.
+* :func:`rollout_measures`: the same kind of figures as pure JAX (jittable,
+  vmappable, differentiable where it makes sense), shared by the Monte Carlo
+  evaluation and by gain tuning so both score a run the same way.
+"""
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from .rollout import JOINT_LIMIT, NONFINITE, SINGULAR_JACOBIAN
 
-__all__ = ["summarize", "settling_time"]
+__all__ = ["summarize", "settling_time", "Measures", "rollout_measures"]
+
+
+class Measures(NamedTuple):
+    """Per-rollout figures (all scalars). Integrals are sums times ``dt``.
+
+    ``peak_force``: max normal force (N). ``excess``: ``int relu(F - F_max)^2 dt``
+    (N^2 s). ``overshoot``: ``int relu(F - F_d)^2 dt`` (N^2 s).
+    ``tracking_abs`` / ``tracking_sq``: ``int |F - F_d| dt`` (N s) /
+    ``int (F - F_d)^2 dt`` (N^2 s) from the first contact sample on (the whole
+    horizon if the tool never touches). ``itae``: ``int (t - t_c) |F - F_d| dt``
+    (N s^2), the same window. ``tangential``: ``int |P_t (p - p_ref)|^2 dt``
+    (m^2 s). ``effort``: ``int |tau|^2 dt`` (N^2 m^2 s). ``settling_time``:
+    2 % band, ``inf`` if outside it at the end. ``contact_time``: first
+    contact (s, ``inf`` if none). ``diverged``: the ``NONFINITE`` flag was set.
+    """
+
+    peak_force: jax.Array
+    excess: jax.Array
+    overshoot: jax.Array
+    tracking_abs: jax.Array
+    tracking_sq: jax.Array
+    itae: jax.Array
+    tangential: jax.Array
+    effort: jax.Array
+    settling_time: jax.Array
+    contact_time: jax.Array
+    final_force: jax.Array
+    diverged: jax.Array
+
+
+def rollout_measures(traj, force_desired, force_max, reference_position, normal, dt) -> Measures:
+    """:class:`Measures` of one trajectory (pure JAX; vmap it over a batch).
+
+    The contact window starts at the first sample with ``F > 0``; where it
+    starts is not differentiated (``stop_gradient``), the forces inside it are.
+    """
+    f = traj.force_normal
+    steps = f.shape[0]
+    idx = jnp.arange(steps)
+    in_contact = f > 0
+    touched = jnp.any(in_contact)
+    first = jax.lax.stop_gradient(jnp.where(touched, jnp.argmax(in_contact), 0))
+    window = (idx >= first).astype(f.dtype)
+    err = f - force_desired
+    abs_err = jnp.abs(err)
+    relu = lambda x: jnp.maximum(x, 0.0)  # noqa: E731
+    dev = traj.pose[:, :3] - reference_position[None, :]
+    tang = dev - (dev @ normal)[:, None] * normal[None, :]
+    outside = jnp.abs(err) > 0.02 * jnp.abs(force_desired)
+    last_out = jnp.max(jnp.where(outside, idx, -1))
+    settle = jnp.where(outside[-1], jnp.inf, (last_out + 1) * dt)
+    t_rel = (idx - first) * dt
+    return Measures(
+        peak_force=jnp.max(f),
+        excess=dt * jnp.sum(relu(f - force_max) ** 2),
+        overshoot=dt * jnp.sum(relu(f - force_desired) ** 2),
+        tracking_abs=dt * jnp.sum(window * abs_err),
+        tracking_sq=dt * jnp.sum(window * err * err),
+        itae=dt * jnp.sum(window * t_rel * abs_err),
+        tangential=dt * jnp.sum(jnp.sum(tang * tang, axis=1)),
+        effort=dt * jnp.sum(jnp.sum(traj.gamma * traj.gamma, axis=1)),
+        settling_time=settle,
+        contact_time=jnp.where(touched, first * dt, jnp.inf),
+        final_force=f[-1],
+        diverged=jnp.any((traj.status & NONFINITE) != 0),
+    )
 
 
 def settling_time(time, signal, target, band=0.02):

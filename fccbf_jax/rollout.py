@@ -93,6 +93,7 @@ def rollout(
     substeps: int = 1,
     rcond_min: float = 1e-3,
     remat: bool = False,
+    force_noise: jax.Array | None = None,
 ) -> Trajectory:
     """Simulate ``steps`` control samples from ``(q0, qd0)``.
 
@@ -100,6 +101,10 @@ def rollout(
     controller believes. Nothing here is jitted; see the module docstring.
     ``remat=True`` wraps the scan body in ``jax.checkpoint``: reverse-mode
     gradients then store only the carry per step and recompute the rest.
+    ``force_noise``: optional ``(steps, 3)`` base-frame error (N) added to the
+    force sensor's reading each sample (what a ``"sensor"`` controller sees;
+    the recorded ``force`` stays the true one; an ``"observer"`` controller
+    does not read the sensor).
     """
     if integrator not in INTEGRATORS:
         raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
@@ -108,6 +113,10 @@ def rollout(
     from .validation import check_rollout_inputs
 
     check_rollout_inputs(robot, params, plant, reference, q0, qd0, dt, config)
+    if force_noise is not None and tuple(force_noise.shape) != (int(steps), 3):
+        from .validation import ValidationError
+
+        raise ValidationError(f"force_noise: expected shape {(int(steps), 3)}, got {tuple(force_noise.shape)}")
 
     dtype = jnp.result_type(q0, float)
     q0 = jnp.asarray(q0, dtype)
@@ -145,11 +154,13 @@ def rollout(
     _, ts0 = measure(q0, qd0)
     ctrl0 = controller_init(params, config, ts0)
 
-    def body(carry, k):
+    def body(carry, xs):
+        k, noise = xs
         q, qd, ctrl, failed = carry
         dyn, ts = measure(q, qd)
         force = contact_force(plant, ts.pose[:3])
-        ctrl_next, out = controller_step(params, config, ctrl, ts, reference, force, dt)
+        sensed = force if noise is None else force + noise
+        ctrl_next, out = controller_step(params, config, ctrl, ts, reference, sensed, dt)
         q_next, qd_next = integrate(q, qd, out.tau, dyn)
 
         finite = (
@@ -173,7 +184,8 @@ def rollout(
         return (q_next, qd_next, ctrl_next, failed_next), record
 
     carry0 = (q0, qd0, ctrl0, jnp.asarray(False))
-    _, traj = jax.lax.scan(jax.checkpoint(body) if remat else body, carry0, jnp.arange(int(steps)))
+    xs = (jnp.arange(int(steps)), None if force_noise is None else jnp.asarray(force_noise, dtype))
+    _, traj = jax.lax.scan(jax.checkpoint(body) if remat else body, carry0, xs)
     return traj
 
 

@@ -2,6 +2,7 @@
 
 import jax
 import numpy as np
+import pytest
 
 import fccbf_jax as fj
 
@@ -35,3 +36,30 @@ def test_step_by_step_loop_matches_rollout(sim):
         q, qd, _ = (np.asarray(x) for x in plant(q, qd, tau))
     ref_f = np.asarray(trajs["fcscc_ndob"].force_normal)[:200]
     np.testing.assert_allclose(forces, ref_f, atol=1e-6)
+
+
+def test_singular_damping_bounds_the_torque_near_the_wrist_singularity(sim):
+    """q5 = 1e-7 (Puma wrist singularity): the exact J^-1 gives enormous
+    torques, damped least squares does not; away from it both are identical."""
+    sc, _, _ = sim
+    params, ref, dt = sc.params["fcscc_ndob"], sc.reference, sc.dt
+    exact = fj.CONTROLLERS["fcscc_ndob"]
+    damped = fj.ControllerConfig(force_source="observer", singular_damping=0.05)
+    qd = np.full(6, 0.05)
+
+    def tau(cfg, q):
+        ts = fj.task_state(sc.robot, q, qd, ref.orientation_frame)
+        st = fj.controller_init(params, cfg, ts)
+        st = st._replace(observer=st.observer._replace(z=st.observer.z + 1.0))  # a non-zero estimate
+        return np.asarray(jax.jit(lambda s, t: fj.controller_step(params, cfg, s, t, ref, np.zeros(3), dt))(st, ts)[1].tau)
+
+    q_sing = np.asarray(sc.q0).copy()
+    q_sing[4] = 1e-7
+    t_exact, t_damped = tau(exact, q_sing), tau(damped, q_sing)
+    assert np.all(np.isfinite(t_damped))
+    assert np.abs(t_damped).max() < 1e-3 * np.abs(t_exact).max()
+    q_far = np.asarray(sc.q0).copy()
+    q_far[4] = 0.8
+    np.testing.assert_array_equal(tau(exact, q_far), tau(damped, q_far))
+    with pytest.raises(ValueError, match="singular_damping"):
+        fj.ControllerConfig(singular_damping=-1.0)

@@ -1,0 +1,150 @@
+"""Stiffness batches, force-sensor noise, params files, Monte Carlo statistics
+and the two commands (``fccbf-jax montecarlo``, ``fccbf-tune``) on short
+horizons. The commands reuse the compiled functions of tests/test_tuning.py
+(equal problem, same chunk shapes)."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fccbf_jax as fj
+from conftest import RUN
+from fccbf_jax import ValidationError
+from fccbf_jax.batch import StiffnessDistribution, contact_batch, mismatched_stiffness
+from fccbf_jax.cli import main as fccbf_main
+from fccbf_jax.montecarlo import statistics
+from fccbf_jax.params_io import FORMAT, config_to_dict, load_params, params_to_dict
+from tuning.cli import main as tune_main
+
+
+def test_stiffness_distributions():
+    key = jax.random.key(0)
+    for kind in ("uniform", "log-uniform"):
+        d = StiffnessDistribution(100.0, 2000.0, kind)
+        k = np.asarray(d.stratified(key, 1000))
+        assert k.min() >= 100.0 and k.max() <= 2000.0
+        mid = 1050.0 if kind == "uniform" else np.sqrt(100.0 * 2000.0)
+        assert np.median(k) == pytest.approx(mid, rel=0.01)
+        assert np.asarray(d.sample(key, 5)).shape == (5,)
+    for bad in (dict(low=0.0), dict(low=300.0, high=200.0), dict(kind="normal"), dict(high=float("inf"))):
+        with pytest.raises(ValidationError, match="stiffness"):
+            StiffnessDistribution(**bad)
+    with pytest.raises(ValidationError, match="mismatch"):
+        mismatched_stiffness(key, jnp.ones(3), 1.5)
+
+
+def test_contact_batch_places_the_reference_at_the_fd_position():
+    sc = fj.paper_scenario("experiment")
+    k = jnp.asarray([100.0, 700.0, 2000.0])
+    b = contact_batch(sc, k)
+    f = jax.vmap(lambda plant, ref: fj.normal_force(plant, fj.contact_force(plant, ref.pose[:3])))(b.plant, b.reference)
+    np.testing.assert_allclose(np.asarray(f), sc.force_desired, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(b.reference.pose[:, :2]), np.asarray(sc.reference.pose[None, :2]).repeat(3, 0))
+    # the controller places it with the stiffness it believes in
+    bm = contact_batch(sc, k, model_stiffness=2.0 * k)
+    f = jax.vmap(lambda plant, ref: fj.normal_force(plant, fj.contact_force(plant, ref.pose[:3])))(bm.plant, bm.reference)
+    np.testing.assert_allclose(np.asarray(f), sc.force_desired / 2.0, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(bm.model_stiffness), 2.0 * np.asarray(k))
+    fixed = contact_batch(sc, k, reference="fixed")
+    np.testing.assert_allclose(np.asarray(fixed.reference.pose), np.asarray(sc.reference.pose)[None].repeat(3, 0))
+    with pytest.raises(ValidationError, match="reference"):
+        contact_batch(sc, k, reference="moving")
+    with pytest.raises(ValidationError, match="plant_stiffness"):
+        contact_batch(sc, jnp.asarray([100.0, -5.0]))
+    with pytest.raises(ValidationError, match="model_stiffness"):
+        contact_batch(sc, k, model_stiffness=k[:2])
+
+
+def test_force_noise_reaches_the_sensor_controller_only(sim):
+    sc, trajs, _ = sim
+    noise = 0.5 * jax.random.normal(jax.random.key(3), (sc.steps, 3))
+    for key, changed in (("fcscc", True), ("fcscc_ndob", False)):
+        tr = RUN(sc.robot, sc.params[key], sc.plant, sc.reference, sc.q0, sc.qd0, config=fj.CONTROLLERS[key],
+                 steps=sc.steps, dt=sc.dt, force_noise=noise)
+        diff = float(jnp.max(jnp.abs(tr.force_normal - trajs[key].force_normal)))
+        assert (diff > 1e-3) if changed else (diff == 0.0), (key, diff)
+        if changed:  # the controller saw the noisy reading, the record is the true force
+            f_true = jax.vmap(lambda p: fj.contact_force(sc.plant, p))(tr.pose[:, :3])
+            np.testing.assert_allclose(np.asarray(tr.force), np.asarray(f_true), atol=1e-12)
+    with pytest.raises(ValidationError, match="force_noise"):
+        RUN(sc.robot, sc.params["fcscc"], sc.plant, sc.reference, sc.q0, sc.qd0, config=fj.CONTROLLERS["fcscc"],
+            steps=sc.steps, dt=sc.dt, force_noise=noise[:10])
+
+
+def test_statistics_of_known_measures():
+    peak = np.array([9.0, 9.5, 10.0, 10.1, 10.3, 11.0, 50.0, 9.9, 9.8, 10.05])
+    div = np.zeros(10, bool)
+    div[6] = True
+    meas = {"peak_force": peak, "diverged": div, "tracking_abs": np.arange(10.0), "settling_time": np.ones(10)}
+    s = statistics(meas, 10.0, alpha=0.8)
+    ok = peak[~div]
+    assert s["divergent"] == 1 and s["runs"] == 10
+    assert s["peak_max_N"] == 11.0 and s["peak_mean_N"] == pytest.approx(ok.mean())
+    assert s["p_exceed_fmax"] == pytest.approx(np.mean(ok > 10.0))
+    assert s["p_exceed_1.02fmax"] == pytest.approx(2 / 9)
+    # CVaR80 of peak - F_max over 9 runs: the worst 2 (floor(0.8 * 9) = 7 onwards)
+    assert s["cvar80_overshoot_N"] == pytest.approx(np.mean([0.3, 1.0]))
+    assert s["tracking_iae_mean_Ns"] == pytest.approx(np.mean(np.arange(10.0)[~div]))
+    m = statistics(meas, 10.0, mask=np.arange(10) < 3)
+    assert m["tracking_runs"] == 3
+
+
+def test_params_file_round_trip_and_errors(tmp_path):
+    sc = fj.paper_scenario("experiment")
+    p = sc.params["fcscc_ndob"]
+    f = tmp_path / "p.json"
+    f.write_text(json.dumps({"format": FORMAT, "scenario": "experiment", "params": params_to_dict(p),
+                             "controller": config_to_dict(fj.CONTROLLERS["fcscc_ndob"])}))
+    q, cfg, _ = load_params(f)
+    assert cfg == fj.CONTROLLERS["fcscc_ndob"]
+    for a, b in zip(jax.tree_util.tree_leaves(p), jax.tree_util.tree_leaves(q)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValidationError, match="no such file"):
+        load_params(tmp_path / "missing.json")
+    (tmp_path / "bad.json").write_text('{"format": "other"}')
+    with pytest.raises(ValidationError, match="not a fccbf-jax params file"):
+        load_params(tmp_path / "bad.json")
+    d = params_to_dict(p)
+    d["barrier"]["a"] = 1e4  # b^2 < 4a
+    (tmp_path / "c.json").write_text(json.dumps({"format": FORMAT, "params": d, "controller": config_to_dict(cfg)}))
+    with pytest.raises(ValidationError, match="complex roots"):
+        load_params(tmp_path / "c.json")
+
+
+def test_fccbf_tune_then_montecarlo_commands(tmp_path, capsys):
+    out = tmp_path / "tune"
+    args = ["--out", str(out), "--scenario", "simulation", "--horizon", "300", "--batch", "2", "--steps", "2",
+            "--holdout", "3", "--quiet"]
+    assert tune_main(args) == 0
+    doc = json.loads((out / "tuned_params.json").read_text())
+    assert doc["format"] == FORMAT and len(doc["history"]) == 2
+    assert set(doc["heldout"]["stats"]) == {"paper", "tuned", "random_search"}
+    assert doc["initial"]["barrier"]["a"] == 300.0 and doc["params"] != doc["initial"]
+    for name in ("loss.png", "heldout.png", "forces_before_after.png", "heldout.md", "checkpoint.npz"):
+        assert (out / name).stat().st_size > 100, name
+    # never overwrites without asking; resume continues from the checkpoint
+    before = (out / "tuned_params.json").stat().st_mtime_ns
+    assert tune_main(args) == 2
+    assert "not empty" in capsys.readouterr().err
+    assert (out / "tuned_params.json").stat().st_mtime_ns == before
+    more = list(args)
+    more[more.index("--steps") + 1] = "3"
+    assert tune_main(more + ["--resume"]) == 0
+    assert len(json.loads((out / "tuned_params.json").read_text())["history"]) == 3
+
+    mc = tmp_path / "mc"
+    assert fccbf_main(["montecarlo", "--params", str(out / "tuned_params.json"), "--n", "3", "--steps", "300",
+                       "--out", str(mc)]) == 0
+    res = json.loads((mc / "montecarlo.json").read_text())
+    assert set(res["stats"]) == {"paper", "tuned"}
+    assert res["stats"]["paper"]["runs"] == 3 and "tracking_iae_mean_Ns" in res["stats"]["tuned"]
+    assert len(res["per_run"]["tuned"]["peak_force"]) == 3
+    assert (mc / "montecarlo.png").stat().st_size > 10_000
+    assert "| divergent runs |" in (mc / "montecarlo.md").read_text()
+    assert fccbf_main(["montecarlo", "--params", str(tmp_path / "nope.json"), "--out", str(tmp_path / "x")]) == 2
+    assert "no such file" in capsys.readouterr().err

@@ -1,0 +1,178 @@
+"""``fccbf-tune``: tune a, b, Lambda and the impedance gains by gradient over a
+stiffness batch, compare with random search at the same number of rollouts,
+and check all of them on held-out stiffness with the exact projection.
+
+Writes to ``--out``: ``tuned_params.json`` (initial and tuned gains, loss per
+step, the baseline, the held-out statistics; readable by ``fccbf-jax
+montecarlo --params``), ``checkpoint.npz`` (``--resume`` continues from it),
+``loss.png``, ``forces_before_after.png``, ``heldout.png`` and ``heldout.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="fccbf-tune", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="fccbf-out/tune", help="output folder (default: %(default)s)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--force", action="store_true", help="write into an existing non-empty --out folder")
+    g.add_argument("--resume", action="store_true", help="continue from --out/checkpoint.npz (same options)")
+    p.add_argument("--scenario", choices=("experiment", "simulation"), default="experiment",
+                   help="paper scenario whose gains are the start (default: %(default)s, sec. VI: F_d = F_max = 10 N)")
+    p.add_argument("--controller", choices=("fcscc_ndob", "fcscc"), default="fcscc_ndob",
+                   help="fcscc_ndob: force from the observer; fcscc: force sensor (default: %(default)s)")
+    p.add_argument("--metric", choices=("task", "torque"), default="task")
+    p.add_argument("--tune", default="poles,observer_gain,mass,damping,stiffness",
+                   help="groups to tune (default: all): poles (a, b), observer_gain, mass, damping, stiffness")
+    p.add_argument("--k-low", type=float, default=100.0, help="stiffness range N/m (default: 100-2000)")
+    p.add_argument("--k-high", type=float, default=2000.0)
+    p.add_argument("--k-dist", choices=("log-uniform", "uniform"), default="log-uniform")
+    p.add_argument("--batch", type=int, default=16, help="training stiffnesses per step (default: %(default)s)")
+    p.add_argument("--resample", action="store_true", help="draw a new training batch every step")
+    p.add_argument("--reference", choices=("per_stiffness", "fixed"), default="per_stiffness")
+    p.add_argument("--mismatch", type=float, default=0.0, help="controller's stiffness = plant's x (1 + U(-m, m))")
+    p.add_argument("--horizon", type=int, default=3000, help="steps at 1 kHz (default: %(default)s)")
+    p.add_argument("--steps", type=int, default=50, help="optimiser steps (default: %(default)s)")
+    p.add_argument("--optimizer", choices=("adam", "lbfgs"), default="adam")
+    p.add_argument("--lr", type=float, default=0.08, help="Adam learning rate in log-parameters (default: %(default)s)")
+    p.add_argument("--clip", type=float, default=1.0, help="global gradient-norm clip, 0 = off (default: %(default)s)")
+    p.add_argument("--weights", default="", help="cost weights on top of the defaults, e.g. 'tracking=1,excess=1e4'")
+    p.add_argument("--smoothing", type=float, default=0.05,
+                   help="projection smoothing for the gradient, m/s^2 (results use the exact projection)")
+    p.add_argument("--contact-smoothing", type=float, default=0.0, help="contact smoothing for the gradient, m")
+    p.add_argument("--seed", type=int, default=0, help="seed of the training batch")
+    p.add_argument("--holdout", type=int, default=128, help="held-out runs for the final check (0 = skip)")
+    p.add_argument("--holdout-seed", type=int, default=12345)
+    p.add_argument("--baseline", choices=("random", "none"), default="random",
+                   help="derivative-free baseline at the same number of rollouts (default: %(default)s)")
+    p.add_argument("--singular-damping", type=float, default=0.05,
+                   help="damped least squares near singularities, lambda_max (0 = the paper's exact J^-1; "
+                        "default: %(default)s, engaged below LU pivot ratio 0.01)")
+    p.add_argument("--checkpoint-every", type=int, default=5)
+    p.add_argument("--no-remat", action="store_true", help="do not checkpoint the scan body (more memory)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+
+    from fccbf_jax import ValidationError
+    from fccbf_jax.batch import StiffnessDistribution
+    from fccbf_jax.montecarlo import format_table, monte_carlo, plot_monte_carlo
+    from fccbf_jax.params_io import FORMAT, config_to_dict, params_to_dict
+    from fccbf_jax.reproduce import prepare_output_dir
+
+    from .costs import CostWeights
+    from .optimize import CHECKPOINT, tune
+    from .params import describe
+    from .plots import plot_before_after, plot_loss
+    from .problem import TuningProblem
+    from .search import random_search
+
+    log = lambda s: print(s, flush=True)  # noqa: E731
+    try:
+        problem = TuningProblem(
+            scenario=args.scenario, controller=args.controller, metric=args.metric,
+            distribution=StiffnessDistribution(args.k_low, args.k_high, args.k_dist), batch_size=args.batch,
+            reference=args.reference, mismatch=args.mismatch, horizon=args.horizon,
+            barrier_smoothing=args.smoothing, contact_smoothing=args.contact_smoothing,
+            weights=CostWeights.parse(args.weights), tune=tuple(s.strip() for s in args.tune.split(",") if s.strip()),
+            seed=args.seed, resample=args.resample, remat=not args.no_remat, singular_damping=args.singular_damping)
+        if args.resume:
+            from pathlib import Path
+
+            out = Path(args.out)
+            if not (out / CHECKPOINT).exists():
+                raise ValidationError(f"--resume: no {CHECKPOINT} in {out}")
+        else:
+            out = prepare_output_dir(args.out, args.force)
+        theta0 = problem.initial_theta()
+    except (ValidationError, FileExistsError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+    t_all = time.perf_counter()
+    cfg = problem.config
+    p0 = problem.initial_params
+    log(f"fccbf-tune: {problem.scenario} scenario, {cfg.label}, K {problem.distribution.kind} on "
+        f"[{problem.distribution.low:g}, {problem.distribution.high:g}] N/m, batch {problem.batch_size}, "
+        f"horizon {problem.horizon} steps, {args.optimizer} x {args.steps} steps; writing {out}")
+    log(f"start (paper's gains): a = {float(p0.barrier.a):g}, b = {float(p0.barrier.b):g}, "
+        f"Lambda = {np.asarray(p0.observer.gain).round(3).tolist()}")
+    log("compiling the rollout's value and gradient (about a minute on 2 cores) ...")
+    try:
+        res = tune(problem, theta0=theta0, optimizer=args.optimizer, steps=args.steps, lr=args.lr,
+                   clip=args.clip or None, out=out, resume=args.resume, checkpoint_every=args.checkpoint_every,
+                   progress=not args.quiet, log=log)
+    except ValidationError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    log(f"gradient: best training loss {res['best_loss']:.5g} after {res['rollouts']} rollouts "
+        f"({res['elapsed_s']:.0f} s)")
+
+    batch = problem.training_batch(0)
+    thetas = {"paper": theta0, "tuned": res["theta"]}
+    baseline = None
+    if args.baseline == "random":
+        log(f"random search at the same budget ({res['rollouts']} rollouts) ...")
+        baseline = random_search(problem, res["rollouts"], theta0=theta0, progress=not args.quiet, log=log)
+        thetas["random_search"] = baseline["theta"]
+        log(f"random search: best training loss {baseline['best_loss']:.5g} after {baseline['rollouts']} rollouts")
+    train = {name: {"loss_smooth": float(problem.value(th, batch)[0]), "loss_exact": float(problem.value(th, batch, 0.0)[0])}
+             for name, th in thetas.items()}
+    for name, v in train.items():
+        log(f"training batch, {name:>13s}: loss {v['loss_smooth']:.5g} (smooth projection), "
+            f"{v['loss_exact']:.5g} (exact)")
+
+    params = {name: problem.params_of(th) for name, th in thetas.items()}
+    params["paper"] = problem.exact(p0)  # exactly the paper's values (no log/exp round trip)
+    heldout = None
+    if args.holdout > 0:
+        log(f"held-out check: {args.holdout} runs per gain set, exact projection, seed {args.holdout_seed}")
+        heldout = monte_carlo(problem.scene, {n: (p, cfg) for n, p in params.items()}, args.holdout,
+                              seed=args.holdout_seed, distribution=problem.distribution, mismatch=problem.mismatch,
+                              reference=problem.reference, steps=problem.horizon, progress=None)
+        table = format_table(heldout)
+        (out / "heldout.md").write_text(table)
+        log(table)
+        plot_monte_carlo(heldout, out / "heldout.png", title=f"held-out stiffness, {cfg.label}")
+        plot_before_after(heldout, out / "forces_before_after.png")
+    plot_loss(res["history"], baseline, out / "loss.png", problem.weights)
+
+    doc = {
+        "format": FORMAT, "version": 1, "scenario": problem.scenario, "controller": config_to_dict(cfg),
+        "params": params_to_dict(params["tuned"]),
+        "initial": params_to_dict(params["paper"]),
+        "readable": {n: describe(p) for n, p in params.items()},
+        "problem": json.loads(json.dumps(problem.to_dict(), default=str)),
+        "optimizer": {"name": args.optimizer, "lr": args.lr, "clip": args.clip, "steps": res["step"],
+                      "rollouts": res["rollouts"], "seconds": res["elapsed_s"]},
+        "history": res["history"],
+        "training_batch": {"plant_stiffness": np.asarray(batch.plant_stiffness).tolist(), **train},
+        "baseline": None if baseline is None else {
+            "method": "random search (1+8)-ES, 1/5 rule", "best_loss": baseline["best_loss"],
+            "rollouts": baseline["rollouts"], "history": baseline["history"],
+            "params": params_to_dict(params["random_search"])},
+        "heldout": None if heldout is None else {k: heldout[k] for k in ("n", "seed", "stats")},
+        "total_seconds": time.perf_counter() - t_all,
+    }
+    (out / "tuned_params.json").write_text(json.dumps(doc, indent=1) + "\n")
+    log(f"wrote {out}/tuned_params.json, loss.png" + (", heldout.png, heldout.md, forces_before_after.png"
+                                                       if heldout else "") + f" in {doc['total_seconds']:.0f} s")
+    log(f"next: fccbf-jax montecarlo --params {out}/tuned_params.json --n 1000")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

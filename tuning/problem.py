@@ -1,0 +1,185 @@
+"""The tuning problem: one scenario, one controller, a batch of contact
+conditions, and a cost; its loss and gradient are built once and shared.
+
+The loss is the mean over the batch of :func:`tuning.costs.total_cost` of
+:func:`fccbf_jax.rollout` (through :func:`fccbf_jax.batch_rollout`, vmapped
+over stiffness: one compiled call for the whole batch). Gradients are taken
+with the *smooth* projection (``barrier_smoothing > 0`` m/s^2) so that they
+flow while the constraint is inactive; :meth:`TuningProblem.exact` gives the
+same gains with the exact projection, on which results are reported.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+
+import fccbf_jax as fj
+from fccbf_jax import ValidationError
+from fccbf_jax.batch import StiffnessDistribution, batch_rollout, contact_batch, mismatched_stiffness
+from fccbf_jax.controller import ControllerConfig
+from fccbf_jax.metrics import rollout_measures
+
+from .costs import TERMS, CostWeights, cost_terms, total_cost
+from .params import GROUPS, decode, encode
+
+__all__ = ["TuningProblem"]
+
+
+@dataclasses.dataclass(frozen=True)
+class TuningProblem:
+    """Everything that defines the loss (hashable: jitted functions are cached per problem).
+
+    ``scenario``: a paper scenario name (gains start from its values).
+    ``controller``: ``"fcscc_ndob"`` (observer) or ``"fcscc"`` (force sensor).
+    ``batch_size`` stiffnesses are drawn stratified from ``distribution``
+    with ``seed`` (fixed across steps unless ``resample``). ``mismatch``: the
+    controller assumes ``K (1 + U(-m, m))``. ``horizon``: steps at 1 kHz.
+    ``barrier_smoothing`` (m/s^2) and ``contact_smoothing`` (m) are used for
+    the gradient only. ``remat``: ``jax.checkpoint`` the scan body (less
+    memory, a little more time). ``singular_damping``, ``singular_rcond``:
+    damped least squares near singularities (see
+    :class:`fccbf_jax.ControllerConfig`; 0 = the paper's exact ``J^-1``). The
+    paper's start pose passes the Puma's wrist singularity; without damping
+    some low-stiffness runs diverge there, whatever the gains.
+    """
+
+    scenario: str = "experiment"
+    controller: str = "fcscc_ndob"
+    metric: str = "task"
+    distribution: StiffnessDistribution = StiffnessDistribution()
+    batch_size: int = 16
+    reference: str = "per_stiffness"
+    mismatch: float = 0.0
+    horizon: int = 3000
+    barrier_smoothing: float = 0.05
+    contact_smoothing: float = 0.0
+    weights: CostWeights = CostWeights()
+    tune: tuple = GROUPS
+    seed: int = 0
+    resample: bool = False
+    remat: bool = True
+    singular_damping: float = 0.05
+    singular_rcond: float = 0.01
+
+    def __post_init__(self):
+        if self.scenario not in fj.SCENARIOS:
+            raise ValidationError(f"scenario: accepted values are {fj.SCENARIOS}, got {self.scenario!r}")
+        if self.controller not in ("fcscc", "fcscc_ndob"):
+            raise ValidationError(f"controller: accepted values are 'fcscc', 'fcscc_ndob', got {self.controller!r}")
+        if int(self.batch_size) < 1 or int(self.horizon) < 1:
+            raise ValidationError(f"batch_size and horizon: accepted range is >= 1, got {self.batch_size}, {self.horizon}")
+        if self.barrier_smoothing < 0 or self.contact_smoothing < 0:
+            raise ValidationError("barrier_smoothing, contact_smoothing: accepted range is >= 0")
+        if not self.tune or set(self.tune) - set(GROUPS):
+            raise ValidationError(f"tune: a non-empty subset of {GROUPS}, got {self.tune!r}")
+        object.__setattr__(self, "tune", tuple(g for g in GROUPS if g in self.tune))
+
+    # -- what the problem is built from -------------------------------------------------
+    @functools.cached_property
+    def scene(self) -> fj.Scenario:
+        return fj.paper_scenario(self.scenario)
+
+    @property
+    def config(self) -> ControllerConfig:
+        base = fj.CONTROLLERS[self.controller]
+        return ControllerConfig(base.safety_filter, base.force_source, self.metric,
+                                self.singular_damping, self.singular_rcond)
+
+    @property
+    def initial_params(self) -> fj.ControllerParams:
+        """The paper's gains for this scenario and controller (exact projection)."""
+        return self.scene.params[self.controller]
+
+    @staticmethod
+    def exact(params: fj.ControllerParams) -> fj.ControllerParams:
+        return params.replace(barrier=params.barrier.replace(smoothing=jnp.zeros_like(params.barrier.smoothing)))
+
+    def initial_theta(self, params: fj.ControllerParams | None = None) -> dict:
+        return encode(params if params is not None else self.initial_params, self.tune)
+
+    def params_of(self, theta) -> fj.ControllerParams:
+        """Exact-projection gains for ``theta``."""
+        return self.exact(decode(theta, self.initial_params))
+
+    def training_batch(self, step: int = 0):
+        """The contact conditions of optimiser step ``step`` (the same every step unless ``resample``)."""
+        key = jax.random.fold_in(jax.random.key(self.seed), step if self.resample else 0)
+        k1, k2 = jax.random.split(key)
+        dtype = self.scene.q0.dtype
+        k = self.distribution.stratified(k1, self.batch_size, dtype)
+        km = mismatched_stiffness(k2, k, self.mismatch) if self.mismatch > 0 else k
+        batch = contact_batch(self.scene, k, model_stiffness=km, reference=self.reference)
+        if self.contact_smoothing > 0:
+            s = jnp.asarray(self.contact_smoothing, dtype)
+            sm = lambda env: env.replace(smoothing=jnp.broadcast_to(s, env.smoothing.shape))  # noqa: E731
+            batch = batch.__class__(plant=sm(batch.plant), model=sm(batch.model), reference=batch.reference)
+        return batch
+
+    # -- the loss ---------------------------------------------------------------------
+    def _smoothing(self, smoothing):
+        dtype = self.scene.q0.dtype
+        return jnp.asarray(self.barrier_smoothing if smoothing is None else smoothing, dtype)
+
+    def per_run(self, theta, batch, smoothing=None):
+        """Cost, normalised terms and measures of each run of ``batch`` for ``theta``.
+
+        ``smoothing``: projection smoothing (m/s^2; traced, so one compiled
+        function serves the smooth and the exact projection); default: the problem's.
+        """
+        s = self.scene
+        p = decode(theta, self.initial_params)
+        p = p.replace(barrier=p.barrier.replace(smoothing=self._smoothing(smoothing)))
+        traj = batch_rollout(s.robot, p, batch, s.q0, s.qd0, config=self.config, steps=self.horizon,
+                             dt=s.dt, remat=self.remat)
+        f_max = p.barrier.force_max
+
+        def one(tr, plant, ref):
+            n = plant.normal
+            f_d = jnp.dot(n, ref.force[:3])
+            m = rollout_measures(tr, f_d, f_max, ref.pose[:3], n, s.dt)
+            terms = cost_terms(m, f_d, f_max, self.weights.tracking_norm)
+            return total_cost(terms, self.weights, m.diverged), terms, m
+
+        return jax.vmap(one)(traj, batch.plant, batch.reference)
+
+    def loss(self, theta, batch, smoothing=None):
+        """``(mean cost, aux)``; aux: mean terms, divergent runs, worst peak force."""
+        cost, terms, m = self.per_run(theta, batch, smoothing)
+        aux = {t: jnp.mean(terms[t]) for t in TERMS}
+        aux["divergent"] = jnp.sum(m.diverged)
+        aux["peak_max"] = jnp.max(jnp.where(m.diverged, -jnp.inf, m.peak_force))
+        aux["contact_time_max"] = jnp.max(m.contact_time)
+        return jnp.mean(cost), aux
+
+    def value_and_grad(self, theta, batch, smoothing=None):
+        """``((loss, aux), grad)`` by reverse mode; compiled once per distinct problem."""
+        return _compiled(self)["value_and_grad"](theta, batch, self._smoothing(smoothing))
+
+    def value(self, theta, batch, smoothing=None):
+        """``(loss, aux)``; ``smoothing=0`` for the exact projection."""
+        return _compiled(self)["value"](theta, batch, self._smoothing(smoothing))
+
+    def population_value(self, thetas, batch, smoothing=None):
+        """Loss of each of a stacked population of ``theta`` (leading axis), one vmapped call."""
+        return _compiled(self)["population"](thetas, batch, self._smoothing(smoothing))
+
+    def to_dict(self) -> dict:
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d["distribution"] = self.distribution.to_dict()
+        d["weights"] = self.weights.to_dict()
+        d["tune"] = list(self.tune)
+        return d
+
+
+@functools.lru_cache(maxsize=16)
+def _compiled(problem: TuningProblem) -> dict:
+    """Jitted loss functions, shared by every equal problem (tests, CLI, baselines)."""
+    return {
+        "value_and_grad": jax.jit(jax.value_and_grad(problem.loss, has_aux=True)),
+        "value": jax.jit(problem.loss),
+        "population": jax.jit(jax.vmap(lambda th, b, s: problem.loss(th, b, s)[0], in_axes=(0, None, None))),
+    }
