@@ -119,7 +119,7 @@ def test_params_file_round_trip_and_errors(tmp_path):
 def test_fccbf_tune_then_montecarlo_commands(tmp_path, capsys):
     out = tmp_path / "tune"
     args = ["--out", str(out), "--scenario", "simulation", "--horizon", "300", "--batch", "2", "--steps", "2",
-            "--holdout", "3", "--quiet"]
+            "--holdout", "3", "--quiet", "--singular-damping", "0"]  # = tests/test_tuning.py's problem
     assert tune_main(args) == 0
     doc = json.loads((out / "tuned_params.json").read_text())
     assert doc["format"] == FORMAT and len(doc["history"]) == 2

@@ -22,8 +22,10 @@ from tuning.costs import cost_terms, total_cost
 from tuning.optimize import CHECKPOINT, make_optimizer, tune
 from tuning.search import random_search
 
-# contact at ~0.06 s, the barrier active from ~0.1 s: both kinks inside 300 steps
-PB = TuningProblem(scenario="simulation", horizon=300, batch_size=2, barrier_smoothing=0.05)
+# contact at ~0.06 s, the barrier active from ~0.1 s: both kinks inside 300 steps. The exact J^-1
+# (singular_damping=0): this path passes the wrist singularity at ~0.13 s, where the damping's
+# lambda would be held constant by the gradient (it is not differentiated), see tuning/problem.py.
+PB = TuningProblem(scenario="simulation", horizon=300, batch_size=2, barrier_smoothing=0.05, singular_damping=0.0)
 RNG = np.random.default_rng(7)
 
 

@@ -44,7 +44,11 @@ class TuningProblem:
     damped least squares near singularities (see
     :class:`fccbf_jax.ControllerConfig`; 0 = the paper's exact ``J^-1``). The
     paper's start pose passes the Puma's wrist singularity; without damping
-    some low-stiffness runs diverge there, whatever the gains.
+    some low-stiffness runs diverge there, whatever the gains. The damping
+    factor is not differentiated (it comes from the LU pivots, which carry no
+    gradient): in the samples where it is engaged the gradient treats it as a
+    constant, so gradients are exact only where damping is off (the
+    finite-difference tests run with ``singular_damping=0``).
     """
 
     scenario: str = "experiment"
