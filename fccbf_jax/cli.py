@@ -59,6 +59,9 @@ def _cmd_montecarlo(args) -> int:
 
     try:
         dist = StiffnessDistribution(args.k_low, args.k_high, args.k_dist)
+        if args.n < 1 or args.noise < 0 or not (0 <= args.mismatch < 1):
+            raise ValidationError(f"--n >= 1, --noise >= 0 and 0 <= --mismatch < 1 are accepted; got "
+                                  f"{args.n}, {args.noise}, {args.mismatch}")
         params, config, doc = load_params(args.params)
         out = prepare_output_dir(args.out, args.force)
     except (ValidationError, FileExistsError) as exc:

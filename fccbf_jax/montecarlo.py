@@ -40,14 +40,18 @@ def _evaluate_chunk(robot, params, batch, q0, qd0, noise, dt, *, config, steps, 
 
 def draw_conditions(n, *, seed=12345, distribution=None, mismatch=0.0, noise_std=0.0, steps=3000, dtype=None):
     """Held-out draws: ``(plant_k, model_k, noise or None)`` as NumPy/JAX arrays."""
+    from .validation import ValidationError
+
+    if int(n) < 1:
+        raise ValidationError(f"n (runs): accepted range is >= 1, got {n}")
+    if noise_std < 0:
+        raise ValidationError(f"noise_std (N): accepted range is >= 0, got {noise_std}")
     distribution = distribution or StiffnessDistribution()
     dtype = dtype or jnp.result_type(float)
     k1, k2, k3 = jax.random.split(jax.random.key(seed), 3)
     k = distribution.sample(k1, n, dtype)
     km = mismatched_stiffness(k2, k, mismatch) if mismatch > 0 else k
     noise = None
-    if noise_std < 0:
-        raise ValueError(f"noise_std (N): accepted range is >= 0, got {noise_std}")
     if noise_std > 0:
         noise = noise_std * jax.random.normal(k3, (int(n), int(steps), 3), dtype)
     return k, km, noise
