@@ -35,6 +35,7 @@ __all__ = [
     "contact_batch",
     "batch_rollout",
     "mismatched_stiffness",
+    "batch_measures",
 ]
 
 DISTRIBUTIONS = ("log-uniform", "uniform")
@@ -111,6 +112,11 @@ class ContactBatch:
     def model_stiffness(self) -> jax.Array:
         return self.model.stiffness[:, 2]
 
+    @property
+    def force_desired(self) -> jax.Array:
+        """``(B,)`` ``F_d`` along each sample's contact axis (N)."""
+        return jnp.einsum("bi,bi->b", self.plant.rotation[:, :, 2], self.reference.force[:, :3])
+
 
 def _with_normal_stiffness(env: PlaneContact, k) -> PlaneContact:
     return env.replace(stiffness=env.stiffness.at[2].set(k))
@@ -184,3 +190,14 @@ def batch_rollout(
                        config=config, steps=steps, force_noise=noise, **kwargs)
 
     return jax.vmap(one)(batch.plant, batch.model, batch.reference, force_noise)
+
+
+def batch_measures(traj: Trajectory, batch: ContactBatch, force_max, dt):
+    """:func:`~fccbf_jax.metrics.rollout_measures` of each run of a batch
+    rollout, with each sample's contact axis, ``F_d`` and reference position."""
+    from .metrics import rollout_measures
+
+    def one(tr, plant, ref, f_d):
+        return rollout_measures(tr, f_d, force_max, ref.pose[:3], plant.normal, dt)
+
+    return jax.vmap(one)(traj, batch.plant, batch.reference, batch.force_desired)

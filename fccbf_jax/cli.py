@@ -51,7 +51,7 @@ def _cmd_montecarlo(args) -> int:
     import json
 
     from .batch import StiffnessDistribution
-    from .montecarlo import format_table, monte_carlo, plot_monte_carlo
+    from .montecarlo import check_draws, format_table, monte_carlo, plot_monte_carlo
     from .params_io import config_to_dict, load_params
     from .reproduce import prepare_output_dir
     from .scenarios import CONTROLLERS, paper_scenario
@@ -59,9 +59,7 @@ def _cmd_montecarlo(args) -> int:
 
     try:
         dist = StiffnessDistribution(args.k_low, args.k_high, args.k_dist)
-        if args.n < 1 or args.noise < 0 or not (0 <= args.mismatch < 1):
-            raise ValidationError(f"--n >= 1, --noise >= 0 and 0 <= --mismatch < 1 are accepted; got "
-                                  f"{args.n}, {args.noise}, {args.mismatch}")
+        check_draws(args.n, args.noise, args.mismatch)  # before anything is written
         params, config, doc = load_params(args.params)
         out = prepare_output_dir(args.out, args.force)
     except (ValidationError, FileExistsError) as exc:

@@ -18,8 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .batch import StiffnessDistribution, batch_rollout, contact_batch, mismatched_stiffness
-from .metrics import rollout_measures
+from .batch import StiffnessDistribution, batch_measures, batch_rollout, contact_batch, mismatched_stiffness
 
 __all__ = ["draw_conditions", "evaluate", "statistics", "monte_carlo", "format_table", "plot_monte_carlo"]
 
@@ -29,23 +28,25 @@ TRACE_EVERY = 10  # keep every 10th force sample of the traced runs (10 ms at 1 
 @partial(jax.jit, static_argnames=("config", "steps", "n_traces"))
 def _evaluate_chunk(robot, params, batch, q0, qd0, noise, dt, *, config, steps, n_traces):
     traj = batch_rollout(robot, params, batch, q0, qd0, config=config, steps=steps, force_noise=noise, dt=dt)
-
-    def measure(tr, plant, ref):
-        n = plant.normal
-        return rollout_measures(tr, jnp.dot(n, ref.force[:3]), params.barrier.force_max, ref.pose[:3], n, dt)
-
-    meas = jax.vmap(measure)(traj, batch.plant, batch.reference)
+    meas = batch_measures(traj, batch, params.barrier.force_max, dt)
     return meas, traj.force_normal[:n_traces, ::TRACE_EVERY]
 
 
-def draw_conditions(n, *, seed=12345, distribution=None, mismatch=0.0, noise_std=0.0, steps=3000, dtype=None):
-    """Held-out draws: ``(plant_k, model_k, noise or None)`` as NumPy/JAX arrays."""
+def check_draws(n, noise_std=0.0, mismatch=0.0):
+    """Refuse ``n < 1``, ``noise_std < 0`` or ``mismatch`` outside ``[0, 1)``."""
     from .validation import ValidationError
 
     if int(n) < 1:
         raise ValidationError(f"n (runs): accepted range is >= 1, got {n}")
     if noise_std < 0:
         raise ValidationError(f"noise_std (N): accepted range is >= 0, got {noise_std}")
+    if not (0.0 <= mismatch < 1.0):
+        raise ValidationError(f"stiffness mismatch (relative): accepted range is 0 <= m < 1, got {mismatch}")
+
+
+def draw_conditions(n, *, seed=12345, distribution=None, mismatch=0.0, noise_std=0.0, steps=3000, dtype=None):
+    """Held-out draws: ``(plant_k, model_k, noise or None)`` as NumPy/JAX arrays."""
+    check_draws(n, noise_std, mismatch)
     distribution = distribution or StiffnessDistribution()
     dtype = dtype or jnp.result_type(float)
     k1, k2, k3 = jax.random.split(jax.random.key(seed), 3)

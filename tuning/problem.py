@@ -19,9 +19,8 @@ import jax.numpy as jnp
 
 import fccbf_jax as fj
 from fccbf_jax import ValidationError
-from fccbf_jax.batch import StiffnessDistribution, batch_rollout, contact_batch, mismatched_stiffness
+from fccbf_jax.batch import StiffnessDistribution, batch_measures, batch_rollout, contact_batch, mismatched_stiffness
 from fccbf_jax.controller import ControllerConfig
-from fccbf_jax.metrics import rollout_measures
 
 from .costs import TERMS, CostWeights, cost_terms, total_cost
 from .params import GROUPS, decode, encode
@@ -140,15 +139,13 @@ class TuningProblem:
         traj = batch_rollout(s.robot, p, batch, s.q0, s.qd0, config=self.config, steps=self.horizon,
                              dt=s.dt, remat=self.remat)
         f_max = p.barrier.force_max
+        meas = batch_measures(traj, batch, f_max, s.dt)
 
-        def one(tr, plant, ref):
-            n = plant.normal
-            f_d = jnp.dot(n, ref.force[:3])
-            m = rollout_measures(tr, f_d, f_max, ref.pose[:3], n, s.dt)
-            terms = cost_terms(m, f_d, f_max, self.weights.tracking_norm)
+        def one(m, fd):
+            terms = cost_terms(m, fd, f_max, self.weights.tracking_norm)
             return total_cost(terms, self.weights, m.diverged), terms, m
 
-        return jax.vmap(one)(traj, batch.plant, batch.reference)
+        return jax.vmap(one)(meas, batch.force_desired)
 
     def loss(self, theta, batch, smoothing=None):
         """``(mean cost, aux)``; aux: mean terms, divergent runs, worst peak force."""
