@@ -69,7 +69,7 @@ def bench_dtype(dtype_name, batches, steps, reps, log):
 
     def one(k, p=params, remat=False):
         plant = sc.plant.replace(stiffness=jnp.stack([0 * k, 0 * k, k]))
-        return fj.rollout(sc.robot, p.replace(env_model=plant), plant, sc.reference, sc.q0, sc.qd0,
+        return fj.rollout(sc.robot, p, fj.exact_belief(plant), plant, sc.reference, sc.q0, sc.qd0,
                           config=cfg, steps=steps, remat=remat)
 
     def summary(k):
@@ -182,7 +182,7 @@ def bench_latency(calls, log):
     res = {}
     for key in ("fcscc", "fcscc_ndob"):
         cfg, params = fj.CONTROLLERS[key], sc.params[key]
-        step = jax.jit(lambda st, t, f: fj.controller_step(params, cfg, st, t, sc.reference, f, sc.dt))
+        step = jax.jit(lambda st, t, f: fj.controller_step(params, sc.belief, cfg, st, t, sc.reference, f, sc.dt))
         state = fj.controller_init(params, cfg, ts)
         f = np.zeros(3)
         for _ in range(200):
@@ -233,7 +233,7 @@ def bench_mjx(batches, steps, log):
 
     def one(k):
         plant = sc.plant.replace(stiffness=jnp.stack([0 * k, 0 * k, k]))
-        tr = mjx_rollout(marm, params.replace(env_model=plant), sc.reference, sc.q0, sc.qd0, config=cfg,
+        tr = mjx_rollout(marm, params, fj.exact_belief(plant), sc.reference, sc.q0, sc.qd0, config=cfg,
                          steps=steps, contact="spring", spring=plant)
         return tr.force_normal.max()
 

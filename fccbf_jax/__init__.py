@@ -37,19 +37,22 @@ from .environment import (
     normal_force,
     penetration,
     soft_relu,
+    CONTACT_LAWS,
+    contact_law,
 )
+from .belief import EnvironmentBelief, exact_belief, interval_belief
 from .impedance import ImpedanceGains, Reference, impedance_acceleration, impedance_torque
 from .fccbf import (
     METRICS,
     BarrierParams,
     HalfSpace,
-    barrier_value,
     cbf_coefficients_from_poles,
     cbf_poles,
     fccbf_constraint,
     project_halfspace,
     projection_direction,
 )
+from .robust import fast_root, robust_constraint, stiffness_bound
 from .ndob import (
     ObserverParams,
     ObserverState,
@@ -60,6 +63,7 @@ from .ndob import (
 )
 from .controller import (
     FORCE_SOURCES,
+    BARRIERS,
     ControlOutput,
     ControllerConfig,
     ControllerParams,

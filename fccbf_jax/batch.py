@@ -1,6 +1,7 @@
 """Batches of contact conditions: environment stiffness drawn from a
-distribution, the reference placed for each, and the controller's (possibly
-wrong) belief about the stiffness.
+distribution (and, optionally, the surface's position error and contact
+law), the reference placed for each, and the controller's (possibly wrong)
+belief about the surface.
 
 A :class:`ContactBatch` is a pytree whose leaves carry a leading batch axis;
 :func:`batch_rollout` vmaps the one :func:`~fccbf_jax.rollout.rollout` over it
@@ -8,7 +9,9 @@ A :class:`ContactBatch` is a pytree whose leaves carry a leading batch axis;
 
     dist = fj.StiffnessDistribution(100.0, 2000.0, "log-uniform")
     k = dist.sample(jax.random.key(0), 256)
-    batch = fj.contact_batch(scenario, k)                    # model = plant, reference at F_d
+    batch = fj.contact_batch(scenario, k)                    # belief = plant, reference at F_d
+    fixed = fj.contact_batch(scenario, k, model_stiffness=jnp.full_like(k, 450.0),
+                             belief_interval=(100.0, 2000.0))  # one belief for every surface
     run = jax.jit(fj.batch_rollout, static_argnames=fj.STATIC_ARGNAMES)
     traj = run(scenario.robot, params, batch, scenario.q0, scenario.qd0, config=cfg, steps=3000)
 """
@@ -21,8 +24,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .belief import EnvironmentBelief, interval_belief
 from .controller import ControllerConfig, ControllerParams
-from .environment import PlaneContact
+from .environment import PlaneContact, contact_law
 from .impedance import Reference
 from .rollout import Trajectory, rollout
 from .validation import ValidationError, _concrete
@@ -39,9 +43,10 @@ __all__ = [
 ]
 
 DISTRIBUTIONS = ("log-uniform", "uniform")
-#: ``"per_stiffness"``: reference ``F_d / K_model`` past the surface (the
-#: F_d position the controller expects); ``"fixed"``: the scenario's reference.
-REFERENCE_MODES = ("per_stiffness", "fixed")
+#: ``"per_stiffness"``: reference ``F_d / K_model`` past the believed surface
+#: (the F_d position the controller expects); ``"fixed"``: the scenario's
+#: reference; ``"depth"``: ``reference_depth`` metres past the believed surface.
+REFERENCE_MODES = ("per_stiffness", "fixed", "depth")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,10 +99,10 @@ def mismatched_stiffness(key, plant_stiffness, relative: float) -> jax.Array:
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class ContactBatch:
-    """Plant, controller model and reference per sample (leading batch axis)."""
+    """Plant, controller belief and reference per sample (leading batch axis)."""
 
     plant: PlaneContact
-    model: PlaneContact
+    belief: EnvironmentBelief
     reference: Reference
 
     @property
@@ -110,7 +115,11 @@ class ContactBatch:
 
     @property
     def model_stiffness(self) -> jax.Array:
-        return self.model.stiffness[:, 2]
+        """The believed nominal stiffness (the paper's barrier's ``K``)."""
+        return self.belief.surface.stiffness[:, 2]
+
+    def replace(self, **changes) -> "ContactBatch":
+        return dataclasses.replace(self, **changes)
 
     @property
     def force_desired(self) -> jax.Array:
@@ -128,17 +137,35 @@ def contact_batch(
     *,
     model_stiffness=None,
     reference: str = "per_stiffness",
+    reference_depth=None,
+    belief_interval=None,
+    belief_offset=0.0,
+    law_exponent=1.0,
+    surface_offset=None,
+    law: str = "spring",
 ) -> ContactBatch:
     """Batch of contact conditions built on ``scenario`` (its plane, its reference).
 
-    ``plant_stiffness``: ``(B,)`` true normal stiffness (N/m).
-    ``model_stiffness``: ``(B,)`` what the controller assumes (default: the
-    true one). ``reference``: one of :data:`REFERENCE_MODES`; with
-    ``"per_stiffness"`` the reference position is moved along the contact
-    normal to ``F_d / K_model`` past the surface, keeping its tangential part.
+    ``plant_stiffness``: ``(B,)`` true normal stiffness (N/m; for a law other
+    than the spring, the *equivalent* stiffness at ``F_d``, see
+    :func:`~fccbf_jax.environment.contact_law`). ``law``: the plant's contact
+    law. ``surface_offset``: ``(B,)`` true surface position error along the
+    contact axis (m, > 0 = deeper than believed; default 0).
+
+    The belief: ``model_stiffness`` ``(B,)``, the stiffness the controller
+    assumes (default: the true one); ``belief_interval`` ``(K_lo, K_hi)``
+    (default: ``(model, model)``), ``belief_offset`` (``delta``, m) and
+    ``law_exponent`` (``p_max``), used by the robust barrier.
+
+    ``reference``: one of :data:`REFERENCE_MODES`; with ``"per_stiffness"``
+    the reference position is moved along the believed contact normal to
+    ``F_d / K_model`` past the believed surface, with ``"depth"`` to
+    ``reference_depth`` (m) past it, keeping its tangential part.
     """
     if reference not in REFERENCE_MODES:
         raise ValidationError(f"reference: accepted values are {REFERENCE_MODES}, got {reference!r}")
+    if (reference == "depth") != (reference_depth is not None):
+        raise ValidationError("reference_depth: give it (m) exactly when reference='depth'")
     k = jnp.asarray(plant_stiffness)
     if k.ndim != 1 or k.shape[0] < 1:
         raise ValidationError(f"plant_stiffness: expected shape (B,) with B >= 1, got {tuple(k.shape)}")
@@ -150,23 +177,43 @@ def contact_batch(
         np.all(np.isfinite(kv)) and np.all(kv > 0) and np.all(np.isfinite(kmv)) and np.all(kmv > 0)
     ):
         raise ValidationError("plant_stiffness, model_stiffness (N/m): accepted range is > 0 and finite, every entry")
+    off = jnp.zeros_like(k) if surface_offset is None else jnp.asarray(surface_offset, k.dtype)
+    if off.shape != k.shape:
+        raise ValidationError(f"surface_offset: expected shape {tuple(k.shape)}, got {tuple(off.shape)}")
+    if reference == "depth" and not (np.isfinite(reference_depth) and reference_depth > 0):
+        raise ValidationError(f"reference_depth (m): accepted range is > 0 and finite, got {reference_depth}")
     base = scenario.plant
-    plants = jax.vmap(lambda kk: _with_normal_stiffness(base, kk))(k)
-    models = jax.vmap(lambda kk: _with_normal_stiffness(base, kk))(km)
+    f_d = jnp.dot(base.normal, scenario.reference.force[:3])  # F_d along the contact axis (N)
+
+    def plant_of(kk, e):
+        env = base.replace(origin=base.origin + e * base.normal)
+        return contact_law(_with_normal_stiffness(env, kk), law, equivalent_stiffness=kk, force_reference=f_d)
+
+    plants = jax.vmap(plant_of)(k, off)
+
+    def belief_of(kk):
+        lo, hi = (kk, kk) if belief_interval is None else belief_interval
+        return interval_belief(_with_normal_stiffness(base, kk), lo, hi, belief_offset, law_exponent)
+
+    beliefs = jax.vmap(belief_of)(km)
+    if belief_interval is not None:
+        from .validation import check_belief
+
+        check_belief(jax.tree_util.tree_map(lambda x: x[0], beliefs))
     ref = scenario.reference
     if reference == "fixed":
         refs = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (k.shape[0],) + x.shape), ref)
     else:
         n, p_e = base.normal, base.origin
         p0 = ref.pose[:3]
-        f_d = jnp.dot(n, ref.force[:3])  # F_d along the contact axis (N)
         on_surface = p0 - n * jnp.dot(n, p0 - p_e)
 
         def place(kk):
-            return ref.replace(pose=ref.pose.at[:3].set(on_surface + n * (f_d / kk)))
+            depth = f_d / kk if reference == "per_stiffness" else jnp.asarray(reference_depth, kk.dtype)
+            return ref.replace(pose=ref.pose.at[:3].set(on_surface + n * depth))
 
         refs = jax.vmap(place)(km)
-    return ContactBatch(plant=plants, model=models, reference=refs)
+    return ContactBatch(plant=plants, belief=beliefs, reference=refs)
 
 
 def batch_rollout(
@@ -182,14 +229,14 @@ def batch_rollout(
     **kwargs,
 ) -> Trajectory:
     """:func:`~fccbf_jax.rollout.rollout` vmapped over a :class:`ContactBatch`
-    (``params.env_model`` is replaced by each sample's model). ``force_noise``:
-    optional ``(B, steps, 3)``. Other keywords go to ``rollout``."""
+    (each sample's plant, belief and reference). ``force_noise``: optional
+    ``(B, steps, 3)``. Other keywords go to ``rollout``."""
 
-    def one(plant, model, ref, noise):
-        return rollout(robot, params.replace(env_model=model), plant, ref, q0, qd0,
+    def one(plant, belief, ref, noise):
+        return rollout(robot, params, belief, plant, ref, q0, qd0,
                        config=config, steps=steps, force_noise=noise, **kwargs)
 
-    return jax.vmap(one)(batch.plant, batch.model, batch.reference, force_noise)
+    return jax.vmap(one)(batch.plant, batch.belief, batch.reference, force_noise)
 
 
 def batch_measures(traj: Trajectory, batch: ContactBatch, force_max, dt):

@@ -8,14 +8,21 @@
 
 The step takes the robot's dynamic quantities (:class:`~fccbf_jax.task.TaskState`),
 not a robot model, so it serves any arm and any plant (the DH model, MuJoCo
-MJX, a real robot at 1 kHz)::
+MJX, a real robot at 1 kHz), and what the controller believes about the
+surface (:class:`~fccbf_jax.belief.EnvironmentBelief`) apart from its gains::
 
     state = controller_init(params, config, ts0)
-    state, out = controller_step(params, config, state, ts, ref, f_meas, dt)
+    state, out = controller_step(params, belief, config, state, ts, ref, f_meas, dt)
     apply(out.tau)
 
-Everything numeric is a traced pytree leaf (:class:`ControllerParams`); only
-:class:`ControllerConfig` is static.
+The barrier is the paper's (``ControllerConfig(barrier="paper")``, default:
+``h = F_max - K s`` with the belief's ``K`` and surface) or the robust one
+(``barrier="robust"``, :mod:`fccbf_jax.robust`: only the interval
+``[K_lo, K_hi]`` and a surface offset bound are needed).
+
+Everything numeric is a traced pytree leaf (:class:`ControllerParams`,
+:class:`~fccbf_jax.belief.EnvironmentBelief`); only :class:`ControllerConfig`
+is static.
 """
 
 from __future__ import annotations
@@ -26,11 +33,12 @@ from typing import Literal, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .environment import PlaneContact
+from .belief import EnvironmentBelief
 from .fccbf import METRICS, BarrierParams, fccbf_constraint, project_halfspace, projection_direction
 from .impedance import ImpedanceGains, Reference, impedance_torque
 from .linalg import cholesky_factor, cholesky_solve_factored, dot, lu_factor, lu_rcond, lu_solve, lu_solve_transpose, mm, mtv, mv
 from .ndob import ObserverParams, ObserverState, observer_estimate, observer_init, observer_update
+from .robust import observer_normal_force, robust_constraint
 from .task import TaskState
 
 __all__ = [
@@ -39,11 +47,13 @@ __all__ = [
     "ControllerState",
     "ControlOutput",
     "FORCE_SOURCES",
+    "BARRIERS",
     "controller_init",
     "controller_step",
 ]
 
 FORCE_SOURCES = ("sensor", "observer")
+BARRIERS = ("paper", "robust")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,6 +65,8 @@ class ControllerConfig:
     (NDOB estimate; the measurement passed to the step is ignored).
     ``metric``: the QP's metric, ``"task"`` (default) or ``"torque"`` (the
     paper's literal norm); see :mod:`fccbf_jax.fccbf`.
+    ``barrier``: ``"paper"`` (eq. 15 with the believed stiffness and surface,
+    default) or ``"robust"`` (:mod:`fccbf_jax.robust`).
     ``singular_damping`` (``lambda_max``, 0 = off, the paper's exact ``J^-1``)
     and ``singular_rcond``: near a singularity (LU pivot ratio ``r`` of ``J``
     below ``singular_rcond``) every ``J^-1 v`` becomes the damped
@@ -67,6 +79,7 @@ class ControllerConfig:
     metric: Literal["task", "torque"] = "task"
     singular_damping: float = 0.0
     singular_rcond: float = 0.01
+    barrier: Literal["paper", "robust"] = "paper"
 
     def __post_init__(self):
         if not (self.singular_damping >= 0 and self.singular_rcond > 0):
@@ -77,33 +90,43 @@ class ControllerConfig:
             raise ValueError(f"force_source must be one of {FORCE_SOURCES}, got {self.force_source!r}")
         if self.metric not in METRICS:
             raise ValueError(f"metric must be one of {METRICS}, got {self.metric!r}")
+        if self.barrier not in BARRIERS:
+            raise ValueError(f"barrier must be one of {BARRIERS}, got {self.barrier!r}")
+
+    def replace(self, **changes) -> "ControllerConfig":
+        return dataclasses.replace(self, **changes)
 
     @property
     def label(self) -> str:
         if not self.safety_filter:
             return "impedance" + ("_ndob" if self.force_source == "observer" else "")
         name = "fcscc_ndob" if self.force_source == "observer" else "fcscc"
-        return name if self.metric == "task" else f"{name}_{self.metric}"
+        name = name if self.metric == "task" else f"{name}_{self.metric}"
+        return name if self.barrier == "paper" else f"{name}_{self.barrier}"
 
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class ControllerParams:
-    """All tunable numbers: impedance gains, FCCBF, observer gain, and the
-    controller's model of the environment (its stiffness may differ from the
-    plant's)."""
+    """All tunable numbers: impedance gains, FCCBF, observer gain. What the
+    controller believes about the surface is not a gain: it is the
+    :class:`~fccbf_jax.belief.EnvironmentBelief` passed beside these."""
 
     impedance: ImpedanceGains
     barrier: BarrierParams
     observer: ObserverParams
-    env_model: PlaneContact
 
     def replace(self, **changes) -> "ControllerParams":
         return dataclasses.replace(self, **changes)
 
 
 class ControllerState(NamedTuple):
+    """``observer``: the NDOB's state; ``lag_bound``: ``(2,)``, the robust
+    barrier's bounds on the NDOB's lag, grown with ``K_hi`` and with the
+    stiffness bound (N; 0 with a sensor or the paper's barrier)."""
+
     observer: ObserverState
+    lag_bound: jax.Array
 
 
 class ControlOutput(NamedTuple):
@@ -115,6 +138,8 @@ class ControlOutput(NamedTuple):
     barrier value (N) and rate. ``violation``: ``g^T tau_d - beta``
     (m/s^2; > 0 where the filter cut the nominal torque). ``active``: whether
     it did. ``jacobian_rcond``: pivot ratio of the Jacobian's LU (0 = singular).
+    ``stiffness_bound``: the robust barrier's ``K_bar`` (N/m; the believed
+    ``K`` with the paper's barrier).
     """
 
     tau: jax.Array
@@ -126,6 +151,7 @@ class ControlOutput(NamedTuple):
     violation: jax.Array
     active: jax.Array
     jacobian_rcond: jax.Array
+    stiffness_bound: jax.Array
 
 
 def _jacobian_solves(config: ControllerConfig, jac, jac_lu):
@@ -144,11 +170,13 @@ def _jacobian_solves(config: ControllerConfig, jac, jac_lu):
 
 
 def controller_init(params: ControllerParams, config: ControllerConfig, ts: TaskState) -> ControllerState:
-    return ControllerState(observer=observer_init(params.observer, ts.qd))
+    return ControllerState(observer=observer_init(params.observer, ts.qd),
+                           lag_bound=jnp.zeros(2, ts.pose.dtype))
 
 
 def controller_step(
     params: ControllerParams,
+    belief: EnvironmentBelief,
     config: ControllerConfig,
     state: ControllerState,
     ts: TaskState,
@@ -160,6 +188,7 @@ def controller_step(
 
     ``measured_force``: ``(3,)`` contact force the robot applies on the
     environment, base frame (used when ``force_source == "sensor"``).
+    ``belief``: what the controller assumes about the surface.
     ``dt``: sample time (s), for the observer.
     """
     jac_lu = lu_factor(ts.jacobian)
@@ -179,9 +208,20 @@ def controller_step(
 
     tau_nominal = impedance_torque(params.impedance, ref, ts, f_ext, tau_ext, jac_solve)
 
-    hs = fccbf_constraint(params.barrier, params.env_model, ts, tau_ext, mass_solve)
+    lag_bound = state.lag_bound
+    if config.barrier == "robust":
+        n = belief.normal
+        force_normal = dot(n, force)
+        if config.force_source == "observer":
+            force_normal, lag_bound = observer_normal_force(params.barrier, belief, ts, tau_ext, force_normal,
+                                                            lag_bound, params.observer.gain, jac_solve,
+                                                            jac_solve_t, mass_solve, dt)
+        hs, k_bar = robust_constraint(params.barrier, belief, ts, force_normal, lag_bound[1], tau_ext, mass_solve)
+    else:
+        hs = fccbf_constraint(params.barrier, belief.surface, ts, tau_ext, mass_solve)
+        k_bar = belief.stiffness
     if config.safety_filter:
-        direction = projection_direction(config.metric, ts, params.env_model, hs.normal, jac_solve)
+        direction = projection_direction(config.metric, ts, belief.surface, hs.normal, jac_solve)
         tau, violation = project_halfspace(
             tau_nominal, hs.normal, hs.offset, direction, params.barrier.smoothing
         )
@@ -203,5 +243,6 @@ def controller_step(
         violation=violation,
         active=jnp.logical_and(config.safety_filter, violation > 0),
         jacobian_rcond=lu_rcond(jac_lu),
+        stiffness_bound=k_bar,
     )
-    return ControllerState(observer=new_obs), out
+    return ControllerState(observer=new_obs, lag_bound=lag_bound), out

@@ -54,7 +54,6 @@ __all__ = [
     "BarrierParams",
     "HalfSpace",
     "METRICS",
-    "barrier_value",
     "fccbf_constraint",
     "projection_direction",
     "project_halfspace",
@@ -69,12 +68,18 @@ METRICS = ("task", "torque")
 @dataclasses.dataclass(frozen=True)
 class BarrierParams:
     """FCCBF coefficients: ``a`` (1/s^2), ``b`` (1/s), ``force_max`` (N),
-    ``smoothing`` (m/s^2, 0 = exact projection)."""
+    ``smoothing`` (m/s^2, 0 = exact projection).
+
+    ``force_margin`` (N, >= 0) is used by the robust barrier only
+    (:mod:`fccbf_jax.robust`): it is added to the force the controller uses,
+    to cover sensor noise and bias (e.g. 3 sigma + |bias|).
+    """
 
     a: jax.Array
     b: jax.Array
     force_max: jax.Array
     smoothing: jax.Array
+    force_margin: jax.Array = 0.0
 
     def replace(self, **changes) -> "BarrierParams":
         return dataclasses.replace(self, **changes)
@@ -100,10 +105,13 @@ def cbf_poles(a, b):
     return (-b - disc) / 2, (-b + disc) / 2
 
 
-def barrier_value(bp: BarrierParams, model: PlaneContact, position: jax.Array) -> jax.Array:
-    """``h = F_max - K (n . (p - p_e))`` in N."""
-    s = dot(model.normal, position - model.origin)
-    return bp.force_max - model.normal_stiffness * s
+def normal_acceleration_halfspace(n, ts: TaskState, tau_ext, mass_solve, acc_max) -> tuple:
+    """``s_ddot <= acc_max`` as ``(g, offset)`` with ``g^T tau <= offset``.
+
+    ``s_ddot = n^T (J_v qdd + Jdot_v qd)``, ``qdd = M^-1 (tau - C qd - G - tau_ext)``.
+    """
+    g = mass_solve(mtv(ts.jacobian[:3], n))
+    return g, acc_max - dot(n, ts.jdot_qd[:3]) + dot(g, ts.bias + tau_ext)
 
 
 def fccbf_constraint(
@@ -113,24 +121,19 @@ def fccbf_constraint(
     tau_ext: jax.Array,
     mass_solve,
 ) -> HalfSpace:
-    """The half-space of admissible torques at this state (eq. 15 / 16).
+    """The paper's half-space of admissible torques at this state (eq. 15 / 16).
 
-    ``tau_ext`` is the joint torque of the contact force (measured via
-    ``J^T F_e`` or estimated by the observer); ``mass_solve(v)`` is
-    ``M^{-1} v``.
+    ``model`` is the believed plane with its stiffness ``K`` (the barrier is
+    exact only when both are true). ``tau_ext`` is the joint torque of the
+    contact force (measured via ``J^T F_e`` or estimated by the observer);
+    ``mass_solve(v)`` is ``M^{-1} v``.
     """
     n = model.normal
     k = model.normal_stiffness
     s = dot(n, ts.pose[:3] - model.origin)
     s_dot = dot(n, ts.velocity[:3])
-    g = mass_solve(mtv(ts.jacobian[:3], n))
-    beta = (
-        bp.a * (bp.force_max / k - s)
-        - bp.b * s_dot
-        - dot(n, ts.jdot_qd[:3])
-        + dot(g, ts.bias + tau_ext)
-    )
-    return HalfSpace(normal=g, offset=beta, h=bp.force_max - k * s, h_dot=-k * s_dot)
+    g, offset = normal_acceleration_halfspace(n, ts, tau_ext, mass_solve, bp.a * (bp.force_max / k - s) - bp.b * s_dot)
+    return HalfSpace(normal=g, offset=offset, h=bp.force_max - k * s, h_dot=-k * s_dot)
 
 
 def projection_direction(metric: str, ts: TaskState, model: PlaneContact, g: jax.Array, jacobian_solve):

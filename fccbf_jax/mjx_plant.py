@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .belief import EnvironmentBelief
 from .controller import ControllerConfig, ControllerParams, controller_init, controller_step
 from .environment import PlaneContact, contact_force
 from .impedance import Reference
@@ -148,6 +149,7 @@ class MjxTrajectory(NamedTuple):
 def mjx_rollout(
     arm: MjxArm,
     params: ControllerParams,
+    belief: EnvironmentBelief,
     reference: Reference,
     q0: jax.Array,
     qd0: jax.Array,
@@ -179,7 +181,7 @@ def mjx_rollout(
 
     def measured_force(d, ts):
         if contact == "spring":
-            return contact_force(spring, ts.pose[:3])
+            return contact_force(spring, ts.pose[:3], ts.velocity[:3])
         # the frictionless contact's normal force (>= 0), along the surface normal
         impl = d._impl if hasattr(d, "_impl") else d
         fn = jnp.sum(jnp.where(impl.efc_type == int(mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS),
@@ -191,7 +193,7 @@ def mjx_rollout(
         d = mjx.forward(m, d)
         ts = mjx_task_state(arm, d, frame)
         force = measured_force(d, ts)
-        ctrl, out = controller_step(params, config, ctrl, ts, reference, force, dt)
+        ctrl, out = controller_step(params, belief, config, ctrl, ts, reference, force, dt)
         applied = out.tau - (mtv(ts.jacobian[:3], force) if contact == "spring" else 0.0)
         # positions and velocities are unchanged since mjx.forward: only the
         # acceleration with the new applied force, the constraint solve and

@@ -159,7 +159,7 @@ def ur5e_scenario(dtype=None) -> Scenario:
     ref = ref.replace(orientation_frame=jnp.asarray(t0[:3, :3], dtype))
     lam = 20.0 * np.ones(6)
     params = {key: make_params(mass=1.0, damping=15.0, stiffness=100.0, a=300.0, b=35.0, force_max=f_d,
-                               observer_gain=lam, env_model=plant, dtype=dtype)
+                               observer_gain=lam, dtype=dtype)
               for key in ("impedance", "fcscc", "fcscc_ndob")}
     return Scenario(name="ur5e", robot=robot, q0=q0, qd0=jnp.zeros(6, dtype), plant=plant, reference=ref,
                     params=params, steps=1500)

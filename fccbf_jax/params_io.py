@@ -2,19 +2,23 @@
 montecarlo --params`` reads.
 
 The file holds the gains (impedance, barrier, observer), the controller
-configuration and the scenario name; the controller's environment model is
-not stored (it belongs to each contact condition)::
+configuration (which barrier included) and the scenario name; the
+controller's belief about the environment is not stored (it belongs to each
+contact condition, :mod:`fccbf_jax.belief`)::
 
     {"format": "fccbf-jax/params", "version": 1, "scenario": "experiment",
-     "controller": {"safety_filter": true, "force_source": "observer", "metric": "task"},
+     "controller": {"safety_filter": true, "force_source": "observer", "metric": "task",
+                    "barrier": "robust", ...},
      "params": {"impedance": {"mass": [...6], "damping": [...6], "stiffness": [...6]},
-                "barrier": {"a": 237.0, "b": 85.0, "force_max": 10.0, "smoothing": 0.0},
+                "barrier": {"a": 237.0, "b": 85.0, "force_max": 10.0, "smoothing": 0.0,
+                            "force_margin": 0.0},
                 "observer": {"gain": [...n]}},
      ...}  # any other keys (history, initial gains) are kept by writers, ignored here
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -30,19 +34,20 @@ from .validation import ValidationError, check_cbf_coefficients
 __all__ = ["FORMAT", "params_to_dict", "params_from_dict", "config_to_dict", "config_from_dict", "load_params"]
 
 FORMAT = "fccbf-jax/params"
+BARRIER_KEYS = ("a", "b", "force_max", "smoothing", "force_margin")
 
 
 def params_to_dict(params: ControllerParams) -> dict:
     f = lambda x: np.asarray(x, dtype=float).tolist()  # noqa: E731
     return {
         "impedance": {k: f(getattr(params.impedance, k)) for k in ("mass", "damping", "stiffness")},
-        "barrier": {k: float(getattr(params.barrier, k)) for k in ("a", "b", "force_max", "smoothing")},
+        "barrier": {k: float(getattr(params.barrier, k)) for k in BARRIER_KEYS},
         "observer": {"gain": f(params.observer.gain)},
     }
 
 
-def params_from_dict(d: dict, env_model, dtype=None) -> ControllerParams:
-    """Inverse of :func:`params_to_dict`; ``env_model`` is supplied by the caller."""
+def params_from_dict(d: dict, dtype=None) -> ControllerParams:
+    """Inverse of :func:`params_to_dict` (files without ``force_margin`` get 0)."""
     dtype = dtype or jnp.result_type(float)
     try:
         imp, bar, obs = d["impedance"], d["barrier"], d["observer"]
@@ -50,9 +55,9 @@ def params_from_dict(d: dict, env_model, dtype=None) -> ControllerParams:
         params = ControllerParams(
             impedance=ImpedanceGains(mass=a(imp["mass"]), damping=a(imp["damping"]), stiffness=a(imp["stiffness"])),
             barrier=BarrierParams(a=a(bar["a"]), b=a(bar["b"]), force_max=a(bar["force_max"]),
-                                  smoothing=a(bar.get("smoothing", 0.0))),
+                                  smoothing=a(bar.get("smoothing", 0.0)),
+                                  force_margin=a(bar.get("force_margin", 0.0))),
             observer=ObserverParams(gain=a(obs["gain"])),
-            env_model=env_model,
         )
     except (KeyError, TypeError) as exc:
         raise ValidationError(f"params: missing or malformed entry {exc}; expected the layout of params_to_dict") from exc
@@ -61,20 +66,22 @@ def params_from_dict(d: dict, env_model, dtype=None) -> ControllerParams:
 
 
 def config_to_dict(config: ControllerConfig) -> dict:
-    return {"safety_filter": config.safety_filter, "force_source": config.force_source, "metric": config.metric,
-            "singular_damping": config.singular_damping, "singular_rcond": config.singular_rcond}
+    return dataclasses.asdict(config)
 
 
 def config_from_dict(d: dict) -> ControllerConfig:
-    return ControllerConfig(bool(d["safety_filter"]), str(d["force_source"]), str(d.get("metric", "task")),
-                            float(d.get("singular_damping", 0.0)), float(d.get("singular_rcond", 0.01)))
+    fields = {f.name for f in dataclasses.fields(ControllerConfig)}
+    unknown = set(d) - fields
+    if unknown:
+        raise ValidationError(f"controller: unknown entries {sorted(unknown)}; accepted are {sorted(fields)}")
+    try:
+        return ControllerConfig(**d)
+    except (TypeError, ValueError) as exc:
+        raise ValidationError(f"controller: {exc}") from None
 
 
-def load_params(path, env_model=None, dtype=None):
-    """Read a params file: ``(params, config, document)``.
-
-    ``env_model`` defaults to the plane of the file's scenario.
-    """
+def load_params(path, dtype=None):
+    """Read a params file: ``(params, config, document)``."""
     path = Path(path)
     try:
         doc = json.loads(path.read_text())
@@ -84,8 +91,4 @@ def load_params(path, env_model=None, dtype=None):
         raise ValidationError(f"--params {path}: not valid JSON ({exc})") from None
     if doc.get("format") != FORMAT:
         raise ValidationError(f"--params {path}: not a fccbf-jax params file (format {doc.get('format')!r}, expected {FORMAT!r})")
-    if env_model is None:
-        from .scenarios import paper_scenario
-
-        env_model = paper_scenario(doc.get("scenario", "simulation"), dtype=dtype).plant
-    return params_from_dict(doc["params"], env_model, dtype), config_from_dict(doc["controller"]), doc
+    return params_from_dict(doc["params"], dtype), config_from_dict(doc["controller"]), doc

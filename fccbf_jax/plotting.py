@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .files import save_figure_atomic
+
 __all__ = ["plot_forces", "plot_positions", "plot_control", "plot_metric_comparison"]
 
 _LABELS = {"impedance": "impedance", "fcscc": "FCSCC (sensor)", "fcscc_ndob": "NDOB-FCSCC"}
@@ -23,7 +25,7 @@ def _finish(fig, ax, path, plt):
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_figure_atomic(fig, path, dpi=120)
     plt.close(fig)
 
 
@@ -67,7 +69,7 @@ def plot_control(trajs: dict, path, title: str, axis: int = 2):
     axes[-1, 0].set_xlabel("time (s)")
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_figure_atomic(fig, path, dpi=120)
     plt.close(fig)
 
 
@@ -93,5 +95,5 @@ def plot_metric_comparison(trajs: dict, force_max: float, path, title: str):
         a.legend(fontsize=8)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_figure_atomic(fig, path, dpi=120)
     plt.close(fig)

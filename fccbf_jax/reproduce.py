@@ -10,17 +10,16 @@ from __future__ import annotations
 import json
 import os
 import time
-from pathlib import Path
 
 import jax
 import numpy as np
 
-from .controller import ControllerConfig
+from .files import prepare_output_dir, write_text_atomic
 from .metrics import summarize
 from .rollout import STATIC_ARGNAMES, rollout
 from .scenarios import CONTROLLERS, paper_scenario
 
-__all__ = ["run_scenario", "reproduce", "format_table", "prepare_output_dir"]
+__all__ = ["run_scenario", "reproduce", "format_table", "prepare_output_dir", "write_text_atomic"]
 
 FIGURES = {
     "simulation": ("fig4a_force.png", "fig4b_position.png", "fig5_control.png"),
@@ -30,33 +29,27 @@ FIGURES = {
 _run = jax.jit(rollout, static_argnames=STATIC_ARGNAMES)
 
 
-def prepare_output_dir(out, force: bool) -> Path:
-    """Create ``out``; refuse an existing non-empty folder unless ``force``."""
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise FileExistsError(f"--out {out}: exists and is not a folder")
-    if out.exists() and any(out.iterdir()) and not force:
-        raise FileExistsError(
-            f"--out {out}: folder exists and is not empty; nothing was written. "
-            "Pass --force to overwrite its files, or choose another --out."
-        )
-    out.mkdir(parents=True, exist_ok=True)
-    return out
+def run_scenario(name: str, metric: str = "task", dtype=None, progress=print, barrier: str = "paper",
+                 interval=None):
+    """Roll out the three controllers (and the other metric) of one scenario.
 
-
-def run_scenario(name: str, metric: str = "task", dtype=None, progress=print):
-    """Roll out the three controllers (and the other metric) of one scenario."""
+    ``barrier``: the FCSCC runs' barrier (``"paper"``: the reproduction);
+    ``interval``: ``(K_lo, K_hi)`` told to the robust barrier (default: the
+    true stiffness at both ends). The plant is always the paper's.
+    """
     sc = paper_scenario(name, dtype=dtype)
+    belief = sc.belief if interval is None else sc.interval_belief(*interval)
     other = "torque" if metric == "task" else "task"
-    runs = {key: (cfg if not cfg.safety_filter else ControllerConfig(cfg.safety_filter, cfg.force_source, metric))
+    runs = {key: (cfg if not cfg.safety_filter else cfg.replace(metric=metric, barrier=barrier))
             for key, cfg in CONTROLLERS.items()}
     for key in ("fcscc", "fcscc_ndob"):
-        runs[f"{key}_{other}_metric"] = ControllerConfig(True, CONTROLLERS[key].force_source, other)
+        runs[f"{key}_{other}_metric"] = CONTROLLERS[key].replace(metric=other, barrier=barrier)
     trajs, timing = {}, {}
     for key, cfg in runs.items():
         params = sc.params[key.replace(f"_{other}_metric", "")]
         t0 = time.perf_counter()
-        tr = _run(sc.robot, params, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=sc.steps, dt=sc.dt)
+        tr = _run(sc.robot, params, belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=sc.steps,
+                  dt=sc.dt)
         tr = jax.tree_util.tree_map(np.asarray, jax.block_until_ready(tr))
         timing[key] = time.perf_counter() - t0
         trajs[key] = tr
@@ -83,14 +76,18 @@ def format_table(summ: dict, keys=None) -> str:
     return "\n".join(lines)
 
 
-def reproduce(scenario: str, out, force: bool = False, metric: str = "task", dtype=None, progress=print) -> dict:
+def reproduce(scenario: str, out, force: bool = False, metric: str = "task", dtype=None, progress=print,
+              barrier: str = "paper", interval=None) -> dict:
     from .plotting import plot_control, plot_forces, plot_metric_comparison, plot_positions
 
     out = prepare_output_dir(out, force)
-    sc, trajs, summ, timing = run_scenario(scenario, metric, dtype, progress)
+    sc, trajs, summ, timing = run_scenario(scenario, metric, dtype, progress, barrier, interval)
     main = {k: trajs[k] for k in CONTROLLERS}
     f_force, f_pos, f_ctrl = FIGURES[scenario]
     tag = "sec. V simulation" if scenario == "simulation" else "sec. VI experiment (simulated)"
+    if barrier != "paper":
+        told = "true K" if interval is None else f"K in [{interval[0]:g}, {interval[1]:g}] N/m"
+        tag += f", {barrier} barrier told {told}"
     k_env = float(sc.plant.normal_stiffness)
     plot_forces(main, sc.force_max, out / f_force, f"Contact force, {tag}, K_env = {k_env:g} N/m")
     surface_z = float(sc.plant.origin[2])
@@ -102,15 +99,17 @@ def reproduce(scenario: str, out, force: bool = False, metric: str = "task", dty
     plot_metric_comparison(cmp, sc.force_max, out / "metric_comparison.png", f"QP metric: {metric} vs {other}, {tag}")
 
     summary = {k: summ[k] for k in CONTROLLERS}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     metrics = {
         "default_metric": metric,
         "scenario": scenario,
+        "barrier": barrier,
+        "belief_interval_N_per_m": None if interval is None else list(interval),
         "machine": _machine(),
         "dtype": str(np.asarray(sc.q0).dtype),
         "runs": {k: {**summ[k], "wall_time_s": timing[k]} for k in summ},
     }
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
     return {"summary": summary, "all": summ, "out": str(out)}
 
 

@@ -19,8 +19,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .files import save_figure_atomic
+
+from .belief import exact_belief
 from .mjx_plant import load_mjcf, mjx_rollout
 from .mjx_scenarios import UR5E_MJCF, puma_mjx, ur5e_scenario
+from .files import write_text_atomic
 from .reproduce import _run, prepare_output_dir
 from .scenarios import CONTROLLERS
 
@@ -35,20 +39,27 @@ def _peaks(tr, n=None):
             "finite": bool(np.all(np.isfinite(np.asarray(tr.pose))))}
 
 
-def run_mjx(out, force=False, steps=3000, progress=print) -> dict:
+def run_mjx(out, force=False, steps=3000, progress=print, barrier="paper", interval=(100.0, 1000.0)) -> dict:
+    """``barrier``: the FCSCC runs' barrier. With ``"robust"`` the controllers
+    are told only ``interval`` (N/m) for the Puma's surfaces (case (a)'s
+    analytic comparison uses the same belief)."""
     out = prepare_output_dir(out, force)
-    res = {"steps": steps}
+    res = {"steps": steps, "barrier": barrier, "belief_interval_N_per_m": list(interval) if barrier != "paper" else None}
     trajs = {}
+    controllers = {k: (c if not c.safety_filter else c.replace(barrier=barrier)) for k, c in CONTROLLERS.items()}
+
+    def belief_of(scenario):
+        return scenario.belief if barrier == "paper" else scenario.interval_belief(*interval)
 
     # (a) spring as an external force
     sc, arm, xml, _ = puma_mjx("simulation", "spring")
     marm, _ = load_mjcf(xml)
     res["a_spring"] = {}
-    for key, cfg in CONTROLLERS.items():
+    for key, cfg in controllers.items():
         t = time.perf_counter()
-        tm = _mjx_run(marm, sc.params[key], sc.reference, sc.q0, sc.qd0, config=cfg, steps=steps,
+        tm = _mjx_run(marm, sc.params[key], belief_of(sc), sc.reference, sc.q0, sc.qd0, config=cfg, steps=steps,
                       contact="spring", spring=sc.plant)
-        ta = _run(arm, sc.params[key], sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=steps)
+        ta = _run(arm, sc.params[key], belief_of(sc), sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=steps)
         pm, pa = _peaks(tm), _peaks(ta)
         res["a_spring"][key] = {"mjx": pm, "analytic": pa,
                                 "peak_rel_diff": abs(pm["peak_force_N"] - pa["peak_force_N"]) / pa["peak_force_N"],
@@ -64,9 +75,9 @@ def run_mjx(out, force=False, steps=3000, progress=print) -> dict:
     sc_b, _, xml_b, info = puma_mjx("simulation", "mujoco", q_cal=q_cal)
     marm_b, _ = load_mjcf(xml_b)
     res["b_mujoco_contact"] = {"calibration": info, "force_max_N": sc_b.force_max}
-    for key, cfg in CONTROLLERS.items():
-        tm = _mjx_run(marm_b, sc_b.params[key], sc_b.reference, sc_b.q0, sc_b.qd0, config=cfg, steps=steps,
-                      contact="mujoco")
+    for key, cfg in controllers.items():
+        tm = _mjx_run(marm_b, sc_b.params[key], belief_of(sc_b), sc_b.reference, sc_b.q0, sc_b.qd0, config=cfg,
+                      steps=steps, contact="mujoco")
         p = _peaks(tm)
         depth = float(sc_b.plant.origin[2]) - float(np.asarray(tm.pose)[-1, 2])
         p["measured_stiffness_N_per_m"] = p["final_force_N"] / depth if depth > 0 else None
@@ -81,11 +92,17 @@ def run_mjx(out, force=False, steps=3000, progress=print) -> dict:
     marm_u, _ = load_mjcf(UR5E_MJCF, "tool")
     res["ur5e"] = {"force_max_N": ur.force_max}
     for key in ("impedance", "fcscc"):
-        tm = _mjx_run(marm_u, ur.params[key], ur.reference, ur.q0, ur.qd0, config=CONTROLLERS[key],
+        ur_belief = ur.belief if barrier == "paper" else ur.interval_belief(200.0, 2000.0)
+        tm = _mjx_run(marm_u, ur.params[key], ur_belief, ur.reference, ur.q0, ur.qd0, config=controllers[key],
                       steps=ur.steps, contact="spring", spring=ur.plant)
         res["ur5e"][key] = _peaks(tm)
         trajs[f"ur5e/{key}"] = tm
         progress(f"  UR5e {key:<10s} MJX peak {res['ur5e'][key]['peak_force_N']:.4f} N (F_max {ur.force_max:g})")
+
+    if barrier != "paper":  # the batch and gradient checks below are the paper barrier's (issue 4's report)
+        write_text_atomic(out / "mjx_summary.json", json.dumps(res, indent=2) + "\n")
+        _plot(trajs, sc.force_max, sc_b.force_max, ur.force_max, out / "mjx_forces.png")
+        return res
 
     # batch over stiffness and gradients through a short MJX rollout
     short = 300
@@ -95,7 +112,7 @@ def run_mjx(out, force=False, steps=3000, progress=print) -> dict:
         p = sc.params["fcscc"]
         p = p.replace(impedance=p.impedance.replace(stiffness=jnp.full(6, k_d)))
         plant = sc.plant.replace(stiffness=jnp.stack([0 * k_env, 0 * k_env, k_env]))
-        tr = mjx_rollout(marm, p.replace(env_model=plant), sc.reference, sc.q0, sc.qd0, config=cfg, steps=short,
+        tr = mjx_rollout(marm, p, exact_belief(plant), sc.reference, sc.q0, sc.qd0, config=cfg, steps=short,
                          contact="spring", spring=plant)
         return jnp.max(tr.force_normal) + jnp.mean(tr.force_normal)
 
@@ -118,7 +135,7 @@ def run_mjx(out, force=False, steps=3000, progress=print) -> dict:
     progress(f"  d cost / d K_d through {short} MJX steps: forward {grad['forward_mode']:.6g}, "
              f"reverse {grad['reverse_mode']}, central FD {grad['central_fd']:.6g}")
 
-    (out / "mjx_summary.json").write_text(json.dumps(res, indent=2) + "\n")
+    write_text_atomic(out / "mjx_summary.json", json.dumps(res, indent=2) + "\n")
     _plot(trajs, sc.force_max, sc_b.force_max, ur.force_max, out / "mjx_forces.png")
     return res
 
@@ -148,5 +165,5 @@ def _plot(trajs, fmax_a, fmax_b, fmax_u, path):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure_atomic(fig, path, dpi=110)
     plt.close(fig)

@@ -11,7 +11,7 @@ are reused by the plant, one dynamics evaluation per step) or classical RK4
 plant's stiffness::
 
     run = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)
-    batch = jax.vmap(lambda k: run(robot, params, plant.replace(stiffness=k), ref, q0, qd0,
+    batch = jax.vmap(lambda k: run(robot, params, belief, plant.replace(stiffness=k), ref, q0, qd0,
                                    config=cfg, steps=3000))(stiffnesses)
 
 Failures inside the compiled loop never pass silently as NaN. Each sample's
@@ -28,10 +28,11 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .belief import EnvironmentBelief
 from .controller import ControllerConfig, ControllerParams, ControlOutput, controller_init, controller_step
 from .environment import PlaneContact, contact_force
 from .impedance import Reference
-from .linalg import cholesky_solve, dot, lu_factor, lu_solve_transpose, mtv
+from .linalg import cholesky_solve, dot, lu_factor, lu_solve_transpose, mtv, mv
 from .robot import SerialArm, arm_dynamics
 from .task import TaskState, task_state_from_geometric
 
@@ -67,13 +68,14 @@ class Trajectory(NamedTuple):
     gamma_d_cartesian: jax.Array  # (T, 6) J^{-T} gamma_d
     h: jax.Array  # (T,) barrier value with the controller's model (N)
     active: jax.Array  # (T,) bool: the filter changed the torque
+    stiffness_bound: jax.Array  # (T,) K_bar of the robust barrier (the believed K with the paper's)
     status: jax.Array  # (T,) int32 status bits
 
 
 def _plant_acceleration(robot, plant, q, qd, tau, dyn=None):
     if dyn is None:
         dyn = arm_dynamics(robot, q, qd)
-    f = contact_force(plant, dyn.tool_pose[:3, 3])
+    f = contact_force(plant, dyn.tool_pose[:3, 3], mv(dyn.jacobian[:3], qd))
     tau_e = mtv(dyn.jacobian[:3], f)
     return cholesky_solve(dyn.mass, tau - dyn.bias - tau_e)
 
@@ -81,6 +83,7 @@ def _plant_acceleration(robot, plant, q, qd, tau, dyn=None):
 def rollout(
     robot: SerialArm,
     params: ControllerParams,
+    belief: EnvironmentBelief,
     plant: PlaneContact,
     reference: Reference,
     q0: jax.Array,
@@ -97,8 +100,8 @@ def rollout(
 ) -> Trajectory:
     """Simulate ``steps`` control samples from ``(q0, qd0)``.
 
-    ``plant`` is the true environment; ``params.env_model`` is what the
-    controller believes. Nothing here is jitted; see the module docstring.
+    ``plant`` is the true environment; ``belief`` is what the controller
+    believes about it (:mod:`fccbf_jax.belief`). Nothing here is jitted; see the module docstring.
     ``remat=True`` wraps the scan body in ``jax.checkpoint``: reverse-mode
     gradients then store only the carry per step and recompute the rest.
     ``force_noise``: optional ``(steps, 3)`` base-frame error (N) added to the
@@ -112,7 +115,7 @@ def rollout(
         raise ValueError(f"steps and substeps must be >= 1, got steps={steps}, substeps={substeps}")
     from .validation import check_rollout_inputs
 
-    check_rollout_inputs(robot, params, plant, reference, q0, qd0, dt, config)
+    check_rollout_inputs(robot, params, belief, plant, reference, q0, qd0, dt, config)
     if force_noise is not None and tuple(force_noise.shape) != (int(steps), 3):
         from .validation import ValidationError
 
@@ -158,9 +161,9 @@ def rollout(
         k, noise = xs
         q, qd, ctrl, failed = carry
         dyn, ts = measure(q, qd)
-        force = contact_force(plant, ts.pose[:3])
+        force = contact_force(plant, ts.pose[:3], ts.velocity[:3])
         sensed = force if noise is None else force + noise
-        ctrl_next, out = controller_step(params, config, ctrl, ts, reference, sensed, dt)
+        ctrl_next, out = controller_step(params, belief, config, ctrl, ts, reference, sensed, dt)
         q_next, qd_next = integrate(q, qd, out.tau, dyn)
 
         finite = (
@@ -168,6 +171,7 @@ def rollout(
             & jnp.all(jnp.isfinite(qd_next))
             & jnp.all(jnp.isfinite(out.tau))
             & jnp.all(jnp.isfinite(ctrl_next.observer.z))
+            & jnp.all(jnp.isfinite(ctrl_next.lag_bound))
         )
         failed_next = failed | ~finite
         keep = lambda new, old: jax.tree_util.tree_map(  # noqa: E731
@@ -207,6 +211,7 @@ def _record(k, q, qd, ts: TaskState, force, out: ControlOutput, plant: PlaneCont
         gamma_d_cartesian=lu_solve_transpose(jac_lu, out.tau_nominal),
         h=out.h,
         active=out.active,
+        stiffness_bound=out.stiffness_bound,
         status=status,
     )
 

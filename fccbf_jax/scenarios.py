@@ -20,6 +20,7 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
+from .belief import EnvironmentBelief, exact_belief, interval_belief
 from .controller import ControllerConfig, ControllerParams
 from .environment import PlaneContact, horizontal_plane
 from .fccbf import BarrierParams
@@ -56,25 +57,39 @@ class Scenario:
     dt: float = 1e-3
 
     @property
+    def belief(self) -> EnvironmentBelief:
+        """The controller told the truth: the plant's plane and stiffness."""
+        return exact_belief(self.plant)
+
+    def interval_belief(self, stiffness_low, stiffness_high, surface_offset=0.0, law_exponent=1.0,
+                        stiffness=None) -> EnvironmentBelief:
+        """The plant's plane, nominal stiffness ``stiffness`` (default the
+        plant's) and the stated interval, offset bound and law exponent bound."""
+        surface = self.plant if stiffness is None else self.plant.replace(
+            stiffness=self.plant.stiffness.at[2].set(stiffness))
+        return interval_belief(surface, stiffness_low, stiffness_high, surface_offset, law_exponent)
+
+    @property
     def force_desired(self) -> float:
-        return float(-self.reference.force[2])
+        """``F_d`` along the contact axis (N)."""
+        return float(np.dot(np.asarray(self.plant.normal), np.asarray(self.reference.force[:3])))
 
     @property
     def force_max(self) -> float:
         return float(self.params["fcscc"].barrier.force_max)
 
 
-def make_params(*, mass, damping, stiffness, a, b, force_max, observer_gain, env_model,
-                smoothing=0.0, dtype=None) -> ControllerParams:
+def make_params(*, mass, damping, stiffness, a, b, force_max, observer_gain, smoothing=0.0,
+                force_margin=0.0, dtype=None) -> ControllerParams:
     """:class:`ControllerParams` from scalars (impedance gains on all 6 axes)."""
     dtype = dtype or jnp.result_type(float)
     full = lambda v: jnp.broadcast_to(jnp.asarray(v, dtype), (6,))  # noqa: E731
     s = lambda v: jnp.asarray(v, dtype)  # noqa: E731
     return ControllerParams(
         impedance=ImpedanceGains(mass=full(mass), damping=full(damping), stiffness=full(stiffness)),
-        barrier=BarrierParams(a=s(a), b=s(b), force_max=s(force_max), smoothing=s(smoothing)),
+        barrier=BarrierParams(a=s(a), b=s(b), force_max=s(force_max), smoothing=s(smoothing),
+                              force_margin=s(force_margin)),
         observer=ObserverParams(gain=jnp.asarray(observer_gain, dtype)),
-        env_model=env_model,
     )
 
 
@@ -94,7 +109,9 @@ def downward_reference(position, force_down, dtype=None) -> Reference:
 def paper_scenario(name: str = "simulation", dtype=None) -> Scenario:
     """The paper's sec. V simulation or sec. VI experiment (in simulation)."""
     if name not in SCENARIOS:
-        raise ValueError(f"scenario must be one of {SCENARIOS}, got {name!r}")
+        from .validation import ValidationError
+
+        raise ValidationError(f"scenario: accepted values are {SCENARIOS}, got {name!r}")
     dtype = dtype or jnp.result_type(float)
     robot = puma560(dtype)
     xy, surface = (-0.43, -0.15), -0.2
@@ -113,8 +130,7 @@ def paper_scenario(name: str = "simulation", dtype=None) -> Scenario:
     params = {}
     for key in CONTROLLERS:
         a, b = cbf.get(key, cbf["fcscc"])
-        params[key] = make_params(**imp, a=a, b=b, force_max=f_d, observer_gain=lam,
-                                  env_model=plant, dtype=dtype)
+        params[key] = make_params(**imp, a=a, b=b, force_max=f_d, observer_gain=lam, dtype=dtype)
     return Scenario(
         name=name,
         robot=robot,

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import jax
 
-__all__ = ["ValidationError", "check_rollout_inputs", "check_controller_params", "check_state"]
+__all__ = ["ValidationError", "check_rollout_inputs", "check_controller_params", "check_belief", "check_state"]
 
 
 class ValidationError(ValueError):
@@ -87,6 +87,24 @@ def check_plane(name, env, require_positive_normal=True):
     _finite(f"{name}.origin", o)
 
 
+def check_belief(belief, name="belief"):
+    """Plane, interval ``0 < K_lo <= K_hi``, ``surface_offset >= 0``, ``law_exponent >= 1``."""
+    check_plane(f"{name}.surface", belief.surface)
+    for field in ("stiffness_low", "stiffness_high", "surface_offset", "law_exponent"):
+        _shape(f"{name}.{field}", getattr(belief, field), ())
+    _positive(f"{name}.stiffness_low (K_lo, N/m)", belief.stiffness_low)
+    _positive(f"{name}.stiffness_high (K_hi, N/m)", belief.stiffness_high)
+    _positive(f"{name}.surface_offset (delta, m)", belief.surface_offset, allow_zero=True)
+    lo, hi = _concrete(belief.stiffness_low), _concrete(belief.stiffness_high)
+    if lo is not None and hi is not None and lo > hi:
+        raise ValidationError(
+            f"{name}.stiffness_low, stiffness_high: accepted is 0 < K_lo <= K_hi, got K_lo={lo} > K_hi={hi}"
+        )
+    p = _concrete(belief.law_exponent)
+    if p is not None and not (np.isfinite(p) and p >= 1.0):
+        raise ValidationError(f"{name}.law_exponent (p_max): accepted range is >= 1 and finite, got {p}")
+
+
 def check_controller_params(params, n_joints: int):
     imp = params.impedance
     for field in ("mass", "damping", "stiffness"):
@@ -97,8 +115,12 @@ def check_controller_params(params, n_joints: int):
     check_cbf_coefficients(bp.a, bp.b)
     _positive("barrier.force_max (F_max, N)", bp.force_max)
     _positive("barrier.smoothing", bp.smoothing, allow_zero=True)
+    _shape("barrier.force_margin", bp.force_margin, ())
+    _positive("barrier.force_margin (N)", bp.force_margin, allow_zero=True)
+    fm, fmax = _concrete(bp.force_margin), _concrete(bp.force_max)
+    if fm is not None and fmax is not None and fm >= fmax:
+        raise ValidationError(f"barrier.force_margin: accepted range is 0 <= margin < F_max = {fmax} N, got {fm}")
     _positive("observer.gain (Lambda diagonal)", params.observer.gain, shape=(n_joints,))
-    check_plane("env_model", params.env_model)
 
 
 def check_state(robot, q, qd, orientation_frame=None, rcond_min=1e-6):
@@ -131,9 +153,12 @@ def check_reference(ref):
     _shape("reference.orientation_frame", ref.orientation_frame, (3, 3))
 
 
-def check_rollout_inputs(robot, params, plant, reference, q0, qd0, dt, config=None):
+def check_rollout_inputs(robot, params, belief, plant, reference, q0, qd0, dt, config=None):
     check_controller_params(params, robot.n_joints)
+    check_belief(belief)
     check_plane("plant", plant)
+    _positive("plant.exponent (contact law p)", plant.exponent, shape=())
+    _positive("plant.damping (Hunt-Crossley alpha, s/m)", plant.damping, shape=(), allow_zero=True)
     check_reference(reference)
     check_state(robot, q0, qd0)
     _positive("dt (s)", dt, shape=())

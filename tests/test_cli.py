@@ -25,3 +25,49 @@ def test_reproduce_writes_summary_and_figures_and_never_overwrites(tmp_path, cap
     assert "not empty" in capsys.readouterr().err
     assert (out / "summary.json").stat().st_mtime_ns == before
     assert main(["reproduce", "--scenario", "simulation", "--out", str(out), "--force"]) == 0
+
+
+def test_reproduce_checks_every_output_folder_before_writing(tmp_path, capsys):
+    out = tmp_path / "all"
+    (out / "experiment").mkdir(parents=True)
+    (out / "experiment" / "mine.txt").write_text("a user's file")
+    assert main(["reproduce", "--scenario", "all", "--out", str(out)]) == 2
+    assert "not empty" in capsys.readouterr().err
+    assert not (out / "simulation").exists()  # nothing was written for the first scenario either
+    assert (out / "experiment" / "mine.txt").read_text() == "a user's file"
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert main(["reproduce", "--out", str(blocker / "sub")]) == 2
+    assert "is a file" in capsys.readouterr().err
+    assert main(["reproduce", "--barrier", "robust", "--k-interval", "900", "100", "--out", str(tmp_path / "k")]) == 2
+    assert "--k-interval" in capsys.readouterr().err
+    assert main(["reproduce", "--k-interval", "100", "900", "--out", str(tmp_path / "k")]) == 2
+    assert "--barrier robust" in capsys.readouterr().err
+    assert not (tmp_path / "k").exists()
+
+
+def test_atomic_write_survives_a_killed_writer(tmp_path):
+    """SIGKILL a process in the middle of rewriting a file: the file is the old
+    version or a complete new one, never a part of one."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    target = tmp_path / "big.json"
+    old = b"o" * 1000
+    target.write_bytes(old)
+    code = (
+        "import sys; from fccbf_jax.files import write_bytes_atomic\n"
+        "data = b'n' * (64 << 20)\n"
+        "print('go', flush=True)\n"
+        "while True: write_bytes_atomic(sys.argv[1], data)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code, str(target)], stdout=subprocess.PIPE)
+    assert proc.stdout.readline().strip() == b"go"
+    time.sleep(0.5)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    got = target.read_bytes()
+    assert got == old or got == b"n" * (64 << 20), len(got)

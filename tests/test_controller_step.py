@@ -11,9 +11,9 @@ def test_step_by_step_loop_matches_rollout(sim):
     sc, trajs, _ = sim
     cfg = fj.CONTROLLERS["fcscc_ndob"]
     params = sc.params["fcscc_ndob"]
-    robot, ref, dt = sc.robot, sc.reference, sc.dt
+    robot, ref, dt, belief = sc.robot, sc.reference, sc.dt, sc.belief
     measure = jax.jit(lambda q, qd: fj.task_state(robot, q, qd, ref.orientation_frame))
-    step = jax.jit(lambda st, ts, f: fj.controller_step(params, cfg, st, ts, ref, f, dt))
+    step = jax.jit(lambda st, ts, f: fj.controller_step(params, belief, cfg, st, ts, ref, f, dt))
 
     @jax.jit
     def plant(q, qd, tau):  # the user's own plant: semi-implicit Euler on the DH model
@@ -42,7 +42,7 @@ def test_singular_damping_bounds_the_torque_near_the_wrist_singularity(sim):
     """q5 = 1e-7 (Puma wrist singularity): the exact J^-1 gives enormous
     torques, damped least squares does not; away from it both are identical."""
     sc, _, _ = sim
-    params, ref, dt = sc.params["fcscc_ndob"], sc.reference, sc.dt
+    params, ref, dt, belief = sc.params["fcscc_ndob"], sc.reference, sc.dt, sc.belief
     exact = fj.CONTROLLERS["fcscc_ndob"]
     damped = fj.ControllerConfig(force_source="observer", singular_damping=0.05)
     qd = np.full(6, 0.05)
@@ -51,7 +51,7 @@ def test_singular_damping_bounds_the_torque_near_the_wrist_singularity(sim):
         ts = fj.task_state(sc.robot, q, qd, ref.orientation_frame)
         st = fj.controller_init(params, cfg, ts)
         st = st._replace(observer=st.observer._replace(z=st.observer.z + 1.0))  # a non-zero estimate
-        return np.asarray(jax.jit(lambda s, t: fj.controller_step(params, cfg, s, t, ref, np.zeros(3), dt))(st, ts)[1].tau)
+        return np.asarray(jax.jit(lambda s, t: fj.controller_step(params, belief, cfg, s, t, ref, np.zeros(3), dt))(st, ts)[1].tau)
 
     q_sing = np.asarray(sc.q0).copy()
     q_sing[4] = 1e-7

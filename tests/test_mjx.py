@@ -58,9 +58,9 @@ def test_closed_loop_with_spring_matches_analytic_plant(puma_spring):
     steps = 350  # covers the impedance controller's first peak at 0.22 s
     for key in ("impedance", "fcscc_ndob"):
         cfg = fj.CONTROLLERS[key]
-        tm = _mjx_run(marm, sc.params[key], sc.reference, sc.q0, sc.qd0, config=cfg, steps=steps,
+        tm = _mjx_run(marm, sc.params[key], sc.belief, sc.reference, sc.q0, sc.qd0, config=cfg, steps=steps,
                       contact="spring", spring=sc.plant)
-        ta = RUN(arm, sc.params[key], sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=steps)
+        ta = RUN(arm, sc.params[key], sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=steps)
         fm, fa = np.asarray(tm.force_normal), np.asarray(ta.force_normal)
         np.testing.assert_allclose(fm.max(), fa.max(), rtol=5e-3)
         np.testing.assert_allclose(fm[-1], fa[-1], rtol=5e-3)
@@ -82,7 +82,7 @@ def test_fcscc_holds_the_limit_on_the_ur5e_in_mjx():
     steps = 800
     peak = {}
     for key in ("impedance", "fcscc"):
-        tr = _mjx_run(marm, ur.params[key], ur.reference, ur.q0, ur.qd0, config=fj.CONTROLLERS[key], steps=steps,
+        tr = _mjx_run(marm, ur.params[key], ur.belief, ur.reference, ur.q0, ur.qd0, config=fj.CONTROLLERS[key], steps=steps,
                       contact="spring", spring=ur.plant)
         peak[key] = float(np.max(tr.force_normal))
         assert np.all(np.isfinite(np.asarray(tr.pose)))
@@ -100,7 +100,7 @@ def test_vmapped_batch_and_gradient_through_mjx(puma_spring):
         p = sc.params["impedance"]
         p = p.replace(impedance=p.impedance.replace(stiffness=jnp.full(6, k_d)))
         plant = sc.plant.replace(stiffness=jnp.stack([0 * k_env, 0 * k_env, k_env]))
-        tr = mjx_rollout(marm, p, sc.reference, sc.q0, sc.qd0, config=cfg, steps=steps, contact="spring",
+        tr = mjx_rollout(marm, p, sc.belief, sc.reference, sc.q0, sc.qd0, config=cfg, steps=steps, contact="spring",
                          spring=plant)
         return jnp.mean(tr.force_normal) + jnp.mean(tr.pose[:, 2])
 

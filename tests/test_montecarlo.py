@@ -64,7 +64,7 @@ def test_force_noise_reaches_the_sensor_controller_only(sim):
     sc, trajs, _ = sim
     noise = 0.5 * jax.random.normal(jax.random.key(3), (sc.steps, 3))
     for key, changed in (("fcscc", True), ("fcscc_ndob", False)):
-        tr = RUN(sc.robot, sc.params[key], sc.plant, sc.reference, sc.q0, sc.qd0, config=fj.CONTROLLERS[key],
+        tr = RUN(sc.robot, sc.params[key], sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=fj.CONTROLLERS[key],
                  steps=sc.steps, dt=sc.dt, force_noise=noise)
         diff = float(jnp.max(jnp.abs(tr.force_normal - trajs[key].force_normal)))
         assert (diff > 1e-3) if changed else (diff == 0.0), (key, diff)
@@ -72,7 +72,7 @@ def test_force_noise_reaches_the_sensor_controller_only(sim):
             f_true = jax.vmap(lambda p: fj.contact_force(sc.plant, p))(tr.pose[:, :3])
             np.testing.assert_allclose(np.asarray(tr.force), np.asarray(f_true), atol=1e-12)
     with pytest.raises(ValidationError, match="force_noise"):
-        RUN(sc.robot, sc.params["fcscc"], sc.plant, sc.reference, sc.q0, sc.qd0, config=fj.CONTROLLERS["fcscc"],
+        RUN(sc.robot, sc.params["fcscc"], sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=fj.CONTROLLERS["fcscc"],
             steps=sc.steps, dt=sc.dt, force_noise=noise[:10])
 
 
@@ -114,6 +114,23 @@ def test_params_file_round_trip_and_errors(tmp_path):
     (tmp_path / "c.json").write_text(json.dumps({"format": FORMAT, "params": d, "controller": config_to_dict(cfg)}))
     with pytest.raises(ValidationError, match="complex roots"):
         load_params(tmp_path / "c.json")
+    # the robust barrier's choice and margin are saved; a file written before they existed still loads
+    robust = fj.CONTROLLERS["fcscc"].replace(barrier="robust", singular_damping=0.05)
+    pr = p.replace(barrier=p.barrier.replace(force_margin=jnp.asarray(0.25)))
+    (tmp_path / "r.json").write_text(json.dumps({"format": FORMAT, "params": params_to_dict(pr),
+                                                 "controller": config_to_dict(robust)}))
+    q, cfg, _ = load_params(tmp_path / "r.json")
+    assert cfg == robust and float(q.barrier.force_margin) == 0.25
+    old = params_to_dict(p)
+    del old["barrier"]["force_margin"]
+    old_cfg = {k: v for k, v in config_to_dict(cfg).items() if k != "barrier"}
+    (tmp_path / "old.json").write_text(json.dumps({"format": FORMAT, "params": old, "controller": old_cfg}))
+    q, cfg, _ = load_params(tmp_path / "old.json")
+    assert cfg.barrier == "paper" and float(q.barrier.force_margin) == 0.0
+    (tmp_path / "u.json").write_text(json.dumps({"format": FORMAT, "params": old,
+                                                 "controller": {**old_cfg, "barier": "robust"}}))
+    with pytest.raises(ValidationError, match="unknown entries"):
+        load_params(tmp_path / "u.json")
 
 
 def test_fccbf_tune_then_montecarlo_commands(tmp_path, capsys):
@@ -148,3 +165,61 @@ def test_fccbf_tune_then_montecarlo_commands(tmp_path, capsys):
     assert "| divergent runs |" in (mc / "montecarlo.md").read_text()
     assert fccbf_main(["montecarlo", "--params", str(tmp_path / "nope.json"), "--out", str(tmp_path / "x")]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+def test_belief_modes_and_per_run_noise():
+    from fccbf_jax.montecarlo import draw_conditions, evaluate
+
+    d = StiffnessDistribution(100.0, 2000.0)
+    fixed = draw_conditions(64, model_stiffness=450.0, surface_offset_std=0.005, bias=0.2, noise_std=0.1)
+    assert np.all(np.asarray(fixed.model_stiffness) == 450.0)
+    assert fixed.belief_interval == (100.0, 2000.0) and fixed.belief_offset == pytest.approx(0.015)
+    assert 0.003 < float(np.std(np.asarray(fixed.surface_offset))) < 0.007
+    assert float(np.max(np.abs(np.asarray(fixed.bias)))) <= 0.2
+    mis = draw_conditions(64, mismatch=0.2, distribution=d)
+    r = np.asarray(mis.model_stiffness) / np.asarray(mis.plant_stiffness)
+    assert np.all(np.abs(r - 1) <= 0.2) and np.std(r) > 0.05
+    exact = draw_conditions(8)
+    np.testing.assert_array_equal(np.asarray(exact.model_stiffness), np.asarray(exact.plant_stiffness))
+    for bad, match in ((dict(model_stiffness=450.0, mismatch=0.1), "one belief mode"),
+                       (dict(belief_interval=(900.0, 100.0)), "low <= high"),
+                       (dict(noise_std=float("nan")), "noise_std"), (dict(surface_offset_std=-1.0), "surface_offset"),
+                       (dict(law="glue"), "contact law")):
+        with pytest.raises(ValidationError, match=match):
+            draw_conditions(4, **bad)
+    # noise and bias are drawn per run: the measures do not depend on the chunk size
+    sc = fj.paper_scenario("experiment")
+    cond = draw_conditions(3, model_stiffness=450.0, noise_std=0.5, bias=0.3)
+    cfg = fj.CONTROLLERS["fcscc"].replace(barrier="robust")
+    m2, _ = evaluate(sc, sc.params["fcscc"], cfg, cond, steps=30, chunk=2)
+    m3, _ = evaluate(sc, sc.params["fcscc"], cfg, cond, steps=30, chunk=3)
+    for k in ("peak_force", "tracking_abs", "effort"):
+        np.testing.assert_allclose(m2[k], m3[k], rtol=1e-12, err_msg=k)
+    quiet = draw_conditions(3, model_stiffness=450.0)
+    m0, _ = evaluate(sc, sc.params["fcscc"], cfg, quiet, steps=30, chunk=3)
+    assert np.any(m0["effort"] != m3["effort"])  # the noise did reach the sensor controller
+
+
+def test_montecarlo_command_with_a_fixed_belief(tmp_path, capsys):
+    out = tmp_path / "mc"
+    args = ["montecarlo", "--scenario", "experiment", "--controller", "fcscc", "--barrier", "robust",
+            "--model-stiffness", "450", "--noise", "0.1", "--n", "2", "--steps", "300", "--exact-baseline",
+            "--out", str(out)]
+    assert fccbf_main(args) == 0
+    text = (out / "montecarlo.json").read_text()
+    res = json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} in montecarlo.json"))
+    assert list(res["stats"]) == ["paper", "robust", "paper_told_K"]
+    assert res["belief"] == "fixed" and res["model_stiffness_N_per_m"] == 450.0
+    assert res["exact"] == {"paper": False, "robust": False, "paper_told_K": True}
+    assert res["controller"]["barrier"] == "robust" and res["force_margin_N"] == pytest.approx(0.05)
+    assert "one fixed stiffness belief of 450 N/m" in (out / "montecarlo.md").read_text()
+    # bad options: exit 2, a one-line message naming the option, nothing written
+    for extra, match in ((["--mismatch", "0.1"], "one belief mode"), (["--belief-k-low", "3000"], "low <= high"),
+                         (["--steps", "0"], "steps"), (["--steps", "-5"], "steps"), (["--noise", "nan"], "noise_std"),
+                         (["--label", "paper"], "--label"), (["--chunk", "0"], "--chunk"),
+                         (["--reference", "depth"], "--reference-depth"), (["--bias", "-1"], "bias")):
+        bad = tmp_path / ("bad" + str(len(extra[0])) + extra[-1].replace(".", "_"))
+        assert fccbf_main(args[:-1] + [str(bad)] + extra) == 2, extra
+        err = capsys.readouterr().err
+        assert match in err and err.count("\n") == 1, (extra, err)
+        assert not bad.exists(), extra

@@ -10,3 +10,6 @@ def test_readme_example_runs(sim, capsys):
     exec(compile(block, "README.md", "exec"), {})
     out = capsys.readouterr().out.split("\n")
     assert float(out[0]) <= 50.0 + 1e-4
+    paper, robust = (float(line.split()[1]) for line in out[1:3])
+    assert out[1].startswith("paper") and paper > 75.0
+    assert out[2].startswith("robust") and 45.0 < robust <= 50.0 * 1.002

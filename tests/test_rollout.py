@@ -72,7 +72,7 @@ def test_integrators_agree(sim):
     steps = 400
     cfg = fj.CONTROLLERS["fcscc"]
     p = sc.params["fcscc"]
-    rk4 = RUN(sc.robot, p, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=steps, integrator="rk4")
+    rk4 = RUN(sc.robot, p, sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=steps, integrator="rk4")
     eul = np.asarray(trajs["fcscc"].force_normal)[:steps]
     np.testing.assert_allclose(rk4.force_normal, eul, atol=0.5)  # within 1 % of F_max
 
@@ -83,7 +83,7 @@ def test_new_gain_values_do_not_recompile(sim):
 
     def counted(params, k):
         traces.append(1)
-        return fj.rollout(sc.robot, params, sc.plant.replace(stiffness=k), sc.reference, sc.q0, sc.qd0,
+        return fj.rollout(sc.robot, params, sc.belief, sc.plant.replace(stiffness=k), sc.reference, sc.q0, sc.qd0,
                           config=fj.CONTROLLERS["fcscc_ndob"], steps=50)
 
     f = jax.jit(counted)
@@ -108,7 +108,7 @@ def test_vmapped_batch_over_stiffness(sim):
 
     def one(k):
         stiff = jnp.stack([0.0 * k, 0.0 * k, k])
-        return RUN(sc.robot, sc.params["fcscc"], sc.plant.replace(stiffness=stiff), sc.reference,
+        return RUN(sc.robot, sc.params["fcscc"], sc.belief, sc.plant.replace(stiffness=stiff), sc.reference,
                    sc.q0, sc.qd0, config=cfg, steps=steps)
 
     batch = jax.jit(jax.vmap(one))(ks)
@@ -125,7 +125,7 @@ def test_nonfinite_state_is_flagged_inside_jit(sim):
 
     @jax.jit
     def go(q0):  # q0 is a tracer: validation cannot see the NaN
-        return fj.rollout(sc.robot, sc.params["fcscc"], sc.plant, sc.reference, q0, sc.qd0, config=cfg, steps=20)
+        return fj.rollout(sc.robot, sc.params["fcscc"], sc.belief, sc.plant, sc.reference, q0, sc.qd0, config=cfg, steps=20)
 
     tr = go(sc.q0.at[2].set(jnp.nan))
     assert np.all(np.asarray(tr.status) & fj.NONFINITE)
@@ -139,8 +139,8 @@ def test_divergence_is_flagged_not_silent(sim):
     # dt = 5 ms makes the explicit-Euler observer unstable on this arm
     p = sc.params["fcscc_ndob"]
     with pytest.raises(fj.ValidationError, match="observer.gain"):
-        fj.rollout(sc.robot, p, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=10, dt=0.02)
-    tr = jax.jit(lambda dt: fj.rollout(sc.robot, p, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg,
+        fj.rollout(sc.robot, p, sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=10, dt=0.02)
+    tr = jax.jit(lambda dt: fj.rollout(sc.robot, p, sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg,
                                        steps=600, dt=dt))(0.005)
     st = np.bitwise_or.reduce(np.asarray(tr.status))
     assert st & fj.NONFINITE
@@ -151,7 +151,7 @@ def test_float32_rollout_runs(sim):
     sc64, trajs, _ = sim
     sc = fj.paper_scenario("simulation", dtype=jnp.float32)
     cfg = fj.CONTROLLERS["fcscc"]
-    tr = RUN(sc.robot, sc.params["fcscc"], sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=600)
+    tr = RUN(sc.robot, sc.params["fcscc"], sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=600)
     assert tr.force_normal.dtype == jnp.float32
     ref = np.asarray(trajs["fcscc"].force_normal)[:600]
     np.testing.assert_allclose(tr.force_normal, ref, atol=0.05 * sc64.force_max)

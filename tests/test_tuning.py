@@ -94,9 +94,10 @@ def test_hard_max_kills_the_barrier_gradient_and_smoothing_restores_it(start):
     default 0.05 m/s^2 only acts near the boundary: softplus underflows far
     from it.)"""
     theta, batch, _, _, _ = start
-    far = batch.__class__(
+    surf = batch.belief.surface
+    far = batch.replace(
         plant=batch.plant.replace(origin=batch.plant.origin.at[:, 2].set(-0.5)),
-        model=batch.model.replace(origin=batch.model.origin.at[:, 2].set(-0.5)),
+        belief=batch.belief.replace(surface=surf.replace(origin=surf.origin.at[:, 2].set(-0.5))),
         reference=batch.reference.replace(pose=batch.reference.pose.at[:, 2].set(-0.25),
                                           force=batch.reference.force / 50.0),
     )
@@ -254,3 +255,30 @@ def test_gradient_at_3000_steps_matches_central_differences():
     pb = TuningProblem(scenario="experiment", horizon=3000, batch_size=1)
     res = gradient_check(pb)
     assert res["max_rel_error"] <= 1e-4, res
+
+
+def test_robust_objective_gradient_matches_finite_differences():
+    """The robust problem: the barrier that is told only [100, 2000] N/m, one
+    fixed belief of 250 N/m on surfaces of 100-2000 N/m, sensor noise and
+    bias; its margin group and poles against central differences."""
+    pb = TuningProblem(scenario="simulation", controller="fcscc", barrier="robust", horizon=300, batch_size=2,
+                       singular_damping=0.0, model_stiffness=250.0, noise_std=0.1, bias=0.05, force_margin=0.2,
+                       tune=("poles", "margin", "stiffness"))
+    theta, batch = pb.initial_theta(), pb.training_batch()
+    assert np.allclose(np.asarray(batch.model_stiffness), 250.0)
+    assert float(decode(theta, pb.initial_params).barrier.force_margin) == pytest.approx(0.2)
+    (loss, aux), g = pb.value_and_grad(theta, batch)
+    assert np.isfinite(float(loss)) and int(aux["divergent"]) == 0
+    for group in ("poles", "margin", "stiffness"):
+        v = {k: jnp.zeros_like(x) for k, x in theta.items()}
+        v[group] = jnp.asarray(RNG.normal(size=np.shape(theta[group])))
+        f = lambda e: float(pb.value({k: theta[k] + e * v[k] for k in theta}, batch)[0])  # noqa: E731
+        fd = (f(1e-5) - f(-1e-5)) / 2e-5
+        an = _vdot(g, v)
+        assert an != 0.0 and abs(an - fd) <= 1e-5 * abs(fd), (group, an, fd)
+    with pytest.raises(ValidationError, match="margin"):
+        TuningProblem(tune=("margin",))  # the paper's barrier has no margin
+    with pytest.raises(ValidationError, match="model_stiffness and mismatch"):
+        TuningProblem(model_stiffness=450.0, mismatch=0.2)
+    with pytest.raises(ValidationError, match="noise_std"):
+        TuningProblem(noise_std=float("nan"))

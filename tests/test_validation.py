@@ -12,9 +12,9 @@ def sc():
     return fj.paper_scenario("simulation")
 
 
-def _go(sc, params=None, plant=None, q0=None, qd0=None, dt=1e-3, ref=None):
+def _go(sc, params=None, plant=None, q0=None, qd0=None, dt=1e-3, ref=None, belief=None):
     cfg = fj.CONTROLLERS["fcscc"]
-    return fj.rollout(sc.robot, params or sc.params["fcscc"], plant or sc.plant, ref or sc.reference,
+    return fj.rollout(sc.robot, params or sc.params["fcscc"], belief or sc.belief, plant or sc.plant, ref or sc.reference,
                       sc.q0 if q0 is None else q0, sc.qd0 if qd0 is None else qd0, config=cfg, steps=1, dt=dt)
 
 
@@ -47,8 +47,8 @@ def test_bad_parameters(sc, change, match):
 def test_bad_environment_and_state(sc):
     with pytest.raises(fj.ValidationError, match=r"plant.stiffness\[2\].*> 0"):
         _go(sc, plant=sc.plant.replace(stiffness=jnp.zeros(3)))
-    with pytest.raises(fj.ValidationError, match="env_model.stiffness"):
-        _go(sc, params=sc.params["fcscc"].replace(env_model=sc.plant.replace(stiffness=-jnp.ones(3))))
+    with pytest.raises(fj.ValidationError, match="belief.surface.stiffness"):
+        _go(sc, belief=sc.belief.replace(surface=sc.plant.replace(stiffness=-jnp.ones(3))))
     with pytest.raises(fj.ValidationError, match="rotation"):
         _go(sc, plant=sc.plant.replace(rotation=2 * jnp.eye(3)))
     with pytest.raises(fj.ValidationError, match=r"q0: expected shape \(6,\)"):

@@ -28,8 +28,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", choices=("fcscc_ndob", "fcscc"), default="fcscc_ndob",
                    help="fcscc_ndob: force from the observer; fcscc: force sensor (default: %(default)s)")
     p.add_argument("--metric", choices=("task", "torque"), default="task")
-    p.add_argument("--tune", default="poles,observer_gain,mass,damping,stiffness",
-                   help="groups to tune (default: all): poles (a, b), observer_gain, mass, damping, stiffness")
+    p.add_argument("--tune", default=None,
+                   help="groups to tune: poles (a, b), observer_gain, mass, damping, stiffness, margin (the robust "
+                        "barrier's force margin) (default: all but margin; with --barrier robust all)")
+    p.add_argument("--barrier", choices=("paper", "robust"), default="paper",
+                   help="the paper's barrier (told a stiffness) or the robust one (told an interval) (default: %(default)s)")
+    b = p.add_argument_group("what the controller is told during training (default: the true stiffness)")
+    b.add_argument("--model-stiffness", type=float, default=None, help="one fixed stiffness belief, N/m")
+    b.add_argument("--belief-k-low", type=float, default=None, help="robust barrier's interval (default: --k-low..--k-high)")
+    b.add_argument("--belief-k-high", type=float, default=None)
+    b.add_argument("--surface-offset-std", type=float, default=0.0, help="training surfaces' position error std, m")
+    b.add_argument("--belief-surface-offset", type=float, default=None, help="robust barrier's offset bound, m (default 3 std)")
+    b.add_argument("--noise", type=float, default=0.0, help="force-sensor noise std during training, N")
+    b.add_argument("--bias", type=float, default=0.0, help="force-sensor bias bound during training, N")
+    b.add_argument("--force-margin", type=float, default=None,
+                   help="robust barrier's starting force margin, N (default: 0.5 x --noise + --bias with a "
+                        "sensor, 0 with the NDOB; the margin group starts at >= 0.1 %% of F_max)")
+    b.add_argument("--heldout-model-stiffness", type=float, default=None,
+                   help="the held-out check's fixed belief, N/m (default: --model-stiffness, else the geometric "
+                        "mean of the stiffness range)")
     p.add_argument("--k-low", type=float, default=100.0, help="stiffness range N/m (default: 100-2000)")
     p.add_argument("--k-high", type=float, default=2000.0)
     p.add_argument("--k-dist", choices=("log-uniform", "uniform"), default="log-uniform")
@@ -67,11 +84,12 @@ def main(argv=None) -> int:
     jax.config.update("jax_enable_x64", True)
     import numpy as np
 
+    from fccbf_jax import CONTROLLERS as fj_controllers
     from fccbf_jax import ValidationError
     from fccbf_jax.batch import StiffnessDistribution
     from fccbf_jax.montecarlo import format_table, monte_carlo, plot_monte_carlo
     from fccbf_jax.params_io import FORMAT, config_to_dict, params_to_dict
-    from fccbf_jax.reproduce import prepare_output_dir
+    from fccbf_jax.files import prepare_output_dir, write_text_atomic
 
     from .costs import CostWeights
     from .optimize import CHECKPOINT, tune
@@ -82,13 +100,28 @@ def main(argv=None) -> int:
 
     log = lambda s: print(s, flush=True)  # noqa: E731
     try:
+        groups = (("poles", "observer_gain", "mass", "damping", "stiffness") + (("margin",) if args.barrier == "robust" else ())
+                  if args.tune is None else tuple(s.strip() for s in args.tune.split(",") if s.strip()))
+        interval = None if args.belief_k_low is None and args.belief_k_high is None else (
+            args.belief_k_low if args.belief_k_low is not None else args.k_low,
+            args.belief_k_high if args.belief_k_high is not None else args.k_high)
+        from fccbf_jax.cli import default_margin
+
+        margin = (args.force_margin if args.force_margin is not None
+                  else default_margin(fj_controllers[args.controller], args.noise, args.bias))
         problem = TuningProblem(
             scenario=args.scenario, controller=args.controller, metric=args.metric,
             distribution=StiffnessDistribution(args.k_low, args.k_high, args.k_dist), batch_size=args.batch,
             reference=args.reference, mismatch=args.mismatch, horizon=args.horizon,
             barrier_smoothing=args.smoothing, contact_smoothing=args.contact_smoothing,
-            weights=CostWeights.parse(args.weights), tune=tuple(s.strip() for s in args.tune.split(",") if s.strip()),
-            seed=args.seed, resample=args.resample, remat=not args.no_remat, singular_damping=args.singular_damping)
+            weights=CostWeights.parse(args.weights), tune=groups,
+            seed=args.seed, resample=args.resample, remat=not args.no_remat, singular_damping=args.singular_damping,
+            barrier=args.barrier, model_stiffness=args.model_stiffness, belief_interval=interval,
+            surface_offset_std=args.surface_offset_std, belief_offset=args.belief_surface_offset,
+            noise_std=args.noise, bias=args.bias, force_margin=margin)
+        heldout_k = args.heldout_model_stiffness or args.model_stiffness or float(np.sqrt(args.k_low * args.k_high))
+        if not (np.isfinite(heldout_k) and heldout_k > 0):
+            raise ValidationError(f"--heldout-model-stiffness (N/m): accepted range is > 0, got {heldout_k}")
         if args.resume:
             from pathlib import Path
 
@@ -98,7 +131,7 @@ def main(argv=None) -> int:
         else:
             out = prepare_output_dir(args.out, args.force)
         theta0 = problem.initial_theta()
-    except (ValidationError, FileExistsError) as exc:
+    except (ValidationError, FileExistsError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
 
@@ -139,12 +172,18 @@ def main(argv=None) -> int:
     params["paper"] = problem.exact(p0)  # exactly the paper's values (no log/exp round trip)
     heldout = None
     if args.holdout > 0:
-        log(f"held-out check: {args.holdout} runs per gain set, exact projection, seed {args.holdout_seed}")
-        heldout = monte_carlo(problem.scene, {n: (p, cfg) for n, p in params.items()}, args.holdout,
-                              seed=args.holdout_seed, distribution=problem.distribution, mismatch=problem.mismatch,
-                              reference=problem.reference, steps=problem.horizon, progress=None)
+        log(f"held-out check: {args.holdout} runs per gain set, exact projection, seed {args.holdout_seed}, one fixed "
+            f"stiffness belief of {heldout_k:g} N/m for every surface")
+        cands = {n: (p, cfg) for n, p in params.items()}
+        if cfg.barrier != "paper":
+            cands["paper_barrier"] = (params["paper"], cfg.replace(barrier="paper"))
+        heldout = monte_carlo(problem.scene, cands, args.holdout, seed=args.holdout_seed,
+                              distribution=problem.distribution, model_stiffness=heldout_k,
+                              reference=problem.reference, steps=problem.horizon, progress=None,
+                              belief_interval=problem.belief_interval, surface_offset_std=problem.surface_offset_std,
+                              belief_offset=problem.belief_offset, noise_std=problem.noise_std, bias=problem.bias)
         table = format_table(heldout)
-        (out / "heldout.md").write_text(table)
+        write_text_atomic(out / "heldout.md", table)
         log(table)
         plot_monte_carlo(heldout, out / "heldout.png", title=f"held-out stiffness, {cfg.label}")
         plot_before_after(heldout, out / "forces_before_after.png")
@@ -167,7 +206,7 @@ def main(argv=None) -> int:
         "heldout": None if heldout is None else {k: heldout[k] for k in ("n", "seed", "stats")},
         "total_seconds": time.perf_counter() - t_all,
     }
-    (out / "tuned_params.json").write_text(json.dumps(doc, indent=1) + "\n")
+    write_text_atomic(out / "tuned_params.json", json.dumps(doc, indent=1) + "\n")
     log(f"wrote {out}/tuned_params.json, loss.png" + (", heldout.png, heldout.md, forces_before_after.png"
                                                        if heldout else "") + f" in {doc['total_seconds']:.0f} s")
     log(f"next: fccbf-jax montecarlo --params {out}/tuned_params.json --n 1000")

@@ -10,21 +10,28 @@ of :data:`GROUPS`:
 * ``"observer_gain"``: ``log`` of the diagonal of Lambda.
 * ``"mass"``, ``"damping"``, ``"stiffness"``: ``log`` of the diagonals of
   ``M_d``, ``D_d``, ``K_d``.
+* ``"margin"``: the robust barrier's force margin as ``logit(margin / F_max)``,
+  so ``0 < margin < F_max`` for every ``theta`` (a start at margin 0 is
+  moved to :data:`MIN_MARGIN_FRACTION` of ``F_max``).
 
 Groups left out of the tuned set stay at the template's values.
 """
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from fccbf_jax import ControllerParams, ValidationError, cbf_coefficients_from_poles
 from fccbf_jax.validation import check_controller_params
 
-__all__ = ["GROUPS", "encode", "decode", "poles_from_coefficients", "describe"]
+__all__ = ["GROUPS", "DEFAULT_GROUPS", "encode", "decode", "poles_from_coefficients", "describe"]
 
-GROUPS = ("poles", "observer_gain", "mass", "damping", "stiffness")
+GROUPS = ("poles", "observer_gain", "mass", "damping", "stiffness", "margin")
+#: What ``fccbf-tune`` tunes by default (the margin only with the robust barrier).
+DEFAULT_GROUPS = ("poles", "observer_gain", "mass", "damping", "stiffness")
+MIN_MARGIN_FRACTION = 1e-3
 
 
 def poles_from_coefficients(a, b):
@@ -40,7 +47,7 @@ def poles_from_coefficients(a, b):
     return (b - r) / 2.0, (b + r) / 2.0
 
 
-def encode(params: ControllerParams, groups=GROUPS) -> dict:
+def encode(params: ControllerParams, groups=DEFAULT_GROUPS) -> dict:
     """Log-parameters of ``params`` (refused with a clear error when inadmissible)."""
     unknown = set(groups) - set(GROUPS)
     if unknown:
@@ -59,6 +66,9 @@ def encode(params: ControllerParams, groups=GROUPS) -> dict:
     for g in ("mass", "damping", "stiffness"):
         if g in groups:
             theta[g] = jnp.log(jnp.asarray(getattr(params.impedance, g), dtype))
+    if "margin" in groups:
+        frac = max(float(params.barrier.force_margin) / float(params.barrier.force_max), MIN_MARGIN_FRACTION)
+        theta["margin"] = jnp.asarray(np.log(frac / (1.0 - frac)), dtype)
     return theta
 
 
@@ -74,6 +84,8 @@ def decode(theta: dict, template: ControllerParams) -> ControllerParams:
     imp = {g: jnp.exp(theta[g]) for g in ("mass", "damping", "stiffness") if g in theta}
     if imp:
         p = p.replace(impedance=p.impedance.replace(**imp))
+    if "margin" in theta:
+        p = p.replace(barrier=p.barrier.replace(force_margin=p.barrier.force_max * jax.nn.sigmoid(theta["margin"])))
     return p
 
 
@@ -88,4 +100,5 @@ def describe(params: ControllerParams) -> dict:
         "observer_gain": f(params.observer.gain),
         "mass": f(params.impedance.mass), "damping": f(params.impedance.damping),
         "stiffness": f(params.impedance.stiffness),
+        "force_margin": float(params.barrier.force_margin),
     }

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from fccbf_jax.files import save_figure_atomic
+
 
 def _plt():
     import matplotlib
@@ -39,7 +41,7 @@ def plot_loss(history, baseline, path, weights=None):
         a.grid(alpha=0.3)
         a.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_figure_atomic(fig, path, dpi=120)
     plt.close(fig)
 
 
@@ -67,5 +69,5 @@ def plot_before_after(heldout, path, names=("paper", "tuned")):
     sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.matplotlib.colors.LogNorm(
         vmin=heldout["distribution"]["low"], vmax=heldout["distribution"]["high"]))
     fig.colorbar(sm, ax=ax[0].tolist(), label="plant stiffness (N/m)")
-    fig.savefig(path, dpi=120, bbox_inches="tight")
+    save_figure_atomic(fig, path, dpi=120, bbox_inches="tight")
     plt.close(fig)

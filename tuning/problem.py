@@ -16,6 +16,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 import fccbf_jax as fj
 from fccbf_jax import ValidationError
@@ -23,7 +24,7 @@ from fccbf_jax.batch import StiffnessDistribution, batch_measures, batch_rollout
 from fccbf_jax.controller import ControllerConfig
 
 from .costs import TERMS, CostWeights, cost_terms, total_cost
-from .params import GROUPS, decode, encode
+from .params import DEFAULT_GROUPS, GROUPS, decode, encode
 
 __all__ = ["TuningProblem"]
 
@@ -48,6 +49,16 @@ class TuningProblem:
     gradient): in the samples where it is engaged the gradient treats it as a
     constant, so gradients are exact only where damping is off (the
     finite-difference tests run with ``singular_damping=0``).
+
+    What the controller is told (:mod:`fccbf_jax.belief`): ``barrier``
+    (``"paper"`` or ``"robust"``); ``model_stiffness`` (one fixed belief for
+    every training surface, N/m; ``None``: the true one, or ``mismatch``);
+    ``belief_interval`` (the robust barrier's ``[K_lo, K_hi]``; ``None``: the
+    distribution's range); ``surface_offset_std`` (m, the training surfaces'
+    position error) with ``belief_offset`` (the robust barrier's bound;
+    ``None``: 3 std); ``noise_std`` and ``bias`` (N, the force sensor's,
+    drawn once per training run); ``force_margin`` (N, the robust barrier's
+    starting margin; tune it with the ``"margin"`` group).
     """
 
     scenario: str = "experiment"
@@ -61,12 +72,20 @@ class TuningProblem:
     barrier_smoothing: float = 0.05
     contact_smoothing: float = 0.0
     weights: CostWeights = CostWeights()
-    tune: tuple = GROUPS
+    tune: tuple = DEFAULT_GROUPS
     seed: int = 0
     resample: bool = False
     remat: bool = True
     singular_damping: float = 0.05
     singular_rcond: float = 0.01
+    barrier: str = "paper"
+    model_stiffness: float | None = None
+    belief_interval: tuple | None = None
+    surface_offset_std: float = 0.0
+    belief_offset: float | None = None
+    noise_std: float = 0.0
+    bias: float = 0.0
+    force_margin: float = 0.0
 
     def __post_init__(self):
         if self.scenario not in fj.SCENARIOS:
@@ -75,11 +94,27 @@ class TuningProblem:
             raise ValidationError(f"controller: accepted values are 'fcscc', 'fcscc_ndob', got {self.controller!r}")
         if int(self.batch_size) < 1 or int(self.horizon) < 1:
             raise ValidationError(f"batch_size and horizon: accepted range is >= 1, got {self.batch_size}, {self.horizon}")
-        if self.barrier_smoothing < 0 or self.contact_smoothing < 0:
-            raise ValidationError("barrier_smoothing, contact_smoothing: accepted range is >= 0")
         if not self.tune or set(self.tune) - set(GROUPS):
             raise ValidationError(f"tune: a non-empty subset of {GROUPS}, got {self.tune!r}")
         object.__setattr__(self, "tune", tuple(g for g in GROUPS if g in self.tune))
+        if self.barrier not in fj.BARRIERS:
+            raise ValidationError(f"barrier: accepted values are {fj.BARRIERS}, got {self.barrier!r}")
+        if "margin" in self.tune and self.barrier != "robust":
+            raise ValidationError("tune: the 'margin' group is the robust barrier's; use barrier='robust'")
+        if self.belief_interval is None:
+            object.__setattr__(self, "belief_interval", (self.distribution.low, self.distribution.high))
+        object.__setattr__(self, "belief_interval", tuple(float(x) for x in self.belief_interval))
+        if self.belief_offset is None:
+            object.__setattr__(self, "belief_offset", 3.0 * float(self.surface_offset_std))
+        from fccbf_jax.montecarlo import check_draws
+
+        check_draws(self.batch_size, self.noise_std, self.mismatch, model_stiffness=self.model_stiffness,
+                    surface_offset_std=self.surface_offset_std, bias=self.bias, belief_interval=self.belief_interval,
+                    belief_offset=self.belief_offset, steps=self.horizon)
+        for name in ("barrier_smoothing", "contact_smoothing", "singular_damping", "force_margin"):
+            v = float(getattr(self, name))
+            if not (np.isfinite(v) and v >= 0):
+                raise ValidationError(f"{name}: accepted range is >= 0 and finite, got {v}")
 
     # -- what the problem is built from -------------------------------------------------
     @functools.cached_property
@@ -88,14 +123,15 @@ class TuningProblem:
 
     @property
     def config(self) -> ControllerConfig:
-        base = fj.CONTROLLERS[self.controller]
-        return ControllerConfig(base.safety_filter, base.force_source, self.metric,
-                                self.singular_damping, self.singular_rcond)
+        return fj.CONTROLLERS[self.controller].replace(metric=self.metric, singular_damping=self.singular_damping,
+                                                       singular_rcond=self.singular_rcond, barrier=self.barrier)
 
     @property
     def initial_params(self) -> fj.ControllerParams:
-        """The paper's gains for this scenario and controller (exact projection)."""
-        return self.scene.params[self.controller]
+        """The paper's gains for this scenario and controller (exact projection),
+        with the problem's starting force margin."""
+        p = self.scene.params[self.controller]
+        return p.replace(barrier=p.barrier.replace(force_margin=jnp.asarray(self.force_margin, p.barrier.a.dtype)))
 
     @staticmethod
     def exact(params: fj.ControllerParams) -> fj.ControllerParams:
@@ -111,16 +147,33 @@ class TuningProblem:
     def training_batch(self, step: int = 0):
         """The contact conditions of optimiser step ``step`` (the same every step unless ``resample``)."""
         key = jax.random.fold_in(jax.random.key(self.seed), step if self.resample else 0)
-        k1, k2 = jax.random.split(key)
+        k1, k2, k3 = jax.random.split(key, 3)
         dtype = self.scene.q0.dtype
         k = self.distribution.stratified(k1, self.batch_size, dtype)
-        km = mismatched_stiffness(k2, k, self.mismatch) if self.mismatch > 0 else k
-        batch = contact_batch(self.scene, k, model_stiffness=km, reference=self.reference)
+        if self.model_stiffness is not None:
+            km = jnp.full_like(k, self.model_stiffness)
+        else:
+            km = mismatched_stiffness(k2, k, self.mismatch) if self.mismatch > 0 else k
+        off = self.surface_offset_std * jax.random.normal(k3, k.shape, dtype) if self.surface_offset_std > 0 else None
+        batch = contact_batch(self.scene, k, model_stiffness=km, reference=self.reference,
+                              belief_interval=self.belief_interval, belief_offset=self.belief_offset,
+                              surface_offset=off)
         if self.contact_smoothing > 0:
             s = jnp.asarray(self.contact_smoothing, dtype)
             sm = lambda env: env.replace(smoothing=jnp.broadcast_to(s, env.smoothing.shape))  # noqa: E731
-            batch = batch.__class__(plant=sm(batch.plant), model=sm(batch.model), reference=batch.reference)
+            batch = batch.replace(plant=sm(batch.plant), belief=batch.belief.replace(surface=sm(batch.belief.surface)))
         return batch
+
+    def sensor_error(self, size: int):
+        """``(size, horizon, 3)`` force-sensor noise plus bias of the training runs
+        (``None`` without noise and bias); the same realisation every step."""
+        if self.noise_std <= 0 and self.bias <= 0:
+            return None
+        dtype = self.scene.q0.dtype
+        k1, k2 = jax.random.split(jax.random.fold_in(jax.random.key(self.seed), 1_000_003))
+        noise = self.noise_std * jax.random.normal(k1, (size, self.horizon, 3), dtype)
+        bias = jax.random.uniform(k2, (size, 1, 3), dtype, -self.bias, self.bias)
+        return noise + bias
 
     # -- the loss ---------------------------------------------------------------------
     def _smoothing(self, smoothing):
@@ -137,7 +190,7 @@ class TuningProblem:
         p = decode(theta, self.initial_params)
         p = p.replace(barrier=p.barrier.replace(smoothing=self._smoothing(smoothing)))
         traj = batch_rollout(s.robot, p, batch, s.q0, s.qd0, config=self.config, steps=self.horizon,
-                             dt=s.dt, remat=self.remat)
+                             dt=s.dt, remat=self.remat, force_noise=self.sensor_error(batch.size))
         f_max = p.barrier.force_max
         meas = batch_measures(traj, batch, f_max, s.dt)
 
@@ -173,6 +226,7 @@ class TuningProblem:
         d["distribution"] = self.distribution.to_dict()
         d["weights"] = self.weights.to_dict()
         d["tune"] = list(self.tune)
+        d["belief_interval"] = list(self.belief_interval)
         return d
 
 

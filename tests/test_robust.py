@@ -1,0 +1,180 @@
+"""The robust barrier: the force limit on surfaces the controller does not
+know (one fixed stiffness belief, 4x too soft), against the paper's barrier in
+the same test; contact laws; gradients of its parameters; bad beliefs."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fccbf_jax as fj
+from conftest import RUN
+from fccbf_jax.batch import contact_batch
+
+# at 1 kHz the sampled robust barrier overshoots F_max by a few 1e-3 relative
+# on the stiffest surfaces (README: held-out Monte Carlo); asserted with margin
+SAMPLING_TOL = 2e-3
+HORIZON = 600  # the sec. V approach touches at ~0.18 s; the peak comes within 0.3 s
+
+
+def _one(batch):
+    return jax.tree_util.tree_map(lambda x: x[0], batch)
+
+
+@pytest.fixture(scope="module")
+def underestimated():
+    """Sec. V scenario, true surface 1000 N/m, the controller told 250 N/m (4x
+    too soft) and, for the robust barrier, only the interval [100, 2000] N/m."""
+    sc = fj.paper_scenario("simulation")
+    b = _one(contact_batch(sc, jnp.asarray([1000.0]), model_stiffness=jnp.asarray([250.0]),
+                           belief_interval=(100.0, 2000.0), reference="fixed"))
+    return sc, b
+
+
+@pytest.mark.parametrize("key", ["fcscc", "fcscc_ndob"])
+def test_robust_barrier_holds_where_the_paper_barrier_breaks(underestimated, key):
+    sc, b = underestimated
+    peaks = {}
+    for barrier in ("paper", "robust"):
+        # damped J^-1 at the Puma's wrist singularity (as in the Monte Carlo), so only the barrier differs
+        cfg = fj.CONTROLLERS[key].replace(barrier=barrier, singular_damping=0.05)
+        tr = RUN(sc.robot, sc.params[key], b.belief, b.plant, b.reference, sc.q0, sc.qd0, config=cfg, steps=HORIZON)
+        assert not np.any(np.asarray(tr.status) & fj.NONFINITE), barrier
+        peaks[barrier] = float(np.max(np.asarray(tr.force_normal)))
+        if barrier == "robust":
+            assert peaks[barrier] > 0.95 * sc.force_max  # it does push up to the limit, not stop short
+            k_bar = np.asarray(tr.stiffness_bound)
+            assert np.all(k_bar >= 100.0) and np.all(k_bar <= 2000.0)
+            # once in contact the bound is valid: never below the true stiffness
+            assert np.all(k_bar[np.asarray(tr.force_normal) > 0] >= 1000.0 * (1 - 1e-9))
+    assert peaks["paper"] > 1.5 * sc.force_max, peaks  # ~106 N with a 4x-wrong belief
+    assert peaks["robust"] <= sc.force_max * (1 + SAMPLING_TOL), peaks
+
+
+def test_robust_barrier_with_the_exact_stiffness_has_the_papers_poles():
+    """Told the truth (K_lo = K_hi = K, no margin) the robust barrier's closed
+    loop at the limit is h'' + b h' + a h = 0: it settles at F_max like the
+    paper's barrier and its force bound equals K."""
+    sc = fj.paper_scenario("experiment")
+    cfg = fj.CONTROLLERS["fcscc"].replace(barrier="robust")
+    tr = RUN(sc.robot, sc.params["fcscc"], sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=3000)
+    f = np.asarray(tr.force_normal)
+    assert f.max() <= sc.force_max * (1 + 1e-6)
+    assert f[-1] == pytest.approx(sc.force_max, rel=1e-3)
+    np.testing.assert_allclose(np.asarray(tr.stiffness_bound), 1000.0)
+
+
+def test_fast_root():
+    np.testing.assert_allclose(float(fj.fast_root(300.0, 35.0)), 20.0)
+    np.testing.assert_allclose(float(fj.fast_root(100.0, 20.0)), 10.0)  # double root: finite
+    g = jax.grad(lambda a: fj.fast_root(a, 20.0))(100.0)
+    assert np.isfinite(float(g))
+
+
+def test_stiffness_bound_is_an_upper_bound_of_the_truth():
+    """K_bar >= K for any true penetration within the offset bound, and the
+    interval's ends where the secant says nothing or too much."""
+    sc = fj.paper_scenario("experiment")
+    bel = sc.interval_belief(100.0, 2000.0, surface_offset=0.01)
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        k = rng.uniform(100, 2000)
+        e = rng.uniform(-0.01, 0.01)  # true surface this much deeper than believed
+        s_true = rng.uniform(0, 0.1)
+        depth = s_true + e
+        kb = float(fj.stiffness_bound(bel, k * s_true, depth))
+        assert 100.0 <= kb <= 2000.0 and kb >= k * (1 - 1e-12)
+    assert float(fj.stiffness_bound(bel, 5.0, 0.005)) == 2000.0  # within the offset band: K_hi
+
+
+@pytest.mark.parametrize("law", ["hertz", "hunt-crossley"])
+def test_contact_laws(law):
+    sc = fj.paper_scenario("experiment")
+    env = fj.contact_law(sc.plant, law, equivalent_stiffness=500.0, force_reference=10.0)
+    p, alpha = fj.CONTACT_LAWS[law]
+    n = np.asarray(env.normal)
+    s_d = 10.0 / 500.0  # where the linear spring of 500 N/m gives 10 N
+    pos = np.asarray(env.origin) + s_d * n
+    assert float(fj.normal_force(env, fj.contact_force(env, pos))) == pytest.approx(10.0, rel=1e-9)
+    f_half = float(fj.normal_force(env, fj.contact_force(env, np.asarray(env.origin) + 0.5 * s_d * n)))
+    assert f_half == pytest.approx(10.0 * 0.5 ** p, rel=1e-9)
+    v = 0.1 * n  # pressing at 0.1 m/s: Hunt-Crossley adds 1.5 alpha v of the elastic force
+    f_v = float(fj.normal_force(env, fj.contact_force(env, pos, v)))
+    assert f_v == pytest.approx(10.0 * (1 + 1.5 * alpha * 0.1), rel=1e-9)
+    if alpha > 0:  # fast retraction: the damping would pull, the contact does not (no adhesion)
+        assert float(fj.normal_force(env, fj.contact_force(env, pos, -100.0 * n))) == 0.0
+    assert float(fj.normal_force(env, fj.contact_force(env, np.asarray(env.origin) - 0.01 * n, v))) == 0.0
+    # the gradient at first touch is finite (the power's kink)
+    g = jax.grad(lambda x: fj.normal_force(env, fj.contact_force(env, jnp.asarray(env.origin) + x * n)))(0.0)
+    assert np.isfinite(float(g))
+
+
+@pytest.mark.parametrize("law", ["hertz", "hunt-crossley"])
+def test_robust_barrier_on_nonlinear_contact(law):
+    """The plant's law is not the controller's linear model; the robust
+    barrier, told p_max = 1.5 and the interval of local stiffness, keeps the limit."""
+    sc = fj.paper_scenario("simulation")
+    b = _one(contact_batch(sc, jnp.asarray([1000.0]), model_stiffness=jnp.asarray([250.0]), reference="fixed",
+                           belief_interval=(100.0, 3000.0), law_exponent=1.5, law=law))
+    cfg = fj.CONTROLLERS["fcscc"].replace(barrier="robust")
+    tr = RUN(sc.robot, sc.params["fcscc"], b.belief, b.plant, b.reference, sc.q0, sc.qd0, config=cfg, steps=HORIZON)
+    f = np.asarray(tr.force_normal)
+    assert 0.95 * sc.force_max < f.max() <= sc.force_max * (1 + SAMPLING_TOL)
+
+
+def test_gradients_of_the_robust_barrier_match_finite_differences():
+    """d(cost)/d(force_margin, K_hi, delta, a) through 400 steps of the
+    robust NDOB-FCSCC on a surface 2x stiffer than believed."""
+    sc = fj.paper_scenario("simulation")
+    b = _one(contact_batch(sc, jnp.asarray([500.0]), model_stiffness=jnp.asarray([250.0]), reference="fixed",
+                           belief_interval=(100.0, 2000.0), belief_offset=0.002))
+    cfg = fj.CONTROLLERS["fcscc_ndob"].replace(barrier="robust")
+    p0 = sc.params["fcscc_ndob"]
+
+    def cost(x):
+        margin, k_hi, delta, a = x[0], x[1], x[2], x[3]
+        p = p0.replace(barrier=p0.barrier.replace(force_margin=margin, a=a))
+        bel = b.belief.replace(stiffness_high=k_hi, surface_offset=delta)
+        tr = fj.rollout(sc.robot, p, bel, b.plant, b.reference, sc.q0, sc.qd0, config=cfg, steps=400)
+        return jnp.mean(tr.force_normal) + 0.1 * jnp.mean(tr.pose[:, 2])
+
+    x0 = jnp.asarray([1.0, 2000.0, 0.002, 300.0])
+    f = jax.jit(cost)
+    g = np.asarray(jax.jit(jax.grad(cost))(x0))
+    for i, eps in enumerate((1e-4, 1e-2, 1e-7, 1e-3)):
+        e = jnp.zeros(4).at[i].set(eps)
+        fd = float((f(x0 + e) - f(x0 - e)) / (2 * eps))
+        assert g[i] != 0.0 and np.isfinite(g[i])
+        assert abs(g[i] - fd) <= 1e-4 * abs(fd) + 1e-9, (i, g[i], fd)
+
+
+def test_bad_beliefs_are_refused_and_nan_forces_flagged():
+    sc = fj.paper_scenario("simulation")
+    cfg = fj.CONTROLLERS["fcscc"].replace(barrier="robust")
+
+    def go(belief, noise=None):
+        return fj.rollout(sc.robot, sc.params["fcscc"], belief, sc.plant, sc.reference, sc.q0, sc.qd0,
+                          config=cfg, steps=5, force_noise=noise)
+
+    with pytest.raises(fj.ValidationError, match=r"K_lo <= K_hi"):
+        go(sc.interval_belief(2000.0, 100.0))
+    with pytest.raises(fj.ValidationError, match=r"stiffness_low.*> 0"):
+        go(sc.interval_belief(0.0, 100.0))
+    with pytest.raises(fj.ValidationError, match=r"stiffness_high.*> 0"):
+        go(sc.interval_belief(5.0, -1.0))
+    with pytest.raises(fj.ValidationError, match=r"surface_offset.*>= 0"):
+        go(sc.interval_belief(100.0, 2000.0, surface_offset=-0.01))
+    with pytest.raises(fj.ValidationError, match=r"law_exponent.*>= 1"):
+        go(sc.interval_belief(100.0, 2000.0, law_exponent=0.5))
+    p = sc.params["fcscc"]
+    with pytest.raises(fj.ValidationError, match=r"force_margin.*< F_max"):
+        fj.rollout(sc.robot, p.replace(barrier=p.barrier.replace(force_margin=jnp.asarray(60.0))), sc.belief,
+                   sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=5)
+    with pytest.raises(fj.ValidationError, match="K_lo <= K_hi"):
+        contact_batch(sc, jnp.asarray([500.0]), belief_interval=(900.0, 400.0))
+    with pytest.raises(ValueError, match="barrier must be one of"):
+        fj.ControllerConfig(barrier="magic")
+    noise = jnp.zeros((5, 3)).at[2].set(jnp.nan)
+    tr = go(sc.interval_belief(100.0, 2000.0), noise)
+    assert np.all((np.asarray(tr.status)[2:] & fj.NONFINITE) != 0)  # flagged, never a silent NaN
+    assert np.all(np.isfinite(np.asarray(tr.q)))
