@@ -107,13 +107,10 @@ def _cmd_montecarlo(args) -> int:
         law_exp = args.law_exponent if args.law_exponent is not None else (1.0 if args.contact == "spring" else 1.5)
         check_draws(args.n, args.noise, args.mismatch, model_stiffness=args.model_stiffness,
                     surface_offset_std=args.surface_offset_std, bias=args.bias, belief_interval=interval,
-                    belief_offset=offset, law=args.contact, law_exponent=law_exp, steps=args.steps)
+                    belief_offset=offset, law=args.contact, law_exponent=law_exp, steps=args.steps,
+                    reference=args.reference, reference_depth=args.reference_depth)
         if args.chunk < 1:
             raise ValidationError(f"--chunk: accepted range is >= 1, got {args.chunk}")
-        if (args.reference == "depth") != (args.reference_depth is not None):
-            raise ValidationError("--reference-depth: give it (m, > 0) exactly with --reference depth")
-        if args.reference_depth is not None and not (np.isfinite(args.reference_depth) and args.reference_depth > 0):
-            raise ValidationError(f"--reference-depth (m): accepted range is > 0, got {args.reference_depth}")
         if args.params:
             params, config, doc = load_params(args.params)
             scenario_name = args.scenario or doc.get("scenario", "experiment")

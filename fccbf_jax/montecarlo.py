@@ -95,7 +95,8 @@ def _finite_number(name, x, low=None, low_inclusive=True, high=None):
 
 
 def check_draws(n, noise_std=0.0, mismatch=0.0, *, model_stiffness=None, surface_offset_std=0.0, bias=0.0,
-                belief_interval=None, belief_offset=0.0, law="spring", law_exponent=1.0, steps=None):
+                belief_interval=None, belief_offset=0.0, law="spring", law_exponent=1.0, steps=None,
+                reference="per_stiffness", reference_depth=None):
     """Refuse bad draw settings before anything runs or is written."""
     if int(n) != n or int(n) < 1:
         raise ValidationError(f"n (runs): accepted range is an integer >= 1, got {n}")
@@ -119,6 +120,12 @@ def check_draws(n, noise_std=0.0, mismatch=0.0, *, model_stiffness=None, surface
             raise ValidationError(f"belief stiffness interval: accepted is 0 < low <= high, got low={lo} > high={hi}")
     if law not in CONTACT_LAWS:
         raise ValidationError(f"contact law: accepted values are {tuple(CONTACT_LAWS)}, got {law!r}")
+    if reference not in REFERENCE_MODES:
+        raise ValidationError(f"reference: accepted values are {REFERENCE_MODES}, got {reference!r}")
+    if (reference == "depth") != (reference_depth is not None):
+        raise ValidationError("--reference-depth: give it (m, > 0) exactly with reference 'depth'")
+    if reference_depth is not None:
+        _finite_number("--reference-depth (m)", reference_depth, 0.0, low_inclusive=False)
 
 
 def draw_conditions(n, *, seed=12345, distribution=None, mismatch=0.0, model_stiffness=None, surface_offset_std=0.0,
@@ -136,9 +143,7 @@ def draw_conditions(n, *, seed=12345, distribution=None, mismatch=0.0, model_sti
         belief_interval = (distribution.low, distribution.high)
     check_draws(n, noise_std, mismatch, model_stiffness=model_stiffness, surface_offset_std=surface_offset_std,
                 bias=bias, belief_interval=belief_interval, belief_offset=belief_offset, law=law,
-                law_exponent=law_exponent)
-    if reference not in REFERENCE_MODES:
-        raise ValidationError(f"reference: accepted values are {REFERENCE_MODES}, got {reference!r}")
+                law_exponent=law_exponent, reference=reference, reference_depth=reference_depth)
     dtype = dtype or jnp.result_type(float)
     k1, k2, k3, k4, k5 = jax.random.split(jax.random.key(seed), 5)
     k = distribution.sample(k1, n, dtype)
