@@ -78,14 +78,6 @@ def _json_safe(x):
     return x
 
 
-def default_margin(config, noise_std, bias) -> float:
-    """The robust barrier's default force margin (N): ``0.5 noise_std + bias``
-    for a sensor (the barrier low-passes white noise: at 1 kHz with poles of
-    tens of 1/s the force moves by about a tenth of the noise std), 0 for the
-    NDOB (it does not read the sensor)."""
-    return 0.5 * noise_std + bias if config.force_source == "sensor" else 0.0
-
-
 def _cmd_montecarlo(args) -> int:
     _enable_x64("float64")
     import json
@@ -96,8 +88,9 @@ def _cmd_montecarlo(args) -> int:
     from .montecarlo import check_draws, format_table, monte_carlo, plot_monte_carlo
     from .params_io import config_to_dict, load_params
     from .reproduce import prepare_output_dir, write_text_atomic
+    from .robust import default_force_margin
     from .scenarios import CONTROLLERS, paper_scenario
-    from .validation import ValidationError, check_controller_params
+    from .validation import ValidationError, check_controller_params, check_observer_stability
 
     try:
         dist = StiffnessDistribution(args.k_low, args.k_high, args.k_dist)
@@ -128,11 +121,14 @@ def _cmd_montecarlo(args) -> int:
         if params is None:
             params = paper_params
         barrier = args.barrier or (config.barrier if doc is not None else "robust")
-        margin = args.force_margin if args.force_margin is not None else default_margin(config, args.noise, args.bias)
+        margin = (args.force_margin if args.force_margin is not None
+                  else default_force_margin(config.force_source, args.noise, args.bias))
         config = config.replace(barrier=barrier, singular_damping=args.singular_damping)
         if barrier == "robust":
             params = params.replace(barrier=params.barrier.replace(force_margin=jnp.asarray(margin, params.barrier.a.dtype)))
         check_controller_params(params, scenario.robot.n_joints)
+        if config.force_source == "observer":
+            check_observer_stability(scenario.robot, params, scenario.q0, scenario.dt)
         out = prepare_output_dir(args.out, args.force)
     except (ValidationError, FileExistsError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -40,6 +40,7 @@ from .linalg import cholesky_factor, cholesky_solve_factored, dot, lu_factor, lu
 from .ndob import ObserverParams, ObserverState, observer_estimate, observer_init, observer_update
 from .robust import observer_normal_force, robust_constraint
 from .task import TaskState
+from .validation import ValidationError
 
 __all__ = [
     "ControllerConfig",
@@ -83,15 +84,15 @@ class ControllerConfig:
 
     def __post_init__(self):
         if not (self.singular_damping >= 0 and self.singular_rcond > 0):
-            raise ValueError(
+            raise ValidationError(
                 f"singular_damping must be >= 0 and singular_rcond > 0, got {self.singular_damping}, {self.singular_rcond}"
             )
         if self.force_source not in FORCE_SOURCES:
-            raise ValueError(f"force_source must be one of {FORCE_SOURCES}, got {self.force_source!r}")
+            raise ValidationError(f"force_source must be one of {FORCE_SOURCES}, got {self.force_source!r}")
         if self.metric not in METRICS:
-            raise ValueError(f"metric must be one of {METRICS}, got {self.metric!r}")
+            raise ValidationError(f"metric must be one of {METRICS}, got {self.metric!r}")
         if self.barrier not in BARRIERS:
-            raise ValueError(f"barrier must be one of {BARRIERS}, got {self.barrier!r}")
+            raise ValidationError(f"barrier must be one of {BARRIERS}, got {self.barrier!r}")
 
     def replace(self, **changes) -> "ControllerConfig":
         return dataclasses.replace(self, **changes)

@@ -49,6 +49,7 @@ import jax.numpy as jnp
 from .environment import PlaneContact, soft_relu
 from .linalg import dot, mtv, mv
 from .task import TaskState
+from .validation import ValidationError
 
 __all__ = [
     "BarrierParams",
@@ -143,7 +144,7 @@ def projection_direction(metric: str, ts: TaskState, model: PlaneContact, g: jax
     if metric == "task":
         dir_task = jnp.concatenate([model.normal, jnp.zeros(3, g.dtype)])
         return mv(ts.mass, jacobian_solve(dir_task))
-    raise ValueError(f"metric must be one of {METRICS}, got {metric!r}")
+    raise ValidationError(f"metric must be one of {METRICS}, got {metric!r}")
 
 
 def project_halfspace(u_d, normal, offset, direction, smoothing=0.0):

@@ -35,6 +35,7 @@ from .environment import PlaneContact, contact_force
 from .impedance import Reference
 from .linalg import dot, mtv
 from .task import TaskState, task_state_from_geometric
+from .validation import ValidationError
 
 __all__ = ["MjxArm", "load_mjcf", "mjx_task_state", "mjx_rollout", "MjxTrajectory", "add_contact_plane",
            "CONTACTS"]
@@ -73,9 +74,9 @@ def load_mjcf(xml_or_path: str, site: str = "tool", *, iterations=None, dtype=No
         mj.opt.iterations = int(iterations)
     sid = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_SITE, site)
     if sid < 0:
-        raise ValueError(f"site: no site named {site!r} in the model")
+        raise ValidationError(f"site: no site named {site!r} in the model")
     if mj.nq != mj.nv or np.any(mj.jnt_type != mujoco.mjtJoint.mjJNT_HINGE):
-        raise ValueError("model: only arms of hinge joints are supported (nq == nv)")
+        raise ValidationError("model: only arms of hinge joints are supported (nq == nv)")
     model = mjx.put_model(mj)
     if dtype is not None:
         model = jax.tree_util.tree_map(
@@ -167,9 +168,9 @@ def mjx_rollout(
     plane's contact axis, into the surface).
     """
     if contact not in CONTACTS:
-        raise ValueError(f"contact must be one of {CONTACTS}, got {contact!r}")
+        raise ValidationError(f"contact must be one of {CONTACTS}, got {contact!r}")
     if contact == "spring" and spring is None:
-        raise ValueError("spring: contact='spring' needs the PlaneContact of the true surface")
+        raise ValidationError("spring: contact='spring' needs the PlaneContact of the true surface")
     mujoco, mjx = _mj()
     m = arm.model
     dt = m.opt.timestep

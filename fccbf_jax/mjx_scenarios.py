@@ -36,6 +36,7 @@ from .mjcf import arm_to_mjcf, mujoco_compatible
 from .models import serial_arm
 from .scenarios import Scenario, downward_reference, make_params, paper_scenario
 from .environment import horizontal_plane
+from .validation import ValidationError
 
 #: The UR5e-like arm as shipped MJCF (generated from UR5E_TABLE; a test keeps them equal).
 UR5E_MJCF = str(Path(__file__).parent / "assets" / "ur5e.xml")
@@ -98,7 +99,7 @@ def calibrate_contact(xml_for, q_cal, stiffness, impedance=0.9, damping_ratio=0.
     d = mjx.forward(arm.model, mjx.make_data(arm.model).replace(qpos=jnp.asarray(q_cal)))
     impl = d._impl if hasattr(d, "_impl") else d
     if float(impl.efc_pos[0]) >= 0:
-        raise ValueError("q_cal: the tool is not in contact there; calibrate at the F_d position")
+        raise ValidationError("q_cal: the tool is not in contact there; calibrate at the F_d position")
     d_const = float(impl.efc_D[0])
     k_acc = stiffness * impedance / d_const
     b_acc = damping_ratio * 2.0 * np.sqrt(stiffness * m_eff) * impedance / d_const
@@ -121,7 +122,7 @@ def puma_mjx(scenario: str = "simulation", contact: str = "spring", *, q_cal=Non
     info = {}
     if contact == "mujoco":
         if q_cal is None:
-            raise ValueError("q_cal: the configuration at the F_d position is needed to calibrate the contact")
+            raise ValidationError("q_cal: the configuration at the F_d position is needed to calibrate the contact")
         from .robot import arm_dynamics
 
         k_env = float(sc.plant.normal_stiffness)

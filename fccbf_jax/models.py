@@ -13,6 +13,7 @@ import numpy as np
 import jax.numpy as jnp
 
 from .robot import SerialArm
+from .validation import ValidationError
 
 __all__ = ["puma560", "PUMA560_TABLE", "serial_arm", "PUMA560_Q0"]
 
@@ -49,7 +50,7 @@ def serial_arm(
     rows = list(table)
     n = len(rows)
     if n == 0:
-        raise ValueError("table: needs at least one joint row")
+        raise ValidationError("table: needs at least one joint row")
 
     def inertia(row):
         i = np.asarray(row, dtype=float)
@@ -57,7 +58,7 @@ def serial_arm(
             return np.diag(i)
         if i.shape == (3, 3):
             return i
-        raise ValueError(f"table: inertia must be 3 diagonal values or a 3x3 matrix, got shape {i.shape}")
+        raise ValidationError(f"table: inertia must be 3 diagonal values or a 3x3 matrix, got shape {i.shape}")
 
     col = lambda k: np.array([r[k] for r in rows], dtype=float)  # noqa: E731
     arr = lambda x: jnp.asarray(x, dtype)  # noqa: E731

@@ -176,9 +176,11 @@ def evaluate(scenario, params, config, cond: Conditions, *, exact=False, steps=N
     surface position of every run (a best-case baseline).
     Returns ``(measures as dict of NumPy arrays, force traces (n_traces, steps // 10))``.
     """
-    from .validation import check_controller_params
+    from .validation import check_controller_params, check_observer_stability
 
     check_controller_params(params, scenario.robot.n_joints)
+    if config.force_source == "observer":  # as the eager rollout does (inside jit it cannot)
+        check_observer_stability(scenario.robot, params, scenario.q0, scenario.dt)
     steps = int(steps or scenario.steps)
     n = cond.n
     chunk = max(1, min(int(chunk), n))

@@ -29,7 +29,8 @@ from .controller import ControllerConfig, ControllerParams
 from .fccbf import BarrierParams
 from .impedance import ImpedanceGains
 from .ndob import ObserverParams
-from .validation import ValidationError, check_cbf_coefficients
+from .scenarios import SCENARIOS
+from .validation import ValidationError, check_controller_params
 
 __all__ = ["FORMAT", "params_to_dict", "params_from_dict", "config_to_dict", "config_from_dict", "load_params"]
 
@@ -46,22 +47,44 @@ def params_to_dict(params: ControllerParams) -> dict:
     }
 
 
-def params_from_dict(d: dict, dtype=None) -> ControllerParams:
-    """Inverse of :func:`params_to_dict` (files without ``force_margin`` get 0)."""
-    dtype = dtype or jnp.result_type(float)
+def _section(d, name, where):
+    if not isinstance(d, dict) or name not in d or not isinstance(d[name], dict):
+        raise ValidationError(f"{where}: missing or malformed section {name!r} (an object), expected the layout of "
+                              "params_to_dict")
+    return d[name]
+
+
+def _entry(section: dict, group: str, key: str, dtype, default=None):
+    if key not in section:
+        if default is None:
+            raise ValidationError(f"params.{group}.{key}: missing")
+        return jnp.asarray(default, dtype)
+    value = section[key]
     try:
-        imp, bar, obs = d["impedance"], d["barrier"], d["observer"]
-        a = lambda x: jnp.asarray(x, dtype)  # noqa: E731
-        params = ControllerParams(
-            impedance=ImpedanceGains(mass=a(imp["mass"]), damping=a(imp["damping"]), stiffness=a(imp["stiffness"])),
-            barrier=BarrierParams(a=a(bar["a"]), b=a(bar["b"]), force_max=a(bar["force_max"]),
-                                  smoothing=a(bar.get("smoothing", 0.0)),
-                                  force_margin=a(bar.get("force_margin", 0.0))),
-            observer=ObserverParams(gain=a(obs["gain"])),
-        )
-    except (KeyError, TypeError) as exc:
-        raise ValidationError(f"params: missing or malformed entry {exc}; expected the layout of params_to_dict") from exc
-    check_cbf_coefficients(params.barrier.a, params.barrier.b)
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValidationError(f"params.{group}.{key}: expected numbers, got {value!r}") from None
+    return jnp.asarray(arr, dtype)
+
+
+def params_from_dict(d: dict, dtype=None) -> ControllerParams:
+    """Inverse of :func:`params_to_dict` (files without ``force_margin`` get 0).
+
+    Every entry is checked: a missing section or value, a non-number, a
+    non-positive gain or complex CBF roots raise :class:`ValidationError`
+    naming the entry."""
+    dtype = dtype or jnp.result_type(float)
+    imp, bar, obs = (_section(d, name, "params") for name in ("impedance", "barrier", "observer"))
+    e = lambda sec, group, key, default=None: _entry(sec, group, key, dtype, default)  # noqa: E731
+    params = ControllerParams(
+        impedance=ImpedanceGains(**{k: e(imp, "impedance", k) for k in ("mass", "damping", "stiffness")}),
+        barrier=BarrierParams(a=e(bar, "barrier", "a"), b=e(bar, "barrier", "b"),
+                              force_max=e(bar, "barrier", "force_max"),
+                              smoothing=e(bar, "barrier", "smoothing", 0.0),
+                              force_margin=e(bar, "barrier", "force_margin", 0.0)),
+        observer=ObserverParams(gain=e(obs, "observer", "gain")),
+    )
+    check_controller_params(params, int(np.size(params.observer.gain)))
     return params
 
 
@@ -70,6 +93,8 @@ def config_to_dict(config: ControllerConfig) -> dict:
 
 
 def config_from_dict(d: dict) -> ControllerConfig:
+    if not isinstance(d, dict):
+        raise ValidationError(f"controller: expected an object of ControllerConfig's fields, got {d!r}")
     fields = {f.name for f in dataclasses.fields(ControllerConfig)}
     unknown = set(d) - fields
     if unknown:
@@ -89,6 +114,11 @@ def load_params(path, dtype=None):
         raise ValidationError(f"--params {path}: no such file") from None
     except json.JSONDecodeError as exc:
         raise ValidationError(f"--params {path}: not valid JSON ({exc})") from None
-    if doc.get("format") != FORMAT:
-        raise ValidationError(f"--params {path}: not a fccbf-jax params file (format {doc.get('format')!r}, expected {FORMAT!r})")
-    return params_from_dict(doc["params"], dtype), config_from_dict(doc["controller"]), doc
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        got = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
+        raise ValidationError(f"--params {path}: not a fccbf-jax params file (format {got!r}, expected {FORMAT!r})")
+    if doc.get("scenario", "experiment") not in SCENARIOS:
+        raise ValidationError(f"--params {path}: scenario: accepted values are {SCENARIOS}, got {doc['scenario']!r}")
+    params = params_from_dict(_section(doc, "params", f"--params {path}"), dtype)
+    config = config_from_dict(_section(doc, "controller", f"--params {path}"))
+    return params, config, doc

@@ -54,7 +54,7 @@ from .linalg import dot, mtv, mv
 from .task import TaskState
 
 __all__ = ["fast_root", "stiffness_bound", "robust_constraint", "lag_bound_update", "lag_bounds_update",
-           "observer_normal_force"]
+           "observer_normal_force", "default_force_margin"]
 
 
 def fast_root(a, b):
@@ -146,3 +146,11 @@ def observer_normal_force(bp: BarrierParams, belief: EnvironmentBelief, ts: Task
     depth = dot(n, ts.pose[:3] - belief.origin)
     lag = lag_bounds_update(bp, belief, lag, bandwidth, force_normal, dot(n, ts.velocity[:3]), depth, dt)
     return force_normal, lag
+
+
+def default_force_margin(force_source: str, noise_std: float, bias: float) -> float:
+    """The commands' default ``force_margin`` (N): ``0.5 noise_std + bias`` for
+    a force sensor (the barrier low-passes white noise: at 1 kHz with poles of
+    tens of 1/s the force moves by about a tenth of the noise std; measured in
+    ``docs/robust_barrier.md``), 0 for the NDOB (it does not read the sensor)."""
+    return 0.5 * float(noise_std) + float(bias) if force_source == "sensor" else 0.0

@@ -35,6 +35,7 @@ from .impedance import Reference
 from .linalg import cholesky_solve, dot, lu_factor, lu_solve_transpose, mtv, mv
 from .robot import SerialArm, arm_dynamics
 from .task import TaskState, task_state_from_geometric
+from .validation import ValidationError, check_rollout_inputs
 
 __all__ = ["Trajectory", "rollout", "STATIC_ARGNAMES", "STATUS_BITS", "NONFINITE", "SINGULAR_JACOBIAN", "JOINT_LIMIT", "INTEGRATORS"]
 
@@ -110,18 +111,20 @@ def rollout(
     does not read the sensor).
     """
     if integrator not in INTEGRATORS:
-        raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
+        raise ValidationError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
     if int(steps) < 1 or int(substeps) < 1:
-        raise ValueError(f"steps and substeps must be >= 1, got steps={steps}, substeps={substeps}")
-    from .validation import check_rollout_inputs
-
+        raise ValidationError(f"steps and substeps must be >= 1, got steps={steps}, substeps={substeps}")
+    try:  # lists and tuples too
+        q0, qd0 = jnp.asarray(q0), jnp.asarray(qd0)
+    except (TypeError, ValueError) as exc:
+        raise ValidationError(f"q0, qd0: expected arrays of joint values, got {exc}") from None
     check_rollout_inputs(robot, params, belief, plant, reference, q0, qd0, dt, config)
     if force_noise is not None and tuple(force_noise.shape) != (int(steps), 3):
-        from .validation import ValidationError
-
         raise ValidationError(f"force_noise: expected shape {(int(steps), 3)}, got {tuple(force_noise.shape)}")
 
-    dtype = jnp.result_type(q0, float)
+    # one dtype for the loop's state: the state's and the parameters' promoted together
+    # (a float32 state with float64 gains runs in float64)
+    dtype = jnp.result_type(q0, qd0, params.barrier.a, float)
     q0 = jnp.asarray(q0, dtype)
     qd0 = jnp.asarray(qd0, dtype)
     dt = jnp.asarray(dt, dtype)

@@ -11,7 +11,8 @@ from __future__ import annotations
 import numpy as np
 import jax
 
-__all__ = ["ValidationError", "check_rollout_inputs", "check_controller_params", "check_belief", "check_state"]
+__all__ = ["ValidationError", "check_rollout_inputs", "check_controller_params", "check_belief", "check_state",
+           "check_observer_stability"]
 
 
 class ValidationError(ValueError):
@@ -163,17 +164,23 @@ def check_rollout_inputs(robot, params, belief, plant, reference, q0, qd0, dt, c
     check_state(robot, q0, qd0)
     _positive("dt (s)", dt, shape=())
     if config is not None and config.force_source == "observer":
-        d, m = _concrete(dt), _concrete(robot.mass)
-        gain = _concrete(params.observer.gain)
-        qv = _concrete(q0)
-        if d is not None and m is not None and gain is not None and qv is not None:
-            from .robot import mass_matrix
+        check_observer_stability(robot, params, q0, dt)
 
-            with jax.ensure_compile_time_eval():
-                mass = np.asarray(mass_matrix(robot, qv))
-            margin = float(d) * np.max(np.real(np.linalg.eigvals(np.diag(gain) @ np.linalg.inv(mass))))
-            if margin >= 2.0:
-                raise ValidationError(
-                    f"observer.gain: dt * max eig(Lambda M^-1) = {margin:.3g} at q0; explicit Euler "
-                    "of the observer is unstable at >= 2: lower the gain or dt"
-                )
+
+def check_observer_stability(robot, params, q0, dt):
+    """Refuse an observer gain for which explicit Euler at ``dt`` is unstable
+    at ``q0`` (``dt * max eig(Lambda M^-1) >= 2``); skipped when traced."""
+    d, m = _concrete(dt), _concrete(robot.mass)
+    gain = _concrete(params.observer.gain)
+    qv = _concrete(q0)
+    if d is not None and m is not None and gain is not None and qv is not None:
+        from .robot import mass_matrix
+
+        with jax.ensure_compile_time_eval():
+            mass = np.asarray(mass_matrix(robot, qv))
+        margin = float(d) * np.max(np.real(np.linalg.eigvals(np.diag(gain) @ np.linalg.inv(mass))))
+        if margin >= 2.0:
+            raise ValidationError(
+                f"observer.gain: dt * max eig(Lambda M^-1) = {margin:.3g} at q0; explicit Euler "
+                "of the observer is unstable at >= 2: lower the gain or dt"
+            )

@@ -195,9 +195,9 @@ def test_belief_modes_and_per_run_noise():
     m3, _ = evaluate(sc, sc.params["fcscc"], cfg, cond, steps=30, chunk=3)
     for k in ("peak_force", "tracking_abs", "effort"):
         np.testing.assert_allclose(m2[k], m3[k], rtol=1e-12, err_msg=k)
-    quiet = draw_conditions(3, model_stiffness=450.0)
-    m0, _ = evaluate(sc, sc.params["fcscc"], cfg, quiet, steps=30, chunk=3)
-    assert np.any(m0["effort"] != m3["effort"])  # the noise did reach the sensor controller
+    louder = draw_conditions(3, model_stiffness=450.0, noise_std=2.0, bias=0.3)  # the same compiled chunk
+    m4, _ = evaluate(sc, sc.params["fcscc"], cfg, louder, steps=30, chunk=3)
+    assert np.all(m4["effort"] != m3["effort"])  # the noise did reach the sensor controller
 
 
 def test_montecarlo_command_with_a_fixed_belief(tmp_path, capsys):

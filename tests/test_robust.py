@@ -47,7 +47,7 @@ def test_robust_barrier_holds_where_the_paper_barrier_breaks(underestimated, key
             assert np.all(k_bar >= 100.0) and np.all(k_bar <= 2000.0)
             # once in contact the bound is valid: never below the true stiffness
             assert np.all(k_bar[np.asarray(tr.force_normal) > 0] >= 1000.0 * (1 - 1e-9))
-    assert peaks["paper"] > 1.5 * sc.force_max, peaks  # ~106 N with a 4x-wrong belief
+    assert peaks["paper"] > 1.5 * sc.force_max, peaks  # 132 N (NDOB) with a 4x-wrong belief
     assert peaks["robust"] <= sc.force_max * (1 + SAMPLING_TOL), peaks
 
 

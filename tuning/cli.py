@@ -86,6 +86,7 @@ def main(argv=None) -> int:
 
     from fccbf_jax import CONTROLLERS as fj_controllers
     from fccbf_jax import ValidationError
+    from fccbf_jax.robust import default_force_margin
     from fccbf_jax.batch import StiffnessDistribution
     from fccbf_jax.montecarlo import format_table, monte_carlo, plot_monte_carlo
     from fccbf_jax.params_io import FORMAT, config_to_dict, params_to_dict
@@ -105,10 +106,8 @@ def main(argv=None) -> int:
         interval = None if args.belief_k_low is None and args.belief_k_high is None else (
             args.belief_k_low if args.belief_k_low is not None else args.k_low,
             args.belief_k_high if args.belief_k_high is not None else args.k_high)
-        from fccbf_jax.cli import default_margin
-
         margin = (args.force_margin if args.force_margin is not None
-                  else default_margin(fj_controllers[args.controller], args.noise, args.bias))
+                  else default_force_margin(fj_controllers[args.controller].force_source, args.noise, args.bias))
         problem = TuningProblem(
             scenario=args.scenario, controller=args.controller, metric=args.metric,
             distribution=StiffnessDistribution(args.k_low, args.k_high, args.k_dist), batch_size=args.batch,

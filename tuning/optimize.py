@@ -107,8 +107,21 @@ def _save_checkpoint(out: Path, state: dict):
 
 
 def load_checkpoint(path, theta_like, opt_state_like) -> dict:
-    """Read a checkpoint, restoring the trees with the structures of ``*_like``."""
-    with np.load(path) as z:
+    """Read a checkpoint, restoring the trees with the structures of ``*_like``.
+
+    A truncated, empty or foreign file raises :class:`ValidationError` (never
+    a ``BadZipFile`` / ``EOFError`` / pickle traceback)."""
+    try:
+        return _read_checkpoint(path, theta_like, opt_state_like)
+    except ValidationError:
+        raise
+    except Exception as exc:  # zipfile, EOF, pickle refusal, missing arrays, bad JSON: all "unreadable"
+        raise ValidationError(f"--resume: {path} is not a readable fccbf-tune checkpoint ({type(exc).__name__}: "
+                              f"{exc}); move it away to start afresh") from None
+
+
+def _read_checkpoint(path, theta_like, opt_state_like) -> dict:
+    with np.load(path, allow_pickle=False) as z:
         meta = json.loads(str(z["meta"]))
         td_t = jax.tree_util.tree_structure(theta_like)
         td_o = jax.tree_util.tree_structure(opt_state_like)
