@@ -16,6 +16,8 @@ import time
 
 import jax
 
+from .latency import bench_latency, bench_paced, latency_markdown
+
 TARGETS = {  # from issue 5; reported against, not asserted
     "single_steps_per_s_cpu": 1e5,
     "batched_steps_per_s_cpu": 2e6,
@@ -171,35 +173,6 @@ def bench_projection(n_inst, log):
     return out
 
 
-def bench_latency(calls, log):
-    """One jitted controller step from NumPy inputs to a NumPy torque."""
-    import numpy as np
-
-    import fccbf_jax as fj
-
-    sc = fj.paper_scenario("simulation")
-    ts = jax.tree_util.tree_map(np.asarray, fj.task_state(sc.robot, sc.q0, sc.qd0, sc.reference.orientation_frame))
-    res = {}
-    for key in ("fcscc", "fcscc_ndob"):
-        cfg, params = fj.CONTROLLERS[key], sc.params[key]
-        step = jax.jit(lambda st, t, f: fj.controller_step(params, sc.belief, cfg, st, t, sc.reference, f, sc.dt))
-        state = fj.controller_init(params, cfg, ts)
-        f = np.zeros(3)
-        for _ in range(200):
-            state, out = step(state, ts, f)
-            np.asarray(out.tau)
-        lat = np.empty(calls)
-        for i in range(calls):
-            t = time.perf_counter_ns()
-            state, out = step(state, ts, f)
-            tau = np.asarray(out.tau)
-            lat[i] = (time.perf_counter_ns() - t) / 1e3
-        del tau
-        res[key] = {"calls": calls, "median_us": float(np.median(lat)), "p99_us": float(np.percentile(lat, 99))}
-        log(f"controller step {key}: median {res[key]['median_us']:.1f} us, p99 {res[key]['p99_us']:.1f} us")
-    return res
-
-
 def bench_baseline(steps, log):
     try:
         from .numpy_baseline import run_numpy_mujoco
@@ -288,15 +261,17 @@ def to_markdown(r):
         lines.append(f"Projection (float64, {p['instances']} random 6-D instances): closed form "
                      f"{p['closed_form_us_per_instance']:.3g} us, jaxopt OSQP {p.get('osqp_us_per_instance', float('nan')):.3g} us "
                      f"per instance ({p.get('speedup', float('nan')):.3g}x); largest difference {p.get('max_abs_difference')}.")
-    lat = r.get("latency", {})
-    for k, v in lat.items():
-        lines.append(f"Controller step `{k}` from NumPy ({v['calls']} calls): median {v['median_us']:.1f} us, "
-                     f"p99 {v['p99_us']:.1f} us (target p99 <= 50 us on CPU; 1 kHz budget 1000 us).")
+    setup = r.get("setup", {})
+    if r.get("latency") or r.get("paced"):
+        lines += ["", f"Call setup: {'pinned to CPU ' + str(setup['pin_cpu']) if setup.get('pin_cpu') is not None else 'not pinned'}, "
+                  f"async dispatch {'on' if setup.get('async_dispatch', True) else 'off'}."]
+    lines += latency_markdown(r.get("latency", {}), r.get("paced", {}))
     bl = r.get("baseline_mujoco_numpy", {})
     if "steps_per_s" in bl:
         ours = d64.get("single_steps_per_s")
         lines.append(f"Baseline, MuJoCo C + NumPy controller/observer + quadprog QP: {bl['steps_per_s']:.3g} steps/s; "
-                     f"fccbf-jax single rollout (float64) is {ours / bl['steps_per_s']:.2f}x that; peak force "
+                     + (f"fccbf-jax single rollout (float64) is {ours / bl['steps_per_s']:.2f}x that; " if ours else "")
+                     + f"peak force "
                      f"{bl['peak_force_N']:.3f} N there.")
     elif bl:
         lines.append(f"Baseline MuJoCo C + NumPy: {bl.get('error')}.")
@@ -323,13 +298,34 @@ def main(argv=None):
     ap.add_argument("--dtypes", default="float64,float32")
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--reps", type=int, default=3)
-    ap.add_argument("--latency-calls", type=int, default=10_000)
+    ap.add_argument("--latency-calls", type=int, default=100_000, help="calls per latency variant (default: %(default)s)")
+    ap.add_argument("--paced-seconds", type=float, default=60.0, help="seconds of each paced 1 kHz loop (default: %(default)s)")
     ap.add_argument("--mjx-steps", type=int, default=300, help="horizon of the MJX baseline (it is slow on a CPU)")
     ap.add_argument("--mjx-batches", default=None, help="batch sizes of the MJX baseline (default: those of --batches, "
                     "up to 65536 on a GPU and 16 on a CPU)")
-    ap.add_argument("--skip", default="", help="comma list of: projection,latency,baseline,mjx")
+    ap.add_argument("--pin-cpu", type=int, default=None,
+                    help="run on this one CPU core (all of JAX's threads too): the real-time setup of docs/realtime.md")
+    ap.add_argument("--no-async-dispatch", action="store_true",
+                    help="jax_cpu_enable_async_dispatch=False: a call runs on the calling thread (lower latency)")
+    ap.add_argument("--skip", default="", help="comma list of: rollout,projection,latency,paced,baseline,mjx")
+    ap.add_argument("--only", default="", help="comma list of the parts to run (default: all but those in --skip)")
     args = ap.parse_args(argv)
+    parts = {"rollout", "projection", "latency", "paced", "baseline", "mjx"}
+    only = set(filter(None, args.only.split(",")))
+    skip = set(filter(None, args.skip.split(","))) | ((parts - only) if only else set())
+    if (only | skip) - parts:
+        print(f"error: --only/--skip: unknown parts {sorted((only | skip) - parts)}; accepted: {sorted(parts)}",
+              file=sys.stderr)
+        return 2
 
+    if args.pin_cpu is not None:
+        try:  # before the CPU backend starts its threads, so they inherit it
+            os.sched_setaffinity(0, {args.pin_cpu})
+        except (OSError, ValueError) as exc:
+            print(f"error: --pin-cpu {args.pin_cpu}: {exc}", file=sys.stderr)
+            return 2
+    if args.no_async_dispatch:
+        jax.config.update("jax_cpu_enable_async_dispatch", False)
     jax.config.update("jax_enable_x64", True)
     from fccbf_jax.reproduce import prepare_output_dir
 
@@ -341,11 +337,11 @@ def main(argv=None):
     gpu = jax.default_backend() == "gpu"
     batches = ([int(b) for b in args.batches.split(",")] if args.batches else
                ([1, 16, 256, 4096, 16384, 65536] if gpu else [1, 16, 256, 1024, 4096]))
-    skip = set(filter(None, args.skip.split(",")))
     log = lambda s: print(s, flush=True)  # noqa: E731
-    r = {"machine": machine_info(), "steps": args.steps, "targets": TARGETS, "dtypes": {}}
+    r = {"machine": machine_info(), "steps": args.steps, "targets": TARGETS, "dtypes": {},
+         "setup": {"pin_cpu": args.pin_cpu, "async_dispatch": not args.no_async_dispatch}}
     log(f"machine: {r['machine']}")
-    for dt in args.dtypes.split(","):
+    for dt in ([] if "rollout" in skip else args.dtypes.split(",")):
         r["dtypes"][dt] = bench_dtype(dt, batches, args.steps, args.reps, log)
         (out / "results.json").write_text(json.dumps(r, indent=2))
     save = lambda: (out / "results.json").write_text(json.dumps(r, indent=2))  # noqa: E731
@@ -354,6 +350,9 @@ def main(argv=None):
         save()
     if "latency" not in skip:
         r["latency"] = bench_latency(args.latency_calls, log)
+        save()
+    if "paced" not in skip:
+        r["paced"] = bench_paced(args.paced_seconds, log)
         save()
     if "baseline" not in skip:
         r["baseline_mujoco_numpy"] = bench_baseline(args.steps, log)

@@ -71,11 +71,14 @@ from .controller import (
     controller_init,
     controller_step,
 )
-from .rollout import INTEGRATORS, STATIC_ARGNAMES, JOINT_LIMIT, NONFINITE, SINGULAR_JACOBIAN, STATUS_BITS, Trajectory, rollout
+from . import status
+from .status import STATUS_BITS, describe_status
+from .rollout import INTEGRATORS, STATIC_ARGNAMES, JOINT_LIMIT, NONFINITE, SINGULAR_JACOBIAN, Trajectory, rollout
 from .validation import ValidationError
 from .scenarios import CONTROLLERS, SCENARIOS, Scenario, downward_reference, make_params, paper_scenario
 from .metrics import Measures, rollout_measures, summarize
 from .batch import ContactBatch, StiffnessDistribution, batch_rollout, contact_batch, mismatched_stiffness
 from .params_io import load_params
+from .realtime import RealtimeController, flat_task_state, paced_loop
 
 __version__ = "0.1.0"

@@ -39,6 +39,7 @@ from .impedance import ImpedanceGains, Reference, impedance_torque
 from .linalg import cholesky_factor, cholesky_solve_factored, dot, lu_factor, lu_rcond, lu_solve, lu_solve_transpose, mm, mtv, mv
 from .ndob import ObserverParams, ObserverState, observer_estimate, observer_init, observer_update
 from .robust import observer_normal_force, robust_constraint
+from . import status as st
 from .task import TaskState
 from .validation import ValidationError
 
@@ -73,6 +74,11 @@ class ControllerConfig:
     below ``singular_rcond``) every ``J^-1 v`` becomes the damped
     least-squares ``(J^T J + lambda^2 I)^-1 J^T v`` (and ``J^-T`` likewise),
     ``lambda = lambda_max (1 - r / singular_rcond)``; away from it nothing changes.
+    ``rcond_min``: pivot ratio below which the output's status carries
+    ``SINGULAR_JACOBIAN`` (:mod:`fccbf_jax.status`).
+    ``observer_checks``: compute the ``OBSERVER_UNSTABLE`` / ``OBSERVER_SLOW``
+    bits each sample (observer only; an ``M^-1`` and a 6x6 ``eigvalsh``:
+    about +24 % on a float64 NDOB rollout on the CPU). ``False`` skips them.
     """
 
     safety_filter: bool = True
@@ -81,12 +87,16 @@ class ControllerConfig:
     singular_damping: float = 0.0
     singular_rcond: float = 0.01
     barrier: Literal["paper", "robust"] = "paper"
+    rcond_min: float = 1e-3
+    observer_checks: bool = True
 
     def __post_init__(self):
         if not (self.singular_damping >= 0 and self.singular_rcond > 0):
             raise ValidationError(
                 f"singular_damping must be >= 0 and singular_rcond > 0, got {self.singular_damping}, {self.singular_rcond}"
             )
+        if not 0 <= self.rcond_min < 1:
+            raise ValidationError(f"rcond_min: accepted range is [0, 1), got {self.rcond_min}")
         if self.force_source not in FORCE_SOURCES:
             raise ValidationError(f"force_source must be one of {FORCE_SOURCES}, got {self.force_source!r}")
         if self.metric not in METRICS:
@@ -124,10 +134,15 @@ class ControllerParams:
 class ControllerState(NamedTuple):
     """``observer``: the NDOB's state; ``lag_bound``: ``(2,)``, the robust
     barrier's bounds on the NDOB's lag, grown with ``K_hi`` and with the
-    stiffness bound (N; 0 with a sensor or the paper's barrier)."""
+    stiffness bound (N; 0 with a sensor or the paper's barrier).
+    ``last_force`` ``(3,)`` and ``last_tau`` ``(n,)``: the last finite
+    measured force and returned torque, what a non-finite sample falls back to
+    (:mod:`fccbf_jax.status`)."""
 
     observer: ObserverState
     lag_bound: jax.Array
+    last_force: jax.Array
+    last_tau: jax.Array
 
 
 class ControlOutput(NamedTuple):
@@ -140,7 +155,10 @@ class ControlOutput(NamedTuple):
     (m/s^2; > 0 where the filter cut the nominal torque). ``active``: whether
     it did. ``jacobian_rcond``: pivot ratio of the Jacobian's LU (0 = singular).
     ``stiffness_bound``: the robust barrier's ``K_bar`` (N/m; the believed
-    ``K`` with the paper's barrier).
+    ``K`` with the paper's barrier). ``status``: ``int32`` bits of
+    :mod:`fccbf_jax.status` (non-finite input and the torque held, singular
+    Jacobian, filter active, inadmissible parameters, bad ``dt``, observer
+    unstable or too slow for the believed contact).
     """
 
     tau: jax.Array
@@ -153,6 +171,7 @@ class ControlOutput(NamedTuple):
     active: jax.Array
     jacobian_rcond: jax.Array
     stiffness_bound: jax.Array
+    status: jax.Array
 
 
 def _jacobian_solves(config: ControllerConfig, jac, jac_lu):
@@ -171,8 +190,57 @@ def _jacobian_solves(config: ControllerConfig, jac, jac_lu):
 
 
 def controller_init(params: ControllerParams, config: ControllerConfig, ts: TaskState) -> ControllerState:
+    """Initial state at the task state ``ts`` (the robot at rest or moving, out of contact)."""
+    dtype = ts.pose.dtype
+    bias = jnp.asarray(ts.bias, dtype)
     return ControllerState(observer=observer_init(params.observer, ts.qd),
-                           lag_bound=jnp.zeros(2, ts.pose.dtype))
+                           lag_bound=jnp.zeros(2, dtype),
+                           last_force=jnp.zeros(3, dtype),
+                           last_tau=jnp.where(jnp.all(jnp.isfinite(bias)), bias, 0.0))
+
+
+def _all_finite(tree) -> jax.Array:
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)]))
+
+
+def _params_status(params: ControllerParams, belief: EnvironmentBelief, config: ControllerConfig, dt) -> jax.Array:
+    """``INADMISSIBLE_PARAMS`` and ``BAD_SAMPLE_TIME`` bits (the eager checks' ranges, in ``jit``)."""
+    params, belief, dt = jax.lax.stop_gradient((params, belief, dt))
+    bar, imp = params.barrier, params.impedance
+    ok = (
+        (bar.a > 0) & (bar.b > 0) & (bar.b * bar.b >= 4 * bar.a) & (bar.force_max > 0)
+        & (bar.smoothing >= 0) & (bar.force_margin >= 0)
+        & jnp.all(imp.mass > 0) & jnp.all(imp.damping > 0) & jnp.all(imp.stiffness > 0)
+        & (belief.stiffness > 0)
+        & _all_finite((bar, imp, belief))
+    )
+    if config.force_source == "observer":
+        ok = ok & jnp.all(params.observer.gain > 0) & _all_finite(params.observer)
+    if config.barrier == "robust":
+        ok = ok & (belief.stiffness_low > 0) & (belief.stiffness_high >= belief.stiffness_low) \
+            & (belief.surface_offset >= 0) & (belief.law_exponent >= 1)
+    dt_ok = jnp.isfinite(dt) & (dt > 0)
+    return jnp.where(ok, 0, st.INADMISSIBLE_PARAMS) | jnp.where(dt_ok, 0, st.BAD_SAMPLE_TIME)
+
+
+def _observer_status(params: ControllerParams, belief: EnvironmentBelief, config: ControllerConfig,
+                     ts: TaskState, mass_chol, dt) -> jax.Array:
+    """``OBSERVER_UNSTABLE`` and ``OBSERVER_SLOW`` (see :mod:`fccbf_jax.status`); no gradient flows here."""
+    sg = jax.lax.stop_gradient
+    gain, jacobian, mass_chol, dt = sg((params.observer.gain, ts.jacobian, mass_chol, dt))
+    mass_solve = lambda v: cholesky_solve_factored(mass_chol, v)  # noqa: E731
+    n_q = gain.shape[-1]
+    root = jnp.sqrt(jnp.abs(gain))
+    mass_inv = jax.vmap(mass_solve, in_axes=1, out_axes=1)(jnp.eye(n_q, dtype=gain.dtype))
+    fastest = jnp.linalg.eigvalsh(root[:, None] * mass_inv * root[None, :])[-1]  # eig(Lambda M^-1)
+    u = mtv(jacobian[:3], sg(belief.normal))  # J^T n
+    mu = mass_solve(u)
+    uu = jnp.maximum(dot(u, u), jnp.finfo(gain.dtype).tiny)
+    rho = dot(u, gain * mu) / uu  # observer rate along the contact
+    k = sg(belief.stiffness_high if config.barrier == "robust" else belief.stiffness)
+    omega2 = k * dot(u, mu)  # K n^T J M^-1 J^T n
+    return (jnp.where(dt * fastest >= 2, st.OBSERVER_UNSTABLE, 0)
+            | jnp.where(omega2 > rho * jnp.abs(rho), st.OBSERVER_SLOW, 0))
 
 
 def controller_step(
@@ -191,15 +259,24 @@ def controller_step(
     environment, base frame (used when ``force_source == "sensor"``).
     ``belief``: what the controller assumes about the surface.
     ``dt``: sample time (s), for the observer.
+
+    Never returns a silent NaN torque: a non-finite measured force is
+    replaced by the last finite one, a torque that is not finite by the last
+    finite torque, and ``out.status`` says so (:mod:`fccbf_jax.status`).
     """
+    ts_ok = _all_finite(ts)
     jac_lu = lu_factor(ts.jacobian)
     jac_solve, jac_solve_t = _jacobian_solves(config, ts.jacobian, jac_lu)
     mass_chol = cholesky_factor(ts.mass)  # one factorisation serves the filter and the observer
     mass_solve = lambda v: cholesky_solve_factored(mass_chol, v)  # noqa: E731
     zeros3 = jnp.zeros(3, ts.pose.dtype)
 
+    input_ok = ts_ok
     if config.force_source == "sensor":
-        force = measured_force
+        measured_force = jnp.asarray(measured_force, ts.pose.dtype)
+        force_ok = jnp.all(jnp.isfinite(measured_force))
+        input_ok = input_ok & force_ok
+        force = jnp.where(force_ok, measured_force, state.last_force)
         f_ext = jnp.concatenate([force, zeros3])
         tau_ext = mtv(ts.jacobian, f_ext)
     else:
@@ -230,8 +307,26 @@ def controller_step(
         tau = tau_nominal
         violation = dot(hs.normal, tau_nominal) - hs.offset
 
+    # a non-finite task state or torque: the last finite torque instead
+    tau_ok = ts_ok & jnp.all(jnp.isfinite(tau))
+    tau = jnp.where(tau_ok, tau, state.last_tau)
+    active = jnp.logical_and(config.safety_filter, violation > 0)
+    jac_rcond = lu_rcond(jac_lu)
+    status = (
+        jnp.where(input_ok, 0, st.NONFINITE_INPUT)
+        | jnp.where(tau_ok, 0, st.HOLD)
+        | jnp.where(jac_rcond < config.rcond_min, st.SINGULAR_JACOBIAN, 0)
+        | jnp.where(active, st.FILTER_ACTIVE, 0)
+        | _params_status(params, belief, config, dt)
+    )
+
     if config.force_source == "observer":
         new_obs = observer_update(params.observer, state.observer, mass_solve, ts.bias, ts.qd, tau, dt)
+        if config.observer_checks:
+            status = status | _observer_status(params, belief, config, ts, mass_chol, dt)
+        # a non-finite sample does not enter the observer or the lag bounds
+        new_obs, lag_bound = jax.tree_util.tree_map(lambda new, old: jnp.where(ts_ok, new, old),
+                                                    (new_obs, lag_bound), (state.observer, state.lag_bound))
     else:  # the observer is not used: do not integrate it (its gain may not suit this dt)
         new_obs = state.observer
     out = ControlOutput(
@@ -242,8 +337,12 @@ def controller_step(
         h=hs.h,
         h_dot=hs.h_dot,
         violation=violation,
-        active=jnp.logical_and(config.safety_filter, violation > 0),
-        jacobian_rcond=lu_rcond(jac_lu),
+        active=active,
+        jacobian_rcond=jac_rcond,
         stiffness_bound=k_bar,
+        status=status.astype(jnp.int32),
     )
-    return ControllerState(observer=new_obs, lag_bound=lag_bound), out
+    new_state = ControllerState(observer=new_obs, lag_bound=lag_bound,
+                                last_force=jnp.where(jnp.all(jnp.isfinite(force)), force, state.last_force),
+                                last_tau=tau)
+    return new_state, out

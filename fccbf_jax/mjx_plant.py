@@ -145,6 +145,7 @@ class MjxTrajectory(NamedTuple):
     force_used_normal: jax.Array  # what the controller used (sensor or observer)
     h: jax.Array
     active: jax.Array
+    status: jax.Array  # (T,) int32, the controller's bits (fccbf_jax.status)
 
 
 def mjx_rollout(
@@ -206,7 +207,8 @@ def mjx_rollout(
             d_next = mjx.solve(m, d_next)
         d_next = mjx.euler(m, d_next)
         rec = MjxTrajectory(time=k * dt, q=d.qpos, pose=ts.pose, force_normal=dot(n_vec, force),
-                            force_used_normal=dot(n_vec, out.force), h=out.h, active=out.active)
+                            force_used_normal=dot(n_vec, out.force), h=out.h, active=out.active,
+                            status=out.status)
         return (d_next, ctrl), rec
 
     _, traj = jax.lax.scan(body, (data0, ctrl0), jnp.arange(int(steps)))

@@ -15,10 +15,12 @@ plant's stiffness::
                                    config=cfg, steps=3000))(stiffnesses)
 
 Failures inside the compiled loop never pass silently as NaN. Each sample's
-``status`` has bits (:data:`STATUS_BITS`): ``NONFINITE`` (state or torque not
-finite: from then on the state is frozen at its last finite value and every
-later sample carries the bit), ``SINGULAR_JACOBIAN`` (LU pivot ratio of ``J``
-below ``rcond_min``), ``JOINT_LIMIT`` (a joint outside ``[q_min, q_max]``).
+``status`` has the controller's bits (:mod:`fccbf_jax.status`: singular
+Jacobian below ``config.rcond_min``, inadmissible parameters, bad ``dt``,
+observer unstable or slow, filter active, ...) and the rollout's own:
+``NONFINITE`` (state or torque not finite: from then on the state is frozen at
+its last finite value and every later sample carries the bit) and
+``JOINT_LIMIT`` (a joint outside ``[q_min, q_max]``).
 """
 
 from __future__ import annotations
@@ -34,18 +36,15 @@ from .environment import PlaneContact, contact_force
 from .impedance import Reference
 from .linalg import cholesky_solve, dot, lu_factor, lu_solve_transpose, mtv, mv
 from .robot import SerialArm, arm_dynamics
+from .status import JOINT_LIMIT, NONFINITE, SINGULAR_JACOBIAN, STATUS_BITS
 from .task import TaskState, task_state_from_geometric
 from .validation import ValidationError, check_rollout_inputs
 
 __all__ = ["Trajectory", "rollout", "STATIC_ARGNAMES", "STATUS_BITS", "NONFINITE", "SINGULAR_JACOBIAN", "JOINT_LIMIT", "INTEGRATORS"]
 
-NONFINITE = 1
-SINGULAR_JACOBIAN = 2
-JOINT_LIMIT = 4
-STATUS_BITS = {"NONFINITE": NONFINITE, "SINGULAR_JACOBIAN": SINGULAR_JACOBIAN, "JOINT_LIMIT": JOINT_LIMIT}
 INTEGRATORS = ("euler", "rk4")
 #: The arguments of :func:`rollout` that must be static under ``jax.jit``.
-STATIC_ARGNAMES = ("config", "steps", "integrator", "substeps", "rcond_min", "remat")
+STATIC_ARGNAMES = ("config", "steps", "integrator", "substeps", "remat")
 
 
 class Trajectory(NamedTuple):
@@ -95,7 +94,6 @@ def rollout(
     dt=1e-3,
     integrator: str = "euler",
     substeps: int = 1,
-    rcond_min: float = 1e-3,
     remat: bool = False,
     force_noise: jax.Array | None = None,
 ) -> Trajectory:
@@ -184,7 +182,7 @@ def rollout(
 
         status = (
             jnp.where(failed_next, NONFINITE, 0)
-            | jnp.where(out.jacobian_rcond < rcond_min, SINGULAR_JACOBIAN, 0)
+            | out.status
             | jnp.where(jnp.any((q < robot.q_min) | (q > robot.q_max)), JOINT_LIMIT, 0)
         ).astype(jnp.int32)
         record = _record(k, q, qd, ts, force, out, plant, status, dt)

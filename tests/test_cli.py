@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import pytest
 
@@ -71,3 +72,31 @@ def test_atomic_write_survives_a_killed_writer(tmp_path):
     proc.wait()
     got = target.read_bytes()
     assert got == old or got == b"n" * (64 << 20), len(got)
+
+
+@pytest.mark.parametrize("command", ["reproduce", "montecarlo", "tune", "tune-resume"])
+def test_a_read_only_out_is_refused_before_any_computing(tmp_path, capsys, monkeypatch, command):
+    """Root (CI) bypasses file permissions, so ``os.access`` is what the check consults: here it says no."""
+    import time
+
+    import fccbf_jax.files as files
+    from tuning.cli import main as tune_main
+
+    out = tmp_path / "ro"
+    out.mkdir()
+    if command == "tune-resume":
+        (out / "checkpoint.npz").write_bytes(b"")
+    real_access = files.os.access
+    monkeypatch.setattr(files.os, "access", lambda p, mode: False if Path(p) == out else real_access(p, mode))
+    t0 = time.perf_counter()
+    if command == "reproduce":
+        rc = main(["reproduce", "--out", str(out)])
+    elif command == "montecarlo":
+        rc = main(["montecarlo", "--n", "4", "--out", str(out)])
+    else:
+        rc = tune_main(["--steps", "1", "--horizon", "50", "--out", str(out)]
+                       + (["--resume"] if command == "tune-resume" else []))
+    assert rc == 2
+    assert "not writable" in capsys.readouterr().err
+    assert time.perf_counter() - t0 < 20  # refused up front, not after the run
+    assert sorted(p.name for p in out.iterdir()) == (["checkpoint.npz"] if command == "tune-resume" else [])

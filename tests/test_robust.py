@@ -176,5 +176,8 @@ def test_bad_beliefs_are_refused_and_nan_forces_flagged():
         fj.ControllerConfig(barrier="magic")
     noise = jnp.zeros((5, 3)).at[2].set(jnp.nan)
     tr = go(sc.interval_belief(100.0, 2000.0), noise)
-    assert np.all((np.asarray(tr.status)[2:] & fj.NONFINITE) != 0)  # flagged, never a silent NaN
-    assert np.all(np.isfinite(np.asarray(tr.q)))
+    status = np.asarray(tr.status)
+    # flagged, never a silent NaN: the controller used the last finite reading for that sample and went on
+    assert status[2] & fj.status.NONFINITE_INPUT and not np.any(status & fj.NONFINITE)
+    assert not np.any(np.delete(status, 2) & fj.status.NONFINITE_INPUT)
+    assert np.all(np.isfinite(np.asarray(tr.q))) and np.all(np.isfinite(np.asarray(tr.gamma)))

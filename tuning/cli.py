@@ -90,7 +90,7 @@ def main(argv=None) -> int:
     from fccbf_jax.batch import StiffnessDistribution
     from fccbf_jax.montecarlo import format_table, monte_carlo, plot_monte_carlo
     from fccbf_jax.params_io import FORMAT, config_to_dict, params_to_dict
-    from fccbf_jax.files import prepare_output_dir, write_text_atomic
+    from fccbf_jax.files import check_output_dir, prepare_output_dir, write_text_atomic
 
     from .costs import CostWeights
     from .optimize import CHECKPOINT, tune
@@ -127,6 +127,7 @@ def main(argv=None) -> int:
             out = Path(args.out)
             if not (out / CHECKPOINT).exists():
                 raise ValidationError(f"--resume: no {CHECKPOINT} in {out}")
+            check_output_dir(out, force=True)  # writable (the checkpoint is rewritten)
         else:
             out = prepare_output_dir(args.out, args.force)
         theta0 = problem.initial_theta()

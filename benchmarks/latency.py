@@ -1,0 +1,177 @@
+"""Latency of one controller step called from a user's loop, and a paced 1 kHz loop.
+
+Variants (each fed the same recorded states of the paper's simulation run):
+
+* ``pytree``: ``jax.jit(controller_step)`` on pytrees (TaskState, state, ...),
+  torques converted to NumPy;
+* ``flat_task``: :class:`fccbf_jax.RealtimeController` in task mode, AOT
+  compiled, one flat measurement (the robot's dynamic quantities);
+* ``flat_joint``: the same in joint mode (``[q, qd, force]`` in; the step
+  computes the Puma 560's dynamics itself);
+* ``exported``: the joint-mode step exported with ``jax.export`` and called
+  through ``fccbf_exported.py`` (jax only);
+* ``numpy``: :func:`fccbf_jax.numpy_step.numpy_controller_step` (task state in);
+* ``empty``: an AOT-compiled identity of the flat measurement, the floor of a
+  compiled call from NumPy on this machine.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+VARIANTS = ("empty", "pytree", "flat_task", "flat_joint", "exported", "numpy")
+
+
+def _inputs(key, samples=256):
+    import fccbf_jax as fj
+    from fccbf_jax.reproduce import _run
+
+    sc = fj.paper_scenario("simulation")
+    cfg, params = fj.CONTROLLERS[key], sc.params[key]
+    tr = _run(sc.robot, params, sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=sc.steps, dt=sc.dt)
+    idx = np.linspace(0, sc.steps - 1, samples).astype(int)
+    q, qd, f = (np.asarray(x)[idx] for x in (tr.q, tr.qd, tr.force))
+    ts_fn = jax.jit(fj.task_state)
+    tss = [jax.tree_util.tree_map(np.asarray, ts_fn(sc.robot, q[i], qd[i], sc.reference.orientation_frame))
+           for i in range(samples)]
+    return sc, cfg, params, q, qd, f, tss
+
+
+def _callers(key, export_dir):
+    """``{variant: (call(i) -> torque as NumPy)}`` cycling over recorded samples."""
+    import fccbf_jax as fj
+    from fccbf_jax.numpy_step import numpy_controller_init, numpy_controller_step, numpy_params
+    from fccbf_jax.realtime import RealtimeController, flat_task_state
+
+    sc, cfg, params, q, qd, f, tss = _inputs(key)
+    m = len(q)
+    calls = {}
+
+    joint = RealtimeController(params, sc.belief, cfg, sc.reference, robot=sc.robot, dt=sc.dt)
+    task = RealtimeController(params, sc.belief, cfg, sc.reference, n_joints=6, dt=sc.dt)
+    meas_joint = [joint.measurement(q[i], qd[i], f[i]) for i in range(m)]
+    meas_task = [np.concatenate([flat_task_state(tss[i]), f[i]]) for i in range(m)]
+
+    empty = jax.jit(lambda x: x).lower(jax.ShapeDtypeStruct((meas_task[0].size,), jnp.float64)).compile()
+    calls["empty"] = lambda i: np.asarray(empty(meas_task[i % m]))
+
+    step = jax.jit(lambda s, t, force: fj.controller_step(params, sc.belief, cfg, s, t, sc.reference, force, sc.dt))
+    box = {"pytree": fj.controller_init(params, cfg, tss[0]), "task": task.init(tss[0]),
+           "joint": joint.init(q[0], qd[0])}
+
+    def pytree(i):
+        box["pytree"], out = step(box["pytree"], tss[i % m], f[i % m])
+        return np.asarray(out.tau)
+
+    def flat_task(i):
+        out, box["task"] = task(box["task"], meas_task[i % m])
+        return np.asarray(out)
+
+    def flat_joint(i):
+        out, box["joint"] = joint(box["joint"], meas_joint[i % m])
+        return np.asarray(out)
+
+    calls.update(pytree=pytree, flat_task=flat_task, flat_joint=flat_joint)
+
+    import importlib.util
+
+    folder = joint.export(export_dir / key)
+    spec = importlib.util.spec_from_file_location(f"fccbf_exported_{key}", folder / "fccbf_exported.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    exported = mod.ExportedController(folder)
+    box["exported"] = exported.init(meas_joint[0])
+
+    def exp(i):
+        out, box["exported"] = exported.step(box["exported"], meas_joint[i % m])
+        return np.asarray(out)
+
+    calls["exported"] = exp
+    np_p = numpy_params(params, sc.belief, sc.reference)
+    box["numpy"] = numpy_controller_init(np_p, tss[0])
+
+    def numpy_step(i):
+        box["numpy"], out = numpy_controller_step(np_p, cfg, box["numpy"], tss[i % m], f[i % m], sc.dt)
+        return out["tau"]
+
+    calls["numpy"] = numpy_step
+    return calls
+
+
+def bench_latency(calls: int, log, keys=("fcscc", "fcscc_ndob")) -> dict:
+    """Median / p99 / p99.9 / max over ``calls`` calls of every variant, FCSCC and NDOB-FCSCC."""
+    from fccbf_jax.realtime import latency_stats
+
+    res = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        from pathlib import Path
+
+        for key in keys:
+            fns = _callers(key, Path(tmp))
+            res[key] = {}
+            for name in VARIANTS:
+                fn = fns[name]
+                for i in range(min(2000, calls)):  # warm-up
+                    fn(i)
+                lat = np.empty(calls)
+                clock = time.perf_counter_ns
+                for i in range(calls):
+                    t = clock()
+                    fn(i)
+                    lat[i] = (clock() - t) / 1e3
+                res[key][name] = latency_stats(lat)
+                s = res[key][name]
+                log(f"latency {key:<10s} {name:<10s}: median {s['median_us']:7.1f} us  p99 {s['p99_us']:7.1f}  "
+                    f"p99.9 {s['p999_us']:7.1f}  max {s['max_us']:8.1f}")
+    return res
+
+
+def bench_paced(seconds: float, log, variants=(("fcscc_ndob", "empty"), ("fcscc_ndob", "flat_joint"),
+                                                ("fcscc", "flat_joint"), ("fcscc_ndob", "numpy"))) -> dict:
+    """A 1 kHz loop paced by the wall clock for ``seconds`` per variant: missed deadlines and jitter."""
+    from pathlib import Path
+
+    from fccbf_jax.realtime import paced_loop
+
+    res = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        cache = {}
+        for key, name in variants:
+            if key not in cache:
+                cache[key] = _callers(key, Path(tmp))
+            fn = cache[key][name]
+            for i in range(2000):
+                fn(i)
+            r = paced_loop(fn, ticks=int(round(seconds * 1000)), period=1e-3)
+            res[f"{key}/{name}"] = r
+            log(f"paced 1 kHz {key}/{name:<10s}: {r['ticks']} ticks, missed {r['missed']} (skipped {r['skipped']}), "
+                f"jitter p99 {r['jitter']['p99_us']:.1f} us max {r['jitter']['max_us']:.1f}, "
+                f"work p99 {r['work']['p99_us']:.1f} us max {r['work']['max_us']:.1f}")
+    return res
+
+
+def latency_markdown(lat: dict, paced: dict) -> list[str]:
+    lines = []
+    if lat:
+        lines += ["", "Controller step called from NumPy (us; 1 kHz budget 1000 us; target for `flat_*` on the CPU: "
+                  "p99 <= 50, p99.9 <= 100, or <= 1.5x the `empty` floor):", "",
+                  "| controller | variant | median | p99 | p99.9 | max | p99 / empty p99 |", "|---|---|---|---|---|---|---|"]
+        for key, vs in lat.items():
+            floor = vs.get("empty", {}).get("p99_us")
+            for name, s in vs.items():
+                ratio = f"{s['p99_us'] / floor:.2f}" if floor else "-"
+                lines.append(f"| {key} | {name} | {s['median_us']:.1f} | {s['p99_us']:.1f} | {s['p999_us']:.1f} | "
+                             f"{s['max_us']:.1f} | {ratio} |")
+    if paced:
+        lines += ["", "Paced 1 kHz loop (sleep + spin to each millisecond tick):", "",
+                  "| controller/variant | ticks | missed | jitter p99 (us) | jitter max (us) | work p99 (us) | work max (us) |",
+                  "|---|---|---|---|---|---|---|"]
+        for name, r in paced.items():
+            lines.append(f"| {name} | {r['ticks']} | {r['missed']} | {r['jitter']['p99_us']:.1f} | "
+                         f"{r['jitter']['max_us']:.1f} | {r['work']['p99_us']:.1f} | {r['work']['max_us']:.1f} |")
+    return lines

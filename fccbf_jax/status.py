@@ -1,0 +1,108 @@
+"""Status bits of one control sample and of a rollout.
+
+Every :class:`~fccbf_jax.controller.ControlOutput` carries ``status``, an
+``int32`` OR of the bits below, computed inside ``jit`` (nothing is printed or
+raised there); a rollout's ``Trajectory.status`` adds its own bits
+(``NONFINITE``, ``JOINT_LIMIT``). Test a bit with ``status & fj.status.HOLD``,
+name them with :func:`describe_status`.
+
+What the controller does when a bit is set:
+
+``NONFINITE_INPUT``
+    the task state (pose, velocity, Jacobian, mass, bias, ``qd``) or, with a
+    force sensor, the measured force has a NaN or inf. A non-finite measured
+    force is replaced by the last finite one (zero before the first); a
+    non-finite task state gives the ``HOLD`` torque. The observer and the lag
+    bounds are not updated from a non-finite sample.
+``HOLD``
+    this sample's torque was not finite (a non-finite task state, or
+    parameters that make the arithmetic fail): ``tau`` is the last finite
+    torque the controller returned (before the first: the gravity/bias torque
+    of the initial state, or zero if that is not finite). It is a defined
+    answer for one sample, not a recovery: stop the robot if it persists.
+``SINGULAR_JACOBIAN``
+    the LU pivot ratio of ``J`` is below ``ControllerConfig.rcond_min``.
+``FILTER_ACTIVE``
+    the FCCBF QP changed the nominal torque (``ControlOutput.active``).
+``INADMISSIBLE_PARAMS``
+    a gain or the belief is outside the range that the eager checks of
+    :mod:`fccbf_jax.validation` accept (``a, b > 0`` with real roots,
+    ``b^2 >= 4a``; ``F_max > 0``; positive impedance and observer gains;
+    ``smoothing, force_margin >= 0``; ``0 < K_lo <= K_hi``, offset ``>= 0``,
+    law exponent ``>= 1``; all finite). The controller still runs these
+    values; its force limit is not guaranteed.
+``BAD_SAMPLE_TIME``
+    ``dt`` is not a finite positive number (``dt = 0`` freezes the observer).
+``OBSERVER_UNSTABLE``
+    (observer with ``ControllerConfig.observer_checks``, the default) ``dt * max eig(Lambda M^-1) >= 2``: explicit Euler of the
+    NDOB diverges at this gain and sample time.
+``OBSERVER_SLOW``
+    (observer with ``observer_checks``) the contact's natural frequency with the believed
+    stiffness (``K_hi`` with the robust barrier),
+    ``omega_c = sqrt(K n^T J M^-1 J^T n)``, exceeds the observer's rate along
+    the contact, ``rho = u^T Lambda M^-1 u / u^T u`` with ``u = J^T n``. The
+    estimate then lags the force by more than the contact's own time scale
+    and the paper's barrier, which predicts the acceleration from the lagging
+    estimate, brakes against a force that is not there: on the Puma 560 with
+    the paper's ``Lambda`` (``rho`` about 59 1/s) the NDOB-FCSCC reaches
+    49.96 N of 50 at 1e5 N/m (``omega_c`` 66 1/s), 30.3 N at 1e6 and 4.3 N at
+    1e7 in 3 s, safe but short of the target. Raise ``Lambda`` (within
+    ``OBSERVER_UNSTABLE``) or use a force sensor on such surfaces.
+
+The rollout's own bits: ``NONFINITE`` (the simulated state or torque stopped
+being finite; the state is frozen at its last finite value and every later
+sample carries the bit) and ``JOINT_LIMIT`` (a joint outside its range).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "NONFINITE",
+    "SINGULAR_JACOBIAN",
+    "JOINT_LIMIT",
+    "NONFINITE_INPUT",
+    "HOLD",
+    "FILTER_ACTIVE",
+    "INADMISSIBLE_PARAMS",
+    "BAD_SAMPLE_TIME",
+    "OBSERVER_UNSTABLE",
+    "OBSERVER_SLOW",
+    "STATUS_BITS",
+    "WARNING_BITS",
+    "describe_status",
+]
+
+NONFINITE = 1
+SINGULAR_JACOBIAN = 2
+JOINT_LIMIT = 4
+NONFINITE_INPUT = 8
+HOLD = 16
+FILTER_ACTIVE = 32
+INADMISSIBLE_PARAMS = 64
+BAD_SAMPLE_TIME = 128
+OBSERVER_UNSTABLE = 256
+OBSERVER_SLOW = 512
+
+STATUS_BITS = {
+    "NONFINITE": NONFINITE,
+    "SINGULAR_JACOBIAN": SINGULAR_JACOBIAN,
+    "JOINT_LIMIT": JOINT_LIMIT,
+    "NONFINITE_INPUT": NONFINITE_INPUT,
+    "HOLD": HOLD,
+    "FILTER_ACTIVE": FILTER_ACTIVE,
+    "INADMISSIBLE_PARAMS": INADMISSIBLE_PARAMS,
+    "BAD_SAMPLE_TIME": BAD_SAMPLE_TIME,
+    "OBSERVER_UNSTABLE": OBSERVER_UNSTABLE,
+    "OBSERVER_SLOW": OBSERVER_SLOW,
+}
+
+#: Every bit except ``FILTER_ACTIVE`` (which is normal operation).
+WARNING_BITS = sum(v for k, v in STATUS_BITS.items() if k != "FILTER_ACTIVE")
+
+
+def describe_status(status) -> list[str]:
+    """Names of the bits set in ``status`` (an int or an array, OR-reduced)."""
+    bits = int(np.bitwise_or.reduce(np.asarray(status, dtype=np.int64).ravel())) if np.ndim(status) else int(status)
+    return [name for name, bit in STATUS_BITS.items() if bits & bit]

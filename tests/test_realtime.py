@@ -1,0 +1,222 @@
+"""The controller in a user's 1 kHz loop: flat compiled step, export, NumPy reference (fccbf_jax.realtime)."""
+
+import functools
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fccbf_jax as fj
+from fccbf_jax.numpy_step import numpy_controller_init, numpy_controller_step, numpy_params
+from fccbf_jax.realtime import RealtimeController, flat_task_state
+
+
+@pytest.fixture(scope="module")
+def ndob_rt(sim):
+    sc, trajs, _ = sim
+    return sc, trajs["fcscc_ndob"], RealtimeController(sc.params["fcscc_ndob"], sc.belief, fj.CONTROLLERS["fcscc_ndob"],
+                                                       sc.reference, robot=sc.robot, dt=sc.dt)
+
+
+def _replay(ctrl, tr):
+    q, qd, f = (np.asarray(x) for x in (tr.q, tr.qd, tr.force))
+    state = ctrl.init(q[0], qd[0])
+    taus = []
+    for k in range(len(q)):
+        out, state = ctrl(state, ctrl.measurement(q[k], qd[k], f[k]))
+        taus.append(np.asarray(out)[:6])
+    return np.array(taus)
+
+
+def test_flat_compiled_step_reproduces_the_rollout_bit_for_bit(ndob_rt):
+    """Fed the rollout's states and forces, the compiled step returns the rollout's torques exactly."""
+    sc, tr, ctrl = ndob_rt
+    taus = _replay(ctrl, tr)
+    np.testing.assert_array_equal(taus, np.asarray(tr.gamma))
+
+
+def test_new_gains_without_recompiling(ndob_rt):
+    sc, tr, ctrl = ndob_rt
+    compiled = ctrl._step
+    p = sc.params["fcscc_ndob"]
+    softer = p.replace(impedance=p.impedance.replace(stiffness=0.5 * p.impedance.stiffness))
+    q, qd, f = np.asarray(tr.q[400]), np.asarray(tr.qd[400]), np.asarray(tr.force[400])
+    state = ctrl.init(q, qd)
+    before = np.asarray(ctrl(state, ctrl.measurement(q, qd, f))[0])
+    try:
+        ctrl.set_gains(softer)
+        after = np.asarray(ctrl(state, ctrl.measurement(q, qd, f))[0])
+    finally:
+        ctrl.set_gains(p)
+    assert ctrl._step is compiled
+    # the reference: the NumPy step (equal to the JAX step, tested below) with the new gains
+    ts = fj.task_state(sc.robot, q, qd, sc.reference.orientation_frame)
+    np_p = numpy_params(softer, sc.belief, sc.reference)
+    _, ref_out = numpy_controller_step(np_p, fj.CONTROLLERS["fcscc_ndob"], numpy_controller_init(np_p, ts), ts, f,
+                                       sc.dt)
+    np.testing.assert_allclose(after[:6], ref_out["tau"], rtol=1e-12, atol=1e-9)
+    assert not np.allclose(after[:6], before[:6])
+    with pytest.raises(fj.ValidationError, match="impedance.stiffness"):
+        ctrl.set_gains(p.replace(impedance=p.impedance.replace(stiffness=-p.impedance.stiffness)))
+
+
+def test_task_mode_any_arm_matches_the_reference_step(sim):
+    sc, trajs, _ = sim
+    cfg = fj.CONTROLLERS["fcscc"]
+    ctrl = RealtimeController(sc.params["fcscc"], sc.belief, cfg, sc.reference, n_joints=6, dt=sc.dt)
+    tr = trajs["fcscc"]
+    ts = fj.task_state(sc.robot, tr.q[300], tr.qd[300], sc.reference.orientation_frame)
+    state = ctrl.init(ts)
+    out, _ = ctrl(state, ctrl.measurement(ts, np.asarray(tr.force[300])))
+    np_p = numpy_params(sc.params["fcscc"], sc.belief, sc.reference)
+    _, ref = numpy_controller_step(np_p, cfg, numpy_controller_init(np_p, ts), ts, np.asarray(tr.force[300]), sc.dt)
+    np.testing.assert_allclose(np.asarray(out)[:6], ref["tau"], rtol=1e-12, atol=1e-9)
+    assert flat_task_state(ts).shape == (6 + 6 + 36 + 6 + 36 + 6 + 6,)
+
+
+def test_bad_realtime_arguments(sim):
+    sc, _, _ = sim
+    args = (sc.params["fcscc"], sc.belief, fj.CONTROLLERS["fcscc"], sc.reference)
+    with pytest.raises(fj.ValidationError, match="robot= .* or n_joints="):
+        RealtimeController(*args)
+    with pytest.raises(fj.ValidationError, match="dt"):
+        RealtimeController(*args, n_joints=6, dt=0.0)
+
+
+def test_exported_step_in_a_fresh_process_with_only_jax(ndob_rt, tmp_path):
+    """The exported step, loaded where fccbf_jax is not importable, gives the library's torques bit for bit."""
+    sc, tr, ctrl = ndob_rt
+    folder = ctrl.export(tmp_path / "export")
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "x").write_text("keep")
+    with pytest.raises(FileExistsError):
+        ctrl.export(tmp_path / "mine")
+    data = tmp_path / "replay.npz"
+    np.savez(data, q=np.asarray(tr.q), qd=np.asarray(tr.qd), f=np.asarray(tr.force), tau=np.asarray(tr.gamma))
+    script = textwrap.dedent(f"""
+        import sys
+
+        class Block:  # the library is installed here: make it unimportable
+            def find_spec(self, name, path=None, target=None):
+                if name.split(".")[0] in ("fccbf_jax", "tuning"):
+                    raise ImportError(f"blocked: {{name}}")
+
+        sys.meta_path.insert(0, Block())
+        sys.path.insert(0, {str(folder)!r})
+        import numpy as np
+        import fccbf_exported
+        c = fccbf_exported.ExportedController({str(folder)!r})
+        d = np.load({str(data)!r})
+        state = c.init(np.concatenate([d["q"][0], d["qd"][0], np.zeros(3)]))
+        taus = []
+        for k in range(len(d["q"])):
+            out, state = c.step(state, np.concatenate([d["q"][k], d["qd"][k], d["f"][k]]))
+            taus.append(np.asarray(out)[:c.n_joints])
+        assert "fccbf_jax" not in sys.modules
+        try:
+            import fccbf_jax  # noqa: F401
+            sys.exit("fccbf_jax was importable")
+        except ImportError:
+            pass
+        print(len(taus), np.array_equal(np.array(taus), d["tau"]))
+    """)
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=tmp_path, env=env,
+                         timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.split() == [str(sc.steps), "True"]
+
+
+# -- the NumPy reference ----------------------------------------------------------------------------------------
+
+NUMPY_CONFIGS = {
+    "fcscc": fj.CONTROLLERS["fcscc"],
+    "fcscc_ndob": fj.CONTROLLERS["fcscc_ndob"],
+    "torque_metric_damped": fj.ControllerConfig(metric="torque", singular_damping=0.05),
+    "ndob_damped": fj.ControllerConfig(force_source="observer", singular_damping=0.05, singular_rcond=0.5),
+    "impedance": fj.CONTROLLERS["impedance"],
+}
+
+
+_task_state = jax.jit(fj.task_state)
+
+
+@functools.lru_cache(maxsize=None)
+def _jax_step(name):
+    cfg = NUMPY_CONFIGS[name]
+    return jax.jit(lambda p, b, s, t, ref, f: fj.controller_step(p, b, cfg, s, t, ref, f, 1e-3))
+
+
+@pytest.mark.parametrize("name", list(NUMPY_CONFIGS))
+def test_numpy_step_equals_the_jax_step(sim, name):
+    sc, _, _ = sim
+    cfg = NUMPY_CONFIGS[name]
+    key = "fcscc_ndob" if cfg.force_source == "observer" else "fcscc"
+    params = sc.params[key]
+    rng = np.random.default_rng(7)
+    for trial in range(20):
+        p = params.replace(barrier=params.barrier.replace(smoothing=jnp.float64(0.5 * (trial % 2))))
+        q = np.asarray(sc.q0) + rng.normal(0, 0.4, 6)
+        qd = rng.normal(0, 0.5, 6)
+        force = rng.normal(0, 20, 3)
+        ts = _task_state(sc.robot, q, qd, sc.reference.orientation_frame)
+        state = fj.controller_init(p, cfg, ts)
+        state = state._replace(observer=state.observer._replace(z=state.observer.z + rng.normal(0, 5, 6)))
+        new, out = _jax_step(name)(p, sc.belief, state, ts, sc.reference, jnp.asarray(force))
+        np_p = numpy_params(p, sc.belief, sc.reference)
+        np_state = numpy_controller_init(np_p, ts)
+        np_state["z"] = np.asarray(state.observer.z)
+        np_new, np_out = numpy_controller_step(np_p, cfg, np_state, ts, force, 1e-3)
+        scale = 1.0 + np.abs(np.asarray(out.tau)).max()
+        np.testing.assert_allclose(np_out["tau"], np.asarray(out.tau), rtol=0, atol=1e-12 * scale)
+        np.testing.assert_allclose(np_new["z"], np.asarray(new.observer.z), rtol=0,
+                                   atol=1e-12 * (1 + np.abs(np.asarray(new.observer.z)).max()))
+        assert np_out["status"] == int(out.status), (fj.describe_status(np_out["status"]),
+                                                    fj.describe_status(out.status))
+    # a non-finite force: the same defined answer
+    _, out = _jax_step(name)(p, sc.belief, state, ts, sc.reference, jnp.array([np.nan, 0.0, 0.0]))
+    _, np_out = numpy_controller_step(np_p, cfg, np_state, ts, np.array([np.nan, 0.0, 0.0]), 1e-3)
+    np.testing.assert_allclose(np_out["tau"], np.asarray(out.tau), rtol=0, atol=1e-12 * scale)
+    assert np_out["status"] == int(out.status)
+
+
+def test_numpy_step_refuses_the_robust_barrier(sim):
+    sc, _, _ = sim
+    p = numpy_params(sc.params["fcscc"], sc.belief, sc.reference)
+    ts = _task_state(sc.robot, sc.q0, sc.qd0, sc.reference.orientation_frame)
+    with pytest.raises(fj.ValidationError, match="robust"):
+        numpy_controller_step(p, fj.ControllerConfig(barrier="robust"), numpy_controller_init(p, ts), ts,
+                              np.zeros(3), 1e-3)
+
+
+@pytest.mark.slow
+def test_realtime_mujoco_example_headless(tmp_path):
+    """examples/realtime_mujoco.py at 1 kHz wall clock for 3 s (robust barrier, not told K, 0.1 N noise).
+
+    On time, the force stays below 1.02 F_max. If this (shared CI) machine missed more than 5 % of the
+    deadlines, the plant ran on held torques for those ticks, which is not a test of the controller: the paced
+    run is then only checked for having run; the unpaced run of the same loop is checked in every case."""
+    import importlib.util
+    import json
+    import pathlib
+
+    pytest.importorskip("mujoco")
+    path = pathlib.Path(__file__).parents[1] / "examples" / "realtime_mujoco.py"
+    spec = importlib.util.spec_from_file_location("realtime_mujoco", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    for pace in (["--no-pace"], []):
+        out = tmp_path / ("unpaced" if pace else "paced")
+        assert mod.main(["--headless", "--seconds", "3", "--out", str(out), *pace]) == 0
+        s = json.loads((out / "summary.json").read_text())
+        assert (out / "force.png").stat().st_size > 0
+        assert s["ticks"] == 3000 and s["calls"] == 3000 - s["skipped_ticks"]
+        if pace or s["missed_deadlines"] <= 0.05 * s["ticks"]:
+            assert s["peak_over_fmax"] <= 1.02, s
+            assert s["final_force_N"] > 0.9 * 50.0, s  # and it does press on the surface
+    assert mod.main(["--seconds", "0", "--out", str(tmp_path / "bad")]) == 2
