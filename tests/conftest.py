@@ -15,6 +15,24 @@ import fccbf_jax as fj  # noqa: E402
 from fccbf_jax.reproduce import _run as RUN  # noqa: E402,F401
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_code():
+    """Free each test module's compiled executables when it ends.
+
+    XLA's CPU JIT maps about 1300-1500 memory regions per compiled rollout; the
+    kernel's default limit is 65530 maps per process, and the whole suite in one
+    process compiles more than that allows: past it, a later compile segfaults
+    inside XLA. Clearing JAX's caches between modules unmaps them (measured: 4264
+    maps after three compiles, 635 after ``jax.clear_caches()``); shared results
+    (``paper_runs``) are NumPy and survive.
+    """
+    yield
+    import gc
+
+    jax.clear_caches()
+    gc.collect()
+
+
 @functools.lru_cache(maxsize=None)
 def paper_runs(scenario: str):
     """Trajectories, summaries and scenario of the reproduce job (cached)."""

@@ -198,9 +198,10 @@ def test_numpy_step_refuses_the_robust_barrier(sim):
 def test_realtime_mujoco_example_headless(tmp_path):
     """examples/realtime_mujoco.py at 1 kHz wall clock for 3 s (robust barrier, not told K, 0.1 N noise).
 
-    On time, the force stays below 1.02 F_max. If this (shared CI) machine missed more than 5 % of the
-    deadlines, the plant ran on held torques for those ticks, which is not a test of the controller: the paced
-    run is then only checked for having run; the unpaced run of the same loop is checked in every case."""
+    On time, the force stays below 1.02 F_max. If this (shared CI) machine missed a deadline, the plant ran on a
+    held torque for those ticks, which can destabilise this arm near its wrist singularity (docs/realtime.md):
+    that is not a test of the controller, so the paced run is then only checked for having run; the unpaced run
+    of the same loop is checked in every case."""
     import importlib.util
     import json
     import pathlib
@@ -216,7 +217,7 @@ def test_realtime_mujoco_example_headless(tmp_path):
         s = json.loads((out / "summary.json").read_text())
         assert (out / "force.png").stat().st_size > 0
         assert s["ticks"] == 3000 and s["calls"] == 3000 - s["skipped_ticks"]
-        if pace or s["missed_deadlines"] <= 0.05 * s["ticks"]:
+        if pace or s["missed_deadlines"] == 0:
             assert s["peak_over_fmax"] <= 1.02, s
             assert s["final_force_N"] > 0.9 * 50.0, s  # and it does press on the surface
     assert mod.main(["--seconds", "0", "--out", str(tmp_path / "bad")]) == 2
