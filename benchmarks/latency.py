@@ -46,7 +46,7 @@ def _callers(key, export_dir):
     """``{variant: (call(i) -> torque as NumPy)}`` cycling over recorded samples."""
     import fccbf_jax as fj
     from fccbf_jax.numpy_step import numpy_controller_init, numpy_controller_step, numpy_params
-    from fccbf_jax.realtime import RealtimeController, flat_task_state
+    from fccbf_jax.realtime import RealtimeController, flat_task_state, load_exported
 
     sc, cfg, params, q, qd, f, tss = _inputs(key)
     m = len(q)
@@ -78,13 +78,7 @@ def _callers(key, export_dir):
 
     calls.update(pytree=pytree, flat_task=flat_task, flat_joint=flat_joint)
 
-    import importlib.util
-
-    folder = joint.export(export_dir / key)
-    spec = importlib.util.spec_from_file_location(f"fccbf_exported_{key}", folder / "fccbf_exported.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    exported = mod.ExportedController(folder)
+    exported = load_exported(joint.export(export_dir / key))
     box["exported"] = exported.init(meas_joint[0])
 
     def exp(i):

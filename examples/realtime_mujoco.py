@@ -52,7 +52,7 @@ def main(argv=None) -> int:
     import fccbf_jax as fj
     from fccbf_jax.files import prepare_output_dir, save_figure_atomic, write_text_atomic
     from fccbf_jax.mjcf import arm_to_mjcf, mujoco_compatible
-    from fccbf_jax.realtime import RealtimeController, paced_loop
+    from fccbf_jax.realtime import RealtimeController, load_exported, paced_loop
     from fccbf_jax.robust import default_force_margin
 
     try:
@@ -83,14 +83,9 @@ def main(argv=None) -> int:
     t = time.perf_counter()
     ctrl = RealtimeController(params, belief, cfg, sc.reference, robot=sc.robot, dt=sc.dt)
     if args.exported:
-        import importlib.util
         import tempfile
 
-        folder = ctrl.export(tempfile.mkdtemp(prefix="fccbf-export-") + "/step")
-        spec = importlib.util.spec_from_file_location("fccbf_exported", folder / "fccbf_exported.py")
-        mod = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(mod)
-        exported = mod.ExportedController(folder)
+        exported = load_exported(ctrl.export(tempfile.mkdtemp(prefix="fccbf-export-") + "/step"))
         init, step = exported.init, exported.step
     else:
         init = lambda meas: ctrl.init(meas[:6], meas[6:12])  # noqa: E731
@@ -110,30 +105,32 @@ def main(argv=None) -> int:
     rec = {"force": np.full(ticks, np.nan), "used": np.full(ticks, np.nan), "status": np.zeros(ticks, np.int64)}
     loop = {"state": init(np.concatenate([d.qpos, d.qvel, np.zeros(3)])), "tau": np.zeros(m.nv), "k": 0}
 
-    def plant_step(tau):
+    fields = RealtimeController.out_fields(m.nv)
+
+    def sense():
+        """Forward kinematics at the current state: the spring force the robot applies on the surface."""
         mujoco.mj_forward(m, d)
         mujoco.mj_jacSite(m, d, jp, None, 0)
-        depth = max(float(n_c @ (d.site_xpos[0] - p_e)), 0.0)
-        force = k_env * depth * n_c  # what the robot applies on the surface
+        return k_env * max(float(n_c @ (d.site_xpos[0] - p_e)), 0.0) * n_c
+
+    def advance(tau, force):
         d.qfrc_applied[:] = tau - jp.T @ force
         mujoco.mj_step(m, d)
 
     def tick(k):
         # the plant advances over ticks the controller missed, with the held torque
         while loop["k"] < k:
-            plant_step(loop["tau"])
+            advance(loop["tau"], sense())
             loop["k"] += 1
-        mujoco.mj_forward(m, d)
-        depth = max(float(n_c @ (d.site_xpos[0] - p_e)), 0.0)
-        force = k_env * depth * n_c
+        force = sense()
         sensed = force + rng.normal(0.0, args.noise, 3)
         out, loop["state"] = step(loop["state"], np.concatenate([d.qpos, d.qvel, sensed]))
         out = np.asarray(out)
-        loop["tau"] = out[:6]
-        rec["force"][k] = k_env * depth
-        rec["used"][k] = float(n_c @ out[10:13])
-        rec["status"][k] = int(out[6])
-        plant_step(loop["tau"])
+        loop["tau"] = out[fields["tau"]]
+        rec["force"][k] = float(n_c @ force)
+        rec["used"][k] = float(n_c @ out[fields["force"]])
+        rec["status"][k] = int(out[fields["status"]])
+        advance(loop["tau"], force)
         loop["k"] = k + 1
         if viewer is not None and k % 33 == 0:
             viewer.sync()

@@ -58,7 +58,7 @@ from .status import STATUS_BITS
 from .task import TaskState, task_state
 from .validation import ValidationError, check_belief, check_controller_params
 
-__all__ = ["RealtimeController", "flat_task_state", "paced_loop", "latency_stats", "EXPORT_FORMAT"]
+__all__ = ["RealtimeController", "flat_task_state", "load_exported", "paced_loop", "latency_stats", "EXPORT_FORMAT"]
 
 EXPORT_FORMAT = "fccbf-jax-exported-controller/1"
 OUT_FIELDS = ("tau", "status", "h", "h_dot", "violation", "force")
@@ -102,7 +102,7 @@ class RealtimeController:
         self.config, self.robot, self.dt = config, robot, float(dt)
         self.dtype = jnp.dtype(dtype)
         self.mode = "joint" if robot is not None else "task"
-        cast = lambda t: jax.tree_util.tree_map(lambda x: jnp.asarray(x, self.dtype), t)  # noqa: E731
+        cast = self._cast
         self._frame = cast(reference.orientation_frame)
         gains_tree = (cast(params), cast(belief), self._frame)
         flat, self._unravel = ravel_pytree(gains_tree)
@@ -123,6 +123,9 @@ class RealtimeController:
         self._init = self._init_jit.lower(s["gains"], s["meas"]).compile()
 
     # -- packing ----------------------------------------------------------------------------------------------
+    def _cast(self, tree):
+        return jax.tree_util.tree_map(lambda x: jnp.asarray(x, self.dtype), tree)
+
     def pack_setpoint(self, reference: Reference) -> jax.Array:
         return jnp.concatenate([jnp.asarray(x, self.dtype) for x in
                                 (reference.pose, reference.velocity, reference.acceleration, reference.force)])
@@ -194,8 +197,7 @@ class RealtimeController:
         belief = old_b if belief is None else belief
         check_controller_params(params, self.n)
         check_belief(belief)
-        cast = lambda t: jax.tree_util.tree_map(lambda x: jnp.asarray(x, self.dtype), t)  # noqa: E731
-        self.gains = ravel_pytree((cast(params), cast(belief), frame))[0]
+        self.gains = ravel_pytree((self._cast(params), self._cast(belief), frame))[0]
 
     def set_setpoint(self, reference: Reference):
         self.setpoint = self.pack_setpoint(reference)
@@ -251,6 +253,19 @@ class RealtimeController:
         write_text_atomic(out / "controller.json", json.dumps(meta, indent=1))
         shutil.copyfile(Path(__file__).with_name("exported_runtime.py"), out / "fccbf_exported.py")
         return out
+
+
+def load_exported(folder):
+    """The ``ExportedController`` of an export folder, through the folder's own ``fccbf_exported.py``
+    (what a process without fccbf-jax runs)."""
+    import importlib.util
+
+    folder = Path(folder)
+    spec = importlib.util.spec_from_file_location(f"fccbf_exported_{abs(hash(str(folder)))}",
+                                                  folder / "fccbf_exported.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.ExportedController(folder)
 
 
 def latency_stats(us) -> dict:
