@@ -230,7 +230,8 @@ def batch_rollout(
 ) -> Trajectory:
     """:func:`~fccbf_jax.rollout.rollout` vmapped over a :class:`ContactBatch`
     (each sample's plant, belief and reference). ``force_noise``: optional
-    ``(B, steps, 3)``. Other keywords go to ``rollout``."""
+    ``(B, steps, 3)``. Other keywords go to ``rollout`` (a ``schedule`` of
+    gains is shared by every run)."""
 
     def one(plant, belief, ref, noise):
         return rollout(robot, params, belief, plant, ref, q0, qd0,

@@ -123,8 +123,10 @@ def _cmd_montecarlo(args) -> int:
         barrier = args.barrier or (config.barrier if doc is not None else "robust")
         margin = (args.force_margin if args.force_margin is not None
                   else default_force_margin(config.force_source, args.noise, args.bias))
+        # a robust params file keeps its (tuned) margin unless --force-margin overrides it
+        file_margin = doc is not None and config.barrier == "robust" and args.force_margin is None
         config = config.replace(barrier=barrier, singular_damping=args.singular_damping)
-        if barrier == "robust":
+        if barrier == "robust" and not file_margin:
             params = params.replace(barrier=params.barrier.replace(force_margin=jnp.asarray(margin, params.barrier.a.dtype)))
         check_controller_params(params, scenario.robot.n_joints)
         if config.force_source == "observer":
@@ -158,7 +160,7 @@ def _cmd_montecarlo(args) -> int:
             "contact_law", "law_exponent", "force_max_N", "distribution", "exact", "barrier", "stats")
     doc_out = {k: res[k] for k in keys}
     doc_out.update(params_file=str(args.params) if args.params else None, scenario=scenario.name,
-                   controller=config_to_dict(config), force_margin_N=float(margin),
+                   controller=config_to_dict(config), force_margin_N=float(params.barrier.force_margin),
                    per_run={nm: {k: v.tolist() for k, v in m.items()} for nm, m in res["measures"].items()})
     write_text_atomic(out / "montecarlo.json", json.dumps(_json_safe(doc_out), indent=1, allow_nan=False) + "\n")
     write_text_atomic(out / "montecarlo.md", table)

@@ -96,6 +96,7 @@ def rollout(
     substeps: int = 1,
     remat: bool = False,
     force_noise: jax.Array | None = None,
+    schedule: ControllerParams | None = None,
 ) -> Trajectory:
     """Simulate ``steps`` control samples from ``(q0, qd0)``.
 
@@ -107,6 +108,12 @@ def rollout(
     force sensor's reading each sample (what a ``"sensor"`` controller sees;
     the recorded ``force`` stays the true one; an ``"observer"`` controller
     does not read the sensor).
+    ``schedule``: optional time-varying gains, a :class:`ControllerParams`
+    whose every leaf has a leading axis of length ``steps``; sample ``k``
+    uses ``schedule[k]`` instead of ``params`` (which still sets the
+    controller's initial state and is what the eager checks see; the
+    schedule's samples are checked in ``jit`` by the ``INADMISSIBLE_PARAMS``
+    bit).
     """
     if integrator not in INTEGRATORS:
         raise ValidationError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
@@ -119,6 +126,14 @@ def rollout(
     check_rollout_inputs(robot, params, belief, plant, reference, q0, qd0, dt, config)
     if force_noise is not None and tuple(force_noise.shape) != (int(steps), 3):
         raise ValidationError(f"force_noise: expected shape {(int(steps), 3)}, got {tuple(force_noise.shape)}")
+    if schedule is not None:
+        if jax.tree_util.tree_structure(schedule) != jax.tree_util.tree_structure(params):
+            raise ValidationError("schedule: expected a ControllerParams with the same fields as params")
+        for (path, leaf), base in zip(jax.tree_util.tree_leaves_with_path(schedule), jax.tree_util.tree_leaves(params)):
+            want = (int(steps),) + tuple(jnp.shape(base))
+            if tuple(jnp.shape(leaf)) != want:
+                raise ValidationError(f"schedule{jax.tree_util.keystr(path)}: expected shape {want} "
+                                      f"(steps x the gain's shape), got {tuple(jnp.shape(leaf))}")
 
     # one dtype for the loop's state: the state's and the parameters' promoted together
     # (a float32 state with float64 gains runs in float64)
@@ -159,12 +174,13 @@ def rollout(
     ctrl0 = controller_init(params, config, ts0)
 
     def body(carry, xs):
-        k, noise = xs
+        k, noise, gains = xs
+        gains = params if gains is None else gains
         q, qd, ctrl, failed = carry
         dyn, ts = measure(q, qd)
         force = contact_force(plant, ts.pose[:3], ts.velocity[:3])
         sensed = force if noise is None else force + noise
-        ctrl_next, out = controller_step(params, belief, config, ctrl, ts, reference, sensed, dt)
+        ctrl_next, out = controller_step(gains, belief, config, ctrl, ts, reference, sensed, dt)
         q_next, qd_next = integrate(q, qd, out.tau, dyn)
 
         finite = (
@@ -189,7 +205,7 @@ def rollout(
         return (q_next, qd_next, ctrl_next, failed_next), record
 
     carry0 = (q0, qd0, ctrl0, jnp.asarray(False))
-    xs = (jnp.arange(int(steps)), None if force_noise is None else jnp.asarray(force_noise, dtype))
+    xs = (jnp.arange(int(steps)), None if force_noise is None else jnp.asarray(force_noise, dtype), schedule)
     _, traj = jax.lax.scan(jax.checkpoint(body) if remat else body, carry0, xs)
     return traj
 

@@ -136,7 +136,7 @@ def test_params_file_round_trip_and_errors(tmp_path):
 def test_fccbf_tune_then_montecarlo_commands(tmp_path, capsys):
     out = tmp_path / "tune"
     args = ["--out", str(out), "--scenario", "simulation", "--horizon", "300", "--batch", "2", "--steps", "2",
-            "--holdout", "3", "--quiet", "--singular-damping", "0"]  # = tests/test_tuning.py's problem
+            "--holdout", "3", "--quiet", "--singular-damping", "0", "--optimizer", "adam"]  # = test_tuning.py's problem
     assert tune_main(args) == 0
     doc = json.loads((out / "tuned_params.json").read_text())
     assert doc["format"] == FORMAT and len(doc["history"]) == 2
@@ -223,3 +223,19 @@ def test_montecarlo_command_with_a_fixed_belief(tmp_path, capsys):
         err = capsys.readouterr().err
         assert match in err and err.count("\n") == 1, (extra, err)
         assert not bad.exists(), extra
+
+
+def test_montecarlo_keeps_a_robust_params_files_tuned_margin(tmp_path):
+    """A robust params file's margin (what fccbf-tune tuned) is what the
+    Monte Carlo runs, unless --force-margin overrides it (it was replaced by
+    the default 0.5 x noise before)."""
+    p = fj.paper_scenario("experiment").params["fcscc"]
+    p = p.replace(barrier=p.barrier.replace(force_margin=jnp.asarray(0.3)))
+    f = tmp_path / "robust.json"
+    f.write_text(json.dumps({"format": FORMAT, "scenario": "experiment", "params": params_to_dict(p),
+                             "controller": config_to_dict(fj.CONTROLLERS["fcscc"].replace(barrier="robust"))}))
+    for extra, want in (([], 0.3), (["--force-margin", "0.1"], 0.1)):
+        out = tmp_path / f"mc{len(extra)}"
+        assert fccbf_main(["montecarlo", "--params", str(f), "--model-stiffness", "450", "--noise", "0.1", "--n", "2",
+                           "--steps", "30", "--out", str(out), *extra]) == 0
+        assert json.loads((out / "montecarlo.json").read_text())["force_margin_N"] == pytest.approx(want)

@@ -227,15 +227,16 @@ def test_optimizer_options_validate():
         make_optimizer("sgd")
     with pytest.raises(ValidationError, match="learning rate"):
         make_optimizer("adam", lr=0.0)
-    assert make_optimizer("lbfgs") is not None
+    with pytest.raises(ValidationError, match="clip"):
+        make_optimizer("adam", clip=-1.0)
 
 
-def test_random_search_respects_the_budget_and_never_gets_worse(start):
+def test_random_search_respects_the_budget(start):
     theta, batch, loss, _, _ = start
     r = random_search(PB, 2 + 2 * 2 * 2, population=2, progress=False)
     assert r["rollouts"] <= 2 + 2 * 2 * 2
-    assert r["best_loss"] <= float(loss) + 1e-15
     assert len(r["history"]) == 3
+    assert r["history"][0]["best_loss"] == pytest.approx(float(loss), rel=1e-12)
 
 
 @pytest.mark.slow
@@ -260,15 +261,22 @@ def test_gradient_at_3000_steps_matches_central_differences():
 def test_robust_objective_gradient_matches_finite_differences():
     """The robust problem: the barrier that is told only [100, 2000] N/m, one
     fixed belief of 250 N/m on surfaces of 100-2000 N/m, sensor noise and
-    bias; its margin group and poles against central differences."""
+    bias, the CVaR of the worse run of two, a cost limit 0.5 N below F_max,
+    and two-knot gain schedules: its margin, poles and stiffness groups
+    against central differences. A constant schedule costs what constant
+    gains cost."""
     pb = TuningProblem(scenario="simulation", controller="fcscc", barrier="robust", horizon=300, batch_size=2,
                        singular_damping=0.0, model_stiffness=250.0, noise_std=0.1, bias=0.05, force_margin=0.2,
-                       tune=("poles", "margin", "stiffness"))
+                       tune=("poles", "margin", "stiffness"), risk="cvar", cvar_alpha=0.5, limit_margin=0.5,
+                       knots=2)
     theta, batch = pb.initial_theta(), pb.training_batch()
+    assert theta["poles"].shape == (2, 2) and theta["margin"].shape == (2,)
     assert np.allclose(np.asarray(batch.model_stiffness), 250.0)
-    assert float(decode(theta, pb.initial_params).barrier.force_margin) == pytest.approx(0.2)
+    assert float(pb.params_of(theta).barrier.force_margin) == pytest.approx(0.2)
     (loss, aux), g = pb.value_and_grad(theta, batch)
     assert np.isfinite(float(loss)) and int(aux["divergent"]) == 0
+    costs = np.asarray(pb.run_costs(theta, batch))
+    assert float(loss) == pytest.approx(costs.max(), rel=1e-12) and costs.min() < costs.max()
     for group in ("poles", "margin", "stiffness"):
         v = {k: jnp.zeros_like(x) for k, x in theta.items()}
         v[group] = jnp.asarray(RNG.normal(size=np.shape(theta[group])))
@@ -276,6 +284,18 @@ def test_robust_objective_gradient_matches_finite_differences():
         fd = (f(1e-5) - f(-1e-5)) / 2e-5
         an = _vdot(g, v)
         assert an != 0.0 and abs(an - fd) <= 1e-5 * abs(fd), (group, an, fd)
+    # the schedule's knots are separate parameters: moving the last knot only changes the late samples
+    assert float(jnp.max(jnp.abs(g["poles"][0] - g["poles"][1]))) > 0
+    import dataclasses
+
+    flat = dataclasses.replace(pb, knots=0)
+    assert float(flat.value(flat.initial_theta(), batch)[0]) == pytest.approx(float(loss), rel=1e-12)
+    with pytest.raises(ValidationError, match="risk"):
+        TuningProblem(risk="var")
+    with pytest.raises(ValidationError, match="limit_margin"):
+        TuningProblem(limit_margin=10.0)
+    with pytest.raises(ValidationError, match="knots"):
+        TuningProblem(knots=-1)
     with pytest.raises(ValidationError, match="margin"):
         TuningProblem(tune=("margin",))  # the paper's barrier has no margin
     with pytest.raises(ValidationError, match="model_stiffness and mismatch"):

@@ -1,6 +1,7 @@
 """``fccbf-tune``: tune a, b, Lambda and the impedance gains by gradient over a
-stiffness batch, compare with random search at the same number of rollouts,
-and check all of them on held-out stiffness with the exact projection.
+stiffness batch (L-BFGS by default), compare with random search (or CMA-ES)
+given the same wall-clock seconds, and check all of them on held-out
+stiffness with the exact projection.
 
 Writes to ``--out``: ``tuned_params.json`` (initial and tuned gains, loss per
 step, the baseline, the held-out statistics; readable by ``fccbf-jax
@@ -55,10 +56,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reference", choices=("per_stiffness", "fixed"), default="per_stiffness")
     p.add_argument("--mismatch", type=float, default=0.0, help="controller's stiffness = plant's x (1 + U(-m, m))")
     p.add_argument("--horizon", type=int, default=3000, help="steps at 1 kHz (default: %(default)s)")
-    p.add_argument("--steps", type=int, default=50, help="optimiser steps (default: %(default)s)")
-    p.add_argument("--optimizer", choices=("adam", "lbfgs"), default="adam")
+    p.add_argument("--steps", type=int, default=20, help="optimiser steps (default: %(default)s)")
+    p.add_argument("--optimizer", choices=("adam", "lbfgs"), default="lbfgs",
+                   help="L-BFGS with a zoom line search (default: it won the comparison at equal wall-clock on the "
+                        "robust problem and is within 25 %% of the best on the default one, docs/tuning.md) or Adam")
     p.add_argument("--lr", type=float, default=0.08, help="Adam learning rate in log-parameters (default: %(default)s)")
+    p.add_argument("--lr-schedule", choices=("constant", "cosine"), default="constant",
+                   help="Adam: constant rate or cosine decay to lr/100 over --steps (default: %(default)s)")
+    p.add_argument("--max-delta", type=float, default=None,
+                   help="Adam: trust region, log units any parameter may move per step (default: off)")
+    p.add_argument("--budget", type=float, default=None,
+                   help="wall-clock seconds for the optimiser (stops before --steps if reached; default: none)")
     p.add_argument("--clip", type=float, default=1.0, help="global gradient-norm clip, 0 = off (default: %(default)s)")
+    p.add_argument("--risk", choices=("mean", "cvar", "max"), default="mean",
+                   help="risk measure over the batch's run costs (default: %(default)s)")
+    p.add_argument("--cvar-alpha", type=float, default=0.25, help="fraction of worst runs in the CVaR (default: %(default)s)")
+    p.add_argument("--limit-margin", type=float, default=0.0,
+                   help="N below F_max where the cost's force-limit terms start (default: %(default)s)")
     p.add_argument("--weights", default="", help="cost weights on top of the defaults, e.g. 'tracking=1,excess=1e4'")
     p.add_argument("--smoothing", type=float, default=0.05,
                    help="projection smoothing for the gradient, m/s^2 (results use the exact projection)")
@@ -66,8 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the training batch")
     p.add_argument("--holdout", type=int, default=128, help="held-out runs for the final check (0 = skip)")
     p.add_argument("--holdout-seed", type=int, default=12345)
-    p.add_argument("--baseline", choices=("random", "none"), default="random",
-                   help="derivative-free baseline at the same number of rollouts (default: %(default)s)")
+    p.add_argument("--baseline", choices=("random", "cmaes", "none"), default="random",
+                   help="derivative-free baseline given the same wall-clock seconds as the optimiser (compiled "
+                        "first): the (1+8) random search or CMA-ES (default: %(default)s)")
     p.add_argument("--singular-damping", type=float, default=0.05,
                    help="damped least squares near singularities, lambda_max (0 = the paper's exact J^-1; "
                         "default: %(default)s, engaged below LU pivot ratio 0.01)")
@@ -97,7 +112,7 @@ def main(argv=None) -> int:
     from .params import describe
     from .plots import plot_before_after, plot_loss
     from .problem import TuningProblem
-    from .search import random_search
+    from .search import cma_es, random_search
 
     log = lambda s: print(s, flush=True)  # noqa: E731
     try:
@@ -117,7 +132,8 @@ def main(argv=None) -> int:
             seed=args.seed, resample=args.resample, remat=not args.no_remat, singular_damping=args.singular_damping,
             barrier=args.barrier, model_stiffness=args.model_stiffness, belief_interval=interval,
             surface_offset_std=args.surface_offset_std, belief_offset=args.belief_surface_offset,
-            noise_std=args.noise, bias=args.bias, force_margin=margin)
+            noise_std=args.noise, bias=args.bias, force_margin=margin, risk=args.risk, cvar_alpha=args.cvar_alpha,
+            limit_margin=args.limit_margin)
         heldout_k = args.heldout_model_stiffness or args.model_stiffness or float(np.sqrt(args.k_low * args.k_high))
         if not (np.isfinite(heldout_k) and heldout_k > 0):
             raise ValidationError(f"--heldout-model-stiffness (N/m): accepted range is > 0, got {heldout_k}")
@@ -143,10 +159,15 @@ def main(argv=None) -> int:
         f"horizon {problem.horizon} steps, {args.optimizer} x {args.steps} steps; writing {out}")
     log(f"start (paper's gains): a = {float(p0.barrier.a):g}, b = {float(p0.barrier.b):g}, "
         f"Lambda = {np.asarray(p0.observer.gain).round(3).tolist()}")
-    log("compiling the rollout's value and gradient (about a minute on 2 cores) ...")
+    log("compiling the rollout's loss, gradient step and the baseline's population loss (a few minutes on 2 cores; "
+        "before any clock starts) ...")
+    from .compare import warm_up
+
+    warm_up(problem, (args.optimizer,) + ((args.baseline,) if args.baseline != "none" else ()), log=log)
     try:
         res = tune(problem, theta0=theta0, optimizer=args.optimizer, steps=args.steps, lr=args.lr,
-                   clip=args.clip or None, out=out, resume=args.resume, checkpoint_every=args.checkpoint_every,
+                   clip=args.clip or None, lr_schedule=args.lr_schedule, max_delta=args.max_delta,
+                   budget_s=args.budget, out=out, resume=args.resume, checkpoint_every=args.checkpoint_every,
                    progress=not args.quiet, log=log)
     except ValidationError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -157,11 +178,16 @@ def main(argv=None) -> int:
     batch = problem.training_batch(0)
     thetas = {"paper": theta0, "tuned": res["theta"]}
     baseline = None
-    if args.baseline == "random":
-        log(f"random search at the same budget ({res['rollouts']} rollouts) ...")
-        baseline = random_search(problem, res["rollouts"], theta0=theta0, progress=not args.quiet, log=log)
-        thetas["random_search"] = baseline["theta"]
-        log(f"random search: best training loss {baseline['best_loss']:.5g} after {baseline['rollouts']} rollouts")
+    if args.baseline != "none":
+        name = {"random": "random search", "cmaes": "CMA-ES"}[args.baseline]
+        log(f"{name} for the same {res['elapsed_s']:.0f} s of wall-clock ...")
+        search = random_search if args.baseline == "random" else cma_es
+        baseline = search(problem, budget_s=max(res["elapsed_s"], 1e-3), theta0=theta0, progress=not args.quiet,
+                          log=log)
+        bname = "random_search" if args.baseline == "random" else "cmaes"
+        thetas[bname] = baseline["theta"]
+        log(f"{name}: best training loss {baseline['best_loss']:.5g} after {baseline['rollouts']} rollouts "
+            f"({baseline['elapsed_s']:.0f} s)")
     train = {name: {"loss_smooth": float(problem.value(th, batch)[0]), "loss_exact": float(problem.value(th, batch, 0.0)[0])}
              for name, th in thetas.items()}
     for name, v in train.items():
@@ -187,7 +213,8 @@ def main(argv=None) -> int:
         log(table)
         plot_monte_carlo(heldout, out / "heldout.png", title=f"held-out stiffness, {cfg.label}")
         plot_before_after(heldout, out / "forces_before_after.png")
-    plot_loss(res["history"], baseline, out / "loss.png", problem.weights)
+    plot_loss(res["history"], baseline, out / "loss.png", problem.weights,
+              baseline_name={"random": "random search", "cmaes": "CMA-ES"}.get(args.baseline, ""))
 
     doc = {
         "format": FORMAT, "version": 1, "scenario": problem.scenario, "controller": config_to_dict(cfg),
@@ -195,14 +222,16 @@ def main(argv=None) -> int:
         "initial": params_to_dict(params["paper"]),
         "readable": {n: describe(p) for n, p in params.items()},
         "problem": json.loads(json.dumps(problem.to_dict(), default=str)),
-        "optimizer": {"name": args.optimizer, "lr": args.lr, "clip": args.clip, "steps": res["step"],
+        "optimizer": {"name": args.optimizer, "lr": args.lr, "clip": args.clip, "lr_schedule": args.lr_schedule,
+                      "max_delta": args.max_delta, "budget_s": args.budget, "steps": res["step"],
                       "rollouts": res["rollouts"], "seconds": res["elapsed_s"]},
         "history": res["history"],
         "training_batch": {"plant_stiffness": np.asarray(batch.plant_stiffness).tolist(), **train},
         "baseline": None if baseline is None else {
-            "method": "random search (1+8)-ES, 1/5 rule", "best_loss": baseline["best_loss"],
+            "method": {"random": "random search (1+8)-ES, 1/5 rule", "cmaes": "CMA-ES"}.get(args.baseline),
+            "best_loss": baseline["best_loss"], "seconds": baseline["elapsed_s"],
             "rollouts": baseline["rollouts"], "history": baseline["history"],
-            "params": params_to_dict(params["random_search"])},
+            "params": params_to_dict(params[bname])},
         "heldout": None if heldout is None else {k: heldout[k] for k in ("n", "seed", "stats")},
         "total_seconds": time.perf_counter() - t_all,
     }

@@ -1,5 +1,7 @@
-"""Gradient tuning loop: optax Adam (default) or L-BFGS, gradient clipping,
-a progress bar, safe steps and resumable checkpoints.
+"""Gradient tuning loop: optax Adam (with an optional cosine learning-rate
+schedule and a per-coordinate trust region in log space) or L-BFGS (optax's,
+with its zoom line search inside one jitted step), gradient clipping, a
+progress bar, safe steps, a wall-clock budget and resumable checkpoints.
 
 Safe steps: a step whose loss or gradient is not finite, or whose batch has a
 divergent run, is not taken; the parameters move back halfway towards the
@@ -30,28 +32,73 @@ from fccbf_jax import ValidationError
 
 from .costs import TERMS
 
-__all__ = ["OPTIMIZERS", "make_optimizer", "tune", "Progress", "load_checkpoint"]
+__all__ = ["OPTIMIZERS", "LR_SCHEDULES", "make_optimizer", "tune", "Progress", "load_checkpoint"]
 
 OPTIMIZERS = ("adam", "lbfgs")
+LR_SCHEDULES = ("constant", "cosine")
 MAX_BACKTRACKS = 6
 CHECKPOINT = "checkpoint.npz"
 
 
-def make_optimizer(name: str = "adam", lr: float = 0.05, clip: float | None = 1.0):
+def make_optimizer(name: str = "adam", lr: float = 0.05, clip: float | None = 1.0, *, lr_schedule: str = "constant",
+                   steps: int | None = None, max_delta: float | None = None):
     """optax transformation: Adam (learning rate ``lr``) after clipping the
     gradient's global norm to ``clip`` (None = off), or L-BFGS with optax's
-    zoom line search (``lr`` and ``clip`` unused: the line search sets the
-    step and needs the true gradient)."""
+    zoom line search (``lr``, ``clip``, ``lr_schedule``, ``max_delta`` unused:
+    the line search sets the step and needs the true gradient).
+
+    Adam's ``lr_schedule``: ``"constant"`` or ``"cosine"`` (from ``lr`` to
+    ``lr / 100`` over ``steps``). ``max_delta``: a trust region in log space,
+    every parameter moves at most this much per step (None = off).
+    """
     if name not in OPTIMIZERS:
         raise ValidationError(f"optimizer: accepted values are {OPTIMIZERS}, got {name!r}")
     if not lr > 0:
         raise ValidationError(f"learning rate: accepted range is > 0, got {lr}")
     if clip is not None and not clip > 0:
         raise ValidationError(f"clip (global gradient norm): accepted range is > 0 (or None), got {clip}")
+    if lr_schedule not in LR_SCHEDULES:
+        raise ValidationError(f"lr_schedule: accepted values are {LR_SCHEDULES}, got {lr_schedule!r}")
+    if lr_schedule == "cosine" and not (steps is not None and int(steps) >= 1):
+        raise ValidationError(f"steps: the cosine schedule needs the number of steps (>= 1), got {steps}")
+    if max_delta is not None and not max_delta > 0:
+        raise ValidationError(f"max_delta (trust region, log units per step): accepted range is > 0 (or None), "
+                              f"got {max_delta}")
     if name == "lbfgs":
         return optax.lbfgs()
+    rate = optax.cosine_decay_schedule(lr, int(steps), alpha=0.01) if lr_schedule == "cosine" else lr
     chain = [optax.clip_by_global_norm(clip)] if clip else []
-    return optax.chain(*chain, optax.adam(lr))
+    chain.append(optax.adam(rate))
+    if max_delta is not None:
+        chain.append(optax.clip(max_delta))
+    return optax.chain(*chain)
+
+
+_STEP_CACHE: dict = {}
+
+
+def _jitted_steps(problem, optimizer: str, opt_key, opt):
+    """(step, update) for ``optimizer``, compiled once per problem key and settings.
+
+    L-BFGS: one jitted step (gradient, zoom line search, update). Adam: the
+    problem's shared compiled gradient plus a jitted optimiser update."""
+    key = (problem.key, optimizer, opt_key)
+    if key not in _STEP_CACHE:
+        if optimizer == "lbfgs":
+            def lbfgs_step(theta, opt_state, batch, smoothing, noise):
+                value_fn = lambda th: problem.key.loss(th, batch, smoothing, noise)[0]  # noqa: E731
+                (value, aux), grad = jax.value_and_grad(problem.key.loss, has_aux=True)(theta, batch, smoothing, noise)
+                updates, opt_state = opt.update(grad, opt_state, theta, value=value, grad=grad, value_fn=value_fn)
+                return (value, aux), grad, optax.apply_updates(theta, updates), opt_state
+
+            _STEP_CACHE[key] = (jax.jit(lbfgs_step), None)
+        else:
+            def update(grad, opt_state, theta):
+                updates, opt_state = opt.update(grad, opt_state, theta)
+                return optax.apply_updates(theta, updates), opt_state
+
+            _STEP_CACHE[key] = (None, jax.jit(update))
+    return _STEP_CACHE[key]
 
 
 class Progress:
@@ -85,6 +132,13 @@ class Progress:
                 self._last_logged = decile
                 self.stream.write(line + "\n")
         self.stream.flush()
+
+
+def _strong(tree):
+    """The tree with weakly typed leaves (Python-scalar origin) made strongly typed."""
+    def leaf(x):
+        return jax.lax.convert_element_type(x, jnp.result_type(x)) if hasattr(x, "dtype") else x
+    return jax.tree_util.tree_map(leaf, tree)
 
 
 def _tree_finite(tree) -> bool:
@@ -132,20 +186,29 @@ def _read_checkpoint(path, theta_like, opt_state_like) -> dict:
     return dict(meta, theta=theta, best_theta=best, opt_state=opt)
 
 
-def tune(problem, *, theta0=None, optimizer="adam", steps=60, lr=0.05, clip=1.0, out=None, resume=False,
-         checkpoint_every=5, progress=True, log=print) -> dict:
+def tune(problem, *, theta0=None, optimizer="adam", steps=60, lr=0.05, clip=1.0, lr_schedule="constant",
+         max_delta=None, budget_s=None, out=None, resume=False, checkpoint_every=5, progress=True, log=print) -> dict:
     """Minimise ``problem.loss`` from ``theta0`` (default: the paper's gains).
+
+    Stops after ``steps`` steps or, with ``budget_s``, when that many seconds
+    of wall-clock have passed (no step starts after it; compilation counts
+    unless it happened before, see :mod:`tuning.compare`).
 
     Returns a dict with ``theta`` (best point), ``best_loss``, ``history``
     (one entry per step: loss, terms, grad norm, accepted, rollouts, time),
-    ``rollouts`` (rollouts evaluated) and ``step``.
+    ``snapshots`` (``time_s``, ``loss``, ``rollouts``, ``theta`` each time the
+    best loss improved), ``rollouts`` (rollouts evaluated) and ``step``.
     """
     if int(steps) < 0:
         raise ValidationError(f"steps: accepted range is >= 0, got {steps}")
+    if budget_s is not None and not budget_s > 0:
+        raise ValidationError(f"budget_s: accepted range is > 0 seconds (or None), got {budget_s}")
     theta0 = problem.initial_theta() if theta0 is None else theta0
-    opt = make_optimizer(optimizer, lr, clip)
+    opt = make_optimizer(optimizer, lr, clip, lr_schedule=lr_schedule, steps=steps, max_delta=max_delta)
     settings = {"problem": json.loads(json.dumps(problem.to_dict(), default=str)),
                 "optimizer": optimizer, "lr": lr, "clip": clip}
+    if lr_schedule != "constant" or max_delta is not None:
+        settings.update(lr_schedule=lr_schedule, max_delta=max_delta, steps=int(steps))
     out = Path(out) if out is not None else None
     state = {"step": 0, "rollouts": 0, "history": [], "best_loss": float("inf"), "elapsed_s": 0.0,
              "theta": theta0, "best_theta": theta0, "opt_state": opt.init(theta0), "settings": settings}
@@ -162,31 +225,30 @@ def tune(problem, *, theta0=None, optimizer="adam", steps=60, lr=0.05, clip=1.0,
         log(f"resuming from step {state['step']} ({state['rollouts']} rollouts, best loss {state['best_loss']:.5g})")
 
     B = problem.batch_size
-    if optimizer == "lbfgs":
-        def lbfgs_step(theta, opt_state, batch):
-            value_fn = lambda th: problem.loss(th, batch)[0]  # noqa: E731
-            (value, aux), grad = jax.value_and_grad(problem.loss, has_aux=True)(theta, batch)
-            updates, opt_state = opt.update(grad, opt_state, theta, value=value, grad=grad, value_fn=value_fn)
-            return (value, aux), grad, optax.apply_updates(theta, updates), opt_state
-
-        step_fn = jax.jit(lbfgs_step)
-    else:
-        step_fn = None
-
+    opt_key = () if optimizer == "lbfgs" else (lr, clip, lr_schedule, int(steps) if lr_schedule != "constant" else 0,
+                                               max_delta)
+    step_fn, update_fn = _jitted_steps(problem, optimizer, opt_key, opt)
+    smoothing = problem._smoothing(None)
+    snapshots = []
     bar = Progress(int(steps), state["step"], enabled=progress)
-    theta, opt_state = state["theta"], state["opt_state"]
+    # strong types throughout: a jitted step that returns what it was given does not trace a second time
+    theta, opt_state = _strong(state["theta"]), _strong(state["opt_state"])
     good = state["best_theta"] if state["step"] else theta
     t_start = time.perf_counter() - state["elapsed_s"]
     while state["step"] < int(steps):
+        if budget_s is not None and time.perf_counter() - t_start >= budget_s:
+            break
         k = state["step"]
         batch = problem.training_batch(k)
+        noise = problem.sensor_error(B, k)
         accepted, backtracks = False, 0
         while True:
             if step_fn is None:
-                (loss, aux), grad = problem.value_and_grad(theta, batch)
-                new_theta = new_opt = None
+                (loss, aux), grad = problem.value_and_grad(theta, batch, noise=noise)
             else:
-                (loss, aux), grad, new_theta, new_opt = step_fn(theta, opt_state, batch)
+                (loss, aux), grad, new_theta, new_opt = step_fn(theta, opt_state, batch, smoothing, noise)
+                # the line search's trial points are rollouts too (each a value and gradient of the batch)
+                state["rollouts"] += B * int(optax.tree.get(new_opt, "num_linesearch_steps"))
             state["rollouts"] += B
             loss_f = float(loss)
             if "divergent0" not in state:  # runs that diverge already at the start are tolerated
@@ -206,9 +268,10 @@ def tune(problem, *, theta0=None, optimizer="adam", steps=60, lr=0.05, clip=1.0,
             good = theta
             if loss_f < state["best_loss"]:
                 state["best_loss"], state["best_theta"] = loss_f, theta
+                snapshots.append({"time_s": time.perf_counter() - t_start, "loss": loss_f,
+                                  "rollouts": state["rollouts"], "theta": theta})
             if step_fn is None:
-                updates, opt_state = opt.update(grad, opt_state, theta)
-                theta = optax.apply_updates(theta, updates)
+                theta, opt_state = update_fn(grad, opt_state, theta)
             else:
                 theta, opt_state = new_theta, new_opt
         else:
@@ -225,8 +288,8 @@ def tune(problem, *, theta0=None, optimizer="adam", steps=60, lr=0.05, clip=1.0,
         bar.update(k + 1, f"loss {loss_f:.4g} (best {state['best_loss']:.4g}) peak {entry['peak_max_N']:.2f} N")
         if out is not None and (state["step"] % max(int(checkpoint_every), 1) == 0 or state["step"] == int(steps)):
             _save_checkpoint(out, state)
-    if out is not None and int(steps) == 0:
+    if out is not None and (int(steps) == 0 or state["step"] < int(steps)):
         _save_checkpoint(out, state)
     return {"theta": state["best_theta"], "last_theta": theta, "best_loss": state["best_loss"],
-            "history": state["history"], "rollouts": state["rollouts"], "step": state["step"],
-            "elapsed_s": state["elapsed_s"]}
+            "history": state["history"], "snapshots": snapshots, "rollouts": state["rollouts"],
+            "step": state["step"], "elapsed_s": state["elapsed_s"]}

@@ -15,6 +15,11 @@ of :data:`GROUPS`:
   moved to :data:`MIN_MARGIN_FRACTION` of ``F_max``).
 
 Groups left out of the tuned set stay at the template's values.
+
+Gain schedules (:func:`encode` with ``knots > 0``): every tuned group gets a
+leading axis of ``knots`` values, log-linearly interpolated in time between
+knots spread evenly over the horizon (:func:`decode_schedule`), so the
+gains change during the rollout; ``knots`` times as many parameters.
 """
 
 from __future__ import annotations
@@ -26,7 +31,8 @@ import numpy as np
 from fccbf_jax import ControllerParams, ValidationError, cbf_coefficients_from_poles
 from fccbf_jax.validation import check_controller_params
 
-__all__ = ["GROUPS", "DEFAULT_GROUPS", "encode", "decode", "poles_from_coefficients", "describe"]
+__all__ = ["GROUPS", "DEFAULT_GROUPS", "encode", "decode", "decode_schedule", "knot_weights", "poles_from_coefficients",
+           "describe"]
 
 GROUPS = ("poles", "observer_gain", "mass", "damping", "stiffness", "margin")
 #: What ``fccbf-tune`` tunes by default (the margin only with the robust barrier).
@@ -47,8 +53,14 @@ def poles_from_coefficients(a, b):
     return (b - r) / 2.0, (b + r) / 2.0
 
 
-def encode(params: ControllerParams, groups=DEFAULT_GROUPS) -> dict:
-    """Log-parameters of ``params`` (refused with a clear error when inadmissible)."""
+def encode(params: ControllerParams, groups=DEFAULT_GROUPS, knots: int = 0) -> dict:
+    """Log-parameters of ``params`` (refused with a clear error when inadmissible);
+    ``knots > 0``: a constant schedule of ``knots`` copies per group."""
+    if int(knots) < 0:
+        raise ValidationError(f"knots: accepted range is >= 0 (0 = constant gains), got {knots}")
+    if int(knots) > 0:
+        theta = encode(params, groups)
+        return {g: jnp.broadcast_to(v, (int(knots),) + v.shape) for g, v in theta.items()}
     unknown = set(groups) - set(GROUPS)
     if unknown:
         raise ValidationError(f"tuned groups: accepted are {GROUPS}, got unknown {sorted(unknown)}")
@@ -87,6 +99,28 @@ def decode(theta: dict, template: ControllerParams) -> ControllerParams:
     if "margin" in theta:
         p = p.replace(barrier=p.barrier.replace(force_margin=p.barrier.force_max * jax.nn.sigmoid(theta["margin"])))
     return p
+
+
+def knot_weights(knots: int, steps: int, dtype=np.float64) -> np.ndarray:
+    """``(steps, knots)`` hat-function weights: sample ``k``'s value is the
+    linear interpolation between the knots at ``linspace(0, steps - 1, knots)``."""
+    if int(knots) < 1 or int(steps) < 1:
+        raise ValidationError(f"knots and steps: accepted range is >= 1, got {knots}, {steps}")
+    if int(knots) == 1:
+        return np.ones((int(steps), 1), dtype)
+    pos = np.arange(int(steps)) * (int(knots) - 1) / max(int(steps) - 1, 1)
+    return np.maximum(0.0, 1.0 - np.abs(pos[:, None] - np.arange(int(knots))[None, :])).astype(dtype)
+
+
+def decode_schedule(theta: dict, template: ControllerParams, steps: int) -> ControllerParams:
+    """Per-sample gains (every leaf with a leading axis of ``steps``) of a
+    schedule ``theta`` (each group ``(knots, ...)``), for ``rollout(schedule=...)``."""
+    knots = {int(jnp.shape(v)[0]) for v in theta.values()}
+    if len(knots) != 1:
+        raise ValidationError(f"schedule theta: every group needs the same number of knots, got {sorted(knots)}")
+    w = jnp.asarray(knot_weights(knots.pop(), steps), jnp.result_type(*theta.values()))
+    per_step = {g: jnp.tensordot(w, v, axes=1) for g, v in theta.items()}
+    return jax.vmap(lambda th: decode(th, template))(per_step)
 
 
 def describe(params: ControllerParams) -> dict:

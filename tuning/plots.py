@@ -17,20 +17,20 @@ def _plt():
     return plt
 
 
-def plot_loss(history, baseline, path, weights=None):
-    """Loss per rollout spent (gradient vs baseline) and the weighted-in cost terms per step."""
+def plot_loss(history, baseline, path, weights=None, baseline_name="random search"):
+    """Loss per wall-clock second (gradient vs baseline) and the weighted-in cost terms per step."""
     plt = _plt()
     fig, ax = plt.subplots(1, 2, figsize=(11, 4))
-    r = [h["rollouts"] for h in history]
+    r = [h["time_s"] for h in history]
     loss = [h["loss"] for h in history]
     best = np.minimum.accumulate(np.where(np.isfinite(loss), loss, np.inf)) if loss else []
-    ax[0].plot(r, loss, ".-", lw=0.8, label="gradient (Adam/L-BFGS): loss at step")
+    ax[0].plot(r, loss, ".-", lw=0.8, label="gradient (L-BFGS/Adam): loss at step")
     ax[0].plot(r, best, "-", lw=1.5, label="gradient: best so far")
     if baseline:
-        ax[0].plot([h["rollouts"] for h in baseline["history"]], [h["best_loss"] for h in baseline["history"]],
-                   "-", lw=1.5, label="random search: best so far")
-    ax[0].set(xlabel="rollouts evaluated", ylabel="training loss (smooth projection)", yscale="log",
-              title="loss at equal budget")
+        ax[0].plot([h.get("time_s", 0.0) for h in baseline["history"]], [h["best_loss"] for h in baseline["history"]],
+                   "-", lw=1.5, label=f"{baseline_name}: best so far")
+    ax[0].set(xlabel="wall-clock seconds (compilation excluded)", ylabel="training loss (smooth projection)",
+              yscale="log", title="loss at equal wall-clock")
     terms = [k for k in ("tracking", "settling", "excess", "peak", "overshoot", "tangential", "effort")
              if history and (weights is None or getattr(weights, k) > 0) and any(h.get(k, 0) > 0 for h in history)]
     for k in terms:

@@ -1,9 +1,12 @@
 """The tuning problem: one scenario, one controller, a batch of contact
 conditions, and a cost; its loss and gradient are built once and shared.
 
-The loss is the mean over the batch of :func:`tuning.costs.total_cost` of
-:func:`fccbf_jax.rollout` (through :func:`fccbf_jax.batch_rollout`, vmapped
-over stiffness: one compiled call for the whole batch). Gradients are taken
+The loss is a risk measure (``risk``: the mean, the CVaR of the worst
+``cvar_alpha`` fraction, or the worst run) over the batch of
+:func:`tuning.costs.total_cost` of :func:`fccbf_jax.rollout` (through
+:func:`fccbf_jax.batch_rollout`, vmapped over stiffness: one compiled call
+for the whole batch), with the force limit of the cost ``limit_margin`` N
+below ``F_max`` if the user asks for a margin. Gradients are taken
 with the *smooth* projection (``barrier_smoothing > 0`` m/s^2) so that they
 flow while the constraint is inactive; :meth:`TuningProblem.exact` gives the
 same gains with the exact projection, on which results are reported.
@@ -24,9 +27,11 @@ from fccbf_jax.batch import StiffnessDistribution, batch_measures, batch_rollout
 from fccbf_jax.controller import ControllerConfig
 
 from .costs import TERMS, CostWeights, cost_terms, total_cost
-from .params import DEFAULT_GROUPS, GROUPS, decode, encode
+from .params import DEFAULT_GROUPS, GROUPS, decode, decode_schedule, encode
 
-__all__ = ["TuningProblem"]
+__all__ = ["TuningProblem", "RISKS"]
+
+RISKS = ("mean", "cvar", "max")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,6 +64,16 @@ class TuningProblem:
     ``None``: 3 std); ``noise_std`` and ``bias`` (N, the force sensor's,
     drawn once per training run); ``force_margin`` (N, the robust barrier's
     starting margin; tune it with the ``"margin"`` group).
+
+    The objective: ``risk`` over the batch's run costs (``"mean"``;
+    ``"cvar"``: the mean of the worst ``ceil(cvar_alpha B)`` runs;
+    ``"max"``); ``limit_margin`` (N): the cost's force terms (``excess``,
+    ``peak``) count force above ``F_max - limit_margin``, so tuned gains keep
+    that margin. ``knots > 0``: tune gain schedules (every tuned group gets
+    ``knots`` values over the horizon, :func:`tuning.params.decode_schedule`).
+    ``resample``: a fresh batch of surfaces (and sensor noise) every step.
+    The compiled loss is shared by problems that differ only in ``seed`` or
+    ``resample`` (the training draws are inputs).
     """
 
     scenario: str = "experiment"
@@ -86,6 +101,10 @@ class TuningProblem:
     noise_std: float = 0.0
     bias: float = 0.0
     force_margin: float = 0.0
+    risk: str = "mean"
+    cvar_alpha: float = 0.25
+    limit_margin: float = 0.0
+    knots: int = 0
 
     def __post_init__(self):
         if self.scenario not in fj.SCENARIOS:
@@ -111,6 +130,16 @@ class TuningProblem:
         check_draws(self.batch_size, self.noise_std, self.mismatch, model_stiffness=self.model_stiffness,
                     surface_offset_std=self.surface_offset_std, bias=self.bias, belief_interval=self.belief_interval,
                     belief_offset=self.belief_offset, steps=self.horizon)
+        if self.risk not in RISKS:
+            raise ValidationError(f"risk: accepted values are {RISKS}, got {self.risk!r}")
+        if not 0 < float(self.cvar_alpha) <= 1:
+            raise ValidationError(f"cvar_alpha: accepted range is (0, 1], got {self.cvar_alpha}")
+        f_max = float(self.scene.params[self.controller].barrier.force_max)
+        if not 0 <= float(self.limit_margin) < f_max:
+            raise ValidationError(f"limit_margin (N): accepted range is [0, F_max = {f_max:g}), got {self.limit_margin}")
+        if int(self.knots) < 0 or int(self.knots) > self.horizon:
+            raise ValidationError(f"knots: accepted range is 0 (constant gains) to horizon = {self.horizon}, "
+                                  f"got {self.knots}")
         for name in ("barrier_smoothing", "contact_smoothing", "singular_damping", "force_margin"):
             v = float(getattr(self, name))
             if not (np.isfinite(v) and v >= 0):
@@ -123,8 +152,10 @@ class TuningProblem:
 
     @property
     def config(self) -> ControllerConfig:
+        # the observer's status bits are not part of any cost: not computed while tuning
         return fj.CONTROLLERS[self.controller].replace(metric=self.metric, singular_damping=self.singular_damping,
-                                                       singular_rcond=self.singular_rcond, barrier=self.barrier)
+                                                       singular_rcond=self.singular_rcond, barrier=self.barrier,
+                                                       observer_checks=False)
 
     @property
     def initial_params(self) -> fj.ControllerParams:
@@ -138,11 +169,27 @@ class TuningProblem:
         return params.replace(barrier=params.barrier.replace(smoothing=jnp.zeros_like(params.barrier.smoothing)))
 
     def initial_theta(self, params: fj.ControllerParams | None = None) -> dict:
-        return encode(params if params is not None else self.initial_params, self.tune)
+        return encode(params if params is not None else self.initial_params, self.tune, self.knots)
 
     def params_of(self, theta) -> fj.ControllerParams:
-        """Exact-projection gains for ``theta``."""
+        """Exact-projection gains for ``theta`` (a schedule's: its first knot;
+        see :meth:`schedule_of`)."""
+        if self.knots:
+            theta = {g: v[0] for g, v in theta.items()}
         return self.exact(decode(theta, self.initial_params))
+
+    def schedule_of(self, theta, smoothing=0.0) -> fj.ControllerParams:
+        """Per-sample gains of a schedule ``theta`` (``knots > 0``), exact projection by default."""
+        if not self.knots:
+            raise ValidationError("schedule_of: this problem tunes constant gains (knots = 0)")
+        p = self.initial_params
+        p = p.replace(barrier=p.barrier.replace(smoothing=self._smoothing(smoothing)))
+        return decode_schedule(theta, p, self.horizon)
+
+    @functools.cached_property
+    def key(self) -> "TuningProblem":
+        """The problem without its draws' seed: what the compiled loss depends on."""
+        return dataclasses.replace(self, seed=0, resample=False)
 
     def training_batch(self, step: int = 0):
         """The contact conditions of optimiser step ``step`` (the same every step unless ``resample``)."""
@@ -164,13 +211,14 @@ class TuningProblem:
             batch = batch.replace(plant=sm(batch.plant), belief=batch.belief.replace(surface=sm(batch.belief.surface)))
         return batch
 
-    def sensor_error(self, size: int):
+    def sensor_error(self, size: int, step: int = 0):
         """``(size, horizon, 3)`` force-sensor noise plus bias of the training runs
-        (``None`` without noise and bias); the same realisation every step."""
+        (``None`` without noise and bias); the same realisation every step unless ``resample``."""
         if self.noise_std <= 0 and self.bias <= 0:
             return None
         dtype = self.scene.q0.dtype
-        k1, k2 = jax.random.split(jax.random.fold_in(jax.random.key(self.seed), 1_000_003))
+        key = jax.random.fold_in(jax.random.key(self.seed), 1_000_003)
+        k1, k2 = jax.random.split(jax.random.fold_in(key, step) if self.resample else key)
         noise = self.noise_std * jax.random.normal(k1, (size, self.horizon, 3), dtype)
         bias = jax.random.uniform(k2, (size, 1, 3), dtype, -self.bias, self.bias)
         return noise + bias
@@ -180,46 +228,71 @@ class TuningProblem:
         dtype = self.scene.q0.dtype
         return jnp.asarray(self.barrier_smoothing if smoothing is None else smoothing, dtype)
 
-    def per_run(self, theta, batch, smoothing=None):
+    def per_run(self, theta, batch, smoothing=None, noise=None):
         """Cost, normalised terms and measures of each run of ``batch`` for ``theta``.
 
         ``smoothing``: projection smoothing (m/s^2; traced, so one compiled
         function serves the smooth and the exact projection); default: the problem's.
+        ``noise``: the runs' ``(B, horizon, 3)`` sensor error; default
+        :meth:`sensor_error` of step 0.
         """
         s = self.scene
-        p = decode(theta, self.initial_params)
-        p = p.replace(barrier=p.barrier.replace(smoothing=self._smoothing(smoothing)))
+        template = self.initial_params
+        template = template.replace(barrier=template.barrier.replace(smoothing=self._smoothing(smoothing)))
+        schedule = None
+        if self.knots:
+            schedule = decode_schedule(theta, template, self.horizon)
+            p = jax.tree_util.tree_map(lambda x: x[0], schedule)
+        else:
+            p = decode(theta, template)
+        noise = self.sensor_error(batch.size) if noise is None else noise
         traj = batch_rollout(s.robot, p, batch, s.q0, s.qd0, config=self.config, steps=self.horizon,
-                             dt=s.dt, remat=self.remat, force_noise=self.sensor_error(batch.size))
-        f_max = p.barrier.force_max
-        meas = batch_measures(traj, batch, f_max, s.dt)
+                             dt=s.dt, remat=self.remat, force_noise=noise, schedule=schedule)
+        f_lim = p.barrier.force_max - self.limit_margin
+        meas = batch_measures(traj, batch, f_lim, s.dt)
 
         def one(m, fd):
-            terms = cost_terms(m, fd, f_max, self.weights.tracking_norm)
+            terms = cost_terms(m, fd, f_lim, self.weights.tracking_norm)
             return total_cost(terms, self.weights, m.diverged), terms, m
 
         return jax.vmap(one)(meas, batch.force_desired)
 
-    def loss(self, theta, batch, smoothing=None):
-        """``(mean cost, aux)``; aux: mean terms, divergent runs, worst peak force."""
-        cost, terms, m = self.per_run(theta, batch, smoothing)
+    def aggregate(self, costs):
+        """The risk measure over run costs (last axis)."""
+        if self.risk == "mean":
+            return jnp.mean(costs, axis=-1)
+        if self.risk == "max":
+            return jnp.max(costs, axis=-1)
+        m = max(1, int(np.ceil(self.cvar_alpha * costs.shape[-1])))
+        return jnp.mean(jax.lax.top_k(costs, m)[0], axis=-1)
+
+    def loss(self, theta, batch, smoothing=None, noise=None):
+        """``(risk over the runs' costs, aux)``; aux: mean terms, divergent runs, worst peak force."""
+        cost, terms, m = self.per_run(theta, batch, smoothing, noise)
         aux = {t: jnp.mean(terms[t]) for t in TERMS}
         aux["divergent"] = jnp.sum(m.diverged)
         aux["peak_max"] = jnp.max(jnp.where(m.diverged, -jnp.inf, m.peak_force))
         aux["contact_time_max"] = jnp.max(m.contact_time)
-        return jnp.mean(cost), aux
+        return self.aggregate(cost), aux
 
-    def value_and_grad(self, theta, batch, smoothing=None):
-        """``((loss, aux), grad)`` by reverse mode; compiled once per distinct problem."""
-        return _compiled(self)["value_and_grad"](theta, batch, self._smoothing(smoothing))
+    def _noise(self, batch, noise):
+        return self.sensor_error(batch.size) if noise is None else noise
 
-    def value(self, theta, batch, smoothing=None):
+    def value_and_grad(self, theta, batch, smoothing=None, noise=None):
+        """``((loss, aux), grad)`` by reverse mode; compiled once per distinct :attr:`key`."""
+        return _compiled(self.key)["value_and_grad"](theta, batch, self._smoothing(smoothing), self._noise(batch, noise))
+
+    def value(self, theta, batch, smoothing=None, noise=None):
         """``(loss, aux)``; ``smoothing=0`` for the exact projection."""
-        return _compiled(self)["value"](theta, batch, self._smoothing(smoothing))
+        return _compiled(self.key)["value"](theta, batch, self._smoothing(smoothing), self._noise(batch, noise))
 
-    def population_value(self, thetas, batch, smoothing=None):
+    def run_costs(self, theta, batch, smoothing=None, noise=None):
+        """``(B,)`` cost of each run (before the risk measure)."""
+        return _compiled(self.key)["run_costs"](theta, batch, self._smoothing(smoothing), self._noise(batch, noise))
+
+    def population_value(self, thetas, batch, smoothing=None, noise=None):
         """Loss of each of a stacked population of ``theta`` (leading axis), one vmapped call."""
-        return _compiled(self)["population"](thetas, batch, self._smoothing(smoothing))
+        return _compiled(self.key)["population"](thetas, batch, self._smoothing(smoothing), self._noise(batch, noise))
 
     def to_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -236,5 +309,6 @@ def _compiled(problem: TuningProblem) -> dict:
     return {
         "value_and_grad": jax.jit(jax.value_and_grad(problem.loss, has_aux=True)),
         "value": jax.jit(problem.loss),
-        "population": jax.jit(jax.vmap(lambda th, b, s: problem.loss(th, b, s)[0], in_axes=(0, None, None))),
+        "run_costs": jax.jit(lambda th, b, s, e: problem.per_run(th, b, s, e)[0]),
+        "population": jax.jit(jax.vmap(lambda th, b, s, e: problem.loss(th, b, s, e)[0], in_axes=(0, None, None, None))),
     }
