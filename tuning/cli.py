@@ -163,8 +163,8 @@ def main(argv=None) -> int:
         "before any clock starts) ...")
     from .compare import warm_up
 
-    warm_up(problem, (args.optimizer,) + ((args.baseline,) if args.baseline != "none" else ()), log=log)
     try:
+        warm_up(problem, (args.optimizer,) + ((args.baseline,) if args.baseline != "none" else ()), log=log)
         res = tune(problem, theta0=theta0, optimizer=args.optimizer, steps=args.steps, lr=args.lr,
                    clip=args.clip or None, lr_schedule=args.lr_schedule, max_delta=args.max_delta,
                    budget_s=args.budget, out=out, resume=args.resume, checkpoint_every=args.checkpoint_every,
