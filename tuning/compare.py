@@ -82,6 +82,7 @@ def warm_up(problem, methods, log=print) -> dict:
     import jax
 
     from .optimize import _jitted_steps, _strong, make_optimizer
+    from .search import RANDOM_POPULATION, cma_es_population
 
     theta = problem.initial_theta()
     batch, noise = problem.training_batch(0), problem.sensor_error(problem.batch_size, 0)
@@ -103,7 +104,8 @@ def warm_up(problem, methods, log=print) -> dict:
             jax.block_until_ready(step(_strong(theta), _strong(opt.init(theta)), batch, problem._smoothing(None),
                                        noise))
         else:
-            size = 8 if m == "random" else 4 + int(3 * np.log(sum(np.size(v) for v in theta.values())))
+            size = (RANDOM_POPULATION if m == "random"
+                    else cma_es_population(sum(np.size(v) for v in theta.values())))  # the sizes the searches use
             pop = jax.tree_util.tree_map(lambda v: jax.numpy.stack([v] * size), theta)
             jax.block_until_ready(problem.population_value(pop, batch, noise=noise))
         times[m] = time.perf_counter() - t

@@ -27,7 +27,15 @@ from fccbf_jax import ValidationError
 
 from .optimize import Progress
 
-__all__ = ["random_search", "cma_es"]
+__all__ = ["random_search", "cma_es", "cma_es_population", "RANDOM_POPULATION"]
+
+#: Candidates per generation of :func:`random_search` (its default).
+RANDOM_POPULATION = 8
+
+
+def cma_es_population(n: int) -> int:
+    """CMA-ES's default population for ``n`` parameters, ``4 + floor(3 ln n)``."""
+    return 4 + int(3 * np.log(n))
 
 
 def _budget(budget_rollouts, budget_s):
@@ -44,7 +52,7 @@ def _draw(problem, generation):
 
 
 def random_search(problem, budget_rollouts: int | None = None, *, budget_s: float | None = None, theta0=None,
-                  population=8, sigma=0.2, seed=1, progress=True, log=print) -> dict:
+                  population=RANDOM_POPULATION, sigma=0.2, seed=1, progress=True, log=print) -> dict:
     """Best ``theta`` found with at most ``budget_rollouts`` rollouts (the start
     counts) and/or ``budget_s`` seconds."""
     _budget(budget_rollouts, budget_s)
@@ -109,7 +117,7 @@ def cma_es(problem, budget_rollouts: int | None = None, *, budget_s: float | Non
     dtype = x0.dtype
     mean = np.asarray(x0, np.float64)
     n = mean.size
-    lam = int(population) if population is not None else 4 + int(3 * np.log(n))
+    lam = int(population) if population is not None else cma_es_population(n)
     if lam < 2:
         raise ValidationError(f"population: accepted range is >= 2, got {lam}")
     mu = lam // 2
