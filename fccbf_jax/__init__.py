@@ -18,6 +18,9 @@ from .robot import (
     mass_matrix,
 )
 from .models import PUMA560_Q0, PUMA560_TABLE, puma560, serial_arm
+from .tree import KinematicTree, tree_dynamics, tree_frames, tree_from_dh
+from .urdf import load_urdf, parse_urdf_string
+from .robots import ROBOTS, load_robot
 from .task import (
     TaskState,
     analytic_jacobian,
@@ -41,7 +44,7 @@ from .environment import (
     contact_law,
 )
 from .belief import EnvironmentBelief, exact_belief, interval_belief
-from .impedance import ImpedanceGains, Reference, impedance_acceleration, impedance_torque
+from .impedance import ImpedanceGains, NullSpaceGains, Reference, impedance_acceleration, impedance_torque, nullspace_torque
 from .fccbf import (
     METRICS,
     BarrierParams,

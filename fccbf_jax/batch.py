@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .struct import Struct
 from .belief import EnvironmentBelief, interval_belief
 from .controller import ControllerConfig, ControllerParams
 from .environment import PlaneContact, contact_law
@@ -50,7 +51,7 @@ REFERENCE_MODES = ("per_stiffness", "fixed", "depth")
 
 
 @dataclasses.dataclass(frozen=True)
-class StiffnessDistribution:
+class StiffnessDistribution(Struct):
     """Normal stiffness of the plant (N/m), uniform or log-uniform on ``[low, high]``."""
 
     low: float = 100.0
@@ -98,7 +99,7 @@ def mismatched_stiffness(key, plant_stiffness, relative: float) -> jax.Array:
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class ContactBatch:
+class ContactBatch(Struct):
     """Plant, controller belief and reference per sample (leading batch axis)."""
 
     plant: PlaneContact
@@ -118,8 +119,6 @@ class ContactBatch:
         """The believed nominal stiffness (the paper's barrier's ``K``)."""
         return self.belief.surface.stiffness[:, 2]
 
-    def replace(self, **changes) -> "ContactBatch":
-        return dataclasses.replace(self, **changes)
 
     @property
     def force_desired(self) -> jax.Array:

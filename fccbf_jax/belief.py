@@ -31,6 +31,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from .struct import Struct
 from .environment import PlaneContact
 
 __all__ = ["EnvironmentBelief", "exact_belief", "interval_belief"]
@@ -38,7 +39,7 @@ __all__ = ["EnvironmentBelief", "exact_belief", "interval_belief"]
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class EnvironmentBelief:
+class EnvironmentBelief(Struct):
     """The controller's knowledge of the surface (module docstring)."""
 
     surface: PlaneContact
@@ -60,8 +61,6 @@ class EnvironmentBelief:
         """Nominal normal stiffness (N/m): the paper's barrier's ``K``."""
         return self.surface.normal_stiffness
 
-    def replace(self, **changes) -> "EnvironmentBelief":
-        return dataclasses.replace(self, **changes)
 
 
 def interval_belief(surface: PlaneContact, stiffness_low, stiffness_high, surface_offset=0.0,

@@ -14,6 +14,23 @@ def _enable_x64(dtype: str):
     jax.config.update("jax_enable_x64", dtype == "float64")
 
 
+def _robot(args):
+    """``"puma560"`` (the paper's arm and start) or the model that ``--robot``/``--tool`` name."""
+    if args.robot == "puma560" and args.tool is None:
+        return "puma560"
+    from .robots import load_robot
+
+    return load_robot(args.robot, args.tool)
+
+
+def _add_robot_args(p):
+    p.add_argument("--robot", default="puma560", metavar="NAME|FILE.urdf",
+                   help="puma560 (default), panda, ur3, ur5, ur10 (URDFs of the optional example-robot-data "
+                        "package), or a URDF file; the start pose above the surface is found by inverse kinematics")
+    p.add_argument("--tool", default=None, metavar="FRAME", help="tool link of the URDF (default: the arm's flange "
+                                                                   "or TCP; required with a URDF file)")
+
+
 def _cmd_reproduce(args) -> int:
     _enable_x64(args.dtype)
     import jax.numpy as jnp
@@ -34,13 +51,14 @@ def _cmd_reproduce(args) -> int:
                 raise ValidationError("--k-interval: only the robust barrier uses it (add --barrier robust)")
         for out in outs.values():
             check_output_dir(out, args.force)
+        robot = _robot(args)
     except (ValidationError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     for name, out in outs.items():
-        print(f"[{name}] rolling out 3 controllers x 2 metrics (3 s at 1 kHz, {args.barrier} barrier), writing {out}")
+        print(f"[{name}] {getattr(robot, 'name', robot)}: rolling out 3 controllers x 2 metrics (3 s at 1 kHz, {args.barrier} barrier), writing {out}")
         res = reproduce(name, out, force=args.force, metric=args.metric, dtype=getattr(jnp, args.dtype),
-                        barrier=args.barrier, interval=args.k_interval)
+                        barrier=args.barrier, interval=args.k_interval, robot=robot)
         print(format_table(res["all"]))
         print(f"wrote {res['out']}/summary.json, metrics.json and figures")
     return 0
@@ -115,7 +133,9 @@ def _cmd_montecarlo(args) -> int:
             params, config, doc = None, CONTROLLERS[key], None
         if args.label in ("paper", "paper_told_K"):
             raise ValidationError(f"--label: {args.label!r} is the name of a baseline column; choose another")
-        scenario = paper_scenario(scenario_name)
+        if doc is not None and args.robot == "puma560" and args.tool is None and doc.get("robot", "puma560") != "puma560":
+            args.robot = doc["robot"]  # the arm the params were tuned for
+        scenario = paper_scenario(scenario_name, robot=_robot(args))
         key = "fcscc_ndob" if config.force_source == "observer" else "fcscc"
         paper_params = scenario.params[key]
         if params is None:
@@ -160,6 +180,7 @@ def _cmd_montecarlo(args) -> int:
             "contact_law", "law_exponent", "force_max_N", "distribution", "exact", "barrier", "stats")
     doc_out = {k: res[k] for k in keys}
     doc_out.update(params_file=str(args.params) if args.params else None, scenario=scenario.name,
+                   robot=scenario.robot.name,
                    controller=config_to_dict(config), force_margin_N=float(params.barrier.force_margin),
                    per_run={nm: {k: v.tolist() for k, v in m.items()} for nm, m in res["measures"].items()})
     write_text_atomic(out / "montecarlo.json", json.dumps(_json_safe(doc_out), indent=1, allow_nan=False) + "\n")
@@ -174,6 +195,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("reproduce", help="reproduce the paper's simulation (sec. V) or experiment (sec. VI)")
     r.add_argument("--scenario", choices=("simulation", "experiment", "all"), default="simulation")
+    _add_robot_args(r)
     r.add_argument("--out", default="fccbf-out/reproduce",
                    help="output folder (default: %(default)s); an existing non-empty folder is refused")
     r.add_argument("--force", action="store_true", help="write into an existing non-empty --out folder")
@@ -203,6 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--barrier", choices=("paper", "robust"), default=None,
                     help="barrier of the candidate column (default: the params file's, else robust); the paper's "
                          "barrier with the paper's gains is always beside it")
+    _add_robot_args(mc)
     mc.add_argument("--n", type=int, default=256, help="held-out runs (default: %(default)s)")
     mc.add_argument("--seed", type=int, default=12345, help="seed of the held-out draws (fccbf-tune trains on seed 0)")
     mc.add_argument("--k-low", type=float, default=100.0, help="plant stiffness range, N/m (default: 100-2000)")

@@ -33,9 +33,10 @@ from typing import Literal, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .struct import Struct
 from .belief import EnvironmentBelief
 from .fccbf import METRICS, BarrierParams, fccbf_constraint, project_halfspace, projection_direction
-from .impedance import ImpedanceGains, Reference, impedance_torque
+from .impedance import ImpedanceGains, NullSpaceGains, Reference, impedance_torque, nullspace_torque
 from .linalg import cholesky_factor, cholesky_solve_factored, dot, lu_factor, lu_rcond, lu_solve, lu_solve_transpose, mm, mtv, mv
 from .ndob import ObserverParams, ObserverState, observer_estimate, observer_init, observer_update
 from .robust import observer_normal_force, robust_constraint
@@ -59,7 +60,7 @@ BARRIERS = ("paper", "robust")
 
 
 @dataclasses.dataclass(frozen=True)
-class ControllerConfig:
+class ControllerConfig(Struct):
     """Static structure of a controller (hashable; changing it recompiles).
 
     ``safety_filter``: apply the FCCBF QP (False: plain impedance control).
@@ -104,8 +105,6 @@ class ControllerConfig:
         if self.barrier not in BARRIERS:
             raise ValidationError(f"barrier must be one of {BARRIERS}, got {self.barrier!r}")
 
-    def replace(self, **changes) -> "ControllerConfig":
-        return dataclasses.replace(self, **changes)
 
     @property
     def label(self) -> str:
@@ -118,17 +117,17 @@ class ControllerConfig:
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class ControllerParams:
-    """All tunable numbers: impedance gains, FCCBF, observer gain. What the
-    controller believes about the surface is not a gain: it is the
-    :class:`~fccbf_jax.belief.EnvironmentBelief` passed beside these."""
+class ControllerParams(Struct):
+    """All tunable numbers: impedance gains, FCCBF, observer gain, and for a
+    redundant arm (``n > 6``) the null-space posture gains (``None`` for 6
+    joints). What the controller believes about the surface is not a gain: it
+    is the :class:`~fccbf_jax.belief.EnvironmentBelief` passed beside these."""
 
     impedance: ImpedanceGains
     barrier: BarrierParams
     observer: ObserverParams
+    nullspace: NullSpaceGains | None = None
 
-    def replace(self, **changes) -> "ControllerParams":
-        return dataclasses.replace(self, **changes)
 
 
 class ControllerState(NamedTuple):
@@ -189,6 +188,35 @@ def _jacobian_solves(config: ControllerConfig, jac, jac_lu):
     return solve, solve_t
 
 
+def _redundant_solves(config: ControllerConfig, jac, mass_solve):
+    """``v -> Jbar v`` and ``tau -> Jbar^T tau`` for a ``(6, n > 6)`` Jacobian, and a conditioning indicator.
+
+    ``Jbar = M^-1 J^T Lambda`` is the dynamically consistent inverse,
+    ``Lambda = (J M^-1 J^T)^-1`` the task-space inertia: ``J Jbar = I``, so
+    every use of ``J^-1`` in the square case keeps its meaning (the commanded
+    task acceleration is met exactly; ``M Jbar = J^T Lambda``). The indicator
+    is the ratio of the smallest to the largest diagonal entry of the Cholesky
+    factor of ``J J^T`` (0 when ``J`` loses rank), in the role of the square
+    case's LU pivot ratio. With ``singular_damping`` configured, ``Lambda``
+    becomes ``(J M^-1 J^T + lambda^2 mu I)^-1`` near a singularity, ``mu`` the
+    ratio of the traces of ``J M^-1 J^T`` and ``J J^T`` (``lambda`` keeps the
+    square case's units).
+    """
+    minv_jt = jax.vmap(mass_solve, in_axes=1, out_axes=1)(jac.T)  # (n, 6)
+    task_inv = mm(jac, minv_jt)  # J M^-1 J^T
+    jjt = mm(jac, jac.T)
+    diag = jnp.abs(jnp.diagonal(cholesky_factor(jjt).l))
+    rcond = jnp.nan_to_num(jnp.min(diag) / jnp.max(diag))
+    if config.singular_damping > 0:
+        w = jnp.clip(1.0 - rcond / config.singular_rcond, 0.0, 1.0)
+        mu = jnp.trace(task_inv) / jnp.trace(jjt)
+        task_inv = task_inv + (config.singular_damping * w) ** 2 * mu * jnp.eye(6, dtype=jac.dtype)
+    chol = cholesky_factor(task_inv)
+    solve = lambda v: mv(minv_jt, cholesky_solve_factored(chol, v))  # noqa: E731
+    solve_t = lambda tau: cholesky_solve_factored(chol, mtv(minv_jt, tau))  # noqa: E731
+    return solve, solve_t, rcond
+
+
 def controller_init(params: ControllerParams, config: ControllerConfig, ts: TaskState) -> ControllerState:
     """Initial state at the task state ``ts`` (the robot at rest or moving, out of contact)."""
     dtype = ts.pose.dtype
@@ -216,6 +244,9 @@ def _params_status(params: ControllerParams, belief: EnvironmentBelief, config: 
     )
     if config.force_source == "observer":
         ok = ok & jnp.all(params.observer.gain > 0) & _all_finite(params.observer)
+    if params.nullspace is not None:
+        ns = params.nullspace
+        ok = ok & jnp.all(ns.stiffness >= 0) & jnp.all(ns.damping >= 0) & _all_finite(ns)
     if config.barrier == "robust":
         ok = ok & (belief.stiffness_low > 0) & (belief.stiffness_high >= belief.stiffness_low) \
             & (belief.surface_offset >= 0) & (belief.law_exponent >= 1)
@@ -264,11 +295,22 @@ def controller_step(
     replaced by the last finite one, a torque that is not finite by the last
     finite torque, and ``out.status`` says so (:mod:`fccbf_jax.status`).
     """
+    n_q = ts.jacobian.shape[-1]
+    if ts.jacobian.shape[0] != 6 or n_q < 6:
+        raise ValidationError(f"ts.jacobian: the controllers need a (6, n) task Jacobian with n >= 6 joints "
+                              f"(a 6-D task), got shape {tuple(ts.jacobian.shape)}")
+    if n_q > 6 and (params.nullspace is None or ts.q is None):
+        raise ValidationError(f"params.nullspace and ts.q: a redundant arm (n = {n_q} > 6) needs null-space "
+                              "posture gains (NullSpaceGains) and the joint position in its task state")
     ts_ok = _all_finite(ts)
-    jac_lu = lu_factor(ts.jacobian)
-    jac_solve, jac_solve_t = _jacobian_solves(config, ts.jacobian, jac_lu)
     mass_chol = cholesky_factor(ts.mass)  # one factorisation serves the filter and the observer
     mass_solve = lambda v: cholesky_solve_factored(mass_chol, v)  # noqa: E731
+    if n_q == 6:
+        jac_lu = lu_factor(ts.jacobian)
+        jac_solve, jac_solve_t = _jacobian_solves(config, ts.jacobian, jac_lu)
+        jac_rcond = lu_rcond(jac_lu)
+    else:
+        jac_solve, jac_solve_t, jac_rcond = _redundant_solves(config, ts.jacobian, mass_solve)
     zeros3 = jnp.zeros(3, ts.pose.dtype)
 
     input_ok = ts_ok
@@ -285,6 +327,8 @@ def controller_step(
         force = f_ext[:3]
 
     tau_nominal = impedance_torque(params.impedance, ref, ts, f_ext, tau_ext, jac_solve)
+    if n_q > 6:  # no effect on the task acceleration, hence none on the barrier's constraint
+        tau_nominal = tau_nominal + nullspace_torque(params.nullspace, ts, jac_solve_t)
 
     lag_bound = state.lag_bound
     if config.barrier == "robust":
@@ -311,7 +355,6 @@ def controller_step(
     tau_ok = ts_ok & jnp.all(jnp.isfinite(tau))
     tau = jnp.where(tau_ok, tau, state.last_tau)
     active = jnp.logical_and(config.safety_filter, violation > 0)
-    jac_rcond = lu_rcond(jac_lu)
     status = (
         jnp.where(input_ok, 0, st.NONFINITE_INPUT)
         | jnp.where(tau_ok, 0, st.HOLD)

@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .struct import Struct
 from .linalg import dot, mtv, mv
 
 __all__ = [
@@ -58,7 +59,7 @@ CONTACT_LAWS = {"spring": (1.0, 0.0), "hertz": (1.5, 0.0), "hunt-crossley": (1.5
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class PlaneContact:
+class PlaneContact(Struct):
     """A plane of any orientation with diagonal stiffness (eq. 8).
 
     ``rotation``: ``(3, 3)``, third column = unit normal pointing into the
@@ -85,8 +86,6 @@ class PlaneContact:
     def normal_stiffness(self) -> jax.Array:
         return self.stiffness[2]
 
-    def replace(self, **changes) -> "PlaneContact":
-        return dataclasses.replace(self, **changes)
 
 
 def horizontal_plane(height, stiffness, xy=(0.0, 0.0), *, smoothing=0.0, dtype=None) -> PlaneContact:

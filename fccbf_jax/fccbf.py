@@ -46,6 +46,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .struct import Struct
 from .environment import PlaneContact, soft_relu
 from .linalg import dot, mtv, mv
 from .task import TaskState
@@ -67,7 +68,7 @@ METRICS = ("task", "torque")
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class BarrierParams:
+class BarrierParams(Struct):
     """FCCBF coefficients: ``a`` (1/s^2), ``b`` (1/s), ``force_max`` (N),
     ``smoothing`` (m/s^2, 0 = exact projection).
 
@@ -82,8 +83,6 @@ class BarrierParams:
     smoothing: jax.Array
     force_margin: jax.Array = 0.0
 
-    def replace(self, **changes) -> "BarrierParams":
-        return dataclasses.replace(self, **changes)
 
 
 class HalfSpace(NamedTuple):

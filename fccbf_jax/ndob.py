@@ -25,6 +25,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .struct import Struct
+
 __all__ = [
     "ObserverParams",
     "ObserverState",
@@ -37,13 +39,11 @@ __all__ = [
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class ObserverParams:
+class ObserverParams(Struct):
     """Diagonal of ``Lambda``, ``(n,)``, positive (1/s times inertia units)."""
 
     gain: jax.Array
 
-    def replace(self, **changes) -> "ObserverParams":
-        return dataclasses.replace(self, **changes)
 
 
 class ObserverState(NamedTuple):

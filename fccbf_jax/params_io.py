@@ -27,7 +27,7 @@ import numpy as np
 
 from .controller import ControllerConfig, ControllerParams
 from .fccbf import BarrierParams
-from .impedance import ImpedanceGains
+from .impedance import ImpedanceGains, NullSpaceGains
 from .ndob import ObserverParams
 from .scenarios import SCENARIOS
 from .validation import ValidationError, check_controller_params
@@ -44,6 +44,8 @@ def params_to_dict(params: ControllerParams) -> dict:
         "impedance": {k: f(getattr(params.impedance, k)) for k in ("mass", "damping", "stiffness")},
         "barrier": {k: float(getattr(params.barrier, k)) for k in BARRIER_KEYS},
         "observer": {"gain": f(params.observer.gain)},
+        **({} if params.nullspace is None else
+           {"nullspace": {k: f(getattr(params.nullspace, k)) for k in ("stiffness", "damping", "posture")}}),
     }
 
 
@@ -84,6 +86,10 @@ def params_from_dict(d: dict, dtype=None) -> ControllerParams:
                               force_margin=e(bar, "barrier", "force_margin", 0.0)),
         observer=ObserverParams(gain=e(obs, "observer", "gain")),
     )
+    if "nullspace" in d:  # a redundant arm's posture gains
+        ns = _section(d, "nullspace", "params")
+        params = params.replace(nullspace=NullSpaceGains(**{k: e(ns, "nullspace", k)
+                                                            for k in ("stiffness", "damping", "posture")}))
     check_controller_params(params, int(np.size(params.observer.gain)))
     return params
 

@@ -65,8 +65,9 @@ OUT_FIELDS = ("tau", "status", "h", "h_dot", "violation", "force")
 
 
 def flat_task_state(ts: TaskState) -> np.ndarray:
-    """``[pose, velocity, J (row-major), Jdot qd, M, bias, qd]`` of a task state, one vector."""
-    return np.concatenate([np.ravel(np.asarray(x)) for x in ts])
+    """``[pose, velocity, J (row-major), Jdot qd, M, bias, qd]`` of a task state, one vector
+    (``ts.q`` is not part of it: the task mode serves arms of 6 joints)."""
+    return np.concatenate([np.ravel(np.asarray(x)) for x in ts[:7]])
 
 
 def _leaf_layout(tree) -> list[dict]:
@@ -306,7 +307,7 @@ def paced_loop(work, *, ticks: int, period: float = 1e-3, spin: float = 3e-4) ->
         k += 1
         if end > t0 + k * period:
             missed += 1
-            behind = int((end - (t0 + k * period)) // period) + 1
+            behind = min(int((end - (t0 + k * period)) // period) + 1, ticks - k)
             skipped += behind
             k += behind
     return {"ticks": ticks, "calls": len(busy), "period_us": period * 1e6, "missed": missed, "skipped": skipped,

@@ -30,14 +30,15 @@ _run = jax.jit(rollout, static_argnames=STATIC_ARGNAMES)
 
 
 def run_scenario(name: str, metric: str = "task", dtype=None, progress=print, barrier: str = "paper",
-                 interval=None):
+                 interval=None, robot="puma560"):
     """Roll out the three controllers (and the other metric) of one scenario.
 
     ``barrier``: the FCSCC runs' barrier (``"paper"``: the reproduction);
     ``interval``: ``(K_lo, K_hi)`` told to the robust barrier (default: the
     true stiffness at both ends). The plant is always the paper's.
+    ``robot``: the arm (:func:`~fccbf_jax.scenarios.paper_scenario`).
     """
-    sc = paper_scenario(name, dtype=dtype)
+    sc = paper_scenario(name, dtype=dtype, robot=robot)
     belief = sc.belief if interval is None else sc.interval_belief(*interval)
     other = "torque" if metric == "task" else "task"
     runs = {key: (cfg if not cfg.safety_filter else cfg.replace(metric=metric, barrier=barrier))
@@ -77,14 +78,16 @@ def format_table(summ: dict, keys=None) -> str:
 
 
 def reproduce(scenario: str, out, force: bool = False, metric: str = "task", dtype=None, progress=print,
-              barrier: str = "paper", interval=None) -> dict:
+              barrier: str = "paper", interval=None, robot="puma560") -> dict:
     from .plotting import plot_control, plot_forces, plot_metric_comparison, plot_positions
 
     out = prepare_output_dir(out, force)
-    sc, trajs, summ, timing = run_scenario(scenario, metric, dtype, progress, barrier, interval)
+    sc, trajs, summ, timing = run_scenario(scenario, metric, dtype, progress, barrier, interval, robot)
     main = {k: trajs[k] for k in CONTROLLERS}
     f_force, f_pos, f_ctrl = FIGURES[scenario]
     tag = "sec. V simulation" if scenario == "simulation" else "sec. VI experiment (simulated)"
+    if sc.robot.name != "puma560":
+        tag = f"{sc.robot.name}, {tag}-like"
     if barrier != "paper":
         told = "true K" if interval is None else f"K in [{interval[0]:g}, {interval[1]:g}] N/m"
         tag += f", {barrier} barrier told {told}"
@@ -103,6 +106,7 @@ def reproduce(scenario: str, out, force: bool = False, metric: str = "task", dty
     metrics = {
         "default_metric": metric,
         "scenario": scenario,
+        "robot": sc.robot.name,
         "barrier": barrier,
         "belief_interval_N_per_m": None if interval is None else list(interval),
         "machine": _machine(),

@@ -30,6 +30,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .struct import Struct
 from .linalg import cross, dot, mm, mv
 
 __all__ = [
@@ -49,7 +50,7 @@ __all__ = [
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class SerialArm:
+class SerialArm(Struct):
     """A serial arm of revolute joints described by a standard DH table.
 
     Shapes (``n`` joints): ``d, a, alpha, offset, mass, motor_inertia,
@@ -78,8 +79,6 @@ class SerialArm:
     def n_joints(self) -> int:
         return int(self.d.shape[0])
 
-    def replace(self, **changes) -> "SerialArm":
-        return dataclasses.replace(self, **changes)
 
     def astype(self, dtype) -> "SerialArm":
         """The same arm with every array leaf cast to ``dtype``."""
@@ -89,6 +88,26 @@ class SerialArm:
     def reflected_inertia(self) -> jax.Array:
         """``G^2 Jm`` per joint (kg m^2), added to the mass matrix diagonal."""
         return self.gear_ratio**2 * self.motor_inertia
+
+    # the interface every robot model offers (also fccbf_jax.tree.KinematicTree)
+    def dynamics(self, q, qd) -> "ArmDynamics":
+        """:func:`arm_dynamics` at ``(q, qd)``."""
+        return arm_dynamics(self, q, qd)
+
+    def forward_kinematics(self, q) -> jax.Array:
+        return forward_kinematics(self, q)
+
+    def jacobian(self, q) -> jax.Array:
+        return geometric_jacobian(self, q)
+
+    def mass_matrix(self, q) -> jax.Array:
+        return mass_matrix(self, q)
+
+    def inverse_dynamics(self, q, qd, qdd, gravity: bool = True) -> jax.Array:
+        return inverse_dynamics(self, q, qd, qdd, gravity)
+
+    def bias_forces(self, q, qd) -> jax.Array:
+        return bias_forces(self, q, qd)
 
 
 class Frames(NamedTuple):

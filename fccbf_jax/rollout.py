@@ -34,8 +34,7 @@ from .belief import EnvironmentBelief
 from .controller import ControllerConfig, ControllerParams, ControlOutput, controller_init, controller_step
 from .environment import PlaneContact, contact_force
 from .impedance import Reference
-from .linalg import cholesky_solve, dot, lu_factor, lu_solve_transpose, mtv, mv
-from .robot import SerialArm, arm_dynamics
+from .linalg import cholesky_solve, dot, lu_factor, lu_solve_transpose, mm, mtv, mv
 from .status import JOINT_LIMIT, NONFINITE, SINGULAR_JACOBIAN, STATUS_BITS
 from .task import TaskState, task_state_from_geometric
 from .validation import ValidationError, check_rollout_inputs
@@ -64,7 +63,7 @@ class Trajectory(NamedTuple):
     force_used_normal: jax.Array  # (T,)
     gamma: jax.Array  # (T, n) applied torque
     gamma_d: jax.Array  # (T, n) nominal (impedance) torque
-    gamma_cartesian: jax.Array  # (T, 6) J^{-T} gamma
+    gamma_cartesian: jax.Array  # (T, 6) J^{-T} gamma ((J J^T)^{-1} J gamma for n > 6 joints)
     gamma_d_cartesian: jax.Array  # (T, 6) J^{-T} gamma_d
     h: jax.Array  # (T,) barrier value with the controller's model (N)
     active: jax.Array  # (T,) bool: the filter changed the torque
@@ -74,14 +73,14 @@ class Trajectory(NamedTuple):
 
 def _plant_acceleration(robot, plant, q, qd, tau, dyn=None):
     if dyn is None:
-        dyn = arm_dynamics(robot, q, qd)
+        dyn = robot.dynamics(q, qd)
     f = contact_force(plant, dyn.tool_pose[:3, 3], mv(dyn.jacobian[:3], qd))
     tau_e = mtv(dyn.jacobian[:3], f)
     return cholesky_solve(dyn.mass, tau - dyn.bias - tau_e)
 
 
 def rollout(
-    robot: SerialArm,
+    robot,
     params: ControllerParams,
     belief: EnvironmentBelief,
     plant: PlaneContact,
@@ -145,9 +144,9 @@ def rollout(
     frame = reference.orientation_frame
 
     def measure(q, qd):
-        dyn = arm_dynamics(robot, q, qd)
+        dyn = robot.dynamics(q, qd)
         ts = task_state_from_geometric(
-            dyn.tool_pose, dyn.jacobian, dyn.jdot_qd, dyn.mass, dyn.bias, qd, frame
+            dyn.tool_pose, dyn.jacobian, dyn.jdot_qd, dyn.mass, dyn.bias, qd, frame, q
         )
         return dyn, ts
 
@@ -211,7 +210,12 @@ def rollout(
 
 
 def _record(k, q, qd, ts: TaskState, force, out: ControlOutput, plant: PlaneContact, status, dt):
-    jac_lu = lu_factor(ts.jacobian)
+    if ts.jacobian.shape[-1] == 6:
+        jac_lu = lu_factor(ts.jacobian)
+        cartesian = lambda tau: lu_solve_transpose(jac_lu, tau)  # noqa: E731
+    else:  # redundant: the least-squares wrench (J J^T)^-1 J tau
+        jjt = mm(ts.jacobian, ts.jacobian.T)
+        cartesian = lambda tau: cholesky_solve(jjt, mv(ts.jacobian, tau))  # noqa: E731
     n = plant.normal
     return Trajectory(
         time=k * dt,
@@ -224,8 +228,8 @@ def _record(k, q, qd, ts: TaskState, force, out: ControlOutput, plant: PlaneCont
         force_used_normal=dot(n, out.force),
         gamma=out.tau,
         gamma_d=out.tau_nominal,
-        gamma_cartesian=lu_solve_transpose(jac_lu, out.tau),
-        gamma_d_cartesian=lu_solve_transpose(jac_lu, out.tau_nominal),
+        gamma_cartesian=cartesian(out.tau),
+        gamma_d_cartesian=cartesian(out.tau_nominal),
         h=out.h,
         active=out.active,
         stiffness_bound=out.stiffness_bound,

@@ -27,9 +27,9 @@ from .fccbf import BarrierParams
 from .impedance import ImpedanceGains, Reference
 from .models import PUMA560_Q0, puma560
 from .ndob import ObserverParams
-from .robot import SerialArm
 
-__all__ = ["Scenario", "paper_scenario", "SCENARIOS", "CONTROLLERS", "make_params", "downward_reference"]
+__all__ = ["Scenario", "paper_scenario", "SCENARIOS", "CONTROLLERS", "make_params", "downward_reference",
+           "arm_placement", "ARM_TASKS"]
 
 SCENARIOS = ("simulation", "experiment")
 
@@ -47,7 +47,7 @@ TOOL_DOWN = np.diag([1.0, -1.0, -1.0])
 @dataclasses.dataclass(frozen=True)
 class Scenario:
     name: str
-    robot: SerialArm
+    robot: object  # a robot model: SerialArm (DH) or KinematicTree (URDF)
     q0: jnp.ndarray
     qd0: jnp.ndarray
     plant: PlaneContact
@@ -106,13 +106,58 @@ def downward_reference(position, force_down, dtype=None) -> Reference:
     )
 
 
-def paper_scenario(name: str = "simulation", dtype=None) -> Scenario:
-    """The paper's sec. V simulation or sec. VI experiment (in simulation)."""
+#: Where each packaged arm does the task: surface point ``xy`` and height (base frame, m) and an IK seed
+#: (a tool-down posture of the arm; for the Panda its usual "ready" pose). The start pose, 0.1 m above
+#: the surface with the tool down, is computed from it by inverse kinematics.
+ARM_TASKS = {
+    "panda": dict(xy=(0.5, 0.0), surface=0.25, seed=(0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.785)),
+    "ur3": dict(xy=(0.3, 0.1), surface=0.05, seed=(0.0, -1.57, 1.57, -1.57, -1.57, 0.0)),
+    "ur5": dict(xy=(0.45, 0.15), surface=0.1, seed=(0.0, -1.57, 1.57, -1.57, -1.57, 0.0)),
+    "ur10": dict(xy=(0.6, 0.2), surface=0.1, seed=(0.0, -1.57, 1.57, -1.57, -1.57, 0.0)),
+}
+#: NDOB gain of a URDF arm: ``Lambda_i = OBSERVER_BANDWIDTH / (M(q0)^-1)_ii`` (1/s), so that every
+#: diagonal entry of ``Lambda M^-1`` (the observer's rates) is this bandwidth; its eigenvalues then spread
+#: around it (Panda at its start: 0.02-2.1 times). The Puma keeps the paper's Lambda.
+OBSERVER_BANDWIDTH = 200.0
+#: Null-space posture gains of a redundant arm: stiffness (N m/rad); damping ``2 sqrt(K_n M_ii(q0))``.
+NULLSPACE_STIFFNESS = 10.0
+
+
+def arm_placement(robot, name: str | None = None) -> tuple:
+    """``(xy, surface_z, q0)``: the task's place for ``robot`` and a tool-down start 0.1 m above the surface.
+
+    ``robot`` is a packaged arm (:data:`ARM_TASKS`) or any model whose name is
+    not listed: then the surface is put 0.1 m below the tool at the seed
+    ``q = 0`` clipped to the limits, under the tool, which must point down.
+    """
+    from .ik import inverse_kinematics
+
+    task = ARM_TASKS.get(name or robot.name)
+    if task is None:
+        seed = np.clip(np.zeros(robot.n_joints), np.asarray(robot.q_min), np.asarray(robot.q_max))
+        pose = np.asarray(robot.forward_kinematics(seed))
+        task = dict(xy=tuple(pose[:2, 3]), surface=float(pose[2, 3]) - 0.1, seed=seed)
+    xy, surface = task["xy"], task["surface"]
+    q0 = inverse_kinematics(robot, [xy[0], xy[1], surface + 0.1], TOOL_DOWN, np.asarray(task["seed"], float))
+    return xy, surface, q0
+
+
+def paper_scenario(name: str = "simulation", dtype=None, robot: str | object = "puma560") -> Scenario:
+    """The paper's sec. V simulation or sec. VI experiment (in simulation).
+
+    ``robot``: ``"puma560"`` (the paper's arm and start pose), a packaged arm's
+    name (:data:`fccbf_jax.robots.ROBOTS`) or a robot model. Other arms do the
+    same task (surface, stiffness, forces, impedance and barrier gains) where
+    :func:`arm_placement` puts it, with an observer gain scaled to their
+    inertia and, for ``n > 6`` joints, a null-space posture at the start pose.
+    """
     if name not in SCENARIOS:
         from .validation import ValidationError
 
         raise ValidationError(f"scenario: accepted values are {SCENARIOS}, got {name!r}")
     dtype = dtype or jnp.result_type(float)
+    if not (isinstance(robot, str) and robot == "puma560"):
+        return _arm_scenario(name, dtype, robot)
     robot = puma560(dtype)
     xy, surface = (-0.43, -0.15), -0.2
     lam = 100.0 * np.array([1.0, 2.5, 3.0, 1.0, 1.0, 1.0])
@@ -140,3 +185,44 @@ def paper_scenario(name: str = "simulation", dtype=None) -> Scenario:
         reference=ref,
         params=params,
     )
+
+
+def _task_numbers(name):
+    if name == "simulation":
+        return 250.0, 50.0, dict(mass=2.0, damping=10.0, stiffness=200.0), {"fcscc": (300.0, 35.0),
+                                                                            "fcscc_ndob": (300.0, 35.0)}
+    return 1000.0, 10.0, dict(mass=1.0, damping=35.0, stiffness=30.0), {"fcscc": (300.0, 35.0),
+                                                                       "fcscc_ndob": (237.0, 85.0)}
+
+
+def _arm_scenario(name, dtype, robot) -> Scenario:
+    import jax
+
+    from .impedance import NullSpaceGains
+
+    if isinstance(robot, str):
+        from .robots import load_robot
+
+        robot = load_robot(robot)
+    xy, surface, q0 = arm_placement(robot)
+    robot = robot.astype(dtype)
+    k_env, f_d, imp, cbf = _task_numbers(name)
+    plant = horizontal_plane(surface, k_env, xy, dtype=dtype)
+    ref = downward_reference((xy[0], xy[1], surface - f_d / k_env), f_d, dtype)
+    with jax.ensure_compile_time_eval():
+        mass = np.asarray(robot.mass_matrix(jnp.asarray(q0, dtype)), float)
+    mass_diag = np.diag(mass)
+    lam = OBSERVER_BANDWIDTH / np.diag(np.linalg.inv(mass))
+    nullspace = None
+    if robot.n_joints > 6:
+        k_n = np.full(robot.n_joints, NULLSPACE_STIFFNESS)
+        nullspace = NullSpaceGains(stiffness=jnp.asarray(k_n, dtype), damping=jnp.asarray(2 * np.sqrt(k_n * mass_diag),
+                                                                                           dtype),
+                                   posture=jnp.asarray(q0, dtype))
+    params = {}
+    for key in CONTROLLERS:
+        a, b = cbf.get(key, cbf["fcscc"])
+        p = make_params(**imp, a=a, b=b, force_max=f_d, observer_gain=lam, dtype=dtype)
+        params[key] = dataclasses.replace(p, nullspace=nullspace)
+    return Scenario(name=name, robot=robot, q0=jnp.asarray(q0, dtype), qd0=jnp.zeros(robot.n_joints, dtype),
+                    plant=plant, reference=ref, params=params)

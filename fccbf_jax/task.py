@@ -9,7 +9,7 @@ singularity at ``pitch = +-pi/2`` and without the wrap-around that absolute
 roll-pitch-yaw has at a downward-pointing tool (roll = +-pi).
 
 :class:`TaskState` is everything the controllers read. It can be filled from
-the built-in DH model (:func:`task_state`), from MuJoCo MJX, or from a real
+a robot model (:func:`task_state`), from MuJoCo MJX, or from a real
 robot's driver via :func:`task_state_from_geometric`.
 """
 
@@ -21,7 +21,6 @@ import jax
 import jax.numpy as jnp
 
 from .linalg import lu_factor, lu_solve, mm, mtv, mv
-from .robot import SerialArm, arm_dynamics
 
 __all__ = [
     "TaskState",
@@ -42,7 +41,9 @@ class TaskState(NamedTuple):
     ``pose``: ``(6,)`` ``zeta``; ``velocity``: ``(6,)`` ``zeta_dot``;
     ``jacobian``: ``(6, n)`` analytic Jacobian ``d zeta / d q``; ``jdot_qd``:
     ``(6,)`` ``Jdot_a qd``; ``mass``: ``(n, n)``; ``bias``: ``(n,)``
-    ``C qd + G``; ``qd``: ``(n,)`` joint velocity (the observer needs it).
+    ``C qd + G``; ``qd``: ``(n,)`` joint velocity (the observer needs it);
+    ``q``: ``(n,)`` joint position, or ``None`` (only a redundant arm's
+    null-space posture term reads it).
     """
 
     pose: jax.Array
@@ -52,6 +53,7 @@ class TaskState(NamedTuple):
     mass: jax.Array
     bias: jax.Array
     qd: jax.Array
+    q: jax.Array | None = None
 
 
 def rpy_from_rotation(rot: jax.Array) -> jax.Array:
@@ -104,6 +106,7 @@ def task_state_from_geometric(
     bias: jax.Array,
     qd: jax.Array,
     orientation_ref: jax.Array,
+    q: jax.Array | None = None,
 ) -> TaskState:
     """Convert geometric quantities (any source: DH model, MJX, a robot driver).
 
@@ -132,26 +135,27 @@ def task_state_from_geometric(
         mass=mass,
         bias=bias,
         qd=qd,
+        q=q,
     )
 
 
-def task_state(
-    robot: SerialArm, q: jax.Array, qd: jax.Array, orientation_ref: jax.Array
-) -> TaskState:
-    """:class:`TaskState` of the DH model at ``(q, qd)``."""
-    dyn = arm_dynamics(robot, q, qd)
+def task_state(robot, q: jax.Array, qd: jax.Array, orientation_ref: jax.Array) -> TaskState:
+    """:class:`TaskState` of a robot model at ``(q, qd)``: any object with
+    ``dynamics(q, qd)`` returning the geometric quantities
+    (:class:`~fccbf_jax.robot.SerialArm`, :class:`~fccbf_jax.tree.KinematicTree`)."""
+    dyn = robot.dynamics(q, qd)
     return task_state_from_geometric(
-        dyn.tool_pose, dyn.jacobian, dyn.jdot_qd, dyn.mass, dyn.bias, qd, orientation_ref
+        dyn.tool_pose, dyn.jacobian, dyn.jdot_qd, dyn.mass, dyn.bias, qd, orientation_ref, q
     )
 
 
-def analytic_jacobian(robot: SerialArm, q: jax.Array, orientation_ref: jax.Array) -> jax.Array:
+def analytic_jacobian(robot, q: jax.Array, orientation_ref: jax.Array) -> jax.Array:
     """``(6, n)`` Jacobian of :func:`pose_coordinates` with respect to ``q``."""
     return task_state(robot, q, jnp.zeros_like(q), orientation_ref).jacobian
 
 
 def analytic_jdot_qd(
-    robot: SerialArm, q: jax.Array, qd: jax.Array, orientation_ref: jax.Array
+    robot, q: jax.Array, qd: jax.Array, orientation_ref: jax.Array
 ) -> jax.Array:
     """``Jdot_a(q, qd) qd`` for the pose coordinates, shape ``(6,)``."""
     return task_state(robot, q, qd, orientation_ref).jdot_qd

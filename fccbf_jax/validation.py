@@ -122,10 +122,22 @@ def check_controller_params(params, n_joints: int):
     if fm is not None and fmax is not None and fm >= fmax:
         raise ValidationError(f"barrier.force_margin: accepted range is 0 <= margin < F_max = {fmax} N, got {fm}")
     _positive("observer.gain (Lambda diagonal)", params.observer.gain, shape=(n_joints,))
+    ns = getattr(params, "nullspace", None)
+    if ns is None and n_joints > 6:
+        raise ValidationError(f"params.nullspace: a redundant arm (n = {n_joints} > 6 joints) needs null-space "
+                              "posture gains (fccbf_jax.NullSpaceGains)")
+    if ns is not None:
+        _positive("nullspace.stiffness (N m/rad)", ns.stiffness, shape=(n_joints,), allow_zero=True)
+        _positive("nullspace.damping (N m s/rad)", ns.damping, shape=(n_joints,), allow_zero=True)
+        _shape("nullspace.posture (rad)", ns.posture, (n_joints,))
+        _finite("nullspace.posture (rad)", _concrete(ns.posture))
 
 
 def check_state(robot, q, qd, orientation_frame=None, rcond_min=1e-6):
     n = robot.n_joints
+    if n < 6:
+        raise ValidationError(f"robot: the controllers need at least 6 joints for a 6-D task "
+                              f"(position and orientation), {robot.name!r} has {n}")
     _shape("q0", q, (n,))
     _shape("qd0", qd, (n,))
     qv, qdv = _concrete(q), _concrete(qd)
@@ -133,12 +145,10 @@ def check_state(robot, q, qd, orientation_frame=None, rcond_min=1e-6):
         raise ValidationError(f"q0: must be finite (no NaN/inf), got {qv}")
     if qdv is not None and not np.all(np.isfinite(qdv)):
         raise ValidationError(f"qd0: must be finite (no NaN/inf), got {qdv}")
-    if qv is None or _concrete(robot.d) is None:
+    if qv is None or _concrete(robot.mass) is None:
         return
-    from .robot import geometric_jacobian
-
     with jax.ensure_compile_time_eval():
-        jac = np.asarray(geometric_jacobian(robot, qv))
+        jac = np.asarray(robot.jacobian(qv))
     sv = np.linalg.svd(jac, compute_uv=False)
     if sv[-1] <= rcond_min * sv[0]:
         raise ValidationError(
@@ -174,10 +184,8 @@ def check_observer_stability(robot, params, q0, dt):
     gain = _concrete(params.observer.gain)
     qv = _concrete(q0)
     if d is not None and m is not None and gain is not None and qv is not None:
-        from .robot import mass_matrix
-
         with jax.ensure_compile_time_eval():
-            mass = np.asarray(mass_matrix(robot, qv))
+            mass = np.asarray(robot.mass_matrix(qv))
         margin = float(d) * np.max(np.real(np.linalg.eigvals(np.diag(gain) @ np.linalg.inv(mass))))
         if margin >= 2.0:
             raise ValidationError(

@@ -194,6 +194,25 @@ def test_numpy_step_refuses_the_robust_barrier(sim):
                               np.zeros(3), 1e-3)
 
 
+def test_paced_loop_accounts_for_every_tick():
+    """A late call skips the ticks it overran, never past the last one: calls + skipped == ticks."""
+    import time
+
+    from fccbf_jax.realtime import paced_loop
+
+    seen = []
+
+    def work(k):
+        seen.append(k)
+        if k in (2, 8):  # overrun by 3.5 periods, the second time past the end of the run
+            time.sleep(3.5e-3)
+
+    s = paced_loop(work, ticks=10, period=1e-3)
+    assert seen[:3] == [0, 1, 2] and max(seen) < 10 and seen == sorted(seen)
+    assert s["missed"] >= 2 and s["calls"] == len(seen)
+    assert s["calls"] + s["skipped"] == 10, s
+
+
 @pytest.mark.slow
 def test_realtime_mujoco_example_headless(tmp_path):
     """examples/realtime_mujoco.py at 1 kHz wall clock for 3 s (robust barrier, not told K, 0.1 N noise).

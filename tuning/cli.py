@@ -26,6 +26,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--resume", action="store_true", help="continue from --out/checkpoint.npz (same options)")
     p.add_argument("--scenario", choices=("experiment", "simulation"), default="experiment",
                    help="paper scenario whose gains are the start (default: %(default)s, sec. VI: F_d = F_max = 10 N)")
+    p.add_argument("--robot", default="puma560", metavar="NAME|FILE.urdf",
+                   help="the arm: puma560 (default), panda, ur3, ur5, ur10 (optional example-robot-data "
+                        "package) or a URDF file with its default tool link")
     p.add_argument("--controller", choices=("fcscc_ndob", "fcscc"), default="fcscc_ndob",
                    help="fcscc_ndob: force from the observer; fcscc: force sensor (default: %(default)s)")
     p.add_argument("--metric", choices=("task", "torque"), default="task")
@@ -124,7 +127,7 @@ def main(argv=None) -> int:
         margin = (args.force_margin if args.force_margin is not None
                   else default_force_margin(fj_controllers[args.controller].force_source, args.noise, args.bias))
         problem = TuningProblem(
-            scenario=args.scenario, controller=args.controller, metric=args.metric,
+            scenario=args.scenario, robot=args.robot, controller=args.controller, metric=args.metric,
             distribution=StiffnessDistribution(args.k_low, args.k_high, args.k_dist), batch_size=args.batch,
             reference=args.reference, mismatch=args.mismatch, horizon=args.horizon,
             barrier_smoothing=args.smoothing, contact_smoothing=args.contact_smoothing,
@@ -217,7 +220,8 @@ def main(argv=None) -> int:
               baseline_name={"random": "random search", "cmaes": "CMA-ES"}.get(args.baseline, ""))
 
     doc = {
-        "format": FORMAT, "version": 1, "scenario": problem.scenario, "controller": config_to_dict(cfg),
+        "format": FORMAT, "version": 1, "scenario": problem.scenario, "robot": problem.robot,
+        "controller": config_to_dict(cfg),
         "params": params_to_dict(params["tuned"]),
         "initial": params_to_dict(params["paper"]),
         "readable": {n: describe(p) for n, p in params.items()},

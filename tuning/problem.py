@@ -38,7 +38,9 @@ RISKS = ("mean", "cvar", "max")
 class TuningProblem:
     """Everything that defines the loss (hashable: jitted functions are cached per problem).
 
-    ``scenario``: a paper scenario name (gains start from its values).
+    ``scenario``: a paper scenario name (gains start from its values);
+    ``robot``: the arm (a name of :data:`fccbf_jax.ROBOTS` or a URDF file with
+    its default tool), default the paper's Puma 560.
     ``controller``: ``"fcscc_ndob"`` (observer) or ``"fcscc"`` (force sensor).
     ``batch_size`` stiffnesses are drawn stratified from ``distribution``
     with ``seed`` (fixed across steps unless ``resample``). ``mismatch``: the
@@ -77,6 +79,7 @@ class TuningProblem:
     """
 
     scenario: str = "experiment"
+    robot: str = "puma560"
     controller: str = "fcscc_ndob"
     metric: str = "task"
     distribution: StiffnessDistribution = StiffnessDistribution()
@@ -148,7 +151,7 @@ class TuningProblem:
     # -- what the problem is built from -------------------------------------------------
     @functools.cached_property
     def scene(self) -> fj.Scenario:
-        return fj.paper_scenario(self.scenario)
+        return fj.paper_scenario(self.scenario, robot=self.robot)
 
     @property
     def config(self) -> ControllerConfig:
