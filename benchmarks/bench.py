@@ -195,8 +195,8 @@ def bench_mjx(batches, steps, log):
         import numpy as np
 
         import fccbf_jax as fj
-        from fccbf_jax.mjx_plant import load_mjcf, mjx_rollout
-        from fccbf_jax.mjx_scenarios import puma_mjx
+        from fccbf_jax.sim.mjx_plant import load_mjcf, mjx_rollout
+        from fccbf_jax.apps.mjx_scenarios import puma_mjx
     except ImportError as exc:
         log(f"baseline MJX plant: not run ({exc})")
         return {"error": f"not run: {exc}"}
@@ -225,6 +225,51 @@ def bench_mjx(batches, steps, log):
                 break
             out["batched"].append({"batch": b, "steps_per_s": b * steps / sec, "first_call_s": first})
             log(f"MJX plant batch {b:6d}: {b * steps / sec:.3g} steps/s ({steps} steps)")
+    return out
+
+
+def bench_arms(robots, steps, mjx_steps, log):
+    """Single-rollout speed of the analytic closed loop (NDOB-FCSCC, sec. V-like task, float64) on each arm,
+    and of MJX compiled from the same URDF (spring contact) beside it: steps/s and the ratio."""
+    import fccbf_jax as fj
+    from fccbf_jax.apps.reproduce import _run
+
+    out = {}
+    for name in robots:
+        try:
+            sc = fj.paper_scenario("simulation", robot=name)
+        except fj.ValidationError as exc:  # the optional example-robot-data is absent
+            log(f"arm {name}: not run ({exc})")
+            out[name] = {"error": f"not run: {exc}"}
+            continue
+        cfg, params = fj.CONTROLLERS["fcscc_ndob"], sc.params["fcscc_ndob"]
+        f = lambda: _run(sc.robot, params, sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0,  # noqa: E731
+                         config=cfg, steps=steps, dt=sc.dt).force_normal
+        t = time.perf_counter()
+        jax.block_until_ready(f())
+        first = time.perf_counter() - t
+        sec = _median_time(f, 3)
+        row = {"n_joints": sc.robot.n_joints, "steps_per_s": steps / sec, "first_call_s": first}
+        log(f"arm {name:8s} ({sc.robot.n_joints} joints) analytic: {steps / sec:.3g} steps/s "
+            f"(compile + first run {first:.1f} s)")
+        if name != "puma560":
+            try:
+                from fccbf_jax.robots.registry import urdf_path
+                from fccbf_jax.robots.urdf import mujoco_model
+                from fccbf_jax.sim.mjx_plant import mjx_arm, mjx_rollout
+
+                with open(urdf_path(name)) as fh:
+                    marm, _ = mjx_arm(mujoco_model(fh.read(), sc.robot, timestep=sc.dt))
+                g = jax.jit(lambda p: mjx_rollout(marm, p, sc.belief, sc.reference, sc.q0, sc.qd0, config=cfg,
+                                                  steps=mjx_steps, contact="spring", spring=sc.plant).force_normal)
+                jax.block_until_ready(g(params))
+                msec = _median_time(lambda: g(params), 1)
+                row.update(mjx_steps_per_s=mjx_steps / msec, analytic_over_mjx=(steps / sec) / (mjx_steps / msec))
+                log(f"arm {name:8s} MJX from the same URDF: {mjx_steps / msec:.3g} steps/s "
+                    f"(analytic / MJX = {row['analytic_over_mjx']:.1f})")
+            except ImportError as exc:
+                row["mjx_error"] = f"not run: {exc}"
+        out[name] = row
     return out
 
 
@@ -287,6 +332,18 @@ def to_markdown(r):
         lines.append(f"Baseline, MJX plant + the same JAX controller (float64, {mj['steps']} steps): " + "; ".join(cells) + ".")
     elif mj:
         lines.append(f"Baseline MJX plant: {mj.get('error')}.")
+    arms = r.get("arms", {})
+    if arms:
+        lines += ["", "Arms, single NDOB-FCSCC rollout (float64, sec. V-like task), analytic plant beside MJX compiled "
+                  "from the same URDF:", "", "| arm | joints | analytic (steps/s) | MJX (steps/s) | analytic / MJX |",
+                  "|---|---|---|---|---|"]
+        for name, a in arms.items():
+            if "steps_per_s" not in a:
+                lines.append(f"| {name} | - | {a.get('error', '-')} | - | - |")
+                continue
+            mjx_cell = f"{a['mjx_steps_per_s']:.3g}" if "mjx_steps_per_s" in a else a.get("mjx_error", "-")
+            ratio = f"{a['analytic_over_mjx']:.1f}" if "analytic_over_mjx" in a else "-"
+            lines.append(f"| {name} | {a['n_joints']} | {a['steps_per_s']:.3g} | {mjx_cell} | {ratio} |")
     return "\n".join(lines) + "\n"
 
 
@@ -307,10 +364,12 @@ def main(argv=None):
                     help="run on this one CPU core (all of JAX's threads too): the real-time setup of docs/realtime.md")
     ap.add_argument("--no-async-dispatch", action="store_true",
                     help="jax_cpu_enable_async_dispatch=False: a call runs on the calling thread (lower latency)")
-    ap.add_argument("--skip", default="", help="comma list of: rollout,projection,latency,paced,baseline,mjx")
+    ap.add_argument("--arms", default="puma560,panda,ur5", help="arms of the single-rollout comparison (default: "
+                    "%(default)s; the URDF arms need the optional example-robot-data)")
+    ap.add_argument("--skip", default="", help="comma list of: rollout,projection,latency,paced,baseline,mjx,arms")
     ap.add_argument("--only", default="", help="comma list of the parts to run (default: all but those in --skip)")
     args = ap.parse_args(argv)
-    parts = {"rollout", "projection", "latency", "paced", "baseline", "mjx"}
+    parts = {"rollout", "projection", "latency", "paced", "baseline", "mjx", "arms"}
     only = set(filter(None, args.only.split(",")))
     skip = set(filter(None, args.skip.split(","))) | ((parts - only) if only else set())
     if (only | skip) - parts:
@@ -327,7 +386,7 @@ def main(argv=None):
     if args.no_async_dispatch:
         jax.config.update("jax_cpu_enable_async_dispatch", False)
     jax.config.update("jax_enable_x64", True)
-    from fccbf_jax.reproduce import prepare_output_dir
+    from fccbf_jax.apps.reproduce import prepare_output_dir
 
     try:
         out = prepare_output_dir(args.out, args.force)
@@ -362,6 +421,8 @@ def main(argv=None):
         mjx_batches = ([int(b) for b in args.mjx_batches.split(",")] if args.mjx_batches else
                        [b for b in batches if b <= (65536 if gpu else 16)])
         r["baseline_mjx"] = bench_mjx(mjx_batches, args.mjx_steps, log)
+    if "arms" not in skip:
+        r["arms"] = bench_arms([a for a in args.arms.split(",") if a], args.steps, args.mjx_steps, log)
     save()
     md = to_markdown(r)
     (out / "results.md").write_text(md)

@@ -10,7 +10,7 @@ Variants (each fed the same recorded states of the paper's simulation run):
   computes the Puma 560's dynamics itself);
 * ``exported``: the joint-mode step exported with ``jax.export`` and called
   through ``fccbf_exported.py`` (jax only);
-* ``numpy``: :func:`fccbf_jax.numpy_step.numpy_controller_step` (task state in);
+* ``numpy``: :func:`fccbf_jax.deploy.numpy_step.numpy_controller_step` (task state in);
 * ``empty``: an AOT-compiled identity of the flat measurement, the floor of a
   compiled call from NumPy on this machine.
 """
@@ -29,7 +29,7 @@ VARIANTS = ("empty", "pytree", "flat_task", "flat_joint", "exported", "numpy")
 
 def _inputs(key, samples=256):
     import fccbf_jax as fj
-    from fccbf_jax.reproduce import _run
+    from fccbf_jax.apps.reproduce import _run
 
     sc = fj.paper_scenario("simulation")
     cfg, params = fj.CONTROLLERS[key], sc.params[key]
@@ -45,8 +45,8 @@ def _inputs(key, samples=256):
 def _callers(key, export_dir):
     """``{variant: (call(i) -> torque as NumPy)}`` cycling over recorded samples."""
     import fccbf_jax as fj
-    from fccbf_jax.numpy_step import numpy_controller_init, numpy_controller_step, numpy_params
-    from fccbf_jax.realtime import RealtimeController, flat_task_state, load_exported
+    from fccbf_jax.deploy.numpy_step import numpy_controller_init, numpy_controller_step, numpy_params
+    from fccbf_jax.deploy.realtime import RealtimeController, flat_task_state, load_exported
 
     sc, cfg, params, q, qd, f, tss = _inputs(key)
     m = len(q)
@@ -99,7 +99,7 @@ def _callers(key, export_dir):
 
 def bench_latency(calls: int, log, keys=("fcscc", "fcscc_ndob")) -> dict:
     """Median / p99 / p99.9 / max over ``calls`` calls of every variant, FCSCC and NDOB-FCSCC."""
-    from fccbf_jax.realtime import latency_stats
+    from fccbf_jax.deploy.realtime import latency_stats
 
     res = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -130,7 +130,7 @@ def bench_paced(seconds: float, log, variants=(("fcscc_ndob", "empty"), ("fcscc_
     """A 1 kHz loop paced by the wall clock for ``seconds`` per variant: missed deadlines and jitter."""
     from pathlib import Path
 
-    from fccbf_jax.realtime import paced_loop
+    from fccbf_jax.deploy.realtime import paced_loop
 
     res = {}
     with tempfile.TemporaryDirectory() as tmp:

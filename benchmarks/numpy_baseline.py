@@ -32,7 +32,7 @@ def run_numpy_mujoco(sc, key="fcscc_ndob", steps=3000):
     import mujoco
     import quadprog
 
-    from fccbf_jax.mjcf import arm_to_mjcf, mujoco_compatible
+    from fccbf_jax.robots.mjcf import arm_to_mjcf, mujoco_compatible
 
     arm = mujoco_compatible(sc.robot)
     m = mujoco.MjModel.from_xml_string(arm_to_mjcf(arm, timestep=sc.dt))

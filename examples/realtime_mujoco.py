@@ -51,9 +51,9 @@ def main(argv=None) -> int:
     jax.config.update("jax_enable_x64", True)
     import fccbf_jax as fj
     from fccbf_jax.files import prepare_output_dir, save_figure_atomic, write_text_atomic
-    from fccbf_jax.mjcf import arm_to_mjcf, mujoco_compatible
-    from fccbf_jax.realtime import RealtimeController, load_exported, paced_loop
-    from fccbf_jax.robust import default_force_margin
+    from fccbf_jax.robots.mjcf import arm_to_mjcf, mujoco_compatible
+    from fccbf_jax.deploy.realtime import RealtimeController, load_exported, paced_loop
+    from fccbf_jax.control.robust import default_force_margin
 
     try:
         if not (args.seconds > 0 and args.stiffness > 0 and args.noise >= 0 and 0 < args.belief[0] <= args.belief[1]):

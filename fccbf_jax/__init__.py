@@ -1,87 +1,122 @@
 """fccbf-jax: differentiable force-constrained safe compliance control in JAX.
 
-Pure, jittable building blocks (arm dynamics, contact, impedance law, FCCBF
-projection, disturbance observer) and one ``lax.scan`` rollout. See README.md.
+Pure, jittable building blocks and one ``lax.scan`` rollout, in four layers
+(see README.md, "Layout"):
+
+* :mod:`fccbf_jax.control`: the controller side (task-space state, impedance
+  law, FCCBF barrier and projection, disturbance observer, the controller's
+  init/step). It takes the robot's dynamic quantities as inputs and imports
+  no robot model.
+* :mod:`fccbf_jax.robots`: robot models (DH chains, kinematic trees from
+  URDF, the Puma 560, packaged arms, inverse kinematics, MJCF export).
+* :mod:`fccbf_jax.sim`: plants and rollouts (analytic and MJX), batches,
+  per-rollout measures.
+* :mod:`fccbf_jax.apps` (commands, paper scenarios, Monte Carlo, plots) and
+  :mod:`fccbf_jax.deploy` (the controller in a user's own 1 kHz loop).
+
+Shared by all: :mod:`~fccbf_jax.linalg`, :mod:`~fccbf_jax.environment`
+(surface models and contact laws), :mod:`~fccbf_jax.status`,
+:mod:`~fccbf_jax.validation`.
+
+The names below are imported on first use (PEP 562), so importing one layer
+(``import fccbf_jax.control``) loads only that layer.
 """
 
-from .robot import (
-    ArmDynamics,
-    Frames,
-    SerialArm,
-    arm_dynamics,
-    bias_forces,
-    forward_kinematics,
-    geometric_jacobian,
-    gravity_torques,
-    inverse_dynamics,
-    link_frames,
-    mass_matrix,
-)
-from .models import PUMA560_Q0, PUMA560_TABLE, puma560, serial_arm
-from .tree import KinematicTree, tree_dynamics, tree_frames, tree_from_dh
-from .urdf import load_urdf, parse_urdf_string
-from .robots import ROBOTS, load_robot
-from .task import (
-    TaskState,
-    analytic_jacobian,
-    analytic_jdot_qd,
-    pose_coordinates,
-    rotation_from_rpy,
-    rpy_from_rotation,
-    rpy_rate_matrix,
-    task_state,
-    task_state_from_geometric,
-)
-from .environment import (
-    PlaneContact,
-    compliance_coordinates,
-    contact_force,
-    horizontal_plane,
-    normal_force,
-    penetration,
-    soft_relu,
-    CONTACT_LAWS,
-    contact_law,
-)
-from .belief import EnvironmentBelief, exact_belief, interval_belief
-from .impedance import ImpedanceGains, NullSpaceGains, Reference, impedance_acceleration, impedance_torque, nullspace_torque
-from .fccbf import (
-    METRICS,
-    BarrierParams,
-    HalfSpace,
-    cbf_coefficients_from_poles,
-    cbf_poles,
-    fccbf_constraint,
-    project_halfspace,
-    projection_direction,
-)
-from .robust import fast_root, robust_constraint, stiffness_bound
-from .ndob import (
-    ObserverParams,
-    ObserverState,
-    observer_estimate,
-    observer_init,
-    observer_stability_margin,
-    observer_update,
-)
-from .controller import (
-    FORCE_SOURCES,
-    BARRIERS,
-    ControlOutput,
-    ControllerConfig,
-    ControllerParams,
-    ControllerState,
-    controller_init,
-    controller_step,
-)
-from . import status
-from .status import STATUS_BITS, describe_status
-from .rollout import INTEGRATORS, STATIC_ARGNAMES, JOINT_LIMIT, NONFINITE, SINGULAR_JACOBIAN, Trajectory, rollout
-from .validation import ValidationError
-from .scenarios import CONTROLLERS, SCENARIOS, Scenario, downward_reference, make_params, paper_scenario
-from .metrics import Measures, rollout_measures, summarize
-from .batch import ContactBatch, StiffnessDistribution, batch_rollout, contact_batch, mismatched_stiffness
-from .params_io import load_params
-from .realtime import RealtimeController, flat_task_state, paced_loop
+from __future__ import annotations
 
+import importlib
+
+#: module (inside fccbf_jax) -> the public names it provides here
+_EXPORTS = {
+    "robots.dh": (
+        "ArmDynamics", "Frames", "SerialArm", "arm_dynamics", "bias_forces", "forward_kinematics",
+        "geometric_jacobian", "gravity_torques", "inverse_dynamics", "link_frames", "mass_matrix",
+    ),
+    "robots.models": (
+        "PUMA560_Q0", "PUMA560_TABLE", "puma560", "serial_arm",
+    ),
+    "robots.tree": (
+        "KinematicTree", "tree_dynamics", "tree_frames", "tree_from_dh",
+    ),
+    "robots.urdf": (
+        "load_urdf", "parse_urdf_string",
+    ),
+    "robots.registry": (
+        "ROBOTS", "load_robot",
+    ),
+    "control.task": (
+        "TaskState", "analytic_jacobian", "analytic_jdot_qd", "pose_coordinates", "rotation_from_rpy",
+        "rpy_from_rotation", "rpy_rate_matrix", "task_state", "task_state_from_geometric",
+    ),
+    "environment": (
+        "PlaneContact", "compliance_coordinates", "contact_force", "horizontal_plane", "normal_force",
+        "penetration", "soft_relu", "CONTACT_LAWS", "contact_law",
+    ),
+    "control.belief": (
+        "EnvironmentBelief", "exact_belief", "interval_belief",
+    ),
+    "control.impedance": (
+        "ImpedanceGains", "NullSpaceGains", "Reference", "impedance_acceleration", "impedance_torque",
+        "nullspace_torque",
+    ),
+    "control.fccbf": (
+        "METRICS", "BarrierParams", "HalfSpace", "cbf_coefficients_from_poles", "cbf_poles",
+        "fccbf_constraint", "project_halfspace", "projection_direction",
+    ),
+    "control.robust": (
+        "fast_root", "robust_constraint", "stiffness_bound",
+    ),
+    "control.ndob": (
+        "ObserverParams", "ObserverState", "observer_estimate", "observer_init", "observer_update",
+    ),
+    "control.controller": (
+        "FORCE_SOURCES", "BARRIERS", "ControlOutput", "ControllerConfig", "ControllerParams",
+        "ControllerState", "controller_init", "controller_step",
+    ),
+    "status": (
+        "STATUS_BITS", "describe_status",
+    ),
+    "validation": (
+        "ValidationError",
+    ),
+    "sim.rollout": (
+        "INTEGRATORS", "STATIC_ARGNAMES", "JOINT_LIMIT", "NONFINITE", "SINGULAR_JACOBIAN", "Trajectory",
+        "rollout",
+    ),
+    "sim.metrics": (
+        "Measures", "rollout_measures", "summarize",
+    ),
+    "sim.batch": (
+        "ContactBatch", "StiffnessDistribution", "batch_rollout", "contact_batch", "mismatched_stiffness",
+    ),
+    "apps.scenarios": (
+        "CONTROLLERS", "SCENARIOS", "Scenario", "downward_reference", "make_params", "paper_scenario",
+    ),
+    "apps.params_io": (
+        "load_params",
+    ),
+    "deploy.realtime": (
+        "RealtimeController", "flat_task_state", "paced_loop",
+    ),
+}
+_WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
+_SUBMODULES = ("control", "robots", "sim", "apps", "deploy", "linalg", "environment", "status", "validation",
+               "struct", "files")
+
+__all__ = sorted(_WHERE) + list(_SUBMODULES)
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    if name in _WHERE:
+        value = getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)
+    elif name in _SUBMODULES:
+        value = importlib.import_module(f"{__name__}.{name}")
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

@@ -38,8 +38,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .struct import Struct
 from .linalg import dot, mtv, mv
+from .struct import Struct
 
 __all__ = [
     "PlaneContact",

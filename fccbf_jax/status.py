@@ -1,6 +1,6 @@
 """Status bits of one control sample and of a rollout.
 
-Every :class:`~fccbf_jax.controller.ControlOutput` carries ``status``, an
+Every :class:`~fccbf_jax.control.controller.ControlOutput` carries ``status``, an
 ``int32`` OR of the bits below, computed inside ``jit`` (nothing is printed or
 raised there); a rollout's ``Trajectory.status`` adds its own bits
 (``NONFINITE``, ``JOINT_LIMIT``). Test a bit with ``status & fj.status.HOLD``,

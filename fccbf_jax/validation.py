@@ -3,13 +3,13 @@
 Every public entry point that builds or runs a controller calls these on its
 concrete inputs; under ``jit``/``vmap``/``grad`` the values are tracers and the
 checks that need numbers are skipped (the rollout's ``status`` flags take over,
-see :mod:`fccbf_jax.rollout`). Shapes are always checked.
+see :mod:`fccbf_jax.sim.rollout`). Shapes are always checked.
 """
 
 from __future__ import annotations
 
-import numpy as np
 import jax
+import numpy as np
 
 __all__ = ["ValidationError", "check_rollout_inputs", "check_controller_params", "check_belief", "check_state",
            "check_observer_stability"]

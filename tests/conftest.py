@@ -10,9 +10,9 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 
 import fccbf_jax as fj  # noqa: E402
 
-#: One jitted rollout shared by every test (and by fccbf_jax.reproduce), so each
+#: One jitted rollout shared by every test (and by fccbf_jax.apps.reproduce), so each
 #: static configuration compiles once per session.
-from fccbf_jax.reproduce import _run as RUN  # noqa: E402,F401
+from fccbf_jax.apps.reproduce import _run as RUN  # noqa: E402,F401
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -36,7 +36,7 @@ def _release_compiled_code():
 @functools.lru_cache(maxsize=None)
 def paper_runs(scenario: str):
     """Trajectories, summaries and scenario of the reproduce job (cached)."""
-    from fccbf_jax.reproduce import run_scenario
+    from fccbf_jax.apps.reproduce import run_scenario
 
     sc, trajs, summ, _ = run_scenario(scenario, progress=lambda *_: None)
     return sc, trajs, summ

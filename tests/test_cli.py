@@ -3,7 +3,7 @@ from pathlib import Path
 
 import pytest
 
-from fccbf_jax.cli import main
+from fccbf_jax.apps.cli import main
 
 
 @pytest.mark.slow

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import fccbf_jax as fj
-from fccbf_jax.mjcf import arm_to_mjcf, mujoco_compatible
+from fccbf_jax.robots.mjcf import arm_to_mjcf, mujoco_compatible
 
 mujoco = pytest.importorskip("mujoco")
 

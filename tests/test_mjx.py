@@ -12,10 +12,10 @@ import pytest
 pytest.importorskip("mujoco.mjx")
 
 import fccbf_jax as fj  # noqa: E402
-from fccbf_jax.mjcf import arm_to_mjcf  # noqa: E402
-from fccbf_jax.mjx_plant import load_mjcf, mjx_rollout, mjx_task_state  # noqa: E402
-from fccbf_jax.mjx_scenarios import puma_mjx, ur5e_scenario  # noqa: E402
-from fccbf_jax.reproduce_mjx import _mjx_run  # noqa: E402
+from fccbf_jax.robots.mjcf import arm_to_mjcf  # noqa: E402
+from fccbf_jax.sim.mjx_plant import load_mjcf, mjx_rollout, mjx_task_state  # noqa: E402
+from fccbf_jax.apps.mjx_scenarios import puma_mjx, ur5e_scenario  # noqa: E402
+from fccbf_jax.apps.reproduce_mjx import _mjx_run  # noqa: E402
 from conftest import RUN  # noqa: E402
 
 
@@ -68,14 +68,14 @@ def test_closed_loop_with_spring_matches_analytic_plant(puma_spring):
 
 
 def test_shipped_ur5e_mjcf_is_generated_from_its_table():
-    from fccbf_jax.mjx_scenarios import UR5E_MJCF, ur5e
+    from fccbf_jax.apps.mjx_scenarios import UR5E_MJCF, ur5e
 
     text = open(UR5E_MJCF).read()
     assert text.split("-->\n", 1)[1] == arm_to_mjcf(ur5e(), timestep=1e-3)
 
 
 def test_fcscc_holds_the_limit_on_the_ur5e_in_mjx():
-    from fccbf_jax.mjx_scenarios import UR5E_MJCF
+    from fccbf_jax.apps.mjx_scenarios import UR5E_MJCF
 
     ur = ur5e_scenario()
     marm, _ = load_mjcf(UR5E_MJCF, "tool")  # any MJCF file and site name

@@ -15,10 +15,10 @@ import pytest
 import fccbf_jax as fj
 from conftest import RUN
 from fccbf_jax import ValidationError
-from fccbf_jax.batch import StiffnessDistribution, contact_batch, mismatched_stiffness
-from fccbf_jax.cli import main as fccbf_main
-from fccbf_jax.montecarlo import statistics
-from fccbf_jax.params_io import FORMAT, config_to_dict, load_params, params_to_dict
+from fccbf_jax.sim.batch import StiffnessDistribution, contact_batch, mismatched_stiffness
+from fccbf_jax.apps.cli import main as fccbf_main
+from fccbf_jax.apps.montecarlo import statistics
+from fccbf_jax.apps.params_io import FORMAT, config_to_dict, load_params, params_to_dict
 from tuning.cli import main as tune_main
 
 
@@ -168,7 +168,7 @@ def test_fccbf_tune_then_montecarlo_commands(tmp_path, capsys):
 
 
 def test_belief_modes_and_per_run_noise():
-    from fccbf_jax.montecarlo import draw_conditions, evaluate
+    from fccbf_jax.apps.montecarlo import draw_conditions, evaluate
 
     d = StiffnessDistribution(100.0, 2000.0)
     fixed = draw_conditions(64, model_stiffness=450.0, surface_offset_std=0.005, bias=0.2, noise_std=0.1)

@@ -1,4 +1,4 @@
-"""The controller in a user's 1 kHz loop: flat compiled step, export, NumPy reference (fccbf_jax.realtime)."""
+"""The controller in a user's 1 kHz loop: flat compiled step, export, NumPy reference (fccbf_jax.deploy.realtime)."""
 
 import functools
 import os
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 import fccbf_jax as fj
-from fccbf_jax.numpy_step import numpy_controller_init, numpy_controller_step, numpy_params
-from fccbf_jax.realtime import RealtimeController, flat_task_state
+from fccbf_jax.deploy.numpy_step import numpy_controller_init, numpy_controller_step, numpy_params
+from fccbf_jax.deploy.realtime import RealtimeController, flat_task_state
 
 
 @pytest.fixture(scope="module")
@@ -198,18 +198,19 @@ def test_paced_loop_accounts_for_every_tick():
     """A late call skips the ticks it overran, never past the last one: calls + skipped == ticks."""
     import time
 
-    from fccbf_jax.realtime import paced_loop
+    from fccbf_jax.deploy.realtime import paced_loop
 
     seen = []
 
     def work(k):
         seen.append(k)
-        if k in (2, 8):  # overrun by 3.5 periods, the second time past the end of the run
+        if k == 0 or k >= 8:  # overrun by 3.5 periods; the second time past the end of the run
             time.sleep(3.5e-3)
 
     s = paced_loop(work, ticks=10, period=1e-3)
-    assert seen[:3] == [0, 1, 2] and max(seen) < 10 and seen == sorted(seen)
-    assert s["missed"] >= 2 and s["calls"] == len(seen)
+    # (on a loaded machine other calls may be late too: only what holds in every case is asserted)
+    assert seen[0] == 0 and max(seen) < 10 and seen == sorted(set(seen))
+    assert s["missed"] >= 1 and s["skipped"] >= 3 and s["calls"] == len(seen)
     assert s["calls"] + s["skipped"] == 10, s
 
 

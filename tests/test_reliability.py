@@ -10,8 +10,8 @@ import pytest
 
 import fccbf_jax as fj
 from conftest import RUN
-from fccbf_jax.cli import main as fccbf_main
-from fccbf_jax.params_io import FORMAT, config_to_dict, load_params, params_to_dict
+from fccbf_jax.apps.cli import main as fccbf_main
+from fccbf_jax.apps.params_io import FORMAT, config_to_dict, load_params, params_to_dict
 
 
 @pytest.mark.parametrize("kw, match", [

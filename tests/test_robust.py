@@ -9,7 +9,7 @@ import pytest
 
 import fccbf_jax as fj
 from conftest import RUN
-from fccbf_jax.batch import contact_batch
+from fccbf_jax.sim.batch import contact_batch
 
 # at 1 kHz the sampled robust barrier overshoots F_max by a few 1e-3 relative
 # on the stiffest surfaces (README: held-out Monte Carlo); asserted with margin

@@ -51,10 +51,10 @@ def test_ndob_estimate_converges_to_true_force(sim, experiment):
 
 
 def test_literal_torque_metric_fails_on_the_puma(sim):
-    """The paper's Euclidean torque metric drives the arm away (README: QP metric)."""
+    """The paper's Euclidean torque metric drives the arm away and loses it (README: QP metric)."""
     _, _, summ = sim
     s = summ["fcscc_torque_metric"]
-    assert s["diverged"] or s["max_tangential_drift_m"] > 0.1 or s["max_violation_N"] > 1.0
+    assert s["diverged"] and s["max_tangential_drift_m"] > 0.1, s
     assert summ["fcscc"]["max_tangential_drift_m"] < 0.01
 
 

@@ -1,4 +1,4 @@
-"""Kinematic trees from URDF (fccbf_jax.tree, fccbf_jax.urdf) against the DH model, Pinocchio and MuJoCo C,
+"""Kinematic trees from URDF (fccbf_jax.robots.tree, fccbf_jax.robots.urdf) against the DH model, Pinocchio and MuJoCo C,
 and the operational-space controller of redundant arms."""
 
 import functools
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 import fccbf_jax as fj
-from fccbf_jax.tree import tree_from_dh
-from fccbf_jax.urdf import parse_urdf_string, urdf_for_mujoco
+from fccbf_jax.robots.tree import tree_from_dh
+from fccbf_jax.robots.urdf import parse_urdf_string, urdf_for_mujoco
 
 def _have(dist):
     try:
@@ -139,7 +139,7 @@ def test_branched_tree_against_pinocchio():
 def test_urdf_arm_against_pinocchio(name):
     import pinocchio as pin
 
-    from fccbf_jax.robots import load_robot, urdf_path
+    from fccbf_jax.robots.registry import load_robot, urdf_path
 
     tree = load_robot(name)
     assert tree.n_joints == {"panda": 7, "ur5": 6}[name]
@@ -152,7 +152,7 @@ def test_urdf_arm_against_pinocchio(name):
 def test_urdf_arm_against_mujoco(name):
     """MuJoCo C compiling the same URDF (its fingers free but at rest): M, C qd + G, J and FK agree."""
     mujoco = pytest.importorskip("mujoco")
-    from fccbf_jax.robots import load_robot, urdf_path
+    from fccbf_jax.robots.registry import load_robot, urdf_path
 
     tree = load_robot(name)
     with open(urdf_path(name)) as fh:
@@ -275,3 +275,25 @@ def test_operational_space_control_of_a_redundant_arm():
     # a redundant arm without posture gains: a clear error
     with pytest.raises(fj.ValidationError, match="params.nullspace"):
         fj.controller_step(params.replace(nullspace=None), belief, cfg, state, ts, ref, force, 1e-3)
+
+
+@needs_erd
+def test_panda_ndob_fcscc_holds_the_limit_with_a_bounded_posture():
+    """The sec. V-like task on the 7-joint Panda (start pose by inverse kinematics, operational-space NDOB-FCSCC
+    told the true stiffness): the force stays within 1.001 F_max, the null-space posture holds, no joint limit."""
+    from conftest import RUN
+
+    sc = fj.paper_scenario("simulation", robot="panda")
+    assert sc.robot.n_joints == 7
+    pose = np.asarray(sc.robot.forward_kinematics(sc.q0))
+    np.testing.assert_allclose(pose[2, 3], float(sc.plant.origin[2]) + 0.1, atol=1e-8)  # 0.1 m above the surface
+    tr = RUN(sc.robot, sc.params["fcscc_ndob"], sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0,
+             config=fj.CONTROLLERS["fcscc_ndob"], steps=sc.steps, dt=sc.dt)
+    f = np.asarray(tr.force_normal)
+    bits = int(np.bitwise_or.reduce(np.asarray(tr.status)))
+    assert f.max() <= 1.001 * sc.force_max, f.max()
+    assert abs(f[-1] - sc.force_desired) < 0.01 * sc.force_desired
+    assert not bits & (fj.JOINT_LIMIT | fj.NONFINITE), fj.describe_status(bits)
+    # the joints the task does not need (1, 3, 5, 7 of this posture) stay at the posture
+    drift = np.abs(np.asarray(tr.q) - np.asarray(sc.q0)).max(axis=0)
+    assert drift[[0, 2, 4, 6]].max() < 0.02, drift

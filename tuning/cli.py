@@ -104,10 +104,10 @@ def main(argv=None) -> int:
 
     from fccbf_jax import CONTROLLERS as fj_controllers
     from fccbf_jax import ValidationError
-    from fccbf_jax.robust import default_force_margin
-    from fccbf_jax.batch import StiffnessDistribution
-    from fccbf_jax.montecarlo import format_table, monte_carlo, plot_monte_carlo
-    from fccbf_jax.params_io import FORMAT, config_to_dict, params_to_dict
+    from fccbf_jax.control.robust import default_force_margin
+    from fccbf_jax.sim.batch import StiffnessDistribution
+    from fccbf_jax.apps.montecarlo import format_table, monte_carlo, plot_monte_carlo
+    from fccbf_jax.apps.params_io import FORMAT, config_to_dict, params_to_dict
     from fccbf_jax.files import check_output_dir, prepare_output_dir, write_text_atomic
 
     from .costs import CostWeights

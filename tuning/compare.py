@@ -55,7 +55,7 @@ REPORT_TIMES = (30, 60, 120, 180, 300, 600)
 def make_problem(name: str, **overrides):
     """A :class:`~tuning.problem.TuningProblem` preset (see the module docstring)."""
     from fccbf_jax import ValidationError
-    from fccbf_jax.robust import default_force_margin
+    from fccbf_jax.control.robust import default_force_margin
 
     from .params import GROUPS
     from .problem import TuningProblem
@@ -267,7 +267,7 @@ def write_params_files(problem, doc, out) -> list:
     import jax.numpy as jnp
 
     from fccbf_jax.files import write_text_atomic
-    from fccbf_jax.params_io import FORMAT, config_to_dict, params_to_dict
+    from fccbf_jax.apps.params_io import FORMAT, config_to_dict, params_to_dict
 
     if problem.knots:
         return []

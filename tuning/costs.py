@@ -1,5 +1,5 @@
 """Tuning costs: weighted, dimensionless terms of one rollout's
-:class:`fccbf_jax.metrics.Measures` (the figures the Monte Carlo reports).
+:class:`fccbf_jax.sim.metrics.Measures` (the figures the Monte Carlo reports).
 
 Each term is normalised so that the weights compare (all in seconds unless
 said)::

@@ -47,7 +47,7 @@ def plot_loss(history, baseline, path, weights=None, baseline_name="random searc
 
 def plot_before_after(heldout, path, names=("paper", "tuned")):
     """Held-out force traces of two gain sets, coloured by plant stiffness."""
-    from fccbf_jax.montecarlo import TRACE_EVERY
+    from fccbf_jax.apps.montecarlo import TRACE_EVERY
 
     plt = _plt()
     names = [n for n in names if n in heldout["traces"]]

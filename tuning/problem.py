@@ -3,7 +3,7 @@ conditions, and a cost; its loss and gradient are built once and shared.
 
 The loss is a risk measure (``risk``: the mean, the CVaR of the worst
 ``cvar_alpha`` fraction, or the worst run) over the batch of
-:func:`tuning.costs.total_cost` of :func:`fccbf_jax.rollout` (through
+:func:`tuning.costs.total_cost` of :func:`fccbf_jax.sim.rollout` (through
 :func:`fccbf_jax.batch_rollout`, vmapped over stiffness: one compiled call
 for the whole batch), with the force limit of the cost ``limit_margin`` N
 below ``F_max`` if the user asks for a margin. Gradients are taken
@@ -23,8 +23,8 @@ import numpy as np
 
 import fccbf_jax as fj
 from fccbf_jax import ValidationError
-from fccbf_jax.batch import StiffnessDistribution, batch_measures, batch_rollout, contact_batch, mismatched_stiffness
-from fccbf_jax.controller import ControllerConfig
+from fccbf_jax.sim.batch import StiffnessDistribution, batch_measures, batch_rollout, contact_batch, mismatched_stiffness
+from fccbf_jax.control.controller import ControllerConfig
 
 from .costs import TERMS, CostWeights, cost_terms, total_cost
 from .params import DEFAULT_GROUPS, GROUPS, decode, decode_schedule, encode
@@ -57,7 +57,7 @@ class TuningProblem:
     constant, so gradients are exact only where damping is off (the
     finite-difference tests run with ``singular_damping=0``).
 
-    What the controller is told (:mod:`fccbf_jax.belief`): ``barrier``
+    What the controller is told (:mod:`fccbf_jax.control.belief`): ``barrier``
     (``"paper"`` or ``"robust"``); ``model_stiffness`` (one fixed belief for
     every training surface, N/m; ``None``: the true one, or ``mismatch``);
     ``belief_interval`` (the robust barrier's ``[K_lo, K_hi]``; ``None``: the
@@ -128,7 +128,7 @@ class TuningProblem:
         object.__setattr__(self, "belief_interval", tuple(float(x) for x in self.belief_interval))
         if self.belief_offset is None:
             object.__setattr__(self, "belief_offset", 3.0 * float(self.surface_offset_std))
-        from fccbf_jax.montecarlo import check_draws
+        from fccbf_jax.apps.montecarlo import check_draws
 
         check_draws(self.batch_size, self.noise_std, self.mismatch, model_stiffness=self.model_stiffness,
                     surface_offset_std=self.surface_offset_std, bias=self.bias, belief_interval=self.belief_interval,

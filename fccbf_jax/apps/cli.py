@@ -1,0 +1,290 @@
+"""Command line: ``fccbf-jax reproduce`` (also ``python -m fccbf_jax``)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+
+def _enable_x64(dtype: str):
+    import jax
+
+    jax.config.update("jax_enable_x64", dtype == "float64")
+
+
+def _robot(args):
+    """``"puma560"`` (the paper's arm and start) or the model that ``--robot``/``--tool`` name."""
+    if args.robot == "puma560" and args.tool is None:
+        return "puma560"
+    from ..robots.registry import load_robot
+
+    return load_robot(args.robot, args.tool)
+
+
+def _add_robot_args(p):
+    p.add_argument("--robot", default="puma560", metavar="NAME|FILE.urdf",
+                   help="puma560 (default), panda, ur3, ur5, ur10 (URDFs of the optional example-robot-data "
+                        "package), or a URDF file; the start pose above the surface is found by inverse kinematics")
+    p.add_argument("--tool", default=None, metavar="FRAME", help="tool link of the URDF (default: the arm's flange "
+                                                                   "or TCP; required with a URDF file)")
+
+
+def _cmd_reproduce(args) -> int:
+    _enable_x64(args.dtype)
+    import jax.numpy as jnp
+
+    from ..files import check_output_dir
+    from ..validation import ValidationError
+    from .reproduce import format_table, reproduce
+
+    scenarios = ("simulation", "experiment") if args.scenario == "all" else (args.scenario,)
+    outs = {name: (args.out if len(scenarios) == 1 else f"{args.out}/{name}") for name in scenarios}
+    try:  # every output folder is checked before anything is computed or written
+        if args.k_interval is not None:
+            lo, hi = args.k_interval
+            if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo <= hi):
+                raise ValidationError(f"--k-interval: accepted is 0 < LOW <= HIGH (N/m), got {lo} {hi}")
+            if args.barrier != "robust":
+                raise ValidationError("--k-interval: only the robust barrier uses it (add --barrier robust)")
+        for out in outs.values():
+            check_output_dir(out, args.force)
+        robot = _robot(args)
+    except (ValidationError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for name, out in outs.items():
+        print(f"[{name}] {getattr(robot, 'name', robot)}: rolling out 3 controllers x 2 metrics (3 s at 1 kHz, {args.barrier} barrier), writing {out}")
+        res = reproduce(name, out, force=args.force, metric=args.metric, dtype=getattr(jnp, args.dtype),
+                        barrier=args.barrier, interval=args.k_interval, robot=robot)
+        print(format_table(res["all"]))
+        print(f"wrote {res['out']}/summary.json, metrics.json and figures")
+    return 0
+
+
+def _cmd_mjx(args) -> int:
+    _enable_x64("float64")
+    from .reproduce_mjx import run_mjx
+
+    print(f"MJX plants, {args.steps} steps at 1 kHz, {args.barrier} barrier, writing {args.out} "
+          "(MJX on a CPU takes minutes)")
+    try:
+        if args.steps < 1:
+            raise ValueError(f"--steps: accepted range is >= 1, got {args.steps}")
+        if args.robot != "puma560" or args.tool is not None:
+            from .reproduce_mjx import run_mjx_arm
+
+            run_mjx_arm(args.robot, args.out, force=args.force, steps=args.steps, tool=args.tool)
+        else:
+            run_mjx(args.out, force=args.force, steps=args.steps, barrier=args.barrier)
+    except (FileExistsError, ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {args.out}/mjx_summary.json and mjx_forces.png")
+    return 0
+
+
+def _json_safe(x):
+    """``NaN`` and ``+-inf`` become ``null`` (valid JSON for every reader; documented in the README)."""
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, (float, np.floating)):
+        return float(x) if np.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+def _cmd_montecarlo(args) -> int:
+    _enable_x64("float64")
+    import json
+
+    import jax.numpy as jnp
+
+    from ..control.robust import default_force_margin
+    from ..sim.batch import StiffnessDistribution
+    from ..validation import (
+        ValidationError,
+        check_controller_params,
+        check_observer_stability,
+    )
+    from .montecarlo import check_draws, format_table, monte_carlo, plot_monte_carlo
+    from .params_io import config_to_dict, load_params
+    from .reproduce import prepare_output_dir, write_text_atomic
+    from .scenarios import CONTROLLERS, paper_scenario
+
+    try:
+        dist = StiffnessDistribution(args.k_low, args.k_high, args.k_dist)
+        interval = (args.belief_k_low if args.belief_k_low is not None else args.k_low,
+                    args.belief_k_high if args.belief_k_high is not None else args.k_high)
+        offset = args.belief_surface_offset if args.belief_surface_offset is not None else 3.0 * args.surface_offset_std
+        law_exp = args.law_exponent if args.law_exponent is not None else (1.0 if args.contact == "spring" else 1.5)
+        check_draws(args.n, args.noise, args.mismatch, model_stiffness=args.model_stiffness,
+                    surface_offset_std=args.surface_offset_std, bias=args.bias, belief_interval=interval,
+                    belief_offset=offset, law=args.contact, law_exponent=law_exp, steps=args.steps,
+                    reference=args.reference, reference_depth=args.reference_depth)
+        if args.chunk < 1:
+            raise ValidationError(f"--chunk: accepted range is >= 1, got {args.chunk}")
+        if args.params:
+            params, config, doc = load_params(args.params)
+            scenario_name = args.scenario or doc.get("scenario", "experiment")
+            if args.controller and args.controller != ("fcscc_ndob" if config.force_source == "observer" else "fcscc"):
+                raise ValidationError(f"--controller {args.controller}: the params file is for {config.label}")
+        else:
+            scenario_name = args.scenario or "experiment"
+            key = args.controller or "fcscc_ndob"
+            params, config, doc = None, CONTROLLERS[key], None
+        if args.label in ("paper", "paper_told_K"):
+            raise ValidationError(f"--label: {args.label!r} is the name of a baseline column; choose another")
+        if doc is not None and args.robot == "puma560" and args.tool is None and doc.get("robot", "puma560") != "puma560":
+            args.robot = doc["robot"]  # the arm the params were tuned for
+        scenario = paper_scenario(scenario_name, robot=_robot(args))
+        key = "fcscc_ndob" if config.force_source == "observer" else "fcscc"
+        paper_params = scenario.params[key]
+        if params is None:
+            params = paper_params
+        barrier = args.barrier or (config.barrier if doc is not None else "robust")
+        margin = (args.force_margin if args.force_margin is not None
+                  else default_force_margin(config.force_source, args.noise, args.bias))
+        # a robust params file keeps its (tuned) margin unless --force-margin overrides it
+        file_margin = doc is not None and config.barrier == "robust" and args.force_margin is None
+        config = config.replace(barrier=barrier, singular_damping=args.singular_damping)
+        if barrier == "robust" and not file_margin:
+            params = params.replace(barrier=params.barrier.replace(force_margin=jnp.asarray(margin, params.barrier.a.dtype)))
+        check_controller_params(params, scenario.robot.n_joints)
+        if config.force_source == "observer":
+            check_observer_stability(scenario.robot, params, scenario.q0, scenario.dt)
+        out = prepare_output_dir(args.out, args.force)
+    except (ValidationError, FileExistsError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    paper_cfg = config.replace(barrier="paper")
+    candidates = {"paper": (paper_params, paper_cfg)}
+    label = args.label or ("robust" if barrier == "robust" and doc is None else ("tuned" if doc is not None else None))
+    if label is not None:
+        candidates[label] = (params, config)
+    if args.exact_baseline:
+        candidates["paper_told_K"] = (paper_params, paper_cfg, True)
+    print(f"Monte Carlo: {args.n} held-out runs x {len(candidates)} candidates on scenario {scenario.name!r}, "
+          f"controller {config.label}, writing {out}")
+    try:
+        res = monte_carlo(scenario, candidates, args.n, seed=args.seed, distribution=dist, steps=args.steps,
+                          chunk=args.chunk, mismatch=args.mismatch, model_stiffness=args.model_stiffness,
+                          surface_offset_std=args.surface_offset_std, noise_std=args.noise, bias=args.bias,
+                          belief_interval=interval, belief_offset=offset, law=args.contact, law_exponent=law_exp,
+                          reference=args.reference, reference_depth=args.reference_depth)
+    except ValidationError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    table = format_table(res)
+    print(table)
+    keys = ("n", "seed", "steps", "reference", "reference_depth_m", "belief", "model_stiffness_N_per_m", "mismatch",
+            "noise_std_N", "bias_N", "surface_offset_std_m", "belief_interval_N_per_m", "belief_surface_offset_m",
+            "contact_law", "law_exponent", "force_max_N", "distribution", "exact", "barrier", "stats")
+    doc_out = {k: res[k] for k in keys}
+    doc_out.update(params_file=str(args.params) if args.params else None, scenario=scenario.name,
+                   robot=scenario.robot.name,
+                   controller=config_to_dict(config), force_margin_N=float(params.barrier.force_margin),
+                   per_run={nm: {k: v.tolist() for k, v in m.items()} for nm, m in res["measures"].items()})
+    write_text_atomic(out / "montecarlo.json", json.dumps(_json_safe(doc_out), indent=1, allow_nan=False) + "\n")
+    write_text_atomic(out / "montecarlo.md", table)
+    plot_monte_carlo(res, out / "montecarlo.png",
+                     title=f"{scenario.robot.name}, {scenario.name}, {config.label}: " + " vs ".join(candidates))
+    print(f"wrote {out}/montecarlo.json, montecarlo.md and montecarlo.png")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="fccbf-jax", description="Force-constrained safe compliance control in JAX.")
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("reproduce", help="reproduce the paper's simulation (sec. V) or experiment (sec. VI)")
+    r.add_argument("--scenario", choices=("simulation", "experiment", "all"), default="simulation")
+    _add_robot_args(r)
+    r.add_argument("--out", default="fccbf-out/reproduce",
+                   help="output folder (default: %(default)s); an existing non-empty folder is refused")
+    r.add_argument("--force", action="store_true", help="write into an existing non-empty --out folder")
+    r.add_argument("--metric", choices=("task", "torque"), default="task",
+                   help="QP metric of the summary's FCSCC runs (the other one is run too, for metrics.json)")
+    r.add_argument("--dtype", choices=("float64", "float32"), default="float64")
+    r.add_argument("--barrier", choices=("paper", "robust"), default="paper",
+                   help="the FCSCC runs' barrier (default: %(default)s, the reproduction)")
+    r.add_argument("--k-interval", type=float, nargs=2, metavar=("LOW", "HIGH"), default=None,
+                   help="the stiffness interval told to the robust barrier, N/m (default: the true stiffness)")
+    r.set_defaults(func=_cmd_reproduce)
+    m = sub.add_parser("mjx", help="the controllers on MuJoCo MJX plants (spring, MuJoCo contact, UR5e)")
+    m.add_argument("--out", default="fccbf-out/mjx")
+    m.add_argument("--force", action="store_true")
+    m.add_argument("--steps", type=int, default=3000)
+    _add_robot_args(m)
+    m.add_argument("--barrier", choices=("paper", "robust"), default="paper",
+                   help="the FCSCC runs' barrier; robust: told K in [100, 1000] N/m (Puma), [200, 2000] (UR5e)")
+    m.set_defaults(func=_cmd_mjx)
+    mc = sub.add_parser("montecarlo", help="held-out Monte Carlo over surfaces: the paper's barrier vs the robust one "
+                        "(or a params file), with what the controller is told set by the belief options")
+    mc.add_argument("--params", default=None, help="params JSON (as written by fccbf-tune); default: the scenario's "
+                    "paper gains")
+    mc.add_argument("--scenario", choices=("experiment", "simulation"), default=None,
+                    help="paper scenario (default: the params file's, else experiment)")
+    mc.add_argument("--controller", choices=("fcscc", "fcscc_ndob"), default=None,
+                    help="force sensor or NDOB (default: the params file's, else fcscc_ndob)")
+    mc.add_argument("--barrier", choices=("paper", "robust"), default=None,
+                    help="barrier of the candidate column (default: the params file's, else robust); the paper's "
+                         "barrier with the paper's gains is always beside it")
+    _add_robot_args(mc)
+    mc.add_argument("--n", type=int, default=256, help="held-out runs (default: %(default)s)")
+    mc.add_argument("--seed", type=int, default=12345, help="seed of the held-out draws (fccbf-tune trains on seed 0)")
+    mc.add_argument("--k-low", type=float, default=100.0, help="plant stiffness range, N/m (default: 100-2000)")
+    mc.add_argument("--k-high", type=float, default=2000.0)
+    mc.add_argument("--k-dist", choices=("log-uniform", "uniform"), default="log-uniform")
+    mc.add_argument("--contact", choices=("spring", "hertz", "hunt-crossley"), default="spring",
+                    help="the plant's contact law (stiffness = equivalent linear stiffness at F_d); the controller "
+                         "keeps its linear model")
+    b = mc.add_argument_group("what the controller is told (default: the true stiffness of every surface)")
+    b.add_argument("--model-stiffness", type=float, default=None,
+                   help="one fixed stiffness belief for every surface, N/m (the case a robot meets)")
+    b.add_argument("--mismatch", type=float, default=0.0,
+                   help="belief = true stiffness x (1 + U(-m, m)), 0 <= m < 1")
+    b.add_argument("--belief-k-low", type=float, default=None,
+                   help="the robust barrier's stated interval, N/m (default: --k-low .. --k-high)")
+    b.add_argument("--belief-k-high", type=float, default=None)
+    b.add_argument("--belief-surface-offset", type=float, default=None,
+                   help="the robust barrier's bound on the surface position error, m (default: 3 x --surface-offset-std)")
+    b.add_argument("--law-exponent", type=float, default=None,
+                   help="the robust barrier's bound p_max on d log F / d log s (default: 1 for spring, 1.5 otherwise)")
+    mc.add_argument("--surface-offset-std", type=float, default=0.0,
+                    help="true surface position error along the normal, std in m (default: 0)")
+    mc.add_argument("--noise", type=float, default=0.0, help="force-sensor noise std, N per axis per sample "
+                    "(affects sensor-based controllers only)")
+    mc.add_argument("--bias", type=float, default=0.0, help="force-sensor bias: each run's is U(-B, B) N per axis")
+    mc.add_argument("--force-margin", type=float, default=None,
+                    help="the robust barrier's force margin, N (default: 0.5 x --noise + --bias with a sensor, "
+                         "0 with the NDOB)")
+    mc.add_argument("--reference", choices=("per_stiffness", "fixed", "depth"), default="per_stiffness",
+                    help="reference at the F_d position of the believed stiffness, the scenario's, or "
+                         "--reference-depth past the believed surface")
+    mc.add_argument("--reference-depth", type=float, default=None, help="m past the believed surface (--reference depth)")
+    mc.add_argument("--exact-baseline", action="store_true",
+                    help="add a column: the paper's barrier given each surface's true stiffness and position")
+    mc.add_argument("--singular-damping", type=float, default=0.05,
+                    help="damped least squares near singularities, lambda_max (0 = exact J^-1; default: %(default)s)")
+    mc.add_argument("--steps", type=int, default=None, help="horizon (default: the scenario's 3000)")
+    mc.add_argument("--chunk", type=int, default=256, help="runs per compiled vmapped call")
+    mc.add_argument("--label", default=None, help="name of the candidate column (default: robust, or tuned with --params)")
+    mc.add_argument("--out", default="fccbf-out/montecarlo")
+    mc.add_argument("--force", action="store_true", help="write into an existing non-empty --out folder")
+    mc.set_defaults(func=_cmd_montecarlo)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,384 @@
+"""Batched Monte Carlo over contact conditions (``fccbf-jax montecarlo``).
+
+Draws held-out surfaces (stiffness, optionally position error and contact
+law) and what the controller believes about them (:class:`Conditions`), rolls
+every candidate out on the *same* draws in one compiled vmapped call per
+chunk, and reports per candidate: divergent runs, peak force mean / 95th
+percentile / max, the probability of exceeding ``F_max`` (and ``1.02 F_max``),
+the CVaR of the overshoot ``peak - F_max``, and the force-tracking error
+(integrated ``|F - F_d|`` from first contact, :func:`~fccbf_jax.sim.metrics.rollout_measures`).
+
+Belief modes (:data:`BELIEF_MODES`), what the controller is told:
+
+* ``"exact"``: each run's true stiffness (and surface position: offsets are
+  then zero) -- the best case, not what a robot meets;
+* ``"mismatch"``: the true stiffness times ``1 + U(-m, m)``;
+* ``"fixed"``: one stiffness for every surface (``model_stiffness``) -- the
+  case a robot meets.
+
+Whatever the mode, the robust barrier is given only the interval
+``belief_interval`` and the offset bound ``belief_offset``. Sensor noise
+(``noise_std``, N per axis and sample) and bias (``bias``, N: each run's
+constant bias is ``U(-bias, bias)`` per axis) are drawn per chunk from
+per-run keys, so memory stays bounded and the draws do not depend on the
+chunk size.
+"""
+
+from __future__ import annotations
+
+import time
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..environment import CONTACT_LAWS
+from ..files import save_figure_atomic
+from ..sim.batch import (
+    REFERENCE_MODES,
+    StiffnessDistribution,
+    batch_measures,
+    batch_rollout,
+    contact_batch,
+    mismatched_stiffness,
+)
+from ..validation import ValidationError
+
+__all__ = ["BELIEF_MODES", "Conditions", "check_draws", "draw_conditions", "evaluate", "statistics", "monte_carlo",
+           "format_table", "plot_monte_carlo"]
+
+TRACE_EVERY = 10  # keep every 10th force sample of the traced runs (10 ms at 1 kHz)
+BELIEF_MODES = ("exact", "mismatch", "fixed")
+
+
+class Conditions(NamedTuple):
+    """Held-out draws. ``plant_stiffness``, ``model_stiffness``,
+    ``surface_offset`` (m, true surface deeper than believed if > 0): ``(n,)``;
+    ``bias``: ``(n, 3)`` sensor bias (N); ``noise_key``, ``noise_std``: the
+    sensor noise, drawn per run from ``fold_in(noise_key, run)``; and the
+    settings that shape the batch."""
+
+    plant_stiffness: jax.Array
+    model_stiffness: jax.Array
+    surface_offset: jax.Array
+    bias: jax.Array
+    noise_key: jax.Array
+    noise_std: float
+    belief_interval: tuple
+    belief_offset: float
+    law: str
+    law_exponent: float
+    reference: str
+    reference_depth: float | None
+
+    @property
+    def n(self) -> int:
+        return int(self.plant_stiffness.shape[0])
+
+
+@partial(jax.jit, static_argnames=("config", "steps", "n_traces", "noisy"))
+def _evaluate_chunk(robot, params, batch, q0, qd0, runs, noise_key, noise_std, bias, dt, *, config, steps,
+                    n_traces, noisy):
+    noise = None
+    if noisy:
+        dtype = q0.dtype
+        white = jax.vmap(lambda i: jax.random.normal(jax.random.fold_in(noise_key, i), (steps, 3), dtype))(runs)
+        noise = noise_std * white + bias[:, None, :]
+    traj = batch_rollout(robot, params, batch, q0, qd0, config=config, steps=steps, force_noise=noise, dt=dt)
+    meas = batch_measures(traj, batch, params.barrier.force_max, dt)
+    return meas, traj.force_normal[:n_traces, ::TRACE_EVERY]
+
+
+def _finite_number(name, x, low=None, low_inclusive=True, high=None):
+    x = float(x)
+    ok = np.isfinite(x) and (low is None or (x >= low if low_inclusive else x > low)) and (high is None or x < high)
+    if not ok:
+        lo = "" if low is None else (f">= {low}" if low_inclusive else f"> {low}")
+        hi = "" if high is None else f"< {high}"
+        raise ValidationError(f"{name}: accepted range is {' and '.join(r for r in (lo, hi) if r) or 'finite'}, got {x}")
+
+
+def check_draws(n, noise_std=0.0, mismatch=0.0, *, model_stiffness=None, surface_offset_std=0.0, bias=0.0,
+                belief_interval=None, belief_offset=0.0, law="spring", law_exponent=1.0, steps=None,
+                reference="per_stiffness", reference_depth=None):
+    """Refuse bad draw settings before anything runs or is written."""
+    if int(n) != n or int(n) < 1:
+        raise ValidationError(f"n (runs): accepted range is an integer >= 1, got {n}")
+    if steps is not None and (int(steps) != steps or int(steps) < 1):
+        raise ValidationError(f"steps: accepted range is an integer >= 1, got {steps}")
+    _finite_number("noise_std (N)", noise_std, 0.0)
+    _finite_number("stiffness mismatch (relative)", mismatch, 0.0, high=1.0)
+    _finite_number("surface_offset_std (m)", surface_offset_std, 0.0)
+    _finite_number("bias (N)", bias, 0.0)
+    _finite_number("belief surface offset (m)", belief_offset, 0.0)
+    _finite_number("law_exponent (p_max)", law_exponent, 1.0)
+    if model_stiffness is not None:
+        _finite_number("model_stiffness (N/m)", model_stiffness, 0.0, low_inclusive=False)
+        if mismatch > 0:
+            raise ValidationError("model_stiffness and mismatch: give one belief mode, not both")
+    if belief_interval is not None:
+        lo, hi = belief_interval
+        _finite_number("belief stiffness low (N/m)", lo, 0.0, low_inclusive=False)
+        _finite_number("belief stiffness high (N/m)", hi, 0.0, low_inclusive=False)
+        if lo > hi:
+            raise ValidationError(f"belief stiffness interval: accepted is 0 < low <= high, got low={lo} > high={hi}")
+    if law not in CONTACT_LAWS:
+        raise ValidationError(f"contact law: accepted values are {tuple(CONTACT_LAWS)}, got {law!r}")
+    if reference not in REFERENCE_MODES:
+        raise ValidationError(f"reference: accepted values are {REFERENCE_MODES}, got {reference!r}")
+    if (reference == "depth") != (reference_depth is not None):
+        raise ValidationError("--reference-depth: give it (m, > 0) exactly with reference 'depth'")
+    if reference_depth is not None:
+        _finite_number("--reference-depth (m)", reference_depth, 0.0, low_inclusive=False)
+
+
+def draw_conditions(n, *, seed=12345, distribution=None, mismatch=0.0, model_stiffness=None, surface_offset_std=0.0,
+                    noise_std=0.0, bias=0.0, belief_interval=None, belief_offset=None, law="spring",
+                    law_exponent=1.0, reference="per_stiffness", reference_depth=None, dtype=None) -> Conditions:
+    """Held-out draws (see the module docstring for the belief modes).
+
+    ``belief_interval`` defaults to the distribution's range and
+    ``belief_offset`` to ``3 surface_offset_std``.
+    """
+    distribution = distribution or StiffnessDistribution()
+    if belief_offset is None:
+        belief_offset = 3.0 * float(surface_offset_std)
+    if belief_interval is None:
+        belief_interval = (distribution.low, distribution.high)
+    check_draws(n, noise_std, mismatch, model_stiffness=model_stiffness, surface_offset_std=surface_offset_std,
+                bias=bias, belief_interval=belief_interval, belief_offset=belief_offset, law=law,
+                law_exponent=law_exponent, reference=reference, reference_depth=reference_depth)
+    dtype = dtype or jnp.result_type(float)
+    k1, k2, k3, k4, k5 = jax.random.split(jax.random.key(seed), 5)
+    k = distribution.sample(k1, n, dtype)
+    if model_stiffness is not None:
+        km = jnp.full_like(k, model_stiffness)
+    elif mismatch > 0:
+        km = mismatched_stiffness(k2, k, mismatch)
+    else:
+        km = k
+    off = surface_offset_std * jax.random.normal(k4, (int(n),), dtype)
+    b = jax.random.uniform(k5, (int(n), 3), dtype, -bias, bias) if bias > 0 else jnp.zeros((int(n), 3), dtype)
+    return Conditions(plant_stiffness=k, model_stiffness=km, surface_offset=off, bias=b, noise_key=k3,
+                      noise_std=float(noise_std), belief_interval=tuple(float(x) for x in belief_interval),
+                      belief_offset=float(belief_offset), law=law, law_exponent=float(law_exponent),
+                      reference=reference, reference_depth=reference_depth)
+
+
+def belief_mode(cond: Conditions) -> str:
+    km, k = np.asarray(cond.model_stiffness), np.asarray(cond.plant_stiffness)
+    if np.array_equal(km, k):
+        return "exact"
+    return "fixed" if np.all(km == km[0]) else "mismatch"
+
+
+def evaluate(scenario, params, config, cond: Conditions, *, exact=False, steps=None, chunk=256, n_traces=24,
+             progress=None):
+    """Measures of ``params`` on the draws ``cond``, in chunks of ``chunk``.
+
+    ``exact``: give this candidate's controller the true stiffness and
+    surface position of every run (a best-case baseline).
+    Returns ``(measures as dict of NumPy arrays, force traces (n_traces, steps // 10))``.
+    """
+    from ..validation import check_controller_params, check_observer_stability
+
+    check_controller_params(params, scenario.robot.n_joints)
+    if config.force_source == "observer":  # as the eager rollout does (inside jit it cannot)
+        check_observer_stability(scenario.robot, params, scenario.q0, scenario.dt)
+    steps = int(steps or scenario.steps)
+    n = cond.n
+    chunk = max(1, min(int(chunk), n))
+    n_traces = min(int(n_traces), chunk)
+    noisy = cond.noise_std > 0 or bool(np.any(np.asarray(cond.bias) != 0))
+    out, traces = [], None
+    for start in range(0, n, chunk):
+        stop = min(start + chunk, n)
+        # pad the last chunk to the chunk size (same shapes: no second compile)
+        idx = np.minimum(np.arange(start, start + chunk), n - 1)
+        batch = _batch_of(scenario, cond, idx, exact)
+        t0 = time.perf_counter()
+        m, tr = _evaluate_chunk(scenario.robot, params, batch, scenario.q0, scenario.qd0, jnp.asarray(idx),
+                                cond.noise_key, cond.noise_std, cond.bias[idx], scenario.dt,
+                                config=config, steps=steps, n_traces=n_traces, noisy=noisy)
+        m = jax.tree_util.tree_map(lambda x: np.asarray(x)[: stop - start], jax.block_until_ready(m))
+        out.append(m)
+        if traces is None:
+            traces = np.asarray(tr)[: stop - start]
+        if progress:
+            progress(f"  runs {stop}/{n} ({time.perf_counter() - t0:.1f} s)")
+    meas = {k: np.concatenate([getattr(m, k) for m in out]) for k in out[0]._fields}
+    meas["plant_stiffness"] = np.asarray(cond.plant_stiffness)
+    meas["model_stiffness"] = np.asarray(cond.plant_stiffness if exact else cond.model_stiffness)
+    meas["surface_offset"] = np.asarray(cond.surface_offset)
+    return meas, traces
+
+
+def _batch_of(scenario, cond: Conditions, idx, exact):
+    k = cond.plant_stiffness[idx]
+    off = cond.surface_offset[idx]
+    batch = contact_batch(scenario, k, model_stiffness=k if exact else cond.model_stiffness[idx],
+                          reference=cond.reference, reference_depth=cond.reference_depth,
+                          belief_interval=cond.belief_interval, belief_offset=cond.belief_offset,
+                          law_exponent=cond.law_exponent, surface_offset=off, law=cond.law)
+    if exact:  # the believed surface where the true one is
+        n = scenario.plant.normal
+        surf = batch.belief.surface
+        batch = batch.replace(belief=batch.belief.replace(
+            surface=surf.replace(origin=surf.origin + off[:, None] * n[None, :]),
+            surface_offset=jnp.zeros_like(batch.belief.surface_offset)))
+    return batch
+
+
+def statistics(meas: dict, force_max: float, alpha: float = 0.95, mask=None) -> dict:
+    """Aggregate figures of one candidate; ``mask`` restricts the tracking error
+    to some runs (e.g. where a baseline did not diverge)."""
+    div = meas["diverged"].astype(bool)
+    ok = ~div
+    peak = meas["peak_force"][ok]
+    over = peak - force_max
+    res = {"runs": int(div.size), "divergent": int(div.sum())}
+    if peak.size:
+        tail = np.sort(over)[int(np.floor(alpha * over.size)):]
+        res.update({
+            "peak_mean_N": float(peak.mean()),
+            "peak_p95_N": float(np.percentile(peak, 95)),
+            "peak_max_N": float(peak.max()),
+            "p_exceed_fmax": float(np.mean(peak > force_max)),
+            "p_exceed_1.02fmax": float(np.mean(peak > 1.02 * force_max)),
+            f"cvar{int(alpha * 100)}_overshoot_N": float(tail.mean()) if tail.size else float(over.max()),
+        })
+    sel = ok if mask is None else (ok & mask)
+    res["tracking_runs"] = int(sel.sum())
+    if sel.any():
+        res["tracking_iae_mean_Ns"] = float(meas["tracking_abs"][sel].mean())
+        res["tracking_iae_max_Ns"] = float(meas["tracking_abs"][sel].max())
+        st = meas["settling_time"][sel]
+        res["settling_median_s"] = float(np.median(st)) if np.isfinite(np.median(st)) else None
+        res["unsettled_runs"] = int(np.sum(~np.isfinite(st)))
+    return res
+
+
+def monte_carlo(scenario, candidates: dict, n: int, *, seed=12345, distribution=None, steps=None, chunk=256,
+                progress=print, **draws) -> dict:
+    """Every candidate ``name -> (params, config)`` or ``(params, config, exact)``
+    on the same ``n`` held-out draws (``draws``: the keywords of
+    :func:`draw_conditions`).
+
+    The tracking error of every candidate is averaged over the runs where
+    *no* candidate diverged, so the figures compare like with like.
+    """
+    steps = int(steps or scenario.steps)
+    check_draws(n, steps=steps)
+    distribution = distribution or StiffnessDistribution()
+    cond = draw_conditions(n, seed=seed, distribution=distribution, dtype=scenario.q0.dtype, **draws)
+    per, traces, exact_of = {}, {}, {}
+    for name, cand in candidates.items():
+        params, config = cand[0], cand[1]
+        exact_of[name] = bool(cand[2]) if len(cand) > 2 else False
+        if progress:
+            progress(f"[{name}] {n} rollouts of {steps} steps")
+        per[name], traces[name] = evaluate(scenario, params, config, cond, exact=exact_of[name], steps=steps,
+                                           chunk=chunk, progress=progress)
+    common = np.logical_and.reduce([~m["diverged"].astype(bool) for m in per.values()])
+    f_max = float(next(iter(candidates.values()))[0].barrier.force_max)
+    stats = {name: statistics(m, f_max, mask=common) for name, m in per.items()}
+    configs = {name: cand[1] for name, cand in candidates.items()}
+    return {
+        "n": int(n), "seed": int(seed), "steps": steps, "reference": cond.reference,
+        "reference_depth_m": cond.reference_depth, "belief": belief_mode(cond),
+        "model_stiffness_N_per_m": (float(cond.model_stiffness[0]) if belief_mode(cond) == "fixed" else None),
+        "mismatch": float(draws.get("mismatch", 0.0)), "noise_std_N": cond.noise_std,
+        "bias_N": float(draws.get("bias", 0.0)), "surface_offset_std_m": float(draws.get("surface_offset_std", 0.0)),
+        "belief_interval_N_per_m": list(cond.belief_interval), "belief_surface_offset_m": cond.belief_offset,
+        "contact_law": cond.law, "law_exponent": cond.law_exponent, "force_max_N": f_max,
+        "distribution": distribution.to_dict(), "exact": exact_of,
+        "barrier": {name: c.barrier for name, c in configs.items()},
+        "stats": stats, "measures": per, "traces": traces, "dt": float(scenario.dt),
+    }
+
+
+def format_table(result: dict) -> str:
+    names = list(result["stats"])
+    rows = [("divergent runs", "divergent", "{:d}"), ("peak force mean (N)", "peak_mean_N", "{:.4f}"),
+            ("peak force p95 (N)", "peak_p95_N", "{:.4f}"), ("peak force max (N)", "peak_max_N", "{:.4f}"),
+            ("P(peak > F_max)", "p_exceed_fmax", "{:.3f}"), ("P(peak > 1.02 F_max)", "p_exceed_1.02fmax", "{:.3f}"),
+            ("CVaR95 of peak - F_max (N)", "cvar95_overshoot_N", "{:.4f}"),
+            ("tracking IAE mean (N s)", "tracking_iae_mean_Ns", "{:.3f}"),
+            ("tracking IAE max (N s)", "tracking_iae_max_Ns", "{:.3f}"),
+            ("2 % settling median (s)", "settling_median_s", "{:.3f}"),
+            ("runs outside 2 % at the end", "unsettled_runs", "{:d}")]
+    lines = ["| | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for label, key, fmt in rows:
+        cells = []
+        for nm in names:
+            v = result["stats"][nm].get(key)
+            cells.append("-" if v is None else fmt.format(v))
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append(describe_conditions(result))
+    return "\n".join(lines) + "\n"
+
+
+def describe_conditions(result: dict) -> str:
+    """One paragraph saying what every column's controller was told."""
+    d = result["distribution"]
+    mode = result.get("belief", "exact")
+    if mode == "fixed":
+        told = f"one fixed stiffness belief of {result['model_stiffness_N_per_m']:g} N/m for every surface"
+    elif mode == "mismatch":
+        told = f"the true stiffness off by up to +-{100 * result['mismatch']:g} %"
+    else:
+        told = "the TRUE stiffness of every surface"
+    ref = result["reference"] + (f" ({result['reference_depth_m']:g} m past the believed surface)"
+                                 if result.get("reference_depth_m") else "")
+    lo, hi = result.get("belief_interval_N_per_m", (d["low"], d["high"]))
+    text = (f"{result['n']} held-out runs (seed {result['seed']}), {result.get('contact_law', 'spring')} contact, "
+            f"K {d['kind']} on [{d['low']:g}, {d['high']:g}] N/m, surface position error std "
+            f"{1000 * result.get('surface_offset_std_m', 0.0):g} mm, sensor noise {result['noise_std_N']:g} N std, "
+            f"bias up to {result.get('bias_N', 0.0):g} N, reference {ref}, F_max {result['force_max_N']:g} N. "
+            f"Controllers told: {told}; the robust barrier only the interval [{lo:g}, {hi:g}] N/m and a surface "
+            f"offset bound of {1000 * result.get('belief_surface_offset_m', 0.0):g} mm.")
+    exact = [nm for nm, e in result.get("exact", {}).items() if e]
+    if exact:
+        text += f" Column(s) {', '.join(exact)}: the controller was given the true stiffness and surface position."
+    text += (f" Tracking over the {result['stats'][next(iter(result['stats']))].get('tracking_runs')} runs where no "
+             "candidate diverged.")
+    return text
+
+
+def plot_monte_carlo(result: dict, path, title=None):
+    """Force traces, peak-force histogram and tracking error vs stiffness, candidates side by side."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(result["stats"])
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    f_max = result["force_max_N"]
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
+    for i, nm in enumerate(names):
+        tr = result["traces"][nm]
+        t = np.arange(tr.shape[1]) * result["dt"] * TRACE_EVERY
+        for j, row in enumerate(tr):
+            ax[0].plot(t, row, color=colors[i % len(colors)], lw=0.7, alpha=0.6, label=nm if j == 0 else None)
+        m = result["measures"][nm]
+        ok = ~m["diverged"].astype(bool)
+        ax[1].hist(m["peak_force"][ok], bins=40, alpha=0.6, color=colors[i % len(colors)], label=nm)
+        ax[2].scatter(m["plant_stiffness"][ok], m["tracking_abs"][ok], s=6, color=colors[i % len(colors)], label=nm)
+    ax[0].axhline(f_max, color="k", ls="--", lw=0.8)
+    ax[0].set(xlabel="time (s)", ylabel="normal force (N)", title="force traces (held-out stiffness)")
+    ax[1].axvline(f_max, color="k", ls="--", lw=0.8, label="F_max")
+    ax[1].axvline(1.02 * f_max, color="r", ls=":", lw=0.8, label="1.02 F_max")
+    ax[1].set(xlabel="peak force (N)", ylabel="runs", title="peak force")
+    ax[2].set(xscale="log", xlabel="plant stiffness (N/m)", ylabel="tracking IAE (N s)", title="force-tracking error")
+    for a in ax:
+        a.legend(fontsize=8)
+        a.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    save_figure_atomic(fig, path, dpi=120)
+    plt.close(fig)

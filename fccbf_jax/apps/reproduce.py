@@ -1,0 +1,137 @@
+"""Reproduce the paper's sec. V simulation and sec. VI experiment (in simulation).
+
+Runs impedance control, FCSCC and NDOB-FCSCC, writes figures corresponding to
+Fig. 4(a), 4(b) and 5 (simulation) or Fig. 8(a), 8(b) and 9 (experiment),
+``summary.json`` and ``metrics.json`` (the two projection metrics side by side).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import jax
+import numpy as np
+
+from ..files import prepare_output_dir, write_text_atomic
+from ..sim.metrics import summarize
+from ..sim.rollout import STATIC_ARGNAMES, rollout
+from .scenarios import CONTROLLERS, paper_scenario
+
+__all__ = ["run_scenario", "reproduce", "format_table", "prepare_output_dir", "write_text_atomic"]
+
+FIGURES = {
+    "simulation": ("fig4a_force.png", "fig4b_position.png", "fig5_control.png"),
+    "experiment": ("fig8a_force.png", "fig8b_position.png", "fig9_control.png"),
+}
+
+_run = jax.jit(rollout, static_argnames=STATIC_ARGNAMES)
+
+
+def run_scenario(name: str, metric: str = "task", dtype=None, progress=print, barrier: str = "paper",
+                 interval=None, robot="puma560"):
+    """Roll out the three controllers (and the other metric) of one scenario.
+
+    ``barrier``: the FCSCC runs' barrier (``"paper"``: the reproduction);
+    ``interval``: ``(K_lo, K_hi)`` told to the robust barrier (default: the
+    true stiffness at both ends). The plant is always the paper's.
+    ``robot``: the arm (:func:`~fccbf_jax.apps.scenarios.paper_scenario`).
+    """
+    sc = paper_scenario(name, dtype=dtype, robot=robot)
+    belief = sc.belief if interval is None else sc.interval_belief(*interval)
+    other = "torque" if metric == "task" else "task"
+    runs = {key: (cfg if not cfg.safety_filter else cfg.replace(metric=metric, barrier=barrier))
+            for key, cfg in CONTROLLERS.items()}
+    for key in ("fcscc", "fcscc_ndob"):
+        runs[f"{key}_{other}_metric"] = CONTROLLERS[key].replace(metric=other, barrier=barrier)
+    trajs, timing = {}, {}
+    for key, cfg in runs.items():
+        params = sc.params[key.replace(f"_{other}_metric", "")]
+        t0 = time.perf_counter()
+        tr = _run(sc.robot, params, belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=sc.steps,
+                  dt=sc.dt)
+        tr = jax.tree_util.tree_map(np.asarray, jax.block_until_ready(tr))
+        timing[key] = time.perf_counter() - t0
+        trajs[key] = tr
+        progress(f"  {name}/{key:<24s} metric={cfg.metric:<6s} {timing[key]:6.2f} s (compile + {sc.steps} steps)")
+    summ = {
+        key: summarize(tr, sc.force_desired, sc.force_max, np.asarray(sc.reference.pose[:3]), np.asarray(sc.plant.normal))
+        for key, tr in trajs.items()
+    }
+    return sc, trajs, summ, timing
+
+
+def format_table(summ: dict, keys=None) -> str:
+    cols = ("peak_force_N", "final_force_N", "max_violation_N", "settling_time_s", "max_tangential_drift_m")
+    keys = keys or list(summ)
+    head = "| controller | peak F (N) | final F (N) | max F - F_max (N) | settling 2 % (s) | tangential drift (m) | diverged |"
+    lines = [head, "|" + "---|" * 7]
+    for k in keys:
+        s = summ[k]
+        vals = []
+        for c in cols:
+            v = s[c]
+            vals.append("never" if v is None else (f"{v:.4f}" if c != "settling_time_s" else f"{v:.3f}"))
+        lines.append(f"| {k} | " + " | ".join(vals) + f" | {'yes' if s['diverged'] else 'no'} |")
+    return "\n".join(lines)
+
+
+def reproduce(scenario: str, out, force: bool = False, metric: str = "task", dtype=None, progress=print,
+              barrier: str = "paper", interval=None, robot="puma560") -> dict:
+    from .plotting import (
+        plot_control,
+        plot_forces,
+        plot_metric_comparison,
+        plot_positions,
+    )
+
+    out = prepare_output_dir(out, force)
+    sc, trajs, summ, timing = run_scenario(scenario, metric, dtype, progress, barrier, interval, robot)
+    main = {k: trajs[k] for k in CONTROLLERS}
+    f_force, f_pos, f_ctrl = FIGURES[scenario]
+    tag = "sec. V simulation" if scenario == "simulation" else "sec. VI experiment (simulated)"
+    if sc.robot.name != "puma560":
+        tag = f"{sc.robot.name}, {tag}-like"
+    if barrier != "paper":
+        told = "true K" if interval is None else f"K in [{interval[0]:g}, {interval[1]:g}] N/m"
+        tag += f", {barrier} barrier told {told}"
+    k_env = float(sc.plant.normal_stiffness)
+    plot_forces(main, sc.force_max, out / f_force, f"Contact force, {tag}, K_env = {k_env:g} N/m")
+    surface_z = float(sc.plant.origin[2])
+    plot_positions(main, surface_z, float(sc.reference.pose[2]), out / f_pos, f"Compliance position, {tag}")
+    plot_control(main, out / f_ctrl, f"gamma and gamma_d in Cartesian space (z), {tag}")
+    other = "torque" if metric == "task" else "task"
+    cmp = {f"fcscc ({metric})": trajs["fcscc"], f"fcscc ({other})": trajs[f"fcscc_{other}_metric"],
+           f"fcscc_ndob ({metric})": trajs["fcscc_ndob"], f"fcscc_ndob ({other})": trajs[f"fcscc_ndob_{other}_metric"]}
+    plot_metric_comparison(cmp, sc.force_max, out / "metric_comparison.png", f"QP metric: {metric} vs {other}, {tag}")
+
+    summary = {k: summ[k] for k in CONTROLLERS}
+    write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    metrics = {
+        "default_metric": metric,
+        "scenario": scenario,
+        "robot": sc.robot.name,
+        "barrier": barrier,
+        "belief_interval_N_per_m": None if interval is None else list(interval),
+        "machine": _machine(),
+        "dtype": str(np.asarray(sc.q0).dtype),
+        "runs": {k: {**summ[k], "wall_time_s": timing[k]} for k in summ},
+    }
+    write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
+    return {"summary": summary, "all": summ, "out": str(out)}
+
+
+def _machine() -> dict:
+    import platform
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "jax": jax.__version__, "backend": jax.default_backend()}

@@ -1,0 +1,420 @@
+"""The three controllers of the paper as one pure init/step pair.
+
+* impedance: ``ControllerConfig(safety_filter=False)``, eq. (10) alone;
+* FCSCC: ``ControllerConfig()``, eq. (10) filtered by the FCCBF QP (16), with
+  the contact force from a sensor;
+* NDOB-FCSCC: ``ControllerConfig(force_source="observer")``, the same with the
+  contact force estimated by the observer (17)-(18).
+
+The step takes the robot's dynamic quantities (:class:`~fccbf_jax.control.task.TaskState`),
+not a robot model, so it serves any arm and any plant (the DH model, MuJoCo
+MJX, a real robot at 1 kHz), and what the controller believes about the
+surface (:class:`~fccbf_jax.control.belief.EnvironmentBelief`) apart from its gains::
+
+    state = controller_init(params, config, ts0)
+    state, out = controller_step(params, belief, config, state, ts, ref, f_meas, dt)
+    apply(out.tau)
+
+The barrier is the paper's (``ControllerConfig(barrier="paper")``, default:
+``h = F_max - K s`` with the belief's ``K`` and surface) or the robust one
+(``barrier="robust"``, :mod:`fccbf_jax.control.robust`: only the interval
+``[K_lo, K_hi]`` and a surface offset bound are needed).
+
+Everything numeric is a traced pytree leaf (:class:`ControllerParams`,
+:class:`~fccbf_jax.control.belief.EnvironmentBelief`); only :class:`ControllerConfig`
+is static.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .. import status as st
+from ..linalg import (
+    cholesky_factor,
+    cholesky_solve_factored,
+    dot,
+    lu_factor,
+    lu_rcond,
+    lu_solve,
+    lu_solve_transpose,
+    mm,
+    mtv,
+    mv,
+)
+from ..struct import Struct
+from ..validation import ValidationError
+from .belief import EnvironmentBelief
+from .fccbf import (
+    METRICS,
+    BarrierParams,
+    fccbf_constraint,
+    project_halfspace,
+    projection_direction,
+)
+from .impedance import (
+    ImpedanceGains,
+    NullSpaceGains,
+    Reference,
+    impedance_torque,
+    nullspace_torque,
+)
+from .ndob import (
+    ObserverParams,
+    ObserverState,
+    observer_estimate,
+    observer_init,
+    observer_update,
+)
+from .robust import observer_normal_force, robust_constraint
+from .task import TaskState
+
+__all__ = [
+    "ControllerConfig",
+    "ControllerParams",
+    "ControllerState",
+    "ControlOutput",
+    "FORCE_SOURCES",
+    "BARRIERS",
+    "controller_init",
+    "controller_step",
+]
+
+FORCE_SOURCES = ("sensor", "observer")
+BARRIERS = ("paper", "robust")
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerConfig(Struct):
+    """Static structure of a controller (hashable; changing it recompiles).
+
+    ``safety_filter``: apply the FCCBF QP (False: plain impedance control).
+    ``force_source``: ``"sensor"`` (measured contact force) or ``"observer"``
+    (NDOB estimate; the measurement passed to the step is ignored).
+    ``metric``: the QP's metric, ``"task"`` (default) or ``"torque"`` (the
+    paper's literal norm); see :mod:`fccbf_jax.control.fccbf`.
+    ``barrier``: ``"paper"`` (eq. 15 with the believed stiffness and surface,
+    default) or ``"robust"`` (:mod:`fccbf_jax.control.robust`).
+    ``singular_damping`` (``lambda_max``, 0 = off, the paper's exact ``J^-1``)
+    and ``singular_rcond``: near a singularity (LU pivot ratio ``r`` of ``J``
+    below ``singular_rcond``) every ``J^-1 v`` becomes the damped
+    least-squares ``(J^T J + lambda^2 I)^-1 J^T v`` (and ``J^-T`` likewise),
+    ``lambda = lambda_max (1 - r / singular_rcond)``; away from it nothing changes.
+    ``rcond_min``: pivot ratio below which the output's status carries
+    ``SINGULAR_JACOBIAN`` (:mod:`fccbf_jax.status`).
+    ``observer_checks``: compute the ``OBSERVER_UNSTABLE`` / ``OBSERVER_SLOW``
+    bits each sample (observer only; an ``M^-1`` and a 6x6 ``eigvalsh``:
+    about +24 % on a float64 NDOB rollout on the CPU). ``False`` skips them.
+    """
+
+    safety_filter: bool = True
+    force_source: Literal["sensor", "observer"] = "sensor"
+    metric: Literal["task", "torque"] = "task"
+    singular_damping: float = 0.0
+    singular_rcond: float = 0.01
+    barrier: Literal["paper", "robust"] = "paper"
+    rcond_min: float = 1e-3
+    observer_checks: bool = True
+
+    def __post_init__(self):
+        if not (self.singular_damping >= 0 and self.singular_rcond > 0):
+            raise ValidationError(
+                f"singular_damping must be >= 0 and singular_rcond > 0, got {self.singular_damping}, {self.singular_rcond}"
+            )
+        if not 0 <= self.rcond_min < 1:
+            raise ValidationError(f"rcond_min: accepted range is [0, 1), got {self.rcond_min}")
+        if self.force_source not in FORCE_SOURCES:
+            raise ValidationError(f"force_source must be one of {FORCE_SOURCES}, got {self.force_source!r}")
+        if self.metric not in METRICS:
+            raise ValidationError(f"metric must be one of {METRICS}, got {self.metric!r}")
+        if self.barrier not in BARRIERS:
+            raise ValidationError(f"barrier must be one of {BARRIERS}, got {self.barrier!r}")
+
+
+    @property
+    def label(self) -> str:
+        if not self.safety_filter:
+            return "impedance" + ("_ndob" if self.force_source == "observer" else "")
+        name = "fcscc_ndob" if self.force_source == "observer" else "fcscc"
+        name = name if self.metric == "task" else f"{name}_{self.metric}"
+        return name if self.barrier == "paper" else f"{name}_{self.barrier}"
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ControllerParams(Struct):
+    """All tunable numbers: impedance gains, FCCBF, observer gain, and for a
+    redundant arm (``n > 6``) the null-space posture gains (``None`` for 6
+    joints). What the controller believes about the surface is not a gain: it
+    is the :class:`~fccbf_jax.control.belief.EnvironmentBelief` passed beside these."""
+
+    impedance: ImpedanceGains
+    barrier: BarrierParams
+    observer: ObserverParams
+    nullspace: NullSpaceGains | None = None
+
+
+
+class ControllerState(NamedTuple):
+    """``observer``: the NDOB's state; ``lag_bound``: ``(2,)``, the robust
+    barrier's bounds on the NDOB's lag, grown with ``K_hi`` and with the
+    stiffness bound (N; 0 with a sensor or the paper's barrier).
+    ``last_force`` ``(3,)`` and ``last_tau`` ``(n,)``: the last finite
+    measured force and returned torque, what a non-finite sample falls back to
+    (:mod:`fccbf_jax.status`)."""
+
+    observer: ObserverState
+    lag_bound: jax.Array
+    last_force: jax.Array
+    last_tau: jax.Array
+
+
+class ControlOutput(NamedTuple):
+    """One step's result.
+
+    ``tau`` (gamma) and ``tau_nominal`` (gamma_d): ``(n,)`` joint torques.
+    ``force``: ``(3,)`` contact force the controller used (measured or
+    estimated), base frame. ``tau_ext``: its joint torque. ``h``, ``h_dot``:
+    barrier value (N) and rate. ``violation``: ``g^T tau_d - beta``
+    (m/s^2; > 0 where the filter cut the nominal torque). ``active``: whether
+    it did. ``jacobian_rcond``: pivot ratio of the Jacobian's LU (0 = singular).
+    ``stiffness_bound``: the robust barrier's ``K_bar`` (N/m; the believed
+    ``K`` with the paper's barrier). ``status``: ``int32`` bits of
+    :mod:`fccbf_jax.status` (non-finite input and the torque held, singular
+    Jacobian, filter active, inadmissible parameters, bad ``dt``, observer
+    unstable or too slow for the believed contact).
+    """
+
+    tau: jax.Array
+    tau_nominal: jax.Array
+    force: jax.Array
+    tau_ext: jax.Array
+    h: jax.Array
+    h_dot: jax.Array
+    violation: jax.Array
+    active: jax.Array
+    jacobian_rcond: jax.Array
+    stiffness_bound: jax.Array
+    status: jax.Array
+
+
+def _jacobian_solves(config: ControllerConfig, jac, jac_lu):
+    """``v -> J^-1 v`` and ``v -> J^-T v``, damped near singularities if configured."""
+    exact = lambda v: lu_solve(jac_lu, v)  # noqa: E731
+    exact_t = lambda v: lu_solve_transpose(jac_lu, v)  # noqa: E731
+    if config.singular_damping <= 0:
+        return exact, exact_t
+    w = jnp.clip(1.0 - lu_rcond(jac_lu) / config.singular_rcond, 0.0, 1.0)
+    lam2 = (config.singular_damping * w) ** 2
+    dls = cholesky_factor(mm(jac.T, jac) + lam2 * jnp.eye(jac.shape[-1], dtype=jac.dtype))
+    damped = w > 0
+    solve = lambda v: jnp.where(damped, cholesky_solve_factored(dls, mtv(jac, v)), exact(v))  # noqa: E731
+    solve_t = lambda v: jnp.where(damped, mv(jac, cholesky_solve_factored(dls, v)), exact_t(v))  # noqa: E731
+    return solve, solve_t
+
+
+def _redundant_solves(config: ControllerConfig, jac, mass_solve):
+    """``v -> Jbar v`` and ``tau -> Jbar^T tau`` for a ``(6, n > 6)`` Jacobian, and a conditioning indicator.
+
+    ``Jbar = M^-1 J^T Lambda`` is the dynamically consistent inverse,
+    ``Lambda = (J M^-1 J^T)^-1`` the task-space inertia: ``J Jbar = I``, so
+    every use of ``J^-1`` in the square case keeps its meaning (the commanded
+    task acceleration is met exactly; ``M Jbar = J^T Lambda``). The indicator
+    is the ratio of the smallest to the largest diagonal entry of the Cholesky
+    factor of ``J J^T`` (0 when ``J`` loses rank), in the role of the square
+    case's LU pivot ratio. With ``singular_damping`` configured, ``Lambda``
+    becomes ``(J M^-1 J^T + lambda^2 mu I)^-1`` near a singularity, ``mu`` the
+    ratio of the traces of ``J M^-1 J^T`` and ``J J^T`` (``lambda`` keeps the
+    square case's units).
+    """
+    minv_jt = jax.vmap(mass_solve, in_axes=1, out_axes=1)(jac.T)  # (n, 6)
+    task_inv = mm(jac, minv_jt)  # J M^-1 J^T
+    jjt = mm(jac, jac.T)
+    diag = jnp.abs(jnp.diagonal(cholesky_factor(jjt).l))
+    rcond = jnp.nan_to_num(jnp.min(diag) / jnp.max(diag))
+    if config.singular_damping > 0:
+        w = jnp.clip(1.0 - rcond / config.singular_rcond, 0.0, 1.0)
+        mu = jnp.trace(task_inv) / jnp.trace(jjt)
+        task_inv = task_inv + (config.singular_damping * w) ** 2 * mu * jnp.eye(6, dtype=jac.dtype)
+    chol = cholesky_factor(task_inv)
+    solve = lambda v: mv(minv_jt, cholesky_solve_factored(chol, v))  # noqa: E731
+    solve_t = lambda tau: cholesky_solve_factored(chol, mtv(minv_jt, tau))  # noqa: E731
+    return solve, solve_t, rcond
+
+
+def controller_init(params: ControllerParams, config: ControllerConfig, ts: TaskState) -> ControllerState:
+    """Initial state at the task state ``ts`` (the robot at rest or moving, out of contact)."""
+    dtype = ts.pose.dtype
+    bias = jnp.asarray(ts.bias, dtype)
+    return ControllerState(observer=observer_init(params.observer, ts.qd),
+                           lag_bound=jnp.zeros(2, dtype),
+                           last_force=jnp.zeros(3, dtype),
+                           last_tau=jnp.where(jnp.all(jnp.isfinite(bias)), bias, 0.0))
+
+
+def _all_finite(tree) -> jax.Array:
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)]))
+
+
+def _params_status(params: ControllerParams, belief: EnvironmentBelief, config: ControllerConfig, dt) -> jax.Array:
+    """``INADMISSIBLE_PARAMS`` and ``BAD_SAMPLE_TIME`` bits (the eager checks' ranges, in ``jit``)."""
+    params, belief, dt = jax.lax.stop_gradient((params, belief, dt))
+    bar, imp = params.barrier, params.impedance
+    ok = (
+        (bar.a > 0) & (bar.b > 0) & (bar.b * bar.b >= 4 * bar.a) & (bar.force_max > 0)
+        & (bar.smoothing >= 0) & (bar.force_margin >= 0)
+        & jnp.all(imp.mass > 0) & jnp.all(imp.damping > 0) & jnp.all(imp.stiffness > 0)
+        & (belief.stiffness > 0)
+        & _all_finite((bar, imp, belief))
+    )
+    if config.force_source == "observer":
+        ok = ok & jnp.all(params.observer.gain > 0) & _all_finite(params.observer)
+    if params.nullspace is not None:
+        ns = params.nullspace
+        ok = ok & jnp.all(ns.stiffness >= 0) & jnp.all(ns.damping >= 0) & _all_finite(ns)
+    if config.barrier == "robust":
+        ok = ok & (belief.stiffness_low > 0) & (belief.stiffness_high >= belief.stiffness_low) \
+            & (belief.surface_offset >= 0) & (belief.law_exponent >= 1)
+    dt_ok = jnp.isfinite(dt) & (dt > 0)
+    return jnp.where(ok, 0, st.INADMISSIBLE_PARAMS) | jnp.where(dt_ok, 0, st.BAD_SAMPLE_TIME)
+
+
+def _observer_status(params: ControllerParams, belief: EnvironmentBelief, config: ControllerConfig,
+                     ts: TaskState, mass_chol, dt) -> jax.Array:
+    """``OBSERVER_UNSTABLE`` and ``OBSERVER_SLOW`` (see :mod:`fccbf_jax.status`); no gradient flows here."""
+    sg = jax.lax.stop_gradient
+    gain, jacobian, mass_chol, dt = sg((params.observer.gain, ts.jacobian, mass_chol, dt))
+    mass_solve = lambda v: cholesky_solve_factored(mass_chol, v)  # noqa: E731
+    n_q = gain.shape[-1]
+    root = jnp.sqrt(jnp.abs(gain))
+    mass_inv = jax.vmap(mass_solve, in_axes=1, out_axes=1)(jnp.eye(n_q, dtype=gain.dtype))
+    fastest = jnp.linalg.eigvalsh(root[:, None] * mass_inv * root[None, :])[-1]  # eig(Lambda M^-1)
+    u = mtv(jacobian[:3], sg(belief.normal))  # J^T n
+    mu = mass_solve(u)
+    uu = jnp.maximum(dot(u, u), jnp.finfo(gain.dtype).tiny)
+    rho = dot(u, gain * mu) / uu  # observer rate along the contact
+    k = sg(belief.stiffness_high if config.barrier == "robust" else belief.stiffness)
+    omega2 = k * dot(u, mu)  # K n^T J M^-1 J^T n
+    return (jnp.where(dt * fastest >= 2, st.OBSERVER_UNSTABLE, 0)
+            | jnp.where(omega2 > rho * jnp.abs(rho), st.OBSERVER_SLOW, 0))
+
+
+def controller_step(
+    params: ControllerParams,
+    belief: EnvironmentBelief,
+    config: ControllerConfig,
+    state: ControllerState,
+    ts: TaskState,
+    ref: Reference,
+    measured_force: jax.Array,
+    dt,
+) -> tuple[ControllerState, ControlOutput]:
+    """One control sample: nominal impedance torque, FCCBF filter, observer update.
+
+    ``measured_force``: ``(3,)`` contact force the robot applies on the
+    environment, base frame (used when ``force_source == "sensor"``).
+    ``belief``: what the controller assumes about the surface.
+    ``dt``: sample time (s), for the observer.
+
+    Never returns a silent NaN torque: a non-finite measured force is
+    replaced by the last finite one, a torque that is not finite by the last
+    finite torque, and ``out.status`` says so (:mod:`fccbf_jax.status`).
+    """
+    n_q = ts.jacobian.shape[-1]
+    if ts.jacobian.shape[0] != 6 or n_q < 6:
+        raise ValidationError(f"ts.jacobian: the controllers need a (6, n) task Jacobian with n >= 6 joints "
+                              f"(a 6-D task), got shape {tuple(ts.jacobian.shape)}")
+    if n_q > 6 and (params.nullspace is None or ts.q is None):
+        raise ValidationError(f"params.nullspace and ts.q: a redundant arm (n = {n_q} > 6) needs null-space "
+                              "posture gains (NullSpaceGains) and the joint position in its task state")
+    ts_ok = _all_finite(ts)
+    mass_chol = cholesky_factor(ts.mass)  # one factorisation serves the filter and the observer
+    mass_solve = lambda v: cholesky_solve_factored(mass_chol, v)  # noqa: E731
+    if n_q == 6:
+        jac_lu = lu_factor(ts.jacobian)
+        jac_solve, jac_solve_t = _jacobian_solves(config, ts.jacobian, jac_lu)
+        jac_rcond = lu_rcond(jac_lu)
+    else:
+        jac_solve, jac_solve_t, jac_rcond = _redundant_solves(config, ts.jacobian, mass_solve)
+    zeros3 = jnp.zeros(3, ts.pose.dtype)
+
+    input_ok = ts_ok
+    if config.force_source == "sensor":
+        measured_force = jnp.asarray(measured_force, ts.pose.dtype)
+        force_ok = jnp.all(jnp.isfinite(measured_force))
+        input_ok = input_ok & force_ok
+        force = jnp.where(force_ok, measured_force, state.last_force)
+        f_ext = jnp.concatenate([force, zeros3])
+        tau_ext = mtv(ts.jacobian, f_ext)
+    else:
+        tau_ext = observer_estimate(params.observer, state.observer, ts.qd)
+        f_ext = jac_solve_t(tau_ext)
+        force = f_ext[:3]
+
+    tau_nominal = impedance_torque(params.impedance, ref, ts, f_ext, tau_ext, jac_solve)
+    if n_q > 6:  # no effect on the task acceleration, hence none on the barrier's constraint
+        tau_nominal = tau_nominal + nullspace_torque(params.nullspace, ts, jac_solve_t)
+
+    lag_bound = state.lag_bound
+    if config.barrier == "robust":
+        n = belief.normal
+        force_normal = dot(n, force)
+        if config.force_source == "observer":
+            force_normal, lag_bound = observer_normal_force(params.barrier, belief, ts, tau_ext, force_normal,
+                                                            lag_bound, params.observer.gain, jac_solve,
+                                                            jac_solve_t, mass_solve, dt)
+        hs, k_bar = robust_constraint(params.barrier, belief, ts, force_normal, lag_bound[1], tau_ext, mass_solve)
+    else:
+        hs = fccbf_constraint(params.barrier, belief.surface, ts, tau_ext, mass_solve)
+        k_bar = belief.stiffness
+    if config.safety_filter:
+        direction = projection_direction(config.metric, ts, belief.surface, hs.normal, jac_solve)
+        tau, violation = project_halfspace(
+            tau_nominal, hs.normal, hs.offset, direction, params.barrier.smoothing
+        )
+    else:
+        tau = tau_nominal
+        violation = dot(hs.normal, tau_nominal) - hs.offset
+
+    # a non-finite task state or torque: the last finite torque instead
+    tau_ok = ts_ok & jnp.all(jnp.isfinite(tau))
+    tau = jnp.where(tau_ok, tau, state.last_tau)
+    active = jnp.logical_and(config.safety_filter, violation > 0)
+    status = (
+        jnp.where(input_ok, 0, st.NONFINITE_INPUT)
+        | jnp.where(tau_ok, 0, st.HOLD)
+        | jnp.where(jac_rcond < config.rcond_min, st.SINGULAR_JACOBIAN, 0)
+        | jnp.where(active, st.FILTER_ACTIVE, 0)
+        | _params_status(params, belief, config, dt)
+    )
+
+    if config.force_source == "observer":
+        new_obs = observer_update(params.observer, state.observer, mass_solve, ts.bias, ts.qd, tau, dt)
+        if config.observer_checks:
+            status = status | _observer_status(params, belief, config, ts, mass_chol, dt)
+        # a non-finite sample does not enter the observer or the lag bounds
+        new_obs, lag_bound = jax.tree_util.tree_map(lambda new, old: jnp.where(ts_ok, new, old),
+                                                    (new_obs, lag_bound), (state.observer, state.lag_bound))
+    else:  # the observer is not used: do not integrate it (its gain may not suit this dt)
+        new_obs = state.observer
+    out = ControlOutput(
+        tau=tau,
+        tau_nominal=tau_nominal,
+        force=force,
+        tau_ext=tau_ext,
+        h=hs.h,
+        h_dot=hs.h_dot,
+        violation=violation,
+        active=active,
+        jacobian_rcond=jac_rcond,
+        stiffness_bound=k_bar,
+        status=status.astype(jnp.int32),
+    )
+    new_state = ControllerState(observer=new_obs, lag_bound=lag_bound,
+                                last_force=jnp.where(jnp.all(jnp.isfinite(force)), force, state.last_force),
+                                last_tau=tau)
+    return new_state, out

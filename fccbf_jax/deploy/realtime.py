@@ -1,0 +1,319 @@
+"""The controller for a real 1 kHz loop: flat arrays in and out, compiled ahead of time, exportable.
+
+A robot's torque loop (or a simulator of the user's) calls one function per
+millisecond. :class:`RealtimeController` builds that function once from the
+gains, belief, configuration and reference, lowers and compiles it ahead of
+time for fixed shapes and dtypes, and calls it with four flat arrays:
+
+* ``gains`` ``(G,)``: every number of the parameters and the belief (and the
+  reference's orientation frame), flattened; new gains without recompiling
+  (:meth:`RealtimeController.set_gains`);
+* ``state`` ``(2n + 5,)``: the controller's state (observer ``z``, the lag
+  bounds, the last finite force and torque), returned by the previous call;
+* ``setpoint`` ``(24,)``: reference pose, velocity, acceleration and force
+  (:meth:`RealtimeController.set_setpoint` for a moving reference);
+* ``meas`` (per call): ``[q, qd, force]`` ``(2n + 3,)`` with the library's
+  model of the arm (``robot=...``), or the robot's dynamic quantities
+  ``[pose, velocity, J (row-major), Jdot qd, M, bias, qd, force]``
+  ``(6 + 6 + 6n + 6 + n^2 + n + n + 3,)`` for any other arm
+  (:func:`flat_task_state`).
+
+It returns ``(out, state)`` with ``out = [tau (n), status, h, h_dot,
+violation, force used (3)]`` (``status`` as a float holding the int bits of
+:mod:`fccbf_jax.status`). ::
+
+    ctrl = fj.RealtimeController(params, belief, cfg, reference, robot=robot, dt=1e-3)
+    state = ctrl.init(q, qd)
+    while running:                                  # 1 kHz
+        out, state = ctrl(state, ctrl.measurement(q, qd, force))
+        tau = out[:n]
+
+:meth:`RealtimeController.export` writes the step and the init as
+``jax.export`` artifacts (``step.jaxexport``, ``init.jaxexport``), the step's
+bare StableHLO (``step.stablehlo.mlirbc``, and ``.mlir`` text), a JSON of
+their signatures and of the gains' layout and values (``controller.json``),
+and a loader (``fccbf_exported.py``) that needs only ``jax``; see
+``docs/realtime.md`` for the route to C++.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+
+from ..control.belief import EnvironmentBelief
+from ..control.controller import (
+    ControllerConfig,
+    ControllerParams,
+    ControllerState,
+    controller_init,
+    controller_step,
+)
+from ..control.impedance import Reference
+from ..control.ndob import ObserverState
+from ..control.task import TaskState, task_state
+from ..files import check_output_dir, write_bytes_atomic, write_text_atomic
+from ..status import STATUS_BITS
+from ..validation import ValidationError, check_belief, check_controller_params
+
+__all__ = ["RealtimeController", "flat_task_state", "load_exported", "paced_loop", "latency_stats", "EXPORT_FORMAT"]
+
+EXPORT_FORMAT = "fccbf-jax-exported-controller/1"
+OUT_FIELDS = ("tau", "status", "h", "h_dot", "violation", "force")
+
+
+def flat_task_state(ts: TaskState) -> np.ndarray:
+    """``[pose, velocity, J (row-major), Jdot qd, M, bias, qd]`` of a task state, one vector
+    (``ts.q`` is not part of it: the task mode serves arms of 6 joints)."""
+    return np.concatenate([np.ravel(np.asarray(x)) for x in ts[:7]])
+
+
+def _leaf_layout(tree) -> list[dict]:
+    """Name, shape and offset of each leaf in ``ravel_pytree(tree)`` order."""
+    layout, offset = [], 0
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        shape = tuple(np.shape(leaf))
+        size = int(np.prod(shape))
+        layout.append({"name": jax.tree_util.keystr(path), "shape": list(shape), "offset": offset, "size": size})
+        offset += size
+    return layout
+
+
+class RealtimeController:
+    """An ahead-of-time compiled controller step over flat arrays (see the module docstring).
+
+    ``robot``: the library's model of the arm; then ``meas = [q, qd, force]``
+    and the step computes the dynamics itself. Without it, ``n_joints`` is
+    required and ``meas`` carries the robot's dynamic quantities.
+    ``dtype``: float64 (default) or float32.
+    """
+
+    def __init__(self, params: ControllerParams, belief: EnvironmentBelief, config: ControllerConfig,
+                 reference: Reference, *, robot=None, n_joints: int | None = None,
+                 dt: float = 1e-3, dtype=jnp.float64):
+        if robot is None and n_joints is None:
+            raise ValidationError("RealtimeController: pass robot= (the library's model) or n_joints= (task mode)")
+        if not (np.isfinite(dt) and dt > 0):
+            raise ValidationError(f"dt (s): accepted range is > 0, got {dt}")
+        self.n = int(robot.n_joints if robot is not None else n_joints)
+        check_controller_params(params, self.n)
+        check_belief(belief)
+        self.config, self.robot, self.dt = config, robot, float(dt)
+        self.dtype = jnp.dtype(dtype)
+        self.mode = "joint" if robot is not None else "task"
+        cast = self._cast
+        self._frame = cast(reference.orientation_frame)
+        gains_tree = (cast(params), cast(belief), self._frame)
+        flat, self._unravel = ravel_pytree(gains_tree)
+        self.gains_layout = _leaf_layout(gains_tree)
+        self.gains = flat
+        self.setpoint = self.pack_setpoint(reference)
+        n = self.n
+        self.state_size = 2 * n + 5
+        self.meas_size = 2 * n + 3 if self.mode == "joint" else 6 + 6 + 6 * n + 6 + n * n + n + n + 3
+        self.out_size = n + 7
+        spec = lambda size: jax.ShapeDtypeStruct((size,), self.dtype)  # noqa: E731
+        self._specs = {"gains": spec(flat.size), "state": spec(self.state_size), "setpoint": spec(24),
+                       "meas": spec(self.meas_size)}
+        self._step_jit = jax.jit(self._flat_step)
+        self._init_jit = jax.jit(self._flat_init)
+        s = self._specs
+        self._step = self._step_jit.lower(s["gains"], s["state"], s["setpoint"], s["meas"]).compile()
+        self._init = self._init_jit.lower(s["gains"], s["meas"]).compile()
+
+    # -- packing ----------------------------------------------------------------------------------------------
+    def _cast(self, tree):
+        return jax.tree_util.tree_map(lambda x: jnp.asarray(x, self.dtype), tree)
+
+    def pack_setpoint(self, reference: Reference) -> jax.Array:
+        return jnp.concatenate([jnp.asarray(x, self.dtype) for x in
+                                (reference.pose, reference.velocity, reference.acceleration, reference.force)])
+
+    def measurement(self, *parts) -> np.ndarray:
+        """``meas`` from ``(q, qd, force)`` (joint mode) or ``(task_state, force)`` (task mode)."""
+        if self.mode == "joint":
+            q, qd, force = parts
+            return np.concatenate([np.asarray(q), np.asarray(qd), np.asarray(force)]).astype(self.dtype)
+        ts, force = parts
+        return np.concatenate([flat_task_state(ts), np.asarray(force)]).astype(self.dtype)
+
+    def _unpack(self, gains, setpoint, meas):
+        params, belief, frame = self._unravel(gains)
+        ref = Reference(pose=setpoint[0:6], velocity=setpoint[6:12], acceleration=setpoint[12:18],
+                        force=setpoint[18:24], orientation_frame=frame)
+        n = self.n
+        if self.mode == "joint":
+            ts = task_state(self.robot, meas[:n], meas[n:2 * n], frame)
+            force = meas[2 * n:]
+        else:
+            sizes = (6, 6, 6 * n, 6, n * n, n, n)
+            parts, i = [], 0
+            for size in sizes:
+                parts.append(meas[i:i + size])
+                i += size
+            pose, vel, jac, jdq, mass, bias, qd = parts
+            ts = TaskState(pose, vel, jac.reshape(6, n), jdq, mass.reshape(n, n), bias, qd)
+            force = meas[i:]
+        return params, belief, ref, ts, force
+
+    def _pack_state(self, s: ControllerState):
+        return jnp.concatenate([s.observer.z, s.lag_bound, s.last_force, s.last_tau])
+
+    def _unpack_state(self, v) -> ControllerState:
+        n = self.n
+        return ControllerState(observer=ObserverState(z=v[:n]), lag_bound=v[n:n + 2], last_force=v[n + 2:n + 5],
+                               last_tau=v[n + 5:])
+
+    def _flat_init(self, gains, meas):
+        params, _, _, ts, _ = self._unpack(gains, jnp.zeros(24, self.dtype), meas)
+        return self._pack_state(controller_init(params, self.config, ts))
+
+    def _flat_step(self, gains, state, setpoint, meas):
+        params, belief, ref, ts, force = self._unpack(gains, setpoint, meas)
+        new, out = controller_step(params, belief, self.config, self._unpack_state(state), ts, ref, force,
+                                   jnp.asarray(self.dt, self.dtype))
+        info = jnp.stack([out.status.astype(self.dtype), out.h, out.h_dot, out.violation])
+        return jnp.concatenate([out.tau, info, out.force]), self._pack_state(new)
+
+    # -- calls --------------------------------------------------------------------------------------------------
+    def init(self, *parts) -> jax.Array:
+        """Initial state from ``(q, qd)`` (joint mode) or a task state (task mode)."""
+        if self.mode == "joint":
+            q, qd = parts[:2]
+            meas = self.measurement(q, qd, np.zeros(3))
+        else:
+            meas = self.measurement(parts[0], np.zeros(3))
+        return self._init(self.gains, meas)
+
+    def __call__(self, state, meas):
+        """One sample: ``(out, state)``; ``meas`` from :meth:`measurement` (or built by hand)."""
+        return self._step(self.gains, state, self.setpoint, meas)
+
+    def set_gains(self, params: ControllerParams | None = None, belief: EnvironmentBelief | None = None):
+        """New gains or belief for the next calls (same shapes; nothing recompiles)."""
+        old_p, old_b, frame = self._unravel(self.gains)
+        params = old_p if params is None else params
+        belief = old_b if belief is None else belief
+        check_controller_params(params, self.n)
+        check_belief(belief)
+        self.gains = ravel_pytree((self._cast(params), self._cast(belief), frame))[0]
+
+    def set_setpoint(self, reference: Reference):
+        self.setpoint = self.pack_setpoint(reference)
+
+    @staticmethod
+    def out_fields(n: int) -> dict:
+        """Slices of ``out``: ``{"tau": slice(0, n), "status": n, ...}``."""
+        return {"tau": slice(0, n), "status": n, "h": n + 1, "h_dot": n + 2, "violation": n + 3,
+                "force": slice(n + 4, n + 7)}
+
+    # -- export -------------------------------------------------------------------------------------------------
+    def export(self, out, force: bool = False) -> Path:
+        """Write the step and init as ``jax.export`` artifacts with a JSON and a jax-only loader (``out`` folder)."""
+        from jax import export as jexport
+
+        out = check_output_dir(out, force)
+        s = self._specs
+        step = jexport.export(self._step_jit)(s["gains"], s["state"], s["setpoint"], s["meas"])
+        init = jexport.export(self._init_jit)(s["gains"], s["meas"])
+        out.mkdir(parents=True, exist_ok=True)
+        write_bytes_atomic(out / "step.jaxexport", bytes(step.serialize()))
+        write_bytes_atomic(out / "init.jaxexport", bytes(init.serialize()))
+        # the bare StableHLO (portable versioned bytecode, and text to read) for a C++ / PJRT host
+        write_bytes_atomic(out / "step.stablehlo.mlirbc", bytes(step.mlir_module_serialized))
+        write_text_atomic(out / "step.stablehlo.mlir", step.mlir_module())
+        dt_name = self.dtype.name
+        n = self.n
+        meta = {
+            "format": EXPORT_FORMAT,
+            "jax_version": jax.__version__,
+            "platforms": list(step.platforms),
+            "dtype": dt_name,
+            "n_joints": n,
+            "mode": self.mode,
+            "dt": self.dt,
+            "config": {k: getattr(self.config, k) for k in self.config.__dataclass_fields__},
+            "step": {"inputs": [{"name": k, "shape": [int(s[k].shape[0])], "dtype": dt_name}
+                                for k in ("gains", "state", "setpoint", "meas")],
+                     "outputs": [{"name": "out", "shape": [self.out_size], "dtype": dt_name,
+                                  "fields": {k: ([v.start, v.stop] if isinstance(v, slice) else v)
+                                             for k, v in self.out_fields(n).items()}},
+                                 {"name": "state", "shape": [self.state_size], "dtype": dt_name}]},
+            "init": {"inputs": [{"name": "gains"}, {"name": "meas"}], "outputs": [{"name": "state"}]},
+            "meas_layout": (["q", "qd", "force"] if self.mode == "joint" else
+                            ["pose", "velocity", "jacobian", "jdot_qd", "mass", "bias", "qd", "force"]),
+            "setpoint_layout": ["pose", "velocity", "acceleration", "force"],
+            "state_layout": ["observer.z", "lag_bound", "last_force", "last_tau"],
+            "gains_layout": self.gains_layout,
+            "gains": np.asarray(self.gains, np.float64).tolist(),
+            "setpoint": np.asarray(self.setpoint, np.float64).tolist(),
+            "status_bits": STATUS_BITS,
+        }
+        write_text_atomic(out / "controller.json", json.dumps(meta, indent=1))
+        shutil.copyfile(Path(__file__).with_name("exported_runtime.py"), out / "fccbf_exported.py")
+        return out
+
+
+def load_exported(folder):
+    """The ``ExportedController`` of an export folder, through the folder's own ``fccbf_exported.py``
+    (what a process without fccbf-jax runs)."""
+    import importlib.util
+
+    folder = Path(folder)
+    spec = importlib.util.spec_from_file_location(f"fccbf_exported_{abs(hash(str(folder)))}",
+                                                  folder / "fccbf_exported.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.ExportedController(folder)
+
+
+def latency_stats(us) -> dict:
+    """Median, p99, p99.9 and max of a sample of latencies (microseconds)."""
+    us = np.asarray(us, np.float64)
+    return {"n": int(us.size), "median_us": float(np.median(us)), "p99_us": float(np.percentile(us, 99)),
+            "p999_us": float(np.percentile(us, 99.9)), "max_us": float(np.max(us))}
+
+
+def paced_loop(work, *, ticks: int, period: float = 1e-3, spin: float = 3e-4) -> dict:
+    """Call ``work(k)`` at tick ``k`` of a wall-clock clock of ``period`` seconds, for ``ticks`` ticks.
+
+    Tick ``k`` is due at ``t0 + k period``: the loop sleeps until ``spin``
+    seconds before it and busy-waits the rest (``time.sleep`` alone wakes up
+    50-100 us late on Linux). A call is a *missed deadline* when it ends after
+    the next tick is due; the loop then goes on at the next tick still ahead,
+    so ``work`` sees ``k`` jump (a simulated plant should advance over the
+    skipped ticks with the held torque; ``skipped`` counts them). Returns the
+    counts, the wake-up jitter (start minus due time) and the work time (us).
+    """
+    jitter, busy = [], []
+    missed = skipped = 0
+    clock = time.perf_counter
+    t0 = clock() + 10 * period
+    k = 0
+    while k < ticks:
+        due = t0 + k * period
+        rest = due - clock()
+        if rest > spin:
+            time.sleep(rest - spin)
+        while clock() < due:
+            pass
+        start = clock()
+        work(k)
+        end = clock()
+        jitter.append((start - due) * 1e6)
+        busy.append((end - start) * 1e6)
+        k += 1
+        if end > t0 + k * period:
+            missed += 1
+            behind = min(int((end - (t0 + k * period)) // period) + 1, ticks - k)
+            skipped += behind
+            k += behind
+    return {"ticks": ticks, "calls": len(busy), "period_us": period * 1e6, "missed": missed, "skipped": skipped,
+            "jitter": latency_stats(jitter), "work": latency_stats(busy)}

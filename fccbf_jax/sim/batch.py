@@ -1,0 +1,250 @@
+"""Batches of contact conditions: environment stiffness drawn from a
+distribution (and, optionally, the surface's position error and contact
+law), the reference placed for each, and the controller's (possibly wrong)
+belief about the surface.
+
+A :class:`ContactBatch` is a pytree whose leaves carry a leading batch axis;
+:func:`batch_rollout` vmaps the one :func:`~fccbf_jax.sim.rollout.rollout` over it
+(the caller jits, as for ``rollout``)::
+
+    dist = fj.StiffnessDistribution(100.0, 2000.0, "log-uniform")
+    k = dist.sample(jax.random.key(0), 256)
+    batch = fj.contact_batch(scenario, k)                    # belief = plant, reference at F_d
+    fixed = fj.contact_batch(scenario, k, model_stiffness=jnp.full_like(k, 450.0),
+                             belief_interval=(100.0, 2000.0))  # one belief for every surface
+    run = jax.jit(fj.batch_rollout, static_argnames=fj.STATIC_ARGNAMES)
+    traj = run(scenario.robot, params, batch, scenario.q0, scenario.qd0, config=cfg, steps=3000)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..control.belief import EnvironmentBelief, interval_belief
+from ..control.controller import ControllerConfig, ControllerParams
+from ..control.impedance import Reference, desired_normal_force
+from ..environment import PlaneContact, contact_law
+from ..struct import Struct
+from ..validation import ValidationError, _concrete
+from .rollout import Trajectory, rollout
+
+__all__ = [
+    "DISTRIBUTIONS",
+    "REFERENCE_MODES",
+    "StiffnessDistribution",
+    "ContactBatch",
+    "contact_batch",
+    "batch_rollout",
+    "mismatched_stiffness",
+    "batch_measures",
+]
+
+DISTRIBUTIONS = ("log-uniform", "uniform")
+#: ``"per_stiffness"``: reference ``F_d / K_model`` past the believed surface
+#: (the F_d position the controller expects); ``"fixed"``: the scenario's
+#: reference; ``"depth"``: ``reference_depth`` metres past the believed surface.
+REFERENCE_MODES = ("per_stiffness", "fixed", "depth")
+
+
+@dataclasses.dataclass(frozen=True)
+class StiffnessDistribution(Struct):
+    """Normal stiffness of the plant (N/m), uniform or log-uniform on ``[low, high]``."""
+
+    low: float = 100.0
+    high: float = 2000.0
+    kind: str = "log-uniform"
+
+    def __post_init__(self):
+        if self.kind not in DISTRIBUTIONS:
+            raise ValidationError(f"stiffness distribution kind: accepted values are {DISTRIBUTIONS}, got {self.kind!r}")
+        if not (np.isfinite(self.low) and np.isfinite(self.high)) or self.low <= 0 or self.high < self.low:
+            raise ValidationError(
+                f"stiffness range (N/m): accepted is 0 < low <= high < inf, got low={self.low}, high={self.high}"
+            )
+
+    def sample(self, key, n: int, dtype=None) -> jax.Array:
+        """``n`` independent draws."""
+        dtype = dtype or jnp.result_type(float)
+        u = jax.random.uniform(key, (int(n),), dtype)
+        return self._from_unit(u)
+
+    def stratified(self, key, n: int, dtype=None) -> jax.Array:
+        """``n`` draws, one in each of ``n`` equal-probability strata (less
+        variance than :meth:`sample` for small training batches)."""
+        dtype = dtype or jnp.result_type(float)
+        u = (jnp.arange(int(n), dtype=dtype) + jax.random.uniform(key, (int(n),), dtype)) / int(n)
+        return self._from_unit(u)
+
+    def _from_unit(self, u):
+        if self.kind == "uniform":
+            return self.low + (self.high - self.low) * u
+        return jnp.exp(np.log(self.low) + (np.log(self.high) - np.log(self.low)) * u)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def mismatched_stiffness(key, plant_stiffness, relative: float) -> jax.Array:
+    """The stiffness a controller assumes: ``K (1 + e)``, ``e ~ U(-relative, relative)``."""
+    if not (0.0 <= relative < 1.0):
+        raise ValidationError(f"stiffness mismatch (relative): accepted range is 0 <= m < 1, got {relative}")
+    k = jnp.asarray(plant_stiffness)
+    e = jax.random.uniform(key, k.shape, k.dtype, -relative, relative)
+    return k * (1.0 + e)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ContactBatch(Struct):
+    """Plant, controller belief and reference per sample (leading batch axis)."""
+
+    plant: PlaneContact
+    belief: EnvironmentBelief
+    reference: Reference
+
+    @property
+    def size(self) -> int:
+        return int(self.plant.stiffness.shape[0])
+
+    @property
+    def plant_stiffness(self) -> jax.Array:
+        return self.plant.stiffness[:, 2]
+
+    @property
+    def model_stiffness(self) -> jax.Array:
+        """The believed nominal stiffness (the paper's barrier's ``K``)."""
+        return self.belief.surface.stiffness[:, 2]
+
+
+    @property
+    def force_desired(self) -> jax.Array:
+        """``(B,)`` ``F_d`` along each sample's contact axis (N)."""
+        return jax.vmap(lambda ref, plane: desired_normal_force(ref, plane.normal))(self.reference, self.plant)
+
+
+def _with_normal_stiffness(env: PlaneContact, k) -> PlaneContact:
+    return env.replace(stiffness=env.stiffness.at[2].set(k))
+
+
+def contact_batch(
+    scenario,
+    plant_stiffness,
+    *,
+    model_stiffness=None,
+    reference: str = "per_stiffness",
+    reference_depth=None,
+    belief_interval=None,
+    belief_offset=0.0,
+    law_exponent=1.0,
+    surface_offset=None,
+    law: str = "spring",
+) -> ContactBatch:
+    """Batch of contact conditions built on ``scenario`` (its plane, its reference).
+
+    ``plant_stiffness``: ``(B,)`` true normal stiffness (N/m; for a law other
+    than the spring, the *equivalent* stiffness at ``F_d``, see
+    :func:`~fccbf_jax.environment.contact_law`). ``law``: the plant's contact
+    law. ``surface_offset``: ``(B,)`` true surface position error along the
+    contact axis (m, > 0 = deeper than believed; default 0).
+
+    The belief: ``model_stiffness`` ``(B,)``, the stiffness the controller
+    assumes (default: the true one); ``belief_interval`` ``(K_lo, K_hi)``
+    (default: ``(model, model)``), ``belief_offset`` (``delta``, m) and
+    ``law_exponent`` (``p_max``), used by the robust barrier.
+
+    ``reference``: one of :data:`REFERENCE_MODES`; with ``"per_stiffness"``
+    the reference position is moved along the believed contact normal to
+    ``F_d / K_model`` past the believed surface, with ``"depth"`` to
+    ``reference_depth`` (m) past it, keeping its tangential part.
+    """
+    if reference not in REFERENCE_MODES:
+        raise ValidationError(f"reference: accepted values are {REFERENCE_MODES}, got {reference!r}")
+    if (reference == "depth") != (reference_depth is not None):
+        raise ValidationError("reference_depth: give it (m) exactly when reference='depth'")
+    k = jnp.asarray(plant_stiffness)
+    if k.ndim != 1 or k.shape[0] < 1:
+        raise ValidationError(f"plant_stiffness: expected shape (B,) with B >= 1, got {tuple(k.shape)}")
+    km = k if model_stiffness is None else jnp.asarray(model_stiffness, k.dtype)
+    if km.shape != k.shape:
+        raise ValidationError(f"model_stiffness: expected shape {tuple(k.shape)}, got {tuple(km.shape)}")
+    kv, kmv = _concrete(k), _concrete(km)
+    if kv is not None and kmv is not None and not (
+        np.all(np.isfinite(kv)) and np.all(kv > 0) and np.all(np.isfinite(kmv)) and np.all(kmv > 0)
+    ):
+        raise ValidationError("plant_stiffness, model_stiffness (N/m): accepted range is > 0 and finite, every entry")
+    off = jnp.zeros_like(k) if surface_offset is None else jnp.asarray(surface_offset, k.dtype)
+    if off.shape != k.shape:
+        raise ValidationError(f"surface_offset: expected shape {tuple(k.shape)}, got {tuple(off.shape)}")
+    if reference == "depth" and not (np.isfinite(reference_depth) and reference_depth > 0):
+        raise ValidationError(f"reference_depth (m): accepted range is > 0 and finite, got {reference_depth}")
+    base = scenario.plant
+    f_d = desired_normal_force(scenario.reference, base.normal)
+
+    def plant_of(kk, e):
+        env = base.replace(origin=base.origin + e * base.normal)
+        return contact_law(_with_normal_stiffness(env, kk), law, equivalent_stiffness=kk, force_reference=f_d)
+
+    plants = jax.vmap(plant_of)(k, off)
+
+    def belief_of(kk):
+        lo, hi = (kk, kk) if belief_interval is None else belief_interval
+        return interval_belief(_with_normal_stiffness(base, kk), lo, hi, belief_offset, law_exponent)
+
+    beliefs = jax.vmap(belief_of)(km)
+    if belief_interval is not None:
+        from ..validation import check_belief
+
+        check_belief(jax.tree_util.tree_map(lambda x: x[0], beliefs))
+    ref = scenario.reference
+    if reference == "fixed":
+        refs = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (k.shape[0],) + x.shape), ref)
+    else:
+        n, p_e = base.normal, base.origin
+        p0 = ref.pose[:3]
+        on_surface = p0 - n * jnp.dot(n, p0 - p_e)
+
+        def place(kk):
+            depth = f_d / kk if reference == "per_stiffness" else jnp.asarray(reference_depth, kk.dtype)
+            return ref.replace(pose=ref.pose.at[:3].set(on_surface + n * depth))
+
+        refs = jax.vmap(place)(km)
+    return ContactBatch(plant=plants, belief=beliefs, reference=refs)
+
+
+def batch_rollout(
+    robot,
+    params: ControllerParams,
+    batch: ContactBatch,
+    q0,
+    qd0,
+    *,
+    config: ControllerConfig,
+    steps: int,
+    force_noise=None,
+    **kwargs,
+) -> Trajectory:
+    """:func:`~fccbf_jax.sim.rollout.rollout` vmapped over a :class:`ContactBatch`
+    (each sample's plant, belief and reference). ``force_noise``: optional
+    ``(B, steps, 3)``. Other keywords go to ``rollout`` (a ``schedule`` of
+    gains is shared by every run)."""
+
+    def one(plant, belief, ref, noise):
+        return rollout(robot, params, belief, plant, ref, q0, qd0,
+                       config=config, steps=steps, force_noise=noise, **kwargs)
+
+    return jax.vmap(one)(batch.plant, batch.belief, batch.reference, force_noise)
+
+
+def batch_measures(traj: Trajectory, batch: ContactBatch, force_max, dt):
+    """:func:`~fccbf_jax.sim.metrics.rollout_measures` of each run of a batch
+    rollout, with each sample's contact axis, ``F_d`` and reference position."""
+    from .metrics import rollout_measures
+
+    def one(tr, plant, ref, f_d):
+        return rollout_measures(tr, f_d, force_max, ref.pose[:3], plant.normal, dt)
+
+    return jax.vmap(one)(traj, batch.plant, batch.reference, batch.force_desired)

@@ -1,0 +1,244 @@
+"""Closed-loop rollouts on ``jax.lax.scan``: DH plant + contact + controller.
+
+The controller samples the plant every ``dt`` (1 kHz by default) and holds its
+torque over the sample. The plant is integrated with ``substeps`` steps of
+semi-implicit Euler per sample (default 1: the controller's dynamic quantities
+are reused by the plant, one dynamics evaluation per step) or classical RK4
+(``integrator="rk4"``).
+
+``rollout`` is pure and not jitted: the caller jits it (``config``, ``steps``,
+``substeps`` and ``integrator`` are static) and vmaps it, e.g. over the
+plant's stiffness::
+
+    run = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)
+    batch = jax.vmap(lambda k: run(robot, params, belief, plant.replace(stiffness=k), ref, q0, qd0,
+                                   config=cfg, steps=3000))(stiffnesses)
+
+Failures inside the compiled loop never pass silently as NaN. Each sample's
+``status`` has the controller's bits (:mod:`fccbf_jax.status`: singular
+Jacobian below ``config.rcond_min``, inadmissible parameters, bad ``dt``,
+observer unstable or slow, filter active, ...) and the rollout's own:
+``NONFINITE`` (state or torque not finite: from then on the state is frozen at
+its last finite value and every later sample carries the bit) and
+``JOINT_LIMIT`` (a joint outside ``[q_min, q_max]``).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ..control.belief import EnvironmentBelief
+from ..control.controller import (
+    ControllerConfig,
+    ControllerParams,
+    ControlOutput,
+    controller_init,
+    controller_step,
+)
+from ..control.impedance import Reference
+from ..control.task import TaskState, task_state_from_geometric
+from ..environment import PlaneContact, contact_force
+from ..linalg import cholesky_solve, dot, lu_factor, lu_solve_transpose, mm, mtv, mv
+from ..status import JOINT_LIMIT, NONFINITE, SINGULAR_JACOBIAN, STATUS_BITS
+from ..validation import ValidationError, check_rollout_inputs
+
+__all__ = ["Trajectory", "rollout", "STATIC_ARGNAMES", "STATUS_BITS", "NONFINITE", "SINGULAR_JACOBIAN", "JOINT_LIMIT", "INTEGRATORS"]
+
+INTEGRATORS = ("euler", "rk4")
+#: The arguments of :func:`rollout` that must be static under ``jax.jit``.
+STATIC_ARGNAMES = ("config", "steps", "integrator", "substeps", "remat")
+
+
+class Trajectory(NamedTuple):
+    """Time series of a rollout; leading axis = sample ``k`` at ``t = k dt``.
+
+    Quantities are those at the start of the sample (the state the controller
+    saw) and the torque it applied over the sample.
+    """
+
+    time: jax.Array  # (T,)
+    q: jax.Array  # (T, n)
+    qd: jax.Array  # (T, n)
+    pose: jax.Array  # (T, 6) zeta
+    force: jax.Array  # (T, 3) true contact force (robot on environment), base frame
+    force_normal: jax.Array  # (T,) true force along the contact axis (N)
+    force_used: jax.Array  # (T, 3) force the controller used (sensor or estimate)
+    force_used_normal: jax.Array  # (T,)
+    gamma: jax.Array  # (T, n) applied torque
+    gamma_d: jax.Array  # (T, n) nominal (impedance) torque
+    gamma_cartesian: jax.Array  # (T, 6) J^{-T} gamma ((J J^T)^{-1} J gamma for n > 6 joints)
+    gamma_d_cartesian: jax.Array  # (T, 6) J^{-T} gamma_d
+    h: jax.Array  # (T,) barrier value with the controller's model (N)
+    active: jax.Array  # (T,) bool: the filter changed the torque
+    stiffness_bound: jax.Array  # (T,) K_bar of the robust barrier (the believed K with the paper's)
+    status: jax.Array  # (T,) int32 status bits
+
+
+def _plant_acceleration(robot, plant, q, qd, tau, dyn=None):
+    if dyn is None:
+        dyn = robot.dynamics(q, qd)
+    f = contact_force(plant, dyn.tool_pose[:3, 3], mv(dyn.jacobian[:3], qd))
+    tau_e = mtv(dyn.jacobian[:3], f)
+    return cholesky_solve(dyn.mass, tau - dyn.bias - tau_e)
+
+
+def rollout(
+    robot,
+    params: ControllerParams,
+    belief: EnvironmentBelief,
+    plant: PlaneContact,
+    reference: Reference,
+    q0: jax.Array,
+    qd0: jax.Array,
+    *,
+    config: ControllerConfig,
+    steps: int,
+    dt=1e-3,
+    integrator: str = "euler",
+    substeps: int = 1,
+    remat: bool = False,
+    force_noise: jax.Array | None = None,
+    schedule: ControllerParams | None = None,
+) -> Trajectory:
+    """Simulate ``steps`` control samples from ``(q0, qd0)``.
+
+    ``plant`` is the true environment; ``belief`` is what the controller
+    believes about it (:mod:`fccbf_jax.control.belief`). Nothing here is jitted; see the module docstring.
+    ``remat=True`` wraps the scan body in ``jax.checkpoint``: reverse-mode
+    gradients then store only the carry per step and recompute the rest.
+    ``force_noise``: optional ``(steps, 3)`` base-frame error (N) added to the
+    force sensor's reading each sample (what a ``"sensor"`` controller sees;
+    the recorded ``force`` stays the true one; an ``"observer"`` controller
+    does not read the sensor).
+    ``schedule``: optional time-varying gains, a :class:`ControllerParams`
+    whose every leaf has a leading axis of length ``steps``; sample ``k``
+    uses ``schedule[k]`` instead of ``params`` (which still sets the
+    controller's initial state and is what the eager checks see; the
+    schedule's samples are checked in ``jit`` by the ``INADMISSIBLE_PARAMS``
+    bit).
+    """
+    if integrator not in INTEGRATORS:
+        raise ValidationError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
+    if int(steps) < 1 or int(substeps) < 1:
+        raise ValidationError(f"steps and substeps must be >= 1, got steps={steps}, substeps={substeps}")
+    try:  # lists and tuples too
+        q0, qd0 = jnp.asarray(q0), jnp.asarray(qd0)
+    except (TypeError, ValueError) as exc:
+        raise ValidationError(f"q0, qd0: expected arrays of joint values, got {exc}") from None
+    check_rollout_inputs(robot, params, belief, plant, reference, q0, qd0, dt, config)
+    if force_noise is not None and tuple(force_noise.shape) != (int(steps), 3):
+        raise ValidationError(f"force_noise: expected shape {(int(steps), 3)}, got {tuple(force_noise.shape)}")
+    if schedule is not None:
+        if jax.tree_util.tree_structure(schedule) != jax.tree_util.tree_structure(params):
+            raise ValidationError("schedule: expected a ControllerParams with the same fields as params")
+        for (path, leaf), base in zip(jax.tree_util.tree_leaves_with_path(schedule), jax.tree_util.tree_leaves(params)):
+            want = (int(steps),) + tuple(jnp.shape(base))
+            if tuple(jnp.shape(leaf)) != want:
+                raise ValidationError(f"schedule{jax.tree_util.keystr(path)}: expected shape {want} "
+                                      f"(steps x the gain's shape), got {tuple(jnp.shape(leaf))}")
+
+    # one dtype for the loop's state: the state's and the parameters' promoted together
+    # (a float32 state with float64 gains runs in float64)
+    dtype = jnp.result_type(q0, qd0, params.barrier.a, float)
+    q0 = jnp.asarray(q0, dtype)
+    qd0 = jnp.asarray(qd0, dtype)
+    dt = jnp.asarray(dt, dtype)
+    h = dt / substeps
+    frame = reference.orientation_frame
+
+    def measure(q, qd):
+        dyn = robot.dynamics(q, qd)
+        ts = task_state_from_geometric(
+            dyn.tool_pose, dyn.jacobian, dyn.jdot_qd, dyn.mass, dyn.bias, qd, frame, q
+        )
+        return dyn, ts
+
+    def integrate(q, qd, tau, dyn):
+        def accel(qq, vv, first):
+            return _plant_acceleration(robot, plant, qq, vv, tau, dyn if first else None)
+
+        for i in range(substeps):
+            first = i == 0
+            if integrator == "euler":
+                qdd = accel(q, qd, first)
+                qd = qd + h * qdd
+                q = q + h * qd
+            else:
+                k1v, k1a = qd, accel(q, qd, first)
+                k2v, k2a = qd + 0.5 * h * k1a, accel(q + 0.5 * h * k1v, qd + 0.5 * h * k1a, False)
+                k3v, k3a = qd + 0.5 * h * k2a, accel(q + 0.5 * h * k2v, qd + 0.5 * h * k2a, False)
+                k4v, k4a = qd + h * k3a, accel(q + h * k3v, qd + h * k3a, False)
+                q = q + h / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
+                qd = qd + h / 6 * (k1a + 2 * k2a + 2 * k3a + k4a)
+        return q, qd
+
+    _, ts0 = measure(q0, qd0)
+    ctrl0 = controller_init(params, config, ts0)
+
+    def body(carry, xs):
+        k, noise, gains = xs
+        gains = params if gains is None else gains
+        q, qd, ctrl, failed = carry
+        dyn, ts = measure(q, qd)
+        force = contact_force(plant, ts.pose[:3], ts.velocity[:3])
+        sensed = force if noise is None else force + noise
+        ctrl_next, out = controller_step(gains, belief, config, ctrl, ts, reference, sensed, dt)
+        q_next, qd_next = integrate(q, qd, out.tau, dyn)
+
+        finite = (
+            jnp.all(jnp.isfinite(q_next))
+            & jnp.all(jnp.isfinite(qd_next))
+            & jnp.all(jnp.isfinite(out.tau))
+            & jnp.all(jnp.isfinite(ctrl_next.observer.z))
+            & jnp.all(jnp.isfinite(ctrl_next.lag_bound))
+        )
+        failed_next = failed | ~finite
+        keep = lambda new, old: jax.tree_util.tree_map(  # noqa: E731
+            lambda a, b: jnp.where(failed_next, b, a), new, old
+        )
+        q_next, qd_next, ctrl_next = keep((q_next, qd_next, ctrl_next), (q, qd, ctrl))
+
+        status = (
+            jnp.where(failed_next, NONFINITE, 0)
+            | out.status
+            | jnp.where(jnp.any((q < robot.q_min) | (q > robot.q_max)), JOINT_LIMIT, 0)
+        ).astype(jnp.int32)
+        record = _record(k, q, qd, ts, force, out, plant, status, dt)
+        return (q_next, qd_next, ctrl_next, failed_next), record
+
+    carry0 = (q0, qd0, ctrl0, jnp.asarray(False))
+    xs = (jnp.arange(int(steps)), None if force_noise is None else jnp.asarray(force_noise, dtype), schedule)
+    _, traj = jax.lax.scan(jax.checkpoint(body) if remat else body, carry0, xs)
+    return traj
+
+
+def _record(k, q, qd, ts: TaskState, force, out: ControlOutput, plant: PlaneContact, status, dt):
+    if ts.jacobian.shape[-1] == 6:
+        jac_lu = lu_factor(ts.jacobian)
+        cartesian = lambda tau: lu_solve_transpose(jac_lu, tau)  # noqa: E731
+    else:  # redundant: the least-squares wrench (J J^T)^-1 J tau
+        jjt = mm(ts.jacobian, ts.jacobian.T)
+        cartesian = lambda tau: cholesky_solve(jjt, mv(ts.jacobian, tau))  # noqa: E731
+    n = plant.normal
+    return Trajectory(
+        time=k * dt,
+        q=q,
+        qd=qd,
+        pose=ts.pose,
+        force=force,
+        force_normal=dot(n, force),
+        force_used=out.force,
+        force_used_normal=dot(n, out.force),
+        gamma=out.tau,
+        gamma_d=out.tau_nominal,
+        gamma_cartesian=cartesian(out.tau),
+        gamma_d_cartesian=cartesian(out.tau_nominal),
+        h=out.h,
+        active=out.active,
+        stiffness_bound=out.stiffness_bound,
+        status=status,
+    )
+
