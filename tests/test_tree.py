@@ -297,3 +297,18 @@ def test_panda_ndob_fcscc_holds_the_limit_with_a_bounded_posture():
     # the joints the task does not need (1, 3, 5, 7 of this posture) stay at the posture
     drift = np.abs(np.asarray(tr.q) - np.asarray(sc.q0)).max(axis=0)
     assert drift[[0, 2, 4, 6]].max() < 0.02, drift
+
+
+def test_commands_name_a_bad_robot(tmp_path, capsys):
+    from fccbf_jax.apps.cli import main
+    from tuning.cli import main as tune_main
+
+    for argv in (["reproduce", "--robot", "nope", "--out", str(tmp_path / "r")],
+                 ["montecarlo", "--robot", "nope", "--out", str(tmp_path / "m")]):
+        assert main(argv) == 2
+        assert "robot: accepted names are" in capsys.readouterr().err
+    assert main(["reproduce", "--robot", str(tmp_path / "arm.urdf"), "--out", str(tmp_path / "u")]) == 2
+    assert "--tool FRAME" in capsys.readouterr().err
+    assert tune_main(["--robot", "nope", "--out", str(tmp_path / "t")]) == 2
+    assert "robot: accepted names are" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())  # nothing written

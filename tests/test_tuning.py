@@ -186,7 +186,7 @@ def test_cost_terms_on_a_known_force_profile():
     traj = fj.Trajectory(*[None] * len(fj.Trajectory._fields))._replace(
         force_normal=jnp.asarray(f), pose=jnp.zeros((steps, 6)), gamma=jnp.ones((steps, 6)),
         status=jnp.zeros(steps, jnp.int32))
-    m = fj.metrics.rollout_measures(traj, 10.0, 10.0, jnp.zeros(3), jnp.asarray([0.0, 0.0, -1.0]), dt)
+    m = fj.rollout_measures(traj, 10.0, 10.0, jnp.zeros(3), jnp.asarray([0.0, 0.0, -1.0]), dt)
     assert float(m.peak_force) == pytest.approx(12.0)
     assert float(m.contact_time) == pytest.approx(0.201, abs=1e-9)  # first sample with F > 0
     window = t >= 0.201 - 1e-12

@@ -86,7 +86,7 @@ def numpy_controller_step(p: dict, config, state: dict, ts, measured_force, dt) 
     if config.barrier != "paper":
         raise ValidationError(f"numpy_controller_step: barrier must be 'paper' (the robust barrier is not ported), "
                               f"got {config.barrier!r}")
-    pose, vel, jac, jdq, mass, bias, qd = (np.asarray(x, np.float64) for x in ts)
+    pose, vel, jac, jdq, mass, bias, qd = (np.asarray(x, np.float64) for x in ts[:7])
     dt = float(dt)
     ts_ok = all(np.all(np.isfinite(x)) for x in (pose, vel, jac, jdq, mass, bias, qd))
     input_ok = ts_ok
