@@ -134,7 +134,6 @@ class ControllerConfig(Struct):
         if self.barrier not in BARRIERS:
             raise ValidationError(f"barrier must be one of {BARRIERS}, got {self.barrier!r}")
 
-
     @property
     def label(self) -> str:
         if not self.safety_filter:

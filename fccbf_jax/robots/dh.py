@@ -79,7 +79,6 @@ class SerialArm(Struct):
     def n_joints(self) -> int:
         return int(self.d.shape[0])
 
-
     def astype(self, dtype) -> "SerialArm":
         """The same arm with every array leaf cast to ``dtype``."""
         return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), self)

@@ -96,7 +96,6 @@ class KinematicTree(Struct):
     def reflected_inertia(self) -> jax.Array:
         return self.armature
 
-
     def astype(self, dtype) -> "KinematicTree":
         return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), self)
 

@@ -119,7 +119,6 @@ class ContactBatch(Struct):
         """The believed nominal stiffness (the paper's barrier's ``K``)."""
         return self.belief.surface.stiffness[:, 2]
 
-
     @property
     def force_desired(self) -> jax.Array:
         """``(B,)`` ``F_d`` along each sample's contact axis (N)."""
