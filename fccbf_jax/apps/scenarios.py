@@ -161,21 +161,11 @@ def paper_scenario(name: str = "simulation", dtype=None, robot: str | object = "
     robot = puma560(dtype)
     xy, surface = (-0.43, -0.15), -0.2
     lam = 100.0 * np.array([1.0, 2.5, 3.0, 1.0, 1.0, 1.0])
-    if name == "simulation":
-        k_env, f_d = 250.0, 50.0
-        imp = dict(mass=2.0, damping=10.0, stiffness=200.0)
-        cbf = {"fcscc": (300.0, 35.0), "fcscc_ndob": (300.0, 35.0)}
-    else:
-        k_env, f_d = 1000.0, 10.0
-        imp = dict(mass=1.0, damping=35.0, stiffness=30.0)
-        cbf = {"fcscc": (300.0, 35.0), "fcscc_ndob": (237.0, 85.0)}
+    k_env, f_d, imp, cbf = _task_numbers(name)
     plant = horizontal_plane(surface, k_env, xy, dtype=dtype)
     # reference at the F_d position: F_d / K past the surface
     ref = downward_reference((xy[0], xy[1], surface - f_d / k_env), f_d, dtype)
-    params = {}
-    for key in CONTROLLERS:
-        a, b = cbf.get(key, cbf["fcscc"])
-        params[key] = make_params(**imp, a=a, b=b, force_max=f_d, observer_gain=lam, dtype=dtype)
+    params = _controller_params(imp, cbf, f_d, lam, dtype)
     return Scenario(
         name=name,
         robot=robot,
@@ -188,11 +178,22 @@ def paper_scenario(name: str = "simulation", dtype=None, robot: str | object = "
 
 
 def _task_numbers(name):
+    """``(K_env, F_d = F_max, impedance gains, {controller: (a, b)})`` of the paper's scenario ``name``."""
     if name == "simulation":
         return 250.0, 50.0, dict(mass=2.0, damping=10.0, stiffness=200.0), {"fcscc": (300.0, 35.0),
                                                                             "fcscc_ndob": (300.0, 35.0)}
     return 1000.0, 10.0, dict(mass=1.0, damping=35.0, stiffness=30.0), {"fcscc": (300.0, 35.0),
                                                                        "fcscc_ndob": (237.0, 85.0)}
+
+
+def _controller_params(imp, cbf, f_d, lam, dtype, nullspace=None) -> dict:
+    """Every controller's :class:`ControllerParams` of a scenario (``a, b`` per controller, else FCSCC's)."""
+    params = {}
+    for key in CONTROLLERS:
+        a, b = cbf.get(key, cbf["fcscc"])
+        p = make_params(**imp, a=a, b=b, force_max=f_d, observer_gain=lam, dtype=dtype)
+        params[key] = p if nullspace is None else dataclasses.replace(p, nullspace=nullspace)
+    return params
 
 
 def _arm_scenario(name, dtype, robot) -> Scenario:
@@ -219,10 +220,6 @@ def _arm_scenario(name, dtype, robot) -> Scenario:
         nullspace = NullSpaceGains(stiffness=jnp.asarray(k_n, dtype), damping=jnp.asarray(2 * np.sqrt(k_n * mass_diag),
                                                                                            dtype),
                                    posture=jnp.asarray(q0, dtype))
-    params = {}
-    for key in CONTROLLERS:
-        a, b = cbf.get(key, cbf["fcscc"])
-        p = make_params(**imp, a=a, b=b, force_max=f_d, observer_gain=lam, dtype=dtype)
-        params[key] = dataclasses.replace(p, nullspace=nullspace)
+    params = _controller_params(imp, cbf, f_d, lam, dtype, nullspace)
     return Scenario(name=name, robot=robot, q0=jnp.asarray(q0, dtype), qd0=jnp.zeros(robot.n_joints, dtype),
                     plant=plant, reference=ref, params=params)

@@ -34,7 +34,7 @@ import numpy as np
 
 from ..linalg import cross, dot, mm, mv
 from ..struct import Struct
-from .dh import ArmDynamics, SerialArm
+from .dh import ArmDynamics, SerialArm, _homogeneous
 
 __all__ = ["KinematicTree", "tree_frames", "tree_dynamics", "tree_from_dh"]
 
@@ -149,11 +149,6 @@ def _axis_rotation(axis, angle):
         jnp.stack([y * x * v + z * s, c + y * y * v, y * z * v - x * s]),
         jnp.stack([z * x * v - y * s, z * y * v + x * s, c + z * z * v]),
     ])
-
-
-def _homogeneous(rot, pos):
-    bottom = jnp.zeros((1, 4), rot.dtype).at[0, 3].set(1.0)
-    return jnp.concatenate([jnp.concatenate([rot, pos[:, None]], axis=1), bottom])
 
 
 def tree_frames(tree: KinematicTree, q):
