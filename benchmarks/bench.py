@@ -273,6 +273,64 @@ def bench_arms(robots, steps, mjx_steps, log):
     return out
 
 
+def bench_sharding(total_batch, per_device, steps, dtype_name, tune_batch, log):
+    """Steps/s of the sharded batch (``fccbf_jax.sim.sharding``) on 1, 2, 4, ... of the devices JAX sees:
+    a fixed total batch (strong scaling) and a fixed batch per device (weak scaling); and the time of one
+    sharded tuning step (value_and_grad, ``tune_batch`` stiffnesses; 0 skips it)."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    import fccbf_jax as fj
+    from fccbf_jax.sim.sharding import batch_mesh, shard_batch
+
+    dtype = getattr(jnp, dtype_name)
+    sc = fj.paper_scenario("simulation", dtype=dtype)
+    cfg, params = fj.CONTROLLERS["fcscc_ndob"], sc.params["fcscc_ndob"]
+
+    def summary(k):
+        plant = sc.plant.replace(stiffness=jnp.stack([0 * k, 0 * k, k]))
+        tr = fj.rollout(sc.robot, params, fj.exact_belief(plant), plant, sc.reference, sc.q0, sc.qd0,
+                        config=cfg, steps=steps)
+        return tr.force_normal.max(), tr.status[-1]
+
+    run = jax.jit(jax.vmap(summary))
+    n_dev = len(jax.devices())
+    counts = [d for d in (1, 2, 4, 8, 16) if d <= n_dev]
+    res = {"devices_seen": n_dev, "device": str(jax.devices()[0].device_kind), "dtype": dtype_name, "steps": steps,
+           "strong": [], "weak": [], "tune_step": []}
+    rng = np.random.default_rng(0)
+    for kind, sizes in (("strong", [(d, total_batch) for d in counts]), ("weak", [(d, per_device * d) for d in counts])):
+        for d, b in sizes:
+            mesh = batch_mesh(d)
+            ks = shard_batch(jnp.asarray(rng.uniform(100, 2000, b), dtype), mesh)
+            t = time.perf_counter()
+            jax.block_until_ready(run(ks))
+            first = time.perf_counter() - t
+            sec = _median_time(lambda ks=ks: run(ks), 3)
+            entry = {"devices": d, "batch": b, "seconds": sec, "first_call_s": first,
+                     "steps_per_s": b * steps / sec}
+            res[kind].append(entry)
+            # per-device efficiency against the one-device run of the same kind
+            entry["efficiency_per_device"] = entry["steps_per_s"] / (res[kind][0]["steps_per_s"] * d)
+            log(f"[sharding {kind}] {d} devices, batch {b}: {entry['steps_per_s']:.3g} steps/s "
+                f"(efficiency per device {entry['efficiency_per_device']:.2f})")
+    if tune_batch:
+        from tuning import TuningProblem
+
+        for d in counts:
+            if tune_batch % d:
+                continue
+            pb = TuningProblem(scenario="experiment", batch_size=tune_batch, horizon=steps, devices=d)
+            theta, batch = pb.initial_theta(), pb.training_batch()
+            t = time.perf_counter()
+            jax.block_until_ready(pb.value_and_grad(theta, batch))
+            first = time.perf_counter() - t
+            sec = _median_time(lambda pb=pb, theta=theta, batch=batch: pb.value_and_grad(theta, batch), 2)
+            res["tune_step"].append({"devices": d, "batch": tune_batch, "seconds": sec, "first_call_s": first})
+            log(f"[sharding tune] {d} devices, batch {tune_batch}: {sec:.3f} s per value_and_grad")
+    return res
+
+
 def to_markdown(r):
     m = r["machine"]
     gpu = m["backend"] == "gpu"
@@ -344,6 +402,17 @@ def to_markdown(r):
             mjx_cell = f"{a['mjx_steps_per_s']:.3g}" if "mjx_steps_per_s" in a else a.get("mjx_error", "-")
             ratio = f"{a['analytic_over_mjx']:.1f}" if "analytic_over_mjx" in a else "-"
             lines.append(f"| {name} | {a['n_joints']} | {a['steps_per_s']:.3g} | {mjx_cell} | {ratio} |")
+    sh = r.get("sharding", {})
+    if sh:
+        lines += ["", f"Sharded batch (NDOB-FCSCC, {sh['dtype']}, {sh['steps']} steps; {sh['devices_seen']} x "
+                  f"{sh['device']}):", "", "| scaling | devices | batch | steps/s | efficiency per device |",
+                  "|---|---|---|---|---|"]
+        for kind in ("strong", "weak"):
+            for e in sh[kind]:
+                lines.append(f"| {kind} | {e['devices']} | {e['batch']} | {e['steps_per_s']:.3g} | "
+                             f"{e['efficiency_per_device']:.2f} |")
+        for e in sh.get("tune_step", []):
+            lines.append(f"| tuning step (value_and_grad) | {e['devices']} | {e['batch']} | {e['seconds']:.3f} s | - |")
     return "\n".join(lines) + "\n"
 
 
@@ -366,10 +435,17 @@ def main(argv=None):
                     help="jax_cpu_enable_async_dispatch=False: a call runs on the calling thread (lower latency)")
     ap.add_argument("--arms", default="puma560,panda,ur5", help="arms of the single-rollout comparison (default: "
                     "%(default)s; the URDF arms need the optional example-robot-data)")
-    ap.add_argument("--skip", default="", help="comma list of: rollout,projection,latency,paced,baseline,mjx,arms")
+    ap.add_argument("--shard-batch", type=int, default=None,
+                    help="total batch of the strong-scaling run (default: CPU 256, GPU 65536)")
+    ap.add_argument("--shard-per-device", type=int, default=None,
+                    help="batch per device of the weak-scaling run (default: CPU 128, GPU 32768)")
+    ap.add_argument("--shard-tune-batch", type=int, default=None,
+                    help="stiffnesses of the sharded tuning step (default: CPU 0 = skipped, GPU 4096)")
+    ap.add_argument("--skip", default="", help="comma list of: rollout,projection,latency,paced,baseline,mjx,arms,"
+                                               "sharding")
     ap.add_argument("--only", default="", help="comma list of the parts to run (default: all but those in --skip)")
     args = ap.parse_args(argv)
-    parts = {"rollout", "projection", "latency", "paced", "baseline", "mjx", "arms"}
+    parts = {"rollout", "projection", "latency", "paced", "baseline", "mjx", "arms", "sharding"}
     only = set(filter(None, args.only.split(",")))
     skip = set(filter(None, args.skip.split(","))) | ((parts - only) if only else set())
     if (only | skip) - parts:
@@ -423,6 +499,13 @@ def main(argv=None):
         r["baseline_mjx"] = bench_mjx(mjx_batches, args.mjx_steps, log)
     if "arms" not in skip:
         r["arms"] = bench_arms([a for a in args.arms.split(",") if a], args.steps, args.mjx_steps, log)
+        save()
+    if "sharding" not in skip:
+        r["sharding"] = bench_sharding(args.shard_batch or (65536 if gpu else 256),
+                                       args.shard_per_device or (32768 if gpu else 128), args.steps,
+                                       "float32" if gpu else "float64",
+                                       args.shard_tune_batch if args.shard_tune_batch is not None else
+                                       (4096 if gpu else 0), log)
     save()
     md = to_markdown(r)
     (out / "results.md").write_text(md)

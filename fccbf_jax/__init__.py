@@ -80,8 +80,11 @@ _EXPORTS = {
         "ValidationError",
     ),
     "sim.rollout": (
-        "INTEGRATORS", "STATIC_ARGNAMES", "JOINT_LIMIT", "NONFINITE", "SINGULAR_JACOBIAN", "Trajectory",
-        "rollout",
+        "INTEGRATORS", "STATIC_ARGNAMES", "LOOP_STATIC_ARGNAMES", "JOINT_LIMIT", "NONFINITE",
+        "SINGULAR_JACOBIAN", "Trajectory", "closed_loop", "rollout",
+    ),
+    "sim.plant": (
+        "AnalyticPlant", "Observation", "Plant",
     ),
     "sim.metrics": (
         "Measures", "rollout_measures", "summarize",

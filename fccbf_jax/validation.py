@@ -11,8 +11,8 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-__all__ = ["ValidationError", "check_rollout_inputs", "check_controller_params", "check_belief", "check_state",
-           "check_observer_stability"]
+__all__ = ["ValidationError", "check_rollout_inputs", "check_loop_inputs", "check_controller_params", "check_belief",
+           "check_state", "check_observer_stability"]
 
 
 class ValidationError(ValueError):
@@ -133,11 +133,10 @@ def check_controller_params(params, n_joints: int):
         _finite("nullspace.posture (rad)", _concrete(ns.posture))
 
 
-def check_state(robot, q, qd, orientation_frame=None, rcond_min=1e-6):
-    n = robot.n_joints
+def _check_joint_values(n, q, qd, name="robot"):
     if n < 6:
-        raise ValidationError(f"robot: the controllers need at least 6 joints for a 6-D task "
-                              f"(position and orientation), {robot.name!r} has {n}")
+        raise ValidationError(f"{name}: the controllers need at least 6 joints for a 6-D task "
+                              f"(position and orientation), it has {n}")
     _shape("q0", q, (n,))
     _shape("qd0", qd, (n,))
     qv, qdv = _concrete(q), _concrete(qd)
@@ -145,6 +144,24 @@ def check_state(robot, q, qd, orientation_frame=None, rcond_min=1e-6):
         raise ValidationError(f"q0: must be finite (no NaN/inf), got {qv}")
     if qdv is not None and not np.all(np.isfinite(qdv)):
         raise ValidationError(f"qd0: must be finite (no NaN/inf), got {qdv}")
+    return qv
+
+
+def check_loop_inputs(n_joints, params, belief, reference, q0, qd0):
+    """The checks of a closed loop on a plant that is not a model of this
+    library (e.g. MJX): gains, belief, reference, and the start state's shape."""
+    check_controller_params(params, n_joints)
+    check_belief(belief)
+    check_reference(reference)
+    _check_joint_values(n_joints, q0, qd0, name="plant")
+
+
+def check_state(robot, q, qd, orientation_frame=None, rcond_min=1e-6):
+    n = robot.n_joints
+    if n < 6:
+        raise ValidationError(f"robot: the controllers need at least 6 joints for a 6-D task "
+                              f"(position and orientation), {robot.name!r} has {n}")
+    qv = _check_joint_values(n, q, qd)
     if qv is None or _concrete(robot.mass) is None:
         return
     with jax.ensure_compile_time_eval():

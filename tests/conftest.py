@@ -1,12 +1,25 @@
 """Strict numerics for the tests only (never at import of the library)."""
 
 import functools
+import os
+import pathlib
 
 import jax
 import pytest
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+# JAX's persistent compilation cache, shared by the two test workers and kept between runs: the
+# same closed loop is compiled by many test files (and again after each file's cache clearing
+# below); from the second time on it is read from disk. The key is the compiled program itself,
+# so a code change never reuses a stale executable (old entries stay: delete the folder when it
+# grows). FCCBF_TEST_COMPILE_CACHE=0 turns it off;
+# another path moves it.
+_CACHE = os.environ.get("FCCBF_TEST_COMPILE_CACHE", str(pathlib.Path(__file__).parents[1] / ".pytest_cache" / "jax"))
+if _CACHE != "0":
+    jax.config.update("jax_compilation_cache_dir", _CACHE)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
 
 import fccbf_jax as fj  # noqa: E402
 

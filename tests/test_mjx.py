@@ -64,7 +64,18 @@ def test_closed_loop_with_spring_matches_analytic_plant(puma_spring):
         fm, fa = np.asarray(tm.force_normal), np.asarray(ta.force_normal)
         np.testing.assert_allclose(fm.max(), fa.max(), rtol=5e-3)
         np.testing.assert_allclose(fm[-1], fa[-1], rtol=5e-3)
+        # one loop for both plants: the same record, status bits included
+        assert set(tm._fields) == set(ta._fields) and tm.status.dtype == np.int32
+        assert not np.any(np.asarray(tm.status) & fj.NONFINITE)
     assert fa.max() <= sc.force_max + 1e-4
+    # the loop's NaN guard serves MJX too (same compiled loop, a surface of 1e9 N/m: explicit Euler
+    # diverges after contact): the bit is set from the first non-finite sample on, the state stays finite
+    stiff = sc.plant.replace(stiffness=jnp.asarray([0.0, 0.0, 1e9]))
+    tm = _mjx_run(marm, sc.params[key], sc.belief, sc.reference, sc.q0, sc.qd0, config=cfg, steps=steps,
+                  contact="spring", spring=stiff)
+    bad = (np.asarray(tm.status) & fj.NONFINITE) != 0
+    assert bad.any() and not bad[0] and np.all(bad[np.argmax(bad):])
+    assert np.all(np.isfinite(np.asarray(tm.q)))
 
 
 def test_shipped_ur5e_mjcf_is_generated_from_its_table():
@@ -75,17 +86,22 @@ def test_shipped_ur5e_mjcf_is_generated_from_its_table():
 
 
 def test_fcscc_holds_the_limit_on_the_ur5e_in_mjx():
+    """FCSCC on the UR5e in MJX; the unfiltered impedance controller is the same compiled loop with a
+    limit far above any force (the barrier never binds), so one MJX program serves both."""
     from fccbf_jax.apps.mjx_scenarios import UR5E_MJCF
 
     ur = ur5e_scenario()
     marm, _ = load_mjcf(UR5E_MJCF, "tool")  # any MJCF file and site name
     steps = 800
+    p = ur.params["fcscc"]
+    unfiltered = p.replace(barrier=p.barrier.replace(force_max=jnp.asarray(1e6)))
     peak = {}
-    for key in ("impedance", "fcscc"):
-        tr = _mjx_run(marm, ur.params[key], ur.belief, ur.reference, ur.q0, ur.qd0, config=fj.CONTROLLERS[key], steps=steps,
-                      contact="spring", spring=ur.plant)
+    for key, gains in (("impedance", unfiltered), ("fcscc", p)):
+        tr = _mjx_run(marm, gains, ur.belief, ur.reference, ur.q0, ur.qd0, config=fj.CONTROLLERS["fcscc"],
+                      steps=steps, contact="spring", spring=ur.plant)
         peak[key] = float(np.max(tr.force_normal))
         assert np.all(np.isfinite(np.asarray(tr.pose)))
+        assert not np.any(np.asarray(tr.status) & fj.NONFINITE)
     assert peak["impedance"] > 1.05 * ur.force_max
     assert peak["fcscc"] <= ur.force_max + 1e-4
     assert peak["fcscc"] > 0.9 * ur.force_max

@@ -239,14 +239,14 @@ def test_random_search_respects_the_budget(start):
     assert r["history"][0]["best_loss"] == pytest.approx(float(loss), rel=1e-12)
 
 
-@pytest.mark.slow
+@pytest.mark.extended  # 300 s on 2 cores: the jitted L-BFGS step compiles the gradient twice (zoom line search)
 def test_lbfgs_lowers_the_loss(tmp_path):
     r = tune(PB, optimizer="lbfgs", steps=2, progress=False, log=lambda *_: None)
     assert all(h["accepted"] for h in r["history"])
     assert r["history"][1]["loss"] < r["history"][0]["loss"]
 
 
-@pytest.mark.slow
+@pytest.mark.extended  # 190 s on 2 cores
 def test_gradient_at_3000_steps_matches_central_differences():
     """The tuning horizon itself (sec. VI scenario, 3 s): reverse mode vs
     central differences per group. Measured (README): 4e-8 to 9e-8 for four
@@ -275,7 +275,7 @@ def test_robust_objective_gradient_matches_finite_differences():
     assert float(pb.params_of(theta).barrier.force_margin) == pytest.approx(0.2)
     (loss, aux), g = pb.value_and_grad(theta, batch)
     assert np.isfinite(float(loss)) and int(aux["divergent"]) == 0
-    costs = np.asarray(pb.run_costs(theta, batch))
+    costs = np.asarray(aux["run_costs"])
     assert float(loss) == pytest.approx(costs.max(), rel=1e-12) and costs.min() < costs.max()
     for group in ("poles", "margin", "stiffness"):
         v = {k: jnp.zeros_like(x) for k, x in theta.items()}
@@ -302,3 +302,45 @@ def test_robust_objective_gradient_matches_finite_differences():
         TuningProblem(model_stiffness=450.0, mismatch=0.2)
     with pytest.raises(ValidationError, match="noise_std"):
         TuningProblem(noise_std=float("nan"))
+
+
+# -- the commands, end to end ------------------------------------------------------------
+# fccbf-tune on this file's problem (its compiled loss and gradient are shared), then fccbf-jax
+# montecarlo on the params file it wrote
+
+def test_fccbf_tune_then_montecarlo_commands(tmp_path, capsys):
+    from fccbf_jax.apps.cli import main as fccbf_main
+    from fccbf_jax.apps.params_io import FORMAT
+    from tuning.cli import main as tune_main
+
+    out = tmp_path / "tune"
+    args = ["--out", str(out), "--scenario", "simulation", "--horizon", "300", "--batch", "2", "--steps", "2",
+            "--holdout", "3", "--quiet", "--singular-damping", "0", "--optimizer", "adam"]  # = test_tuning.py's problem
+    assert tune_main(args) == 0
+    doc = json.loads((out / "tuned_params.json").read_text())
+    assert doc["format"] == FORMAT and len(doc["history"]) == 2
+    assert set(doc["heldout"]["stats"]) == {"paper", "tuned", "random_search"}
+    assert doc["initial"]["barrier"]["a"] == 300.0 and doc["params"] != doc["initial"]
+    for name in ("loss.png", "heldout.png", "forces_before_after.png", "heldout.md", "checkpoint.npz"):
+        assert (out / name).stat().st_size > 100, name
+    # never overwrites without asking; resume continues from the checkpoint
+    before = (out / "tuned_params.json").stat().st_mtime_ns
+    assert tune_main(args) == 2
+    assert "not empty" in capsys.readouterr().err
+    assert (out / "tuned_params.json").stat().st_mtime_ns == before
+    more = list(args)
+    more[more.index("--steps") + 1] = "3"
+    assert tune_main(more + ["--resume"]) == 0
+    assert len(json.loads((out / "tuned_params.json").read_text())["history"]) == 3
+
+    mc = tmp_path / "mc"
+    assert fccbf_main(["montecarlo", "--params", str(out / "tuned_params.json"), "--n", "3", "--steps", "300",
+                       "--out", str(mc)]) == 0
+    res = json.loads((mc / "montecarlo.json").read_text())
+    assert set(res["stats"]) == {"paper", "tuned"}
+    assert res["stats"]["paper"]["runs"] == 3 and "tracking_iae_mean_Ns" in res["stats"]["tuned"]
+    assert len(res["per_run"]["tuned"]["peak_force"]) == 3
+    assert (mc / "montecarlo.png").stat().st_size > 10_000
+    assert "| divergent runs |" in (mc / "montecarlo.md").read_text()
+    assert fccbf_main(["montecarlo", "--params", str(tmp_path / "nope.json"), "--out", str(tmp_path / "x")]) == 2
+    assert "no such file" in capsys.readouterr().err

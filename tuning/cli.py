@@ -55,6 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--k-high", type=float, default=2000.0)
     p.add_argument("--k-dist", choices=("log-uniform", "uniform"), default="log-uniform")
     p.add_argument("--batch", type=int, default=16, help="training stiffnesses per step (default: %(default)s)")
+    p.add_argument("--devices", type=int, default=1,
+                   help="split each training batch over this many of JAX's devices (a divisor of --batch; "
+                        "default: %(default)s)")
     p.add_argument("--resample", action="store_true", help="draw a new training batch every step")
     p.add_argument("--reference", choices=("per_stiffness", "fixed"), default="per_stiffness")
     p.add_argument("--mismatch", type=float, default=0.0, help="controller's stiffness = plant's x (1 + U(-m, m))")
@@ -136,7 +139,7 @@ def main(argv=None) -> int:
             barrier=args.barrier, model_stiffness=args.model_stiffness, belief_interval=interval,
             surface_offset_std=args.surface_offset_std, belief_offset=args.belief_surface_offset,
             noise_std=args.noise, bias=args.bias, force_margin=margin, risk=args.risk, cvar_alpha=args.cvar_alpha,
-            limit_margin=args.limit_margin)
+            limit_margin=args.limit_margin, devices=args.devices)
         heldout_k = args.heldout_model_stiffness or args.model_stiffness or float(np.sqrt(args.k_low * args.k_high))
         if not (np.isfinite(heldout_k) and heldout_k > 0):
             raise ValidationError(f"--heldout-model-stiffness (N/m): accepted range is > 0, got {heldout_k}")

@@ -108,6 +108,7 @@ class TuningProblem:
     cvar_alpha: float = 0.25
     limit_margin: float = 0.0
     knots: int = 0
+    devices: int = 1
 
     def __post_init__(self):
         if self.scenario not in fj.SCENARIOS:
@@ -133,6 +134,12 @@ class TuningProblem:
         check_draws(self.batch_size, self.noise_std, self.mismatch, model_stiffness=self.model_stiffness,
                     surface_offset_std=self.surface_offset_std, bias=self.bias, belief_interval=self.belief_interval,
                     belief_offset=self.belief_offset, steps=self.horizon)
+        from fccbf_jax.sim.sharding import batch_mesh
+
+        batch_mesh(int(self.devices))  # refuses a count outside 1..len(jax.devices())
+        if int(self.batch_size) % int(self.devices):
+            raise ValidationError(f"batch_size {self.batch_size}: must be a multiple of devices={self.devices} "
+                                  "(each device runs an equal share of the batch)")
         if self.risk not in RISKS:
             raise ValidationError(f"risk: accepted values are {RISKS}, got {self.risk!r}")
         if not 0 < float(self.cvar_alpha) <= 1:
@@ -192,7 +199,15 @@ class TuningProblem:
     @functools.cached_property
     def key(self) -> "TuningProblem":
         """The problem without its draws' seed: what the compiled loss depends on."""
-        return dataclasses.replace(self, seed=0, resample=False)
+        return dataclasses.replace(self, seed=0, resample=False, devices=1)
+
+    def _place(self, tree):
+        """``tree``'s batch axis split over :attr:`devices` devices (as it is for one)."""
+        if int(self.devices) == 1:
+            return tree
+        from fccbf_jax.sim.sharding import batch_mesh, shard_batch
+
+        return shard_batch(tree, batch_mesh(int(self.devices)))
 
     def training_batch(self, step: int = 0):
         """The contact conditions of optimiser step ``step`` (the same every step unless ``resample``)."""
@@ -212,7 +227,7 @@ class TuningProblem:
             s = jnp.asarray(self.contact_smoothing, dtype)
             sm = lambda env: env.replace(smoothing=jnp.broadcast_to(s, env.smoothing.shape))  # noqa: E731
             batch = batch.replace(plant=sm(batch.plant), belief=batch.belief.replace(surface=sm(batch.belief.surface)))
-        return batch
+        return self._place(batch)
 
     def sensor_error(self, size: int, step: int = 0):
         """``(size, horizon, 3)`` force-sensor noise plus bias of the training runs
@@ -224,7 +239,7 @@ class TuningProblem:
         k1, k2 = jax.random.split(jax.random.fold_in(key, step) if self.resample else key)
         noise = self.noise_std * jax.random.normal(k1, (size, self.horizon, 3), dtype)
         bias = jax.random.uniform(k2, (size, 1, 3), dtype, -self.bias, self.bias)
-        return noise + bias
+        return self._place(noise + bias)
 
     # -- the loss ---------------------------------------------------------------------
     def _smoothing(self, smoothing):
@@ -270,9 +285,11 @@ class TuningProblem:
         return jnp.mean(jax.lax.top_k(costs, m)[0], axis=-1)
 
     def loss(self, theta, batch, smoothing=None, noise=None):
-        """``(risk over the runs' costs, aux)``; aux: mean terms, divergent runs, worst peak force."""
+        """``(risk over the runs' costs, aux)``; aux: mean terms, divergent runs, worst peak force,
+        and each run's cost (``run_costs``, what the risk measure reduces)."""
         cost, terms, m = self.per_run(theta, batch, smoothing, noise)
         aux = {t: jnp.mean(terms[t]) for t in TERMS}
+        aux["run_costs"] = cost
         aux["divergent"] = jnp.sum(m.diverged)
         aux["peak_max"] = jnp.max(jnp.where(m.diverged, -jnp.inf, m.peak_force))
         aux["contact_time_max"] = jnp.max(m.contact_time)
@@ -298,7 +315,8 @@ class TuningProblem:
         return _compiled(self.key)["population"](thetas, batch, self._smoothing(smoothing), self._noise(batch, noise))
 
     def to_dict(self) -> dict:
-        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        # where it runs (devices) is not part of what it computes
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "devices"}
         d["distribution"] = self.distribution.to_dict()
         d["weights"] = self.weights.to_dict()
         d["tune"] = list(self.tune)

@@ -130,6 +130,10 @@ def _cmd_montecarlo(args) -> int:
                     reference=args.reference, reference_depth=args.reference_depth)
         if args.chunk < 1:
             raise ValidationError(f"--chunk: accepted range is >= 1, got {args.chunk}")
+        if args.devices is not None:
+            from ..sim.sharding import batch_mesh
+
+            batch_mesh(args.devices)  # refuses a count outside 1..len(jax.devices()) before anything is written
         if args.params:
             params, config, doc = load_params(args.params)
             scenario_name = args.scenario or doc.get("scenario", "experiment")
@@ -174,7 +178,7 @@ def _cmd_montecarlo(args) -> int:
           f"controller {config.label}, writing {out}")
     try:
         res = monte_carlo(scenario, candidates, args.n, seed=args.seed, distribution=dist, steps=args.steps,
-                          chunk=args.chunk, mismatch=args.mismatch, model_stiffness=args.model_stiffness,
+                          chunk=args.chunk, devices=args.devices, mismatch=args.mismatch, model_stiffness=args.model_stiffness,
                           surface_offset_std=args.surface_offset_std, noise_std=args.noise, bias=args.bias,
                           belief_interval=interval, belief_offset=offset, law=args.contact, law_exponent=law_exp,
                           reference=args.reference, reference_depth=args.reference_depth)
@@ -185,7 +189,7 @@ def _cmd_montecarlo(args) -> int:
     print(table)
     keys = ("n", "seed", "steps", "reference", "reference_depth_m", "belief", "model_stiffness_N_per_m", "mismatch",
             "noise_std_N", "bias_N", "surface_offset_std_m", "belief_interval_N_per_m", "belief_surface_offset_m",
-            "contact_law", "law_exponent", "force_max_N", "distribution", "exact", "barrier", "stats")
+            "contact_law", "law_exponent", "force_max_N", "distribution", "exact", "barrier", "stats", "devices")
     doc_out = {k: res[k] for k in keys}
     doc_out.update(params_file=str(args.params) if args.params else None, scenario=scenario.name,
                    robot=scenario.robot.name,
@@ -274,6 +278,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="damped least squares near singularities, lambda_max (0 = exact J^-1; default: %(default)s)")
     mc.add_argument("--steps", type=int, default=None, help="horizon (default: the scenario's 3000)")
     mc.add_argument("--chunk", type=int, default=256, help="runs per compiled vmapped call")
+    mc.add_argument("--devices", type=int, default=None,
+                    help="split each chunk over this many of JAX's devices (default: all; GPUs, or hosts after "
+                         "jax.distributed.initialize)")
     mc.add_argument("--label", default=None, help="name of the candidate column (default: robust, or tuned with --params)")
     mc.add_argument("--out", default="fccbf-out/montecarlo")
     mc.add_argument("--force", action="store_true", help="write into an existing non-empty --out folder")

@@ -44,6 +44,7 @@ from ..sim.batch import (
     contact_batch,
     mismatched_stiffness,
 )
+from ..sim.sharding import batch_mesh, padded_size, shard_batch
 from ..validation import ValidationError
 
 __all__ = ["BELIEF_MODES", "Conditions", "check_draws", "draw_conditions", "evaluate", "statistics", "monte_carlo",
@@ -175,11 +176,13 @@ def belief_mode(cond: Conditions) -> str:
 
 
 def evaluate(scenario, params, config, cond: Conditions, *, exact=False, steps=None, chunk=256, n_traces=24,
-             progress=None):
+             progress=None, mesh=None):
     """Measures of ``params`` on the draws ``cond``, in chunks of ``chunk``.
 
     ``exact``: give this candidate's controller the true stiffness and
-    surface position of every run (a best-case baseline).
+    surface position of every run (a best-case baseline). ``mesh``: a
+    :func:`~fccbf_jax.sim.sharding.batch_mesh`; each chunk (rounded up to a
+    multiple of its devices) is then split over them, with the same results.
     Returns ``(measures as dict of NumPy arrays, force traces (n_traces, steps // 10))``.
     """
     from ..validation import check_controller_params, check_observer_stability
@@ -190,6 +193,8 @@ def evaluate(scenario, params, config, cond: Conditions, *, exact=False, steps=N
     steps = int(steps or scenario.steps)
     n = cond.n
     chunk = max(1, min(int(chunk), n))
+    if mesh is not None:
+        chunk = padded_size(chunk, mesh)
     n_traces = min(int(n_traces), chunk)
     noisy = cond.noise_std > 0 or bool(np.any(np.asarray(cond.bias) != 0))
     out, traces = [], None
@@ -197,10 +202,12 @@ def evaluate(scenario, params, config, cond: Conditions, *, exact=False, steps=N
         stop = min(start + chunk, n)
         # pad the last chunk to the chunk size (same shapes: no second compile)
         idx = np.minimum(np.arange(start, start + chunk), n - 1)
-        batch = _batch_of(scenario, cond, idx, exact)
+        batch, runs, bias = _batch_of(scenario, cond, idx, exact), jnp.asarray(idx), cond.bias[idx]
+        if mesh is not None:
+            batch, runs, bias = shard_batch((batch, runs, bias), mesh)
         t0 = time.perf_counter()
-        m, tr = _evaluate_chunk(scenario.robot, params, batch, scenario.q0, scenario.qd0, jnp.asarray(idx),
-                                cond.noise_key, cond.noise_std, cond.bias[idx], scenario.dt,
+        m, tr = _evaluate_chunk(scenario.robot, params, batch, scenario.q0, scenario.qd0, runs,
+                                cond.noise_key, cond.noise_std, bias, scenario.dt,
                                 config=config, steps=steps, n_traces=n_traces, noisy=noisy)
         m = jax.tree_util.tree_map(lambda x: np.asarray(x)[: stop - start], jax.block_until_ready(m))
         out.append(m)
@@ -261,10 +268,11 @@ def statistics(meas: dict, force_max: float, alpha: float = 0.95, mask=None) -> 
 
 
 def monte_carlo(scenario, candidates: dict, n: int, *, seed=12345, distribution=None, steps=None, chunk=256,
-                progress=print, **draws) -> dict:
+                progress=print, devices=None, **draws) -> dict:
     """Every candidate ``name -> (params, config)`` or ``(params, config, exact)``
     on the same ``n`` held-out draws (``draws``: the keywords of
-    :func:`draw_conditions`).
+    :func:`draw_conditions`). ``devices``: how many of the devices JAX sees
+    to split each chunk over (default: all; the results do not depend on it).
 
     The tracking error of every candidate is averaged over the runs where
     *no* candidate diverged, so the figures compare like with like.
@@ -273,6 +281,8 @@ def monte_carlo(scenario, candidates: dict, n: int, *, seed=12345, distribution=
     check_draws(n, steps=steps)
     distribution = distribution or StiffnessDistribution()
     cond = draw_conditions(n, seed=seed, distribution=distribution, dtype=scenario.q0.dtype, **draws)
+    mesh = batch_mesh(devices)
+    mesh = None if mesh.devices.size == 1 else mesh
     per, traces, exact_of = {}, {}, {}
     for name, cand in candidates.items():
         params, config = cand[0], cand[1]
@@ -280,7 +290,7 @@ def monte_carlo(scenario, candidates: dict, n: int, *, seed=12345, distribution=
         if progress:
             progress(f"[{name}] {n} rollouts of {steps} steps")
         per[name], traces[name] = evaluate(scenario, params, config, cond, exact=exact_of[name], steps=steps,
-                                           chunk=chunk, progress=progress)
+                                           chunk=chunk, progress=progress, mesh=mesh)
     common = np.logical_and.reduce([~m["diverged"].astype(bool) for m in per.values()])
     f_max = float(next(iter(candidates.values()))[0].barrier.force_max)
     stats = {name: statistics(m, f_max, mask=common) for name, m in per.items()}
@@ -296,6 +306,7 @@ def monte_carlo(scenario, candidates: dict, n: int, *, seed=12345, distribution=
         "distribution": distribution.to_dict(), "exact": exact_of,
         "barrier": {name: c.barrier for name, c in configs.items()},
         "stats": stats, "measures": per, "traces": traces, "dt": float(scenario.dt),
+        "devices": 1 if mesh is None else int(mesh.devices.size),
     }
 
 

@@ -28,7 +28,7 @@ from .scenarios import CONTROLLERS
 
 __all__ = ["run_mjx", "run_mjx_arm"]
 
-_mjx_run = jax.jit(mjx_rollout, static_argnames=("config", "steps", "contact"))
+_mjx_run = jax.jit(mjx_rollout, static_argnames=("config", "steps", "contact", "remat"))
 
 
 def _peaks(tr, n=None):

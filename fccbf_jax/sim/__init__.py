@@ -1,14 +1,17 @@
 """The simulation side: plants and closed-loop rollouts.
 
-:mod:`.rollout` (the analytic plant: a robot model and a contact law, on
-``lax.scan``), :mod:`.batch` (vmapped batches over surfaces), :mod:`.metrics`
+:mod:`.plant` (the plant interface of the closed loop, and the analytic
+plant: a robot model and a contact law), :mod:`.rollout` (one closed loop on
+``lax.scan`` for every plant), :mod:`.batch` (vmapped batches over surfaces), :mod:`.metrics`
 (per-rollout measures) and :mod:`.mjx_plant` (MuJoCo MJX as an independent
 plant; needs ``mujoco-mjx``).
 """
 
 from .batch import ContactBatch, StiffnessDistribution, batch_rollout, contact_batch
 from .metrics import rollout_measures, summarize
-from .rollout import STATIC_ARGNAMES, Trajectory, rollout
+from .plant import AnalyticPlant, Observation, Plant
+from .rollout import LOOP_STATIC_ARGNAMES, STATIC_ARGNAMES, Trajectory, closed_loop, rollout
 
 __all__ = ["ContactBatch", "StiffnessDistribution", "batch_rollout", "contact_batch", "rollout_measures",
-           "summarize", "STATIC_ARGNAMES", "Trajectory", "rollout"]
+           "summarize", "AnalyticPlant", "Observation", "Plant", "LOOP_STATIC_ARGNAMES", "STATIC_ARGNAMES",
+           "Trajectory", "closed_loop", "rollout"]

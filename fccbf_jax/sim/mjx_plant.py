@@ -4,8 +4,10 @@
 :class:`MjxArm`; :func:`mjx_task_state` reads the controller's inputs
 (:class:`~fccbf_jax.control.task.TaskState`: pose, velocity, analytic Jacobian,
 ``Jdot qd``, ``M``, ``C qd + G``) from MJX, with no use of the DH model.
-:func:`mjx_rollout` closes the loop with the same controller functions as
-:func:`fccbf_jax.sim.rollout`, with one of two contact models:
+:class:`MjxPlant` is MJX as a plant of the library's one closed loop
+(:func:`fccbf_jax.sim.rollout.closed_loop`: the same controller, status bits
+and NaN guard as the analytic plant), and :func:`mjx_rollout` runs it, with
+one of two contact models:
 
 * ``contact="spring"``: the paper's eq. (8) spring, applied as an external
   joint force ``-J_v^T F`` (MuJoCo's own contacts disabled);
@@ -23,26 +25,22 @@ work in both contact modes; reverse mode works with ``contact="spring"``
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..control.belief import EnvironmentBelief
-from ..control.controller import (
-    ControllerConfig,
-    ControllerParams,
-    controller_init,
-    controller_step,
-)
+from ..control.controller import ControllerConfig, ControllerParams
 from ..control.impedance import Reference
 from ..control.task import TaskState, task_state_from_geometric
 from ..environment import PlaneContact, contact_force
-from ..linalg import dot, mtv
-from ..validation import ValidationError
+from ..linalg import mtv
+from ..struct import Struct
+from ..validation import ValidationError, check_loop_inputs, check_plane
+from .plant import Observation
+from .rollout import Trajectory, closed_loop, joint_arrays
 
-__all__ = ["MjxArm", "load_mjcf", "mjx_arm", "mjx_task_state", "mjx_rollout", "MjxTrajectory", "add_contact_plane",
+__all__ = ["MjxArm", "MjxPlant", "load_mjcf", "mjx_arm", "mjx_task_state", "mjx_rollout", "add_contact_plane",
            "CONTACTS"]
 
 CONTACTS = ("spring", "mujoco")
@@ -60,9 +58,12 @@ def _mj():
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class MjxArm:
-    """An MJX model with the ids of its tool site (static)."""
+    """An MJX model with the ids of its tool site (static) and its joint limits
+    (``-inf``/``inf`` for a joint MuJoCo does not limit)."""
 
     model: object
+    q_min: jax.Array
+    q_max: jax.Array
     site_id: int = dataclasses.field(metadata=dict(static=True))
     body_id: int = dataclasses.field(metadata=dict(static=True))
     n_joints: int = dataclasses.field(metadata=dict(static=True))
@@ -94,7 +95,12 @@ def mjx_arm(mj, site: str = "tool", *, iterations=None, dtype=None) -> tuple[Mjx
         model = jax.tree_util.tree_map(
             lambda x: x.astype(dtype) if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.floating) else x, model
         )
-    return MjxArm(model=model, site_id=int(sid), body_id=int(mj.site_bodyid[sid]), n_joints=int(mj.nv)), mj
+    limited = np.asarray(mj.jnt_limited, bool)
+    ftype = np.float32 if dtype is not None and np.dtype(dtype) == np.float32 else float
+    q_min = jnp.asarray(np.where(limited, mj.jnt_range[:, 0], -np.inf), ftype)
+    q_max = jnp.asarray(np.where(limited, mj.jnt_range[:, 1], np.inf), ftype)
+    return MjxArm(model=model, q_min=q_min, q_max=q_max, site_id=int(sid), body_id=int(mj.site_bodyid[sid]),
+                  n_joints=int(mj.nv)), mj
 
 
 def _site_velocity(arm: MjxArm, data, q, qd):
@@ -149,15 +155,72 @@ def add_contact_plane(xml: str, *, height: float, site: str = "tool", radius: fl
     return xml[:line_start] + sphere + xml[line_start:]
 
 
-class MjxTrajectory(NamedTuple):
-    time: jax.Array
-    q: jax.Array
-    pose: jax.Array
-    force_normal: jax.Array  # true contact force along the plane's normal (N)
-    force_used_normal: jax.Array  # what the controller used (sensor or observer)
-    h: jax.Array
-    active: jax.Array
-    status: jax.Array  # (T,) int32, the controller's bits (fccbf_jax.status)
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class MjxPlant(Struct):
+    """MJX as a plant of :func:`fccbf_jax.sim.rollout.closed_loop` (``dt`` =
+    the model's timestep; the state is ``mjx.Data``).
+
+    ``contact="spring"`` needs ``spring`` (the true environment, eq. 8: the
+    force is applied as the joint force ``-J_v^T F``); ``contact="mujoco"``
+    uses the model's own contacts (``axis`` = the plane's contact axis into
+    the surface), and the sensor reads MuJoCo's constraint force.
+    """
+
+    arm: MjxArm
+    spring: PlaneContact | None
+    axis: jax.Array
+    contact: str = dataclasses.field(default="spring", metadata=dict(static=True))
+
+    @property
+    def dt(self):
+        return self.arm.model.opt.timestep
+
+    @property
+    def normal(self):
+        return self.axis if self.spring is None else self.spring.normal
+
+    @property
+    def q_min(self):
+        return self.arm.q_min
+
+    @property
+    def q_max(self):
+        return self.arm.q_max
+
+    def init(self, q0, qd0):
+        _, mjx = _mj()
+        return mjx.make_data(self.arm.model).replace(qpos=jnp.asarray(q0), qvel=jnp.asarray(qd0))
+
+    def joints(self, state):
+        return state.qpos, state.qvel
+
+    def observe(self, state, orientation_frame) -> Observation:
+        mujoco, mjx = _mj()
+        d = mjx.forward(self.arm.model, state)
+        ts = mjx_task_state(self.arm, d, orientation_frame)
+        if self.contact == "spring":
+            force = contact_force(self.spring, ts.pose[:3], ts.velocity[:3])
+        else:  # the frictionless contact's normal force (>= 0), along the surface normal
+            impl = d._impl if hasattr(d, "_impl") else d
+            fn = jnp.sum(jnp.where(impl.efc_type == int(mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS),
+                                   impl.efc_force, 0.0))
+            force = fn * self.normal
+        return Observation(task=ts, force=force, context=d)
+
+    def step(self, state, observation: Observation, tau):
+        _, mjx = _mj()
+        m, d = self.arm.model, observation.context
+        applied = tau - (mtv(observation.task.jacobian[:3], observation.force) if self.contact == "spring" else 0.0)
+        # positions and velocities are unchanged since mjx.forward: only the
+        # acceleration with the new applied force, the constraint solve and
+        # the (semi-implicit) Euler step remain
+        d_next = mjx.fwd_acceleration(m, d.replace(qfrc_applied=applied))
+        if self.contact == "spring":  # no constraints: skip the solver (keeps reverse mode usable)
+            d_next = d_next.replace(qacc=d_next.qacc_smooth)
+        else:
+            d_next = mjx.solve(m, d_next)
+        return mjx.euler(m, d_next)
 
 
 def mjx_rollout(
@@ -173,55 +236,28 @@ def mjx_rollout(
     contact: str = "spring",
     spring: PlaneContact | None = None,
     normal=(0.0, 0.0, -1.0),
-) -> MjxTrajectory:
-    """Closed loop with MJX as the plant (``dt`` = the model's timestep).
+    force_noise: jax.Array | None = None,
+    schedule: ControllerParams | None = None,
+    remat: bool = False,
+) -> Trajectory:
+    """Closed loop with MJX as the plant (``dt`` = the model's timestep): the
+    library's one loop (:func:`~fccbf_jax.sim.rollout.closed_loop`, with its
+    status bits and NaN guard) on an :class:`MjxPlant`.
 
     ``contact="spring"`` needs ``spring`` (the true environment, eq. 8);
     ``contact="mujoco"`` uses the model's own contacts (``normal`` = the
-    plane's contact axis, into the surface).
+    plane's contact axis, into the surface). ``force_noise``, ``schedule``,
+    ``remat`` as in :func:`~fccbf_jax.sim.rollout.rollout`.
     """
     if contact not in CONTACTS:
         raise ValidationError(f"contact must be one of {CONTACTS}, got {contact!r}")
     if contact == "spring" and spring is None:
         raise ValidationError("spring: contact='spring' needs the PlaneContact of the true surface")
-    mujoco, mjx = _mj()
-    m = arm.model
-    dt = m.opt.timestep
-    frame = reference.orientation_frame
-    n_vec = jnp.asarray(normal, dtype=jnp.result_type(q0, float)) if spring is None else spring.normal
-    data0 = mjx.make_data(m).replace(qpos=jnp.asarray(q0), qvel=jnp.asarray(qd0))
-    data0 = mjx.forward(m, data0)
-    ctrl0 = controller_init(params, config, mjx_task_state(arm, data0, frame))
-
-    def measured_force(d, ts):
-        if contact == "spring":
-            return contact_force(spring, ts.pose[:3], ts.velocity[:3])
-        # the frictionless contact's normal force (>= 0), along the surface normal
-        impl = d._impl if hasattr(d, "_impl") else d
-        fn = jnp.sum(jnp.where(impl.efc_type == int(mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS),
-                               impl.efc_force, 0.0))
-        return fn * n_vec
-
-    def body(carry, k):
-        d, ctrl = carry
-        d = mjx.forward(m, d)
-        ts = mjx_task_state(arm, d, frame)
-        force = measured_force(d, ts)
-        ctrl, out = controller_step(params, belief, config, ctrl, ts, reference, force, dt)
-        applied = out.tau - (mtv(ts.jacobian[:3], force) if contact == "spring" else 0.0)
-        # positions and velocities are unchanged since mjx.forward: only the
-        # acceleration with the new applied force, the constraint solve and
-        # the (semi-implicit) Euler step remain
-        d_next = mjx.fwd_acceleration(m, d.replace(qfrc_applied=applied))
-        if contact == "spring":  # no constraints: skip the solver (keeps reverse mode usable)
-            d_next = d_next.replace(qacc=d_next.qacc_smooth)
-        else:
-            d_next = mjx.solve(m, d_next)
-        d_next = mjx.euler(m, d_next)
-        rec = MjxTrajectory(time=k * dt, q=d.qpos, pose=ts.pose, force_normal=dot(n_vec, force),
-                            force_used_normal=dot(n_vec, out.force), h=out.h, active=out.active,
-                            status=out.status)
-        return (d_next, ctrl), rec
-
-    _, traj = jax.lax.scan(body, (data0, ctrl0), jnp.arange(int(steps)))
-    return traj
+    q0, qd0 = joint_arrays(q0, qd0)
+    check_loop_inputs(arm.n_joints, params, belief, reference, q0, qd0)
+    if spring is not None:
+        check_plane("spring", spring)
+    dtype = jnp.result_type(q0, float)
+    plant = MjxPlant(arm=arm, spring=spring, axis=jnp.asarray(normal, dtype), contact=contact)
+    return closed_loop(plant, params, belief, reference, q0, qd0, config=config, steps=steps, remat=remat,
+                       force_noise=force_noise, schedule=schedule)

@@ -1,10 +1,14 @@
-"""Closed-loop rollouts on ``jax.lax.scan``: DH plant + contact + controller.
+"""Closed-loop rollouts on ``jax.lax.scan``: one loop for every plant.
 
-The controller samples the plant every ``dt`` (1 kHz by default) and holds its
-torque over the sample. The plant is integrated with ``substeps`` steps of
-semi-implicit Euler per sample (default 1: the controller's dynamic quantities
-are reused by the plant, one dynamics evaluation per step) or classical RK4
-(``integrator="rk4"``).
+:func:`closed_loop` runs the controller against any plant of the interface
+in :mod:`fccbf_jax.sim.plant` (the analytic model here, MJX in
+:mod:`fccbf_jax.sim.mjx_plant`, a user's own simulator). :func:`rollout` is
+that loop on the analytic plant: a robot model (DH or kinematic tree) and a
+contact law. The controller samples the plant every ``dt`` (1 kHz by default)
+and holds its torque over the sample. The plant is integrated with
+``substeps`` steps of semi-implicit Euler per sample (default 1: the
+controller's dynamic quantities are reused by the plant, one dynamics
+evaluation per step) or classical RK4 (``integrator="rk4"``).
 
 ``rollout`` is pure and not jitted: the caller jits it (``config``, ``steps``,
 ``substeps`` and ``integrator`` are static) and vmaps it, e.g. over the
@@ -14,7 +18,7 @@ plant's stiffness::
     batch = jax.vmap(lambda k: run(robot, params, belief, plant.replace(stiffness=k), ref, q0, qd0,
                                    config=cfg, steps=3000))(stiffnesses)
 
-Failures inside the compiled loop never pass silently as NaN. Each sample's
+Failures inside the compiled loop (of every plant) never pass silently as NaN. Each sample's
 ``status`` has the controller's bits (:mod:`fccbf_jax.status`: singular
 Jacobian below ``config.rcond_min``, inadmissible parameters, bad ``dt``,
 observer unstable or slow, filter active, ...) and the rollout's own:
@@ -39,17 +43,20 @@ from ..control.controller import (
     controller_step,
 )
 from ..control.impedance import Reference
-from ..control.task import TaskState, task_state_from_geometric
-from ..environment import PlaneContact, contact_force
-from ..linalg import cholesky_solve, dot, lu_factor, lu_solve_transpose, mm, mtv, mv
+from ..control.task import TaskState
+from ..environment import PlaneContact
+from ..linalg import cholesky_solve, dot, lu_factor, lu_solve_transpose, mm, mv
+from .plant import INTEGRATORS, AnalyticPlant, Plant
 from ..status import JOINT_LIMIT, NONFINITE, SINGULAR_JACOBIAN, STATUS_BITS
 from ..validation import ValidationError, check_rollout_inputs
 
-__all__ = ["Trajectory", "rollout", "STATIC_ARGNAMES", "STATUS_BITS", "NONFINITE", "SINGULAR_JACOBIAN", "JOINT_LIMIT", "INTEGRATORS"]
+__all__ = ["Trajectory", "rollout", "closed_loop", "STATIC_ARGNAMES", "LOOP_STATIC_ARGNAMES", "STATUS_BITS",
+           "NONFINITE", "SINGULAR_JACOBIAN", "JOINT_LIMIT", "INTEGRATORS"]
 
-INTEGRATORS = ("euler", "rk4")
 #: The arguments of :func:`rollout` that must be static under ``jax.jit``.
 STATIC_ARGNAMES = ("config", "steps", "integrator", "substeps", "remat")
+#: The arguments of :func:`closed_loop` that must be static under ``jax.jit``.
+LOOP_STATIC_ARGNAMES = ("config", "steps", "remat")
 
 
 class Trajectory(NamedTuple):
@@ -77,14 +84,6 @@ class Trajectory(NamedTuple):
     status: jax.Array  # (T,) int32 status bits
 
 
-def _plant_acceleration(robot, plant, q, qd, tau, dyn=None):
-    if dyn is None:
-        dyn = robot.dynamics(q, qd)
-    f = contact_force(plant, dyn.tool_pose[:3, 3], mv(dyn.jacobian[:3], qd))
-    tau_e = mtv(dyn.jacobian[:3], f)
-    return cholesky_solve(dyn.mass, tau - dyn.bias - tau_e)
-
-
 def rollout(
     robot,
     params: ControllerParams,
@@ -103,10 +102,12 @@ def rollout(
     force_noise: jax.Array | None = None,
     schedule: ControllerParams | None = None,
 ) -> Trajectory:
-    """Simulate ``steps`` control samples from ``(q0, qd0)``.
+    """Simulate ``steps`` control samples from ``(q0, qd0)`` on the analytic plant.
 
     ``plant`` is the true environment; ``belief`` is what the controller
-    believes about it (:mod:`fccbf_jax.control.belief`). Nothing here is jitted; see the module docstring.
+    believes about it (:mod:`fccbf_jax.control.belief`). The loop is
+    :func:`closed_loop` with an :class:`~fccbf_jax.sim.plant.AnalyticPlant`
+    of ``robot`` and ``plant``. Nothing here is jitted; see the module docstring.
     ``remat=True`` wraps the scan body in ``jax.checkpoint``: reverse-mode
     gradients then store only the carry per step and recompute the rest.
     ``force_noise``: optional ``(steps, 3)`` base-frame error (N) added to the
@@ -122,71 +123,83 @@ def rollout(
     """
     if integrator not in INTEGRATORS:
         raise ValidationError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
-    if int(steps) < 1 or int(substeps) < 1:
-        raise ValidationError(f"steps and substeps must be >= 1, got steps={steps}, substeps={substeps}")
+    if int(substeps) < 1:
+        raise ValidationError(f"substeps must be >= 1, got {substeps}")
+    q0, qd0 = joint_arrays(q0, qd0)
+    check_rollout_inputs(robot, params, belief, plant, reference, q0, qd0, dt, config)
+    # one dtype for the loop's state: the state's and the parameters' promoted together
+    # (a float32 state with float64 gains runs in float64)
+    dtype = jnp.result_type(q0, qd0, params.barrier.a, float)
+    analytic = AnalyticPlant(robot=robot, contact=plant, dt=jnp.asarray(dt, dtype), integrator=integrator,
+                             substeps=int(substeps))
+    return closed_loop(analytic, params, belief, reference, jnp.asarray(q0, dtype), jnp.asarray(qd0, dtype),
+                       config=config, steps=steps, remat=remat, force_noise=force_noise, schedule=schedule)
+
+
+def joint_arrays(q0, qd0):
+    """``(q0, qd0)`` as arrays (lists and tuples too), or an error that names them."""
     try:  # lists and tuples too
-        q0, qd0 = jnp.asarray(q0), jnp.asarray(qd0)
+        return jnp.asarray(q0), jnp.asarray(qd0)
     except (TypeError, ValueError) as exc:
         raise ValidationError(f"q0, qd0: expected arrays of joint values, got {exc}") from None
-    check_rollout_inputs(robot, params, belief, plant, reference, q0, qd0, dt, config)
-    if force_noise is not None and tuple(force_noise.shape) != (int(steps), 3):
-        raise ValidationError(f"force_noise: expected shape {(int(steps), 3)}, got {tuple(force_noise.shape)}")
+
+
+def closed_loop(
+    plant: Plant,
+    params: ControllerParams,
+    belief: EnvironmentBelief,
+    reference: Reference,
+    q0: jax.Array,
+    qd0: jax.Array,
+    *,
+    config: ControllerConfig,
+    steps: int,
+    remat: bool = False,
+    force_noise: jax.Array | None = None,
+    schedule: ControllerParams | None = None,
+) -> Trajectory:
+    """The controller against any :class:`~fccbf_jax.sim.plant.Plant` for ``steps`` samples.
+
+    One loop for every plant (the analytic model, MJX, a user's own): each
+    sample the plant is observed, the controller computes the torque from the
+    task-space quantities and the sensed force (the true one plus
+    ``force_noise[k]``), the plant steps with the torque held, and the status
+    and NaN guard of the module docstring apply. ``remat``, ``force_noise``
+    and ``schedule`` as in :func:`rollout`; the arguments are checked by the
+    plant's wrapper (:func:`rollout`, :func:`~fccbf_jax.sim.mjx_plant.mjx_rollout`),
+    only the loop's own here. ``config``, ``steps`` and ``remat`` are static
+    under ``jit``.
+    """
+    if int(steps) < 1:
+        raise ValidationError(f"steps must be >= 1, got steps={steps}")
+    if force_noise is not None and tuple(jnp.shape(force_noise)) != (int(steps), 3):
+        raise ValidationError(f"force_noise: expected shape {(int(steps), 3)}, got {tuple(jnp.shape(force_noise))}")
     if schedule is not None:
         if jax.tree_util.tree_structure(schedule) != jax.tree_util.tree_structure(params):
             raise ValidationError("schedule: expected a ControllerParams with the same fields as params")
-        for (path, leaf), base in zip(jax.tree_util.tree_leaves_with_path(schedule), jax.tree_util.tree_leaves(params)):
+        for (path, leaf), base in zip(jax.tree_util.tree_leaves_with_path(schedule), jax.tree_util.tree_leaves(params),
+                                      strict=True):
             want = (int(steps),) + tuple(jnp.shape(base))
             if tuple(jnp.shape(leaf)) != want:
                 raise ValidationError(f"schedule{jax.tree_util.keystr(path)}: expected shape {want} "
                                       f"(steps x the gain's shape), got {tuple(jnp.shape(leaf))}")
 
-    # one dtype for the loop's state: the state's and the parameters' promoted together
-    # (a float32 state with float64 gains runs in float64)
-    dtype = jnp.result_type(q0, qd0, params.barrier.a, float)
-    q0 = jnp.asarray(q0, dtype)
-    qd0 = jnp.asarray(qd0, dtype)
-    dt = jnp.asarray(dt, dtype)
-    h = dt / substeps
+    dt = plant.dt
     frame = reference.orientation_frame
-
-    def measure(q, qd):
-        dyn = robot.dynamics(q, qd)
-        ts = task_state_from_geometric(
-            dyn.tool_pose, dyn.jacobian, dyn.jdot_qd, dyn.mass, dyn.bias, qd, frame, q
-        )
-        return dyn, ts
-
-    def integrate(q, qd, tau, dyn):
-        def accel(qq, vv, first):
-            return _plant_acceleration(robot, plant, qq, vv, tau, dyn if first else None)
-
-        for i in range(substeps):
-            first = i == 0
-            if integrator == "euler":
-                qdd = accel(q, qd, first)
-                qd = qd + h * qdd
-                q = q + h * qd
-            else:
-                k1v, k1a = qd, accel(q, qd, first)
-                k2v, k2a = qd + 0.5 * h * k1a, accel(q + 0.5 * h * k1v, qd + 0.5 * h * k1a, False)
-                k3v, k3a = qd + 0.5 * h * k2a, accel(q + 0.5 * h * k2v, qd + 0.5 * h * k2a, False)
-                k4v, k4a = qd + h * k3a, accel(q + h * k3v, qd + h * k3a, False)
-                q = q + h / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
-                qd = qd + h / 6 * (k1a + 2 * k2a + 2 * k3a + k4a)
-        return q, qd
-
-    _, ts0 = measure(q0, qd0)
-    ctrl0 = controller_init(params, config, ts0)
+    state0 = plant.init(q0, qd0)
+    ctrl0 = controller_init(params, config, plant.observe(state0, frame).task)
 
     def body(carry, xs):
         k, noise, gains = xs
         gains = params if gains is None else gains
-        q, qd, ctrl, failed = carry
-        dyn, ts = measure(q, qd)
-        force = contact_force(plant, ts.pose[:3], ts.velocity[:3])
+        state, ctrl, failed = carry
+        q, qd = plant.joints(state)
+        obs = plant.observe(state, frame)
+        ts, force = obs.task, obs.force
         sensed = force if noise is None else force + noise
         ctrl_next, out = controller_step(gains, belief, config, ctrl, ts, reference, sensed, dt)
-        q_next, qd_next = integrate(q, qd, out.tau, dyn)
+        state_next = plant.step(state, obs, out.tau)
+        q_next, qd_next = plant.joints(state_next)
 
         finite = (
             jnp.all(jnp.isfinite(q_next))
@@ -199,30 +212,30 @@ def rollout(
         keep = lambda new, old: jax.tree_util.tree_map(  # noqa: E731
             lambda a, b: jnp.where(failed_next, b, a), new, old
         )
-        q_next, qd_next, ctrl_next = keep((q_next, qd_next, ctrl_next), (q, qd, ctrl))
+        state_next, ctrl_next = keep((state_next, ctrl_next), (state, ctrl))
 
         status = (
             jnp.where(failed_next, NONFINITE, 0)
             | out.status
-            | jnp.where(jnp.any((q < robot.q_min) | (q > robot.q_max)), JOINT_LIMIT, 0)
+            | jnp.where(jnp.any((q < plant.q_min) | (q > plant.q_max)), JOINT_LIMIT, 0)
         ).astype(jnp.int32)
-        record = _record(k, q, qd, ts, force, out, plant, status, dt)
-        return (q_next, qd_next, ctrl_next, failed_next), record
+        record = _record(k, q, qd, ts, force, out, plant.normal, status, dt)
+        return (state_next, ctrl_next, failed_next), record
 
-    carry0 = (q0, qd0, ctrl0, jnp.asarray(False))
-    xs = (jnp.arange(int(steps)), None if force_noise is None else jnp.asarray(force_noise, dtype), schedule)
+    carry0 = (state0, ctrl0, jnp.asarray(False))
+    noise = None if force_noise is None else jnp.asarray(force_noise, jnp.result_type(q0, float))
+    xs = (jnp.arange(int(steps)), noise, schedule)
     _, traj = jax.lax.scan(jax.checkpoint(body) if remat else body, carry0, xs)
     return traj
 
 
-def _record(k, q, qd, ts: TaskState, force, out: ControlOutput, plant: PlaneContact, status, dt):
+def _record(k, q, qd, ts: TaskState, force, out: ControlOutput, n, status, dt):
     if ts.jacobian.shape[-1] == 6:
         jac_lu = lu_factor(ts.jacobian)
         cartesian = lambda tau: lu_solve_transpose(jac_lu, tau)  # noqa: E731
     else:  # redundant: the least-squares wrench (J J^T)^-1 J tau
         jjt = mm(ts.jacobian, ts.jacobian.T)
         cartesian = lambda tau: cholesky_solve(jjt, mv(ts.jacobian, tau))  # noqa: E731
-    n = plant.normal
     return Trajectory(
         time=k * dt,
         q=q,
