@@ -133,10 +133,12 @@ def check_controller_params(params, n_joints: int):
         _finite("nullspace.posture (rad)", _concrete(ns.posture))
 
 
-def _check_joint_values(n, q, qd, name="robot"):
+def _check_joint_values(n, q, qd, name="robot", model=None):
+    """Joint count >= 6, ``q0``/``qd0`` of shape ``(n,)`` and finite; returns ``q0`` as NumPy (None if traced)."""
     if n < 6:
+        who = "it" if model is None else repr(model)
         raise ValidationError(f"{name}: the controllers need at least 6 joints for a 6-D task "
-                              f"(position and orientation), it has {n}")
+                              f"(position and orientation), {who} has {n}")
     _shape("q0", q, (n,))
     _shape("qd0", qd, (n,))
     qv, qdv = _concrete(q), _concrete(qd)
@@ -158,10 +160,7 @@ def check_loop_inputs(n_joints, params, belief, reference, q0, qd0):
 
 def check_state(robot, q, qd, orientation_frame=None, rcond_min=1e-6):
     n = robot.n_joints
-    if n < 6:
-        raise ValidationError(f"robot: the controllers need at least 6 joints for a 6-D task "
-                              f"(position and orientation), {robot.name!r} has {n}")
-    qv = _check_joint_values(n, q, qd)
+    qv = _check_joint_values(n, q, qd, model=robot.name)
     if qv is None or _concrete(robot.mass) is None:
         return
     with jax.ensure_compile_time_eval():
