@@ -10,9 +10,14 @@ Variants (each fed the same recorded states of the paper's simulation run):
   computes the Puma 560's dynamics itself);
 * ``exported``: the joint-mode step exported with ``jax.export`` and called
   through ``fccbf_exported.py`` (jax only);
+* ``c_task``, ``c_joint``: the same steps generated as C from their jaxprs
+  (:meth:`fccbf_jax.RealtimeController.compile_c`), compiled with the system's
+  ``cc -O2`` and called through ``ctypes`` (no XLA runtime);
 * ``numpy``: :func:`fccbf_jax.deploy.numpy_step.numpy_controller_step` (task state in);
 * ``empty``: an AOT-compiled identity of the flat measurement, the floor of a
-  compiled call from NumPy on this machine.
+  compiled call from NumPy on this machine; ``c_empty``: that identity
+  generated as C and called the same way as ``c_*`` (the floor of a ``ctypes``
+  call with fresh output arrays).
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-VARIANTS = ("empty", "pytree", "flat_task", "flat_joint", "exported", "numpy")
+VARIANTS = ("empty", "c_empty", "pytree", "flat_task", "flat_joint", "exported", "c_task", "c_joint", "numpy")
 
 
 def _inputs(key, samples=256):
@@ -77,6 +82,31 @@ def _callers(key, export_dir):
         return np.asarray(out)
 
     calls.update(pytree=pytree, flat_task=flat_task, flat_joint=flat_joint)
+    c_task, c_joint = task.compile_c(), joint.compile_c()
+    box["c_task"], box["c_joint"] = c_task.init(tss[0]), c_joint.init(q[0], qd[0])
+    meas_task_np = [np.ascontiguousarray(x, np.float64) for x in meas_task]
+
+    def c_task_call(i):
+        out, box["c_task"] = c_task(box["c_task"], meas_task_np[i % m])
+        return out
+
+    def c_joint_call(i):
+        out, box["c_joint"] = c_joint(box["c_joint"], meas_joint[i % m])
+        return out
+
+    from fccbf_jax.deploy.codegen import CFunction, jaxpr_to_c
+
+    spec = jax.ShapeDtypeStruct((meas_task[0].size,), jnp.float64)
+    ident = CFunction(jaxpr_to_c(jax.make_jaxpr(lambda x: x)(spec), "fccbf_empty", ("meas",), ("out",)),
+                      "fccbf_empty", 1, 1).raw
+
+    def c_empty(i):
+        x = meas_task_np[i % m]
+        out = np.empty(x.size)
+        ident(x.ctypes.data, out.ctypes.data)
+        return out
+
+    calls.update(c_task=c_task_call, c_joint=c_joint_call, c_empty=c_empty)
 
     exported = load_exported(joint.export(export_dir / key))
     box["exported"] = exported.init(meas_joint[0])
@@ -125,8 +155,9 @@ def bench_latency(calls: int, log, keys=("fcscc", "fcscc_ndob")) -> dict:
     return res
 
 
-def bench_paced(seconds: float, log, variants=(("fcscc_ndob", "empty"), ("fcscc_ndob", "flat_joint"),
-                                                ("fcscc", "flat_joint"), ("fcscc_ndob", "numpy"))) -> dict:
+def bench_paced(seconds: float, log, variants=(("fcscc_ndob", "empty"), ("fcscc_ndob", "c_empty"),
+                                                ("fcscc_ndob", "flat_joint"), ("fcscc_ndob", "c_joint"),
+                                                ("fcscc", "c_joint"))) -> dict:
     """A 1 kHz loop paced by the wall clock for ``seconds`` per variant: missed deadlines and jitter."""
     from pathlib import Path
 

@@ -3,7 +3,8 @@
 MuJoCo (the ``mujoco`` Python bindings, not MJX) simulates the Puma 560
 pressing on a spring surface; the controller is the AOT-compiled flat step of
 :class:`fccbf_jax.RealtimeController` (or, with ``--exported``, the same step
-exported with ``jax.export`` and run through the jax-only loader), called once
+exported with ``jax.export`` and run through the jax-only loader; with
+``--c-step``, the step generated as C and compiled with ``cc``), called once
 per millisecond of wall-clock time, with the force sensor's noise. The
 controller uses the library's DH model of the arm; MuJoCo is the plant. If a
 tick is missed, the plant still advances with the last torque, as a real
@@ -37,6 +38,8 @@ def main(argv=None) -> int:
                     help="stiffness interval told to the robust barrier (default: 100 1000)")
     ap.add_argument("--noise", type=float, default=0.1, help="force-sensor noise std N (default: %(default)s)")
     ap.add_argument("--exported", action="store_true", help="run the jax.export artifact through its jax-only loader")
+    ap.add_argument("--c-step", action="store_true",
+                    help="run the step generated as C (RealtimeController.compile_c; needs a C compiler)")
     ap.add_argument("--headless", action="store_true", help="no viewer even if a display exists")
     ap.add_argument("--no-pace", action="store_true",
                     help="run the same closed loop as fast as possible (no wall clock: no missed ticks)")
@@ -82,7 +85,14 @@ def main(argv=None) -> int:
         told = f"paper barrier, TOLD THE TRUE STIFFNESS {args.stiffness:g} N/m"
     t = time.perf_counter()
     ctrl = RealtimeController(params, belief, cfg, sc.reference, robot=sc.robot, dt=sc.dt)
-    if args.exported:
+    if args.exported and args.c_step:
+        print("error: --exported and --c-step: choose one", file=sys.stderr)
+        return 2
+    if args.c_step:
+        cstep = ctrl.compile_c()
+        init = lambda meas: cstep.init(meas[:6], meas[6:12])  # noqa: E731
+        step = cstep
+    elif args.exported:
         import tempfile
 
         exported = load_exported(ctrl.export(tempfile.mkdtemp(prefix="fccbf-export-") + "/step"))
@@ -90,7 +100,8 @@ def main(argv=None) -> int:
     else:
         init = lambda meas: ctrl.init(meas[:6], meas[6:12])  # noqa: E731
         step = ctrl
-    print(f"compiled the controller in {time.perf_counter() - t:.1f} s ({'exported' if args.exported else 'AOT'}); "
+    how = "generated C" if args.c_step else ("exported" if args.exported else "AOT")
+    print(f"compiled the controller in {time.perf_counter() - t:.1f} s ({how}); "
           f"{args.controller}, {told}; true surface {args.stiffness:g} N/m, sensor noise {args.noise:g} N")
 
     m = mujoco.MjModel.from_xml_string(arm_to_mjcf(mujoco_compatible(sc.robot), timestep=sc.dt,
@@ -159,7 +170,7 @@ def main(argv=None) -> int:
     seen = fj.describe_status(np.bitwise_or.reduce(rec["status"]))
     summary = {
         "controller": args.controller, "barrier": args.barrier, "told": told, "true_stiffness": args.stiffness,
-        "noise_std": args.noise, "exported": args.exported, "seconds": args.seconds,
+        "noise_std": args.noise, "exported": args.exported, "c_step": args.c_step, "seconds": args.seconds,
         "ticks": ticks, "calls": stats["calls"], "missed_deadlines": stats["missed"], "skipped_ticks": stats["skipped"],
         "jitter_us": stats.get("jitter"), "work_us": stats.get("work"), "paced": not args.no_pace,
         "force_max_N": fmax, "peak_force_N": float(np.nanmax(f)), "peak_over_fmax": float(np.nanmax(f) / fmax),

@@ -2,6 +2,7 @@
 
 import functools
 import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -130,6 +131,98 @@ def test_exported_step_in_a_fresh_process_with_only_jax(ndob_rt, tmp_path):
                          timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
     assert res.stdout.split() == [str(sc.steps), "True"]
+
+
+# -- the step generated as C ------------------------------------------------------------------------------------
+
+needs_cc = pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
+
+
+def _jax_replay(ctrl, tr):
+    """The compiled JAX step over a rollout's samples: its states (before each call) and outputs."""
+    q, qd, f = (np.asarray(x) for x in (tr.q, tr.qd, tr.force))
+    state = np.asarray(ctrl.init(q[0], qd[0]))
+    states, outs = [], []
+    for k in range(len(q)):
+        states.append(state)
+        out, state = ctrl(state, ctrl.measurement(q[k], qd[k], f[k]))
+        out, state = np.asarray(out), np.asarray(state)
+        outs.append(out)
+    return np.array(states), np.array(outs)
+
+
+@pytest.fixture(scope="module")
+def ndob_replay(ndob_rt):
+    sc, tr, ctrl = ndob_rt
+    return _jax_replay(ctrl, tr)
+
+
+@needs_cc
+def test_generated_c_step_equals_the_compiled_step(ndob_rt, ndob_replay, tmp_path):
+    """The C step (generated from the step's jaxpr, cc -O2, ctypes), called on each of the 3000 states of the
+    rollout, returns the compiled step's torques and next state to 1e-12 relative and the same status bits.
+
+    (Each call is fed the JAX state: replaying the NDOB open loop, where the recorded q, qd do not answer the
+    torques, a difference in the last bit grows by about 1.25x a step in both implementations alike.)"""
+    sc, tr, ctrl = ndob_rt
+    states, want = ndob_replay
+    c = ctrl.compile_c(build_dir=tmp_path)
+    q, qd, f = (np.asarray(x) for x in (tr.q, tr.qd, tr.force))
+    np.testing.assert_allclose(c.init(q[0], qd[0]), states[0], rtol=1e-13, atol=1e-13)
+    got, nxt = zip(*(c(states[k], c.measurement(q[k], qd[k], f[k])) for k in range(len(q))))
+    got, nxt = np.array(got), np.array(nxt)
+    scale = np.abs(want[:, :6]).max()
+    err = np.abs(got[:, :6] - want[:, :6]).max() / scale
+    print(f"C step vs compiled step on {len(q)} states: max torque difference {err:.2e} of the largest torque")
+    assert err < 1e-12
+    np.testing.assert_allclose(nxt[:-1], states[1:], rtol=0, atol=1e-12 * (1 + np.abs(states).max()))
+    np.testing.assert_array_equal(got[:, 6], want[:, 6])
+    assert len(set(want[:, 6].tolist())) > 1   # the bits do change over the run
+    np.testing.assert_array_equal(want[:, :6], np.asarray(tr.gamma))   # and the compiled step is the rollout's
+    k = 400
+    p = sc.params["fcscc_ndob"]
+    try:
+        ctrl.set_gains(p.replace(impedance=p.impedance.replace(stiffness=0.5 * p.impedance.stiffness)))
+        soft_ref, _ = ctrl(states[k], ctrl.measurement(q[k], qd[k], f[k]))
+        soft_c, _ = c(states[k], c.measurement(q[k], qd[k], f[k]))
+    finally:
+        ctrl.set_gains(p)
+    np.testing.assert_allclose(soft_c, np.asarray(soft_ref), rtol=1e-12, atol=1e-9)
+    assert not np.allclose(soft_c[:6], got[k, :6])
+    with pytest.raises(fj.ValidationError, match="meas"):
+        c(states[0], np.zeros(3))
+
+
+@needs_cc
+@pytest.mark.skipif(shutil.which("c++") is None, reason="no C++ compiler")
+def test_exported_c_runs_in_a_cpp_host(ndob_rt, ndob_replay, tmp_path):
+    """examples/cpp_host/main.cpp, built against the export folder's C (no Python in the loop), on the
+    rollout's measurements and states: the compiled step's torques to 1e-12 relative."""
+    import pathlib
+
+    sc, tr, ctrl = ndob_rt
+    states, want = ndob_replay
+    folder = ctrl.export(tmp_path / "export")
+    host = pathlib.Path(__file__).parents[1] / "examples" / "cpp_host" / "main.cpp"
+    obj, exe = tmp_path / "fccbf_controller.o", tmp_path / "replay"
+    subprocess.run(["cc", "-O2", "-std=c99", "-c", str(folder / "fccbf_controller.c"), "-o", str(obj)], check=True)
+    subprocess.run(["c++", "-O2", "-I", str(folder), str(host), str(obj), "-o", str(exe), "-lm"], check=True)
+    meas = np.concatenate([np.asarray(x) for x in (tr.q, tr.qd, tr.force)], axis=1)
+    meas.astype(np.float64).tofile(tmp_path / "meas.bin")
+    states.astype(np.float64).tofile(tmp_path / "states.bin")
+    res = subprocess.run([str(exe), str(tmp_path / "meas.bin"), str(tmp_path / "out.bin"),
+                          str(tmp_path / "states.bin")], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    print(res.stdout.strip())
+    out = np.fromfile(tmp_path / "out.bin").reshape(len(meas), ctrl.out_size)
+    assert np.abs(out[:, :6] - want[:, :6]).max() < 1e-12 * np.abs(want[:, :6]).max()
+    np.testing.assert_array_equal(out[:, 6], want[:, 6])
+    # and on its own state, as in a robot's loop, it runs and its first torques agree
+    res = subprocess.run([str(exe), str(tmp_path / "meas.bin"), str(tmp_path / "own.bin")], capture_output=True,
+                         text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    own = np.fromfile(tmp_path / "own.bin").reshape(len(meas), ctrl.out_size)
+    np.testing.assert_allclose(own[:20, :6], want[:20, :6], rtol=1e-9, atol=1e-9)
 
 
 # -- the NumPy reference ----------------------------------------------------------------------------------------

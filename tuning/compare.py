@@ -167,8 +167,12 @@ def _theta_at(snapshots, t, theta0):
 
 
 def compare(problem, methods=METHODS, *, budget_s=180.0, seeds=(0, 1, 2), report_times=None, heldout=64,
-            heldout_seed=12345, log=print) -> dict:
-    """Run every method for every seed; score the held-out draws at ``report_times``."""
+            heldout_seed=12345, log=print, on_run=None) -> dict:
+    """Run every method for every seed; score the held-out draws at ``report_times``.
+
+    ``on_run(doc)``, if given, is called after every (seed, method) run with the document so far (its
+    ``runs`` hold the finished ones), so that a long comparison can save its progress.
+    """
     from fccbf_jax import ValidationError
 
     if not budget_s > 0:
@@ -184,6 +188,13 @@ def compare(problem, methods=METHODS, *, budget_s=180.0, seeds=(0, 1, 2), report
     start_score = heldout_score(problem, theta0, draws)
     log(f"held-out score of the starting gains: {start_score:.5g} ({heldout} runs)")
     runs = []
+
+    def document():
+        return {"problem": json.loads(json.dumps(problem.to_dict(), default=str)), "methods": list(methods),
+                "budget_s": float(budget_s), "seeds": [int(s) for s in seeds], "times_s": times,
+                "heldout_runs": int(heldout), "heldout_seed": int(heldout_seed), "start_score": start_score,
+                "compile_s": compile_s, "runs": runs}
+
     for seed in seeds:
         pb = dataclasses.replace(problem, seed=int(seed))
         for m in methods:
@@ -203,10 +214,9 @@ def compare(problem, methods=METHODS, *, budget_s=180.0, seeds=(0, 1, 2), report
             runs.append({"method": m, "seed": int(seed), "training_loss": res["best_loss"],
                          "rollouts": res["rollouts"], "wall_s": wall, "times_s": times, "heldout": scores,
                          "snapshots": snaps, "best_theta": best})
-    return {"problem": json.loads(json.dumps(problem.to_dict(), default=str)), "methods": list(methods),
-            "budget_s": float(budget_s), "seeds": [int(s) for s in seeds], "times_s": times,
-            "heldout_runs": int(heldout), "heldout_seed": int(heldout_seed), "start_score": start_score,
-            "compile_s": compile_s, "runs": runs}
+            if on_run is not None:
+                on_run(document())
+    return document()
 
 
 def _stats(doc):
@@ -322,8 +332,13 @@ def main(argv=None) -> int:
         t_all = time.perf_counter()
         log(f"tuning.compare: problem {args.problem}, {methods}, {args.budget:g} s each, seeds 0..{args.seeds - 1}, "
             f"{jax.local_device_count()} {jax.default_backend()} device(s); writing {out}")
+        partial = out / "partial.json"   # the finished runs so far; removed once compare.json is written
+
+        def save_partial(doc):
+            write_text_atomic(partial, json.dumps(doc, indent=1) + "\n")
+
         doc = compare(problem, methods, budget_s=args.budget, seeds=tuple(range(args.seeds)), heldout=args.heldout,
-                      heldout_seed=args.heldout_seed, log=log)
+                      heldout_seed=args.heldout_seed, log=log, on_run=save_partial)
     except (ValidationError, FileExistsError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -338,6 +353,7 @@ def main(argv=None) -> int:
     write_text_atomic(out / "compare.md", f"# problem {args.problem}\n\n" + table)
     plot_compare(doc, out / "compare.png", title=f"problem '{args.problem}': held-out objective vs wall-clock")
     files = write_params_files(problem, doc, out)
+    partial.unlink(missing_ok=True)
     log(table)
     log(f"wrote {out}/compare.json, compare.md, compare.png{''.join(', ' + f for f in files)} "
         f"in {doc['total_s']:.0f} s")

@@ -32,8 +32,11 @@ violation, force used (3)]`` (``status`` as a float holding the int bits of
 ``jax.export`` artifacts (``step.jaxexport``, ``init.jaxexport``), the step's
 bare StableHLO (``step.stablehlo.mlirbc``, and ``.mlir`` text), a JSON of
 their signatures and of the gains' layout and values (``controller.json``),
-and a loader (``fccbf_exported.py``) that needs only ``jax``; see
-``docs/realtime.md`` for the route to C++.
+a loader (``fccbf_exported.py``) that needs only ``jax``, and the step and
+init generated as C (``fccbf_controller.c``/``.h``, :mod:`.codegen`) for a
+C or C++ host (``examples/cpp_host/main.cpp``). :meth:`RealtimeController.compile_c`
+compiles that C here and calls it through ``ctypes`` (:class:`CStep`): the
+same step without XLA's per-kernel runtime cost; see ``docs/realtime.md``.
 """
 
 from __future__ import annotations
@@ -62,8 +65,9 @@ from ..control.task import TaskState, task_state
 from ..files import check_output_dir, write_bytes_atomic, write_text_atomic
 from ..status import STATUS_BITS
 from ..validation import ValidationError, check_belief, check_controller_params
+from .codegen import CodegenError
 
-__all__ = ["RealtimeController", "flat_task_state", "load_exported", "paced_loop", "latency_stats", "EXPORT_FORMAT"]
+__all__ = ["RealtimeController", "CStep", "flat_task_state", "load_exported", "paced_loop", "latency_stats", "EXPORT_FORMAT"]
 
 EXPORT_FORMAT = "fccbf-jax-exported-controller/1"
 OUT_FIELDS = ("tau", "status", "h", "h_dot", "violation", "force")
@@ -214,6 +218,53 @@ class RealtimeController:
         return {"tau": slice(0, n), "status": n, "h": n + 1, "h_dot": n + 2, "violation": n + 3,
                 "force": slice(n + 4, n + 7)}
 
+    # -- C ------------------------------------------------------------------------------------------------------
+    def _c_functions(self, prefix: str):
+        s = self._specs
+        step = jax.make_jaxpr(self._flat_step)(s["gains"], s["state"], s["setpoint"], s["meas"])
+        init = jax.make_jaxpr(self._flat_init)(s["gains"], s["meas"])
+        return [(step, f"{prefix}_step", ("gains", "state", "setpoint", "meas"), ("out", "state_out")),
+                (init, f"{prefix}_init", ("gains", "meas"), ("state_out",))]
+
+    def c_source(self, prefix: str = "fccbf") -> str:
+        """The step and the init as C99 source, generated from their jaxprs (:mod:`fccbf_jax.deploy.codegen`).
+
+        ``int fccbf_step(gains, state, setpoint, meas, out, state_out)`` and
+        ``int fccbf_init(gains, meas, state_out)``: the same flat arrays as
+        :meth:`__call__` and :meth:`init`, in :attr:`dtype`; the gains and the
+        setpoint stay inputs (new gains without regenerating).
+        """
+        from .codegen import c_module
+
+        note = (f"fccbf-jax {self.mode}-mode controller: {self.n} joints, dt {self.dt:g} s, "
+                f"force source {self.config.force_source}, barrier {self.config.barrier}")
+        return c_module(self._c_functions(prefix), header_comment=note)
+
+    def c_header(self, prefix: str = "fccbf") -> str:
+        """A C/C++ header for :meth:`c_source`: the prototypes, the array sizes and this object's gains and
+        setpoint as constant arrays (``<PREFIX>_GAINS``, ``<PREFIX>_SETPOINT``)."""
+        from .codegen import _ctype, _literal, c_header
+
+        up = prefix.upper()
+        ct = _ctype(self.dtype)
+        arr = lambda name, v: (f"static const {ct} {up}_{name}[{v.size}] = {{"  # noqa: E731
+                               + ", ".join(_literal(x, self.dtype) for x in np.asarray(v)) + "};")
+        extra = "\n".join([
+            f"#define {up}_N_JOINTS {self.n}", f"#define {up}_GAINS_SIZE {self.gains.size}",
+            f"#define {up}_STATE_SIZE {self.state_size}", f"#define {up}_SETPOINT_SIZE 24",
+            f"#define {up}_MEAS_SIZE {self.meas_size}", f"#define {up}_OUT_SIZE {self.out_size}",
+            arr("GAINS", self.gains), arr("SETPOINT", self.setpoint)])
+        return c_header(self._c_functions(prefix), guard=f"{up}_CONTROLLER_H", extra=extra)
+
+    def compile_c(self, build_dir=None) -> "CStep":
+        """The step generated as C, compiled with the system's C compiler, called through ``ctypes``:
+        ``(out, state) = c(state, meas)`` like this object, without XLA's runtime (see ``docs/realtime.md``)."""
+        from .codegen import CFunction
+
+        src = self.c_source()
+        return CStep(self, CFunction(src, "fccbf_step", 4, 2, self.dtype, build_dir=build_dir),
+                     CFunction(src, "fccbf_init", 2, 1, self.dtype, build_dir=build_dir))
+
     # -- export -------------------------------------------------------------------------------------------------
     def export(self, out, force: bool = False) -> Path:
         """Write the step and init as ``jax.export`` artifacts with a JSON and a jax-only loader (``out`` folder)."""
@@ -256,9 +307,69 @@ class RealtimeController:
             "setpoint": np.asarray(self.setpoint, np.float64).tolist(),
             "status_bits": STATUS_BITS,
         }
+        try:   # the same step and init as C (no JAX at all: a C/C++ host compiles them; docs/realtime.md)
+            write_text_atomic(out / "fccbf_controller.c", self.c_source())
+            write_text_atomic(out / "fccbf_controller.h", self.c_header())
+            meta["c"] = {"source": "fccbf_controller.c", "header": "fccbf_controller.h",
+                         "functions": ["fccbf_step(gains, state, setpoint, meas, out, state_out)",
+                                       "fccbf_init(gains, meas, state_out)"]}
+        except CodegenError as exc:   # a primitive without a C translation: the JAX artifacts still stand
+            meta["c"] = {"error": str(exc)}
         write_text_atomic(out / "controller.json", json.dumps(meta, indent=1))
         shutil.copyfile(Path(__file__).with_name("exported_runtime.py"), out / "fccbf_exported.py")
         return out
+
+
+class CStep:
+    """The generated C step of a :class:`RealtimeController` (:meth:`RealtimeController.compile_c`).
+
+    ``out, state = c(state, meas)`` with NumPy arrays (fresh ones each call);
+    the controller's current gains and setpoint are used, so
+    ``ctrl.set_gains`` / ``ctrl.set_setpoint`` apply without rebuilding.
+    """
+
+    def __init__(self, ctrl: RealtimeController, fn, init_fn):
+        self.ctrl, self.fn, self.init_fn = ctrl, fn, init_fn
+        self.dtype = np.dtype(ctrl.dtype)
+        self._cache = (None, None, None, None)
+        self._raw = fn.raw
+
+    def _fixed(self):
+        g, sp, g_np, sp_np = self._cache
+        if g is not self.ctrl.gains or sp is not self.ctrl.setpoint:
+            g_np = np.ascontiguousarray(self.ctrl.gains, self.dtype)
+            sp_np = np.ascontiguousarray(self.ctrl.setpoint, self.dtype)
+            self._cache = (self.ctrl.gains, self.ctrl.setpoint, g_np, sp_np)
+        return g_np, sp_np
+
+    def measurement(self, *parts) -> np.ndarray:
+        """``meas`` as :meth:`RealtimeController.measurement`."""
+        return np.ascontiguousarray(self.ctrl.measurement(*parts), self.dtype)
+
+    def init(self, *parts):
+        """Initial state from ``(q, qd)`` (joint mode) or a task state (task mode), by the C init."""
+        g, _ = self._fixed()
+        if self.ctrl.mode == "joint":
+            meas = self.ctrl.measurement(parts[0], parts[1], np.zeros(3))
+        else:
+            meas = self.ctrl.measurement(parts[0], np.zeros(3))
+        meas = np.ascontiguousarray(meas, self.dtype)
+        state = np.empty(self.ctrl.state_size, self.dtype)
+        self.init_fn(g, meas, state)
+        return state
+
+    def __call__(self, state, meas):
+        g, sp = self._fixed()
+        state = np.ascontiguousarray(state, self.dtype)
+        meas = np.ascontiguousarray(meas, self.dtype)
+        if state.shape != (self.ctrl.state_size,) or meas.shape != (self.ctrl.meas_size,):
+            raise ValidationError(f"C step: state must have shape ({self.ctrl.state_size},) and meas "
+                                  f"({self.ctrl.meas_size},), got {state.shape} and {meas.shape}")
+        out = np.empty(self.ctrl.out_size, self.dtype)
+        new = np.empty(self.ctrl.state_size, self.dtype)
+        self._raw(g.ctypes.data, state.ctypes.data, sp.ctypes.data, meas.ctypes.data, out.ctypes.data,
+                  new.ctypes.data)
+        return out, new
 
 
 def load_exported(folder):
