@@ -24,21 +24,30 @@ def ndob_rt(sim):
                                                        sc.reference, robot=sc.robot, dt=sc.dt)
 
 
-def _replay(ctrl, tr):
+def _jax_replay(ctrl, tr):
+    """The compiled JAX step over a rollout's samples: its states (before each call) and outputs."""
     q, qd, f = (np.asarray(x) for x in (tr.q, tr.qd, tr.force))
-    state = ctrl.init(q[0], qd[0])
-    taus = []
+    state = np.asarray(ctrl.init(q[0], qd[0]))
+    states, outs = [], []
     for k in range(len(q)):
+        states.append(state)
         out, state = ctrl(state, ctrl.measurement(q[k], qd[k], f[k]))
-        taus.append(np.asarray(out)[:6])
-    return np.array(taus)
+        out, state = np.asarray(out), np.asarray(state)
+        outs.append(out)
+    return np.array(states), np.array(outs)
 
 
-def test_flat_compiled_step_reproduces_the_rollout_bit_for_bit(ndob_rt):
+@pytest.fixture(scope="module")
+def ndob_replay(ndob_rt):
+    sc, tr, ctrl = ndob_rt
+    return _jax_replay(ctrl, tr)
+
+
+def test_flat_compiled_step_reproduces_the_rollout_bit_for_bit(ndob_rt, ndob_replay):
     """Fed the rollout's states and forces, the compiled step returns the rollout's torques exactly."""
     sc, tr, ctrl = ndob_rt
-    taus = _replay(ctrl, tr)
-    np.testing.assert_array_equal(taus, np.asarray(tr.gamma))
+    _, outs = ndob_replay
+    np.testing.assert_array_equal(outs[:, :6], np.asarray(tr.gamma))
 
 
 def test_new_gains_without_recompiling(ndob_rt):
@@ -138,25 +147,6 @@ def test_exported_step_in_a_fresh_process_with_only_jax(ndob_rt, tmp_path):
 needs_cc = pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
 
 
-def _jax_replay(ctrl, tr):
-    """The compiled JAX step over a rollout's samples: its states (before each call) and outputs."""
-    q, qd, f = (np.asarray(x) for x in (tr.q, tr.qd, tr.force))
-    state = np.asarray(ctrl.init(q[0], qd[0]))
-    states, outs = [], []
-    for k in range(len(q)):
-        states.append(state)
-        out, state = ctrl(state, ctrl.measurement(q[k], qd[k], f[k]))
-        out, state = np.asarray(out), np.asarray(state)
-        outs.append(out)
-    return np.array(states), np.array(outs)
-
-
-@pytest.fixture(scope="module")
-def ndob_replay(ndob_rt):
-    sc, tr, ctrl = ndob_rt
-    return _jax_replay(ctrl, tr)
-
-
 @needs_cc
 def test_generated_c_step_equals_the_compiled_step(ndob_rt, ndob_replay, tmp_path):
     """The C step (generated from the step's jaxpr, cc -O2, ctypes), called on each of the 3000 states of the
@@ -178,7 +168,6 @@ def test_generated_c_step_equals_the_compiled_step(ndob_rt, ndob_replay, tmp_pat
     np.testing.assert_allclose(nxt[:-1], states[1:], rtol=0, atol=1e-12 * (1 + np.abs(states).max()))
     np.testing.assert_array_equal(got[:, 6], want[:, 6])
     assert len(set(want[:, 6].tolist())) > 1   # the bits do change over the run
-    np.testing.assert_array_equal(want[:, :6], np.asarray(tr.gamma))   # and the compiled step is the rollout's
     k = 400
     p = sc.params["fcscc_ndob"]
     try:

@@ -417,47 +417,39 @@ class _Emitter:
         return out
 
     # -- layout ---------------------------------------------------------------------------------------------
+    def _copy(self, x: _Arr, shape, dtype, source) -> _Arr:
+        """A new array of ``shape`` whose element at multi-index ``idx`` is ``x``'s at ``source(idx)``
+        (the layout primitives: broadcast, transpose, slice, reverse, split)."""
+        out = self.new(shape, dtype)
+        idx = self.loops(shape)
+        self.line(f"{out.name}[{_flat(idx, shape)}] = {x.at(_flat(source(idx), x.shape))};")
+        self.close(len(shape))
+        return out
+
     def p_broadcast_in_dim(self, ins, avals, shape, broadcast_dimensions, **_):
         x = ins[0]
-        out = self.new(shape, avals[0].dtype)
-        idx = self.loops(shape)
-        src = [idx[bd] if x.shape[d] != 1 else "0" for d, bd in enumerate(broadcast_dimensions)]
-        self.line(f"{out.name}[{_flat(idx, shape)}] = {x.at(_flat(src, x.shape))};")
-        self.close(len(shape))
-        return out
+        return self._copy(x, shape, avals[0].dtype, lambda idx: [idx[bd] if x.shape[d] != 1 else "0"
+                                                                 for d, bd in enumerate(broadcast_dimensions)])
 
     def p_transpose(self, ins, avals, permutation):
-        x = ins[0]
-        shape = avals[0].shape
-        out = self.new(shape, avals[0].dtype)
-        idx = self.loops(shape)
-        src = [None] * len(shape)
-        for k, d in enumerate(permutation):
-            src[d] = idx[k]
-        self.line(f"{out.name}[{_flat(idx, shape)}] = {x.at(_flat(src, x.shape))};")
-        self.close(len(shape))
-        return out
+        def source(idx):
+            src = [None] * len(idx)
+            for k, d in enumerate(permutation):
+                src[d] = idx[k]
+            return src
+
+        return self._copy(ins[0], avals[0].shape, avals[0].dtype, source)
 
     def p_slice(self, ins, avals, start_indices, limit_indices, strides):
-        x = ins[0]
-        shape = avals[0].shape
-        strides = strides or (1,) * len(shape)
-        out = self.new(shape, avals[0].dtype)
-        idx = self.loops(shape)
-        src = [f"{s} + {i}*{st}" for s, i, st in zip(start_indices, idx, strides)]
-        self.line(f"{out.name}[{_flat(idx, shape)}] = {x.at(_flat(src, x.shape))};")
-        self.close(len(shape))
-        return out
+        strides = strides or (1,) * len(avals[0].shape)
+        return self._copy(ins[0], avals[0].shape, avals[0].dtype,
+                          lambda idx: [f"{s} + {i}*{st}" for s, i, st in zip(start_indices, idx, strides)])
 
     def p_rev(self, ins, avals, dimensions):
-        x = ins[0]
         shape = avals[0].shape
-        out = self.new(shape, avals[0].dtype)
-        idx = self.loops(shape)
-        src = [f"{n - 1} - {i}" if d in dimensions else i for d, (i, n) in enumerate(zip(idx, shape))]
-        self.line(f"{out.name}[{_flat(idx, shape)}] = {x.at(_flat(src, x.shape))};")
-        self.close(len(shape))
-        return out
+        return self._copy(ins[0], shape, avals[0].dtype,
+                          lambda idx: [f"{n - 1} - {i}" if d in dimensions else i
+                                       for d, (i, n) in enumerate(zip(idx, shape))])
 
     def _place(self, out, x, axis, offset, new_axis=False):
         idx = self.loops(x.shape, "j")
@@ -485,16 +477,12 @@ class _Emitter:
         return out
 
     def p_split(self, ins, avals, sizes, axis):
-        x = ins[0]
         outs, offset = [], 0
         for aval, size in zip(avals, sizes):
-            out = self.new(aval.shape, aval.dtype)
-            idx = self.loops(aval.shape)
-            src = list(idx)
-            src[axis] = f"{offset} + {idx[axis]}"
-            self.line(f"{out.name}[{_flat(idx, aval.shape)}] = {x.at(_flat(src, x.shape))};")
-            self.close(len(aval.shape))
-            outs.append(out)
+            def source(idx, offset=offset):
+                return [f"{offset} + {i}" if d == axis else i for d, i in enumerate(idx)]
+
+            outs.append(self._copy(ins[0], aval.shape, aval.dtype, source))
             offset += size
         return outs
 

@@ -187,14 +187,15 @@ class RealtimeController:
         return jnp.concatenate([out.tau, info, out.force]), self._pack_state(new)
 
     # -- calls --------------------------------------------------------------------------------------------------
+    def init_measurement(self, *parts) -> np.ndarray:
+        """``meas`` for :meth:`init`: ``(q, qd)`` (joint mode) or a task state (task mode), no force."""
+        if self.mode == "joint":
+            return self.measurement(parts[0], parts[1], np.zeros(3))
+        return self.measurement(parts[0], np.zeros(3))
+
     def init(self, *parts) -> jax.Array:
         """Initial state from ``(q, qd)`` (joint mode) or a task state (task mode)."""
-        if self.mode == "joint":
-            q, qd = parts[:2]
-            meas = self.measurement(q, qd, np.zeros(3))
-        else:
-            meas = self.measurement(parts[0], np.zeros(3))
-        return self._init(self.gains, meas)
+        return self._init(self.gains, self.init_measurement(*parts))
 
     def __call__(self, state, meas):
         """One sample: ``(out, state)``; ``meas`` from :meth:`measurement` (or built by hand)."""
@@ -226,7 +227,7 @@ class RealtimeController:
         return [(step, f"{prefix}_step", ("gains", "state", "setpoint", "meas"), ("out", "state_out")),
                 (init, f"{prefix}_init", ("gains", "meas"), ("state_out",))]
 
-    def c_source(self, prefix: str = "fccbf") -> str:
+    def c_source(self, prefix: str = "fccbf", functions=None) -> str:
         """The step and the init as C99 source, generated from their jaxprs (:mod:`fccbf_jax.deploy.codegen`).
 
         ``int fccbf_step(gains, state, setpoint, meas, out, state_out)`` and
@@ -238,9 +239,9 @@ class RealtimeController:
 
         note = (f"fccbf-jax {self.mode}-mode controller: {self.n} joints, dt {self.dt:g} s, "
                 f"force source {self.config.force_source}, barrier {self.config.barrier}")
-        return c_module(self._c_functions(prefix), header_comment=note)
+        return c_module(functions or self._c_functions(prefix), header_comment=note)
 
-    def c_header(self, prefix: str = "fccbf") -> str:
+    def c_header(self, prefix: str = "fccbf", functions=None) -> str:
         """A C/C++ header for :meth:`c_source`: the prototypes, the array sizes and this object's gains and
         setpoint as constant arrays (``<PREFIX>_GAINS``, ``<PREFIX>_SETPOINT``)."""
         from .codegen import _ctype, _literal, c_header
@@ -254,7 +255,7 @@ class RealtimeController:
             f"#define {up}_STATE_SIZE {self.state_size}", f"#define {up}_SETPOINT_SIZE 24",
             f"#define {up}_MEAS_SIZE {self.meas_size}", f"#define {up}_OUT_SIZE {self.out_size}",
             arr("GAINS", self.gains), arr("SETPOINT", self.setpoint)])
-        return c_header(self._c_functions(prefix), guard=f"{up}_CONTROLLER_H", extra=extra)
+        return c_header(functions or self._c_functions(prefix), guard=f"{up}_CONTROLLER_H", extra=extra)
 
     def compile_c(self, build_dir=None) -> "CStep":
         """The step generated as C, compiled with the system's C compiler, called through ``ctypes``:
@@ -308,8 +309,9 @@ class RealtimeController:
             "status_bits": STATUS_BITS,
         }
         try:   # the same step and init as C (no JAX at all: a C/C++ host compiles them; docs/realtime.md)
-            write_text_atomic(out / "fccbf_controller.c", self.c_source())
-            write_text_atomic(out / "fccbf_controller.h", self.c_header())
+            functions = self._c_functions("fccbf")      # traced once for the source and the header
+            write_text_atomic(out / "fccbf_controller.c", self.c_source(functions=functions))
+            write_text_atomic(out / "fccbf_controller.h", self.c_header(functions=functions))
             meta["c"] = {"source": "fccbf_controller.c", "header": "fccbf_controller.h",
                          "functions": ["fccbf_step(gains, state, setpoint, meas, out, state_out)",
                                        "fccbf_init(gains, meas, state_out)"]}
@@ -349,11 +351,7 @@ class CStep:
     def init(self, *parts):
         """Initial state from ``(q, qd)`` (joint mode) or a task state (task mode), by the C init."""
         g, _ = self._fixed()
-        if self.ctrl.mode == "joint":
-            meas = self.ctrl.measurement(parts[0], parts[1], np.zeros(3))
-        else:
-            meas = self.ctrl.measurement(parts[0], np.zeros(3))
-        meas = np.ascontiguousarray(meas, self.dtype)
+        meas = np.ascontiguousarray(self.ctrl.init_measurement(*parts), self.dtype)
         state = np.empty(self.ctrl.state_size, self.dtype)
         self.init_fn(g, meas, state)
         return state
