@@ -157,26 +157,41 @@ def bench_latency(calls: int, log, keys=("fcscc", "fcscc_ndob")) -> dict:
 
 def bench_paced(seconds: float, log, variants=(("fcscc_ndob", "empty"), ("fcscc_ndob", "c_empty"),
                                                 ("fcscc_ndob", "flat_joint"), ("fcscc_ndob", "c_joint"),
-                                                ("fcscc", "c_joint"))) -> dict:
-    """A 1 kHz loop paced by the wall clock for ``seconds`` per variant: missed deadlines and jitter."""
+                                                ("fcscc", "c_joint")), block: float = 1.0) -> dict:
+    """A 1 kHz loop paced by the wall clock for ``seconds`` per variant: missed deadlines and jitter.
+
+    The variants take turns in blocks of ``block`` seconds (round robin until
+    each has run ``seconds``), so that a burst of the machine's own noise (the
+    hypervisor, another process) falls on all of them alike instead of on
+    whichever ran at that minute.
+    """
     from pathlib import Path
 
-    from fccbf_jax.deploy.realtime import paced_loop
+    from fccbf_jax.deploy.realtime import latency_stats, paced_loop
 
-    res = {}
+    ticks = int(round(block * 1000))
+    rounds = max(1, int(round(seconds / block)))
+    parts = {f"{key}/{name}": [] for key, name in variants}
     with tempfile.TemporaryDirectory() as tmp:
         cache = {}
         for key, name in variants:
             if key not in cache:
                 cache[key] = _callers(key, Path(tmp))
-            fn = cache[key][name]
             for i in range(2000):
-                fn(i)
-            r = paced_loop(fn, ticks=int(round(seconds * 1000)), period=1e-3)
-            res[f"{key}/{name}"] = r
-            log(f"paced 1 kHz {key}/{name:<10s}: {r['ticks']} ticks, missed {r['missed']} (skipped {r['skipped']}), "
-                f"jitter p99 {r['jitter']['p99_us']:.1f} us max {r['jitter']['max_us']:.1f}, "
-                f"work p99 {r['work']['p99_us']:.1f} us max {r['work']['max_us']:.1f}")
+                cache[key][name](i)
+        for _ in range(rounds):
+            for key, name in variants:
+                parts[f"{key}/{name}"].append(paced_loop(cache[key][name], ticks=ticks, period=1e-3, samples=True))
+    res = {}
+    for label, rs in parts.items():
+        r = {"ticks": ticks * rounds, "calls": sum(x["calls"] for x in rs), "period_us": 1e3, "block_s": block,
+             **{c: sum(x[c] for x in rs) for c in ("missed", "skipped", "late_wakeups", "overruns")},
+             "jitter": latency_stats(np.concatenate([x["jitter_us"] for x in rs])),
+             "work": latency_stats(np.concatenate([x["work_us"] for x in rs]))}
+        res[label] = r
+        log(f"paced 1 kHz {label:<22s}: {r['ticks']} ticks, missed {r['missed']} ({r['late_wakeups']} late wake-ups, "
+            f"{r['overruns']} overruns; skipped {r['skipped']}), jitter p99 {r['jitter']['p99_us']:.1f} us "
+            f"max {r['jitter']['max_us']:.1f}, work p99 {r['work']['p99_us']:.1f} us max {r['work']['max_us']:.1f}")
     return res
 
 
@@ -193,10 +208,13 @@ def latency_markdown(lat: dict, paced: dict) -> list[str]:
                 lines.append(f"| {key} | {name} | {s['median_us']:.1f} | {s['p99_us']:.1f} | {s['p999_us']:.1f} | "
                              f"{s['max_us']:.1f} | {ratio} |")
     if paced:
-        lines += ["", "Paced 1 kHz loop (sleep + spin to each millisecond tick):", "",
-                  "| controller/variant | ticks | missed | jitter p99 (us) | jitter max (us) | work p99 (us) | work max (us) |",
-                  "|---|---|---|---|---|---|---|"]
+        lines += ["", "Paced 1 kHz loop (sleep + spin to each millisecond tick; the variants take turns in blocks of "
+                  "1 s; a late wake-up is a miss whose call started over half a period late):", "",
+                  "1 s; a late wake-up: a miss whose call started over half a period late):", "",
+                  "| work p99 (us) | work max (us) |",
+                  "|---|---|---|---|---|---|---|---|---|"]
         for name, r in paced.items():
-            lines.append(f"| {name} | {r['ticks']} | {r['missed']} | {r['jitter']['p99_us']:.1f} | "
+            lines.append(f"| {name} | {r['ticks']} | {r['missed']} | {r.get('late_wakeups', '-')} | "
+                         f"{r.get('overruns', '-')} | {r['jitter']['p99_us']:.1f} | "
                          f"{r['jitter']['max_us']:.1f} | {r['work']['p99_us']:.1f} | {r['work']['max_us']:.1f} |")
     return lines

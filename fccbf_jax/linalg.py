@@ -14,7 +14,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-__all__ = ["mv", "mtv", "mm", "dot", "cross", "LU", "lu_factor", "lu_solve", "lu_solve_transpose", "lu_rcond", "solve", "Cholesky", "cholesky_factor", "cholesky_solve_factored", "cholesky_solve"]
+__all__ = ["mv", "mtv", "mm", "dot", "cross", "LU", "lu_factor", "lu_solve", "lu_solve_transpose", "lu_rcond", "solve",
+           "Cholesky", "cholesky_factor", "cholesky_solve_factored", "cholesky_solve", "is_positive_definite"]
 
 
 # Products are broadcast multiplies and sums, not einsum: a dot_general is its
@@ -200,6 +201,11 @@ def cholesky_factor(m: jax.Array) -> Cholesky:
     zero = jnp.zeros_like(m[0, 0])
     low = jnp.stack([jnp.stack([l[i][j] if j <= i else zero for j in range(n)]) for i in range(n)])
     return Cholesky(low, m_in)
+
+
+def is_positive_definite(m: jax.Array) -> jax.Array:
+    """Whether a small symmetric ``m`` is positive definite: every Cholesky pivot positive (a NaN pivot is not)."""
+    return jnp.all(jnp.diagonal(cholesky_factor(m).l) > 0)
 
 
 def cholesky_solve_factored(c: Cholesky, b: jax.Array) -> jax.Array:

@@ -2,6 +2,7 @@
 
 import functools
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -157,6 +158,10 @@ def test_generated_c_step_equals_the_compiled_step(ndob_rt, ndob_replay, tmp_pat
     sc, tr, ctrl = ndob_rt
     states, want = ndob_replay
     c = ctrl.compile_c(build_dir=tmp_path)
+    # the generator shares local arrays between values whose lives do not overlap: the step's declared
+    # locals fit a real-time thread's stack (without sharing they were 120 kB here)
+    stack = int(re.search(r"fccbf_step\(\.\.\.\): locals about (\d+) bytes", c.fn.source).group(1))
+    assert stack < 48_000, stack
     q, qd, f = (np.asarray(x) for x in (tr.q, tr.qd, tr.force))
     np.testing.assert_allclose(c.init(q[0], qd[0]), states[0], rtol=1e-13, atol=1e-13)
     got, nxt = zip(*(c(states[k], c.measurement(q[k], qd[k], f[k])) for k in range(len(q))))
@@ -294,6 +299,7 @@ def test_paced_loop_accounts_for_every_tick():
     assert seen[0] == 0 and max(seen) < 10 and seen == sorted(set(seen))
     assert s["missed"] >= 1 and s["skipped"] >= 3 and s["calls"] == len(seen)
     assert s["calls"] + s["skipped"] == 10, s
+    assert s["late_wakeups"] + s["overruns"] == s["missed"]
 
 
 @pytest.mark.slow

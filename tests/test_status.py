@@ -113,6 +113,25 @@ def test_a_bad_sample_time_sets_a_bit(dt):
     assert np.all(np.isfinite(np.asarray(out.tau)))
 
 
+def test_the_observer_stability_bit_is_the_eigenvalue_test():
+    """``dt max eig(Lambda M^-1) >= 2`` as a Cholesky of ``M - dt/2 Lambda``: checked against numpy's eigvalsh."""
+    from fccbf_jax.linalg import is_positive_definite
+
+    rng = np.random.default_rng(3)
+    n = 2000
+    a = rng.normal(size=(n, 6, 6))
+    mass = a @ np.swapaxes(a, 1, 2) + 0.05 * np.eye(6)
+    lam = rng.uniform(1.0, 500.0, size=(n, 6))
+    root = np.sqrt(lam)
+    fastest = np.array([np.linalg.eigvalsh(r[:, None] * np.linalg.inv(m) * r[None, :])[-1]
+                        for r, m in zip(root, mass)])
+    dt = rng.uniform(1.0, 3.0, size=n) / fastest  # dt * fastest spread over [1, 3] around the threshold 2
+    pd = np.asarray(jax.jit(jax.vmap(is_positive_definite))(mass - 0.5 * dt[:, None, None] * jax.vmap(jnp.diag)(lam)))
+    clear = np.abs(dt * fastest - 2) > 1e-9
+    assert clear.sum() > 1900 and 0.3 < pd.mean() < 0.7
+    np.testing.assert_array_equal(pd[clear], (dt * fastest < 2)[clear])
+
+
 def test_observer_bits():
     sc = fj.paper_scenario("simulation")
     p = sc.params["fcscc_ndob"]

@@ -36,6 +36,7 @@ import jax.numpy as jnp
 from .. import status as st
 from ..linalg import (
     cholesky_factor,
+    is_positive_definite,
     cholesky_solve_factored,
     dot,
     lu_factor,
@@ -288,17 +289,17 @@ def _observer_status(params: ControllerParams, belief: EnvironmentBelief, config
     sg = jax.lax.stop_gradient
     gain, jacobian, mass_chol, dt = sg((params.observer.gain, ts.jacobian, mass_chol, dt))
     mass_solve = lambda v: cholesky_solve_factored(mass_chol, v)  # noqa: E731
-    n_q = gain.shape[-1]
-    root = jnp.sqrt(jnp.abs(gain))
-    mass_inv = jax.vmap(mass_solve, in_axes=1, out_axes=1)(jnp.eye(n_q, dtype=gain.dtype))
-    fastest = jnp.linalg.eigvalsh(root[:, None] * mass_inv * root[None, :])[-1]  # eig(Lambda M^-1)
+    # dt * max eig(Lambda M^-1) < 2  <=>  M - (dt / 2) Lambda is positive definite (two Schur complements
+    # of [[M, R], [R, (2 / dt) I]] with R = Lambda^(1/2)): one 6x6 Cholesky instead of M^-1 and an eigvalsh
+    half_dt = 0.5 * jnp.where(jnp.isfinite(dt), dt, 0.0)  # a non-finite dt is BAD_SAMPLE_TIME's, not this bit's
+    stable = is_positive_definite(sg(ts.mass) - half_dt * jnp.diag(jnp.abs(gain)))
     u = mtv(jacobian[:3], sg(belief.normal))  # J^T n
     mu = mass_solve(u)
     uu = jnp.maximum(dot(u, u), jnp.finfo(gain.dtype).tiny)
     rho = dot(u, gain * mu) / uu  # observer rate along the contact
     k = sg(belief.stiffness_high if config.barrier == "robust" else belief.stiffness)
     omega2 = k * dot(u, mu)  # K n^T J M^-1 J^T n
-    return (jnp.where(dt * fastest >= 2, st.OBSERVER_UNSTABLE, 0)
+    return (jnp.where(stable, 0, st.OBSERVER_UNSTABLE)
             | jnp.where(omega2 > rho * jnp.abs(rho), st.OBSERVER_SLOW, 0))
 
 

@@ -25,8 +25,10 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import heapq
 import math
 import os
+import re
 import shutil
 import subprocess
 import tempfile
@@ -197,11 +199,10 @@ static void fccbf_eigh(int n, const double *a_in, double *vecs, double *vals) {
 
 class _Emitter:
     def __init__(self):
-        self.decls: list[str] = []
+        self.decls: dict[str, tuple[str, int, int]] = {}   # value name: (C type, elements, bytes each)
         self.code: list[str] = []
         self.consts: list[str] = []
         self.count = 0
-        self.stack_bytes = 0
         self.helpers: set[str] = set()
         self.depth = 1
 
@@ -209,8 +210,7 @@ class _Emitter:
     def new(self, shape, dtype) -> _Arr:
         self.count += 1
         arr = _Arr(f"v{self.count}", shape, dtype)
-        self.decls.append(f"    {_ctype(dtype)} {arr.name}[{max(arr.size, 1)}];")
-        self.stack_bytes += max(arr.size, 1) * np.dtype(dtype).itemsize
+        self.decls[arr.name] = (_ctype(dtype), max(arr.size, 1), np.dtype(dtype).itemsize)
         return arr
 
     def const(self, value, dtype=None) -> _Arr:
@@ -731,6 +731,52 @@ class _Emitter:
         return [vecs, vals]
 
 
+_VALUE = re.compile(r"\bv\d+\b")
+
+
+def _share_buffers(decls: dict, code: list[str]) -> tuple[list[str], list[str], int]:
+    """Local arrays shared by values whose lives do not overlap: the declarations, the renamed code and
+    the bytes of stack.
+
+    The body is straight-line at the level of the jaxpr's equations (loops
+    stay inside one equation's block, a ``cond``'s branches are exclusive), so
+    a value lives from the first line that names it to the last; a buffer
+    of more than one element goes back to the pool after its value's last
+    line and serves the next value of the same type and size that starts
+    later; a scalar keeps its own variable (the compiler holds it in a
+    register).
+    Without this, every value of a step of a few thousand equations has its
+    own array (120 kB for the NDOB joint step), and a call touches all of it.
+    """
+    first, last = {}, {}
+    for ln, text in enumerate(code):
+        for m in _VALUE.finditer(text):
+            first.setdefault(m.group(0), ln)
+            last[m.group(0)] = ln
+    free: dict[tuple, list[int]] = {}          # (C type, elements): free buffer ids
+    live: list[tuple[int, int]] = []           # (last line, buffer id), a heap
+    buffers: list[tuple] = []                  # (C type, elements, bytes each)
+    rename = {}
+    for name in sorted(first, key=first.__getitem__):
+        start = first[name]
+        while live and live[0][0] < start:
+            _, b = heapq.heappop(live)
+            free.setdefault(buffers[b][:2], []).append(b)
+        ctype, size, itemsize = decls[name]
+        pool = free.get((ctype, size)) if size > 1 else None   # a scalar keeps its own (a register)
+        if pool:
+            b = pool.pop()
+        else:
+            b = len(buffers)
+            buffers.append((ctype, size, itemsize))
+        rename[name] = f"b{b}"
+        if size > 1:
+            heapq.heappush(live, (last[name], b))
+    out = [_VALUE.sub(lambda m: rename[m.group(0)], text) for text in code]
+    lines = [f"    {ctype} b{k}[{size}];" for k, (ctype, size, _) in enumerate(buffers)]
+    return lines, out, sum(size * itemsize for _, size, itemsize in buffers)
+
+
 def _signature(closed_jaxpr, name, arg_names, out_names) -> str:
     jaxpr = closed_jaxpr.jaxpr
     sig = ", ".join([f"const {_ctype(v.aval.dtype)} *restrict {a}" for a, v in zip(arg_names, jaxpr.invars)]
@@ -754,14 +800,15 @@ def c_module(functions, *, header_comment: str = "") -> str:
         if len(arg_names) != len(jaxpr.invars) or len(out_names) != len(jaxpr.outvars):
             raise CodegenError(f"{name}: {len(jaxpr.invars)} arguments and {len(jaxpr.outvars)} results, got "
                                f"names {list(arg_names)} and {list(out_names)}")
-        em.decls, em.code, em.stack_bytes = [], [], 0
+        em.decls, em.code = {}, []
         args = [_Arr(a, v.aval.shape, v.aval.dtype) for a, v in zip(arg_names, jaxpr.invars)]
         results = em.inline(jaxpr, closed.consts, args)
         for r, o, v in zip(results, out_names, jaxpr.outvars):
             em.line(f"for (int i = 0; i < {max(int(np.prod(v.aval.shape)), 1)}; i++) {o}[i] = {r.at('i')};")
-        bodies += ["", _signature(closed, name, arg_names, out_names) + " {", *em.decls, *em.code,
+        decls, code, stack_bytes = _share_buffers(em.decls, em.code)
+        bodies += ["", _signature(closed, name, arg_names, out_names) + " {", *decls, *code,
                    "    return 0;", "}"]
-        docs.append(f" * int {name}(...): locals about {em.stack_bytes} bytes of stack\n"
+        docs.append(f" * int {name}(...): locals about {stack_bytes} bytes of stack\n"
                     + "\n".join(f" *   {a}: {v.aval.dtype}{list(v.aval.shape)}" for a, v in zip(arg_names, jaxpr.invars))
                     + "\n" + "\n".join(f" *   {o} (out): {v.aval.dtype}{list(v.aval.shape)}"
                                        for o, v in zip(out_names, jaxpr.outvars)))

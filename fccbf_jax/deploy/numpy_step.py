@@ -156,14 +156,17 @@ def numpy_controller_step(p: dict, config, state: dict, ts, measured_force, dt) 
 def _observer_status(p, config, jac, mass, dt) -> int:
     """``OBSERVER_UNSTABLE`` / ``OBSERVER_SLOW`` as in :mod:`fccbf_jax.control.controller`."""
     lam = p["lam"]
-    root = np.sqrt(np.abs(lam))
-    mass_inv = np.linalg.inv(mass)
-    fastest = np.linalg.eigvalsh(root[:, None] * mass_inv * root[None, :])[-1]
+    # dt * max eig(Lambda M^-1) < 2  <=>  M - (dt / 2) Lambda positive definite (the JAX step's test)
+    try:
+        pivots = np.diag(np.linalg.cholesky(mass - 0.5 * (dt if np.isfinite(dt) else 0.0) * np.diag(np.abs(lam))))
+        stable = bool(np.all(pivots > 0))
+    except np.linalg.LinAlgError:
+        stable = False
     u = jac[:3].T @ p["rot"][:, 2]
-    mu = mass_inv @ u
+    mu = _safe_solve(mass, u)
     rho = (u @ (lam * mu)) / max(u @ u, np.finfo(np.float64).tiny)
     k = p["k_hi"] if config.barrier == "robust" else p["k"]
-    return (st.OBSERVER_UNSTABLE if dt * fastest >= 2 else 0) | (st.OBSERVER_SLOW if k * (u @ mu) > rho * abs(rho) else 0)
+    return (0 if stable else st.OBSERVER_UNSTABLE) | (st.OBSERVER_SLOW if k * (u @ mu) > rho * abs(rho) else 0)
 
 
 def _safe_solve(a, v):

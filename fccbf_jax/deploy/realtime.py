@@ -390,7 +390,7 @@ def latency_stats(us) -> dict:
             "p999_us": float(np.percentile(us, 99.9)), "max_us": float(np.max(us))}
 
 
-def paced_loop(work, *, ticks: int, period: float = 1e-3, spin: float = 3e-4) -> dict:
+def paced_loop(work, *, ticks: int, period: float = 1e-3, spin: float = 3e-4, samples: bool = False) -> dict:
     """Call ``work(k)`` at tick ``k`` of a wall-clock clock of ``period`` seconds, for ``ticks`` ticks.
 
     Tick ``k`` is due at ``t0 + k period``: the loop sleeps until ``spin``
@@ -399,10 +399,14 @@ def paced_loop(work, *, ticks: int, period: float = 1e-3, spin: float = 3e-4) ->
     the next tick is due; the loop then goes on at the next tick still ahead,
     so ``work`` sees ``k`` jump (a simulated plant should advance over the
     skipped ticks with the held torque; ``skipped`` counts them). Returns the
-    counts, the wake-up jitter (start minus due time) and the work time (us).
+    counts, the wake-up jitter (start minus due time) and the work time (us);
+    with ``samples`` also every call's (``jitter_us``, ``work_us`` arrays).
+    A missed deadline whose call started more than half a period late is
+    also counted in ``late_wakeups`` (the loop was not running: the OS or the
+    hypervisor), the others in ``overruns`` (the call itself ran past).
     """
     jitter, busy = [], []
-    missed = skipped = 0
+    missed = skipped = late = 0
     clock = time.perf_counter
     t0 = clock() + 10 * period
     k = 0
@@ -421,8 +425,13 @@ def paced_loop(work, *, ticks: int, period: float = 1e-3, spin: float = 3e-4) ->
         k += 1
         if end > t0 + k * period:
             missed += 1
+            late += start - due > 0.5 * period
             behind = min(int((end - (t0 + k * period)) // period) + 1, ticks - k)
             skipped += behind
             k += behind
-    return {"ticks": ticks, "calls": len(busy), "period_us": period * 1e6, "missed": missed, "skipped": skipped,
-            "jitter": latency_stats(jitter), "work": latency_stats(busy)}
+    out = {"ticks": ticks, "calls": len(busy), "period_us": period * 1e6, "missed": missed, "skipped": skipped,
+           "late_wakeups": late, "overruns": missed - late, "jitter": latency_stats(jitter),
+           "work": latency_stats(busy)}
+    if samples:
+        out["jitter_us"], out["work_us"] = np.asarray(jitter), np.asarray(busy)
+    return out
