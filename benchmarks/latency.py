@@ -209,8 +209,8 @@ def latency_markdown(lat: dict, paced: dict) -> list[str]:
                              f"{s['max_us']:.1f} | {ratio} |")
     if paced:
         lines += ["", "Paced 1 kHz loop (sleep + spin to each millisecond tick; the variants take turns in blocks of "
-                  "1 s; a late wake-up is a miss whose call started over half a period late):", "",
                   "1 s; a late wake-up: a miss whose call started over half a period late):", "",
+                  "| controller/variant | ticks | missed | late wake-ups | overruns | jitter p99 (us) | jitter max (us) "
                   "| work p99 (us) | work max (us) |",
                   "|---|---|---|---|---|---|---|---|---|"]
         for name, r in paced.items():
