@@ -17,7 +17,8 @@ Variants (each fed the same recorded states of the paper's simulation run):
 * ``empty``: an AOT-compiled identity of the flat measurement, the floor of a
   compiled call from NumPy on this machine; ``c_empty``: that identity
   generated as C and called the same way as ``c_*`` (the floor of a ``ctypes``
-  call with fresh output arrays).
+  call: the input copied into a buffer of known address, the output copied
+  out, as :class:`fccbf_jax.deploy.realtime.CStep` does).
 """
 
 from __future__ import annotations
@@ -100,11 +101,13 @@ def _callers(key, export_dir):
     ident = CFunction(jaxpr_to_c(jax.make_jaxpr(lambda x: x)(spec), "fccbf_empty", ("meas",), ("out",)),
                       "fccbf_empty", 1, 1).raw
 
-    def c_empty(i):
-        x = meas_task_np[i % m]
-        out = np.empty(x.size)
-        ident(x.ctypes.data, out.ctypes.data)
-        return out
+    buf_in, buf_out = np.empty(meas_task[0].size), np.empty(meas_task[0].size)
+    addr_in, addr_out = buf_in.ctypes.data, buf_out.ctypes.data
+
+    def c_empty(i):  # what a CStep call does besides the arithmetic: copy in, call, copy out
+        buf_in[:] = meas_task_np[i % m]
+        ident(addr_in, addr_out)
+        return buf_out.copy()
 
     calls.update(c_task=c_task_call, c_joint=c_joint_call, c_empty=c_empty)
 

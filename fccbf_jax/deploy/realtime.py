@@ -328,21 +328,33 @@ class CStep:
     ``out, state = c(state, meas)`` with NumPy arrays (fresh ones each call);
     the controller's current gains and setpoint are used, so
     ``ctrl.set_gains`` / ``ctrl.set_setpoint`` apply without rebuilding.
+
+    A call copies ``state`` and ``meas`` into buffers of its own whose
+    addresses it keeps (asking NumPy for an array's address costs about
+    1.4 us here, six of them were most of a call's overhead), so one
+    ``CStep`` serves one thread at a time.
     """
 
     def __init__(self, ctrl: RealtimeController, fn, init_fn):
         self.ctrl, self.fn, self.init_fn = ctrl, fn, init_fn
         self.dtype = np.dtype(ctrl.dtype)
-        self._cache = (None, None, None, None)
+        self._cache = (None, None, None, None, 0, 0)
         self._raw = fn.raw
+        self._state_in = np.empty(ctrl.state_size, self.dtype)
+        self._meas_in = np.empty(ctrl.meas_size, self.dtype)
+        self._out = np.empty(ctrl.out_size, self.dtype)
+        self._state_out = np.empty(ctrl.state_size, self.dtype)
+        self._addr = tuple(a.ctypes.data for a in (self._state_in, self._meas_in, self._out, self._state_out))
+        self._shapes = ((ctrl.state_size,), (ctrl.meas_size,))
 
     def _fixed(self):
-        g, sp, g_np, sp_np = self._cache
+        g, sp, g_np, sp_np, g_addr, sp_addr = self._cache
         if g is not self.ctrl.gains or sp is not self.ctrl.setpoint:
             g_np = np.ascontiguousarray(self.ctrl.gains, self.dtype)
             sp_np = np.ascontiguousarray(self.ctrl.setpoint, self.dtype)
-            self._cache = (self.ctrl.gains, self.ctrl.setpoint, g_np, sp_np)
-        return g_np, sp_np
+            g_addr, sp_addr = g_np.ctypes.data, sp_np.ctypes.data
+            self._cache = (self.ctrl.gains, self.ctrl.setpoint, g_np, sp_np, g_addr, sp_addr)
+        return g_np, sp_np, g_addr, sp_addr
 
     def measurement(self, *parts) -> np.ndarray:
         """``meas`` as :meth:`RealtimeController.measurement`."""
@@ -350,24 +362,22 @@ class CStep:
 
     def init(self, *parts):
         """Initial state from ``(q, qd)`` (joint mode) or a task state (task mode), by the C init."""
-        g, _ = self._fixed()
+        g, _, _, _ = self._fixed()
         meas = np.ascontiguousarray(self.ctrl.init_measurement(*parts), self.dtype)
         state = np.empty(self.ctrl.state_size, self.dtype)
         self.init_fn(g, meas, state)
         return state
 
     def __call__(self, state, meas):
-        g, sp = self._fixed()
-        state = np.ascontiguousarray(state, self.dtype)
-        meas = np.ascontiguousarray(meas, self.dtype)
-        if state.shape != (self.ctrl.state_size,) or meas.shape != (self.ctrl.meas_size,):
-            raise ValidationError(f"C step: state must have shape ({self.ctrl.state_size},) and meas "
-                                  f"({self.ctrl.meas_size},), got {state.shape} and {meas.shape}")
-        out = np.empty(self.ctrl.out_size, self.dtype)
-        new = np.empty(self.ctrl.state_size, self.dtype)
-        self._raw(g.ctypes.data, state.ctypes.data, sp.ctypes.data, meas.ctypes.data, out.ctypes.data,
-                  new.ctypes.data)
-        return out, new
+        _, _, g_addr, sp_addr = self._fixed()
+        if np.shape(state) != self._shapes[0] or np.shape(meas) != self._shapes[1]:
+            raise ValidationError(f"C step: state must have shape {self._shapes[0]} and meas "
+                                  f"{self._shapes[1]}, got {np.shape(state)} and {np.shape(meas)}")
+        self._state_in[:] = state
+        self._meas_in[:] = meas
+        s_addr, m_addr, o_addr, n_addr = self._addr
+        self._raw(g_addr, s_addr, sp_addr, m_addr, o_addr, n_addr)
+        return self._out.copy(), self._state_out.copy()
 
 
 def load_exported(folder):
