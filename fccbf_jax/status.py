@@ -35,7 +35,8 @@ What the controller does when a bit is set:
     ``dt`` is not a finite positive number (``dt = 0`` freezes the observer).
 ``OBSERVER_UNSTABLE``
     (observer with ``ControllerConfig.observer_checks``, the default) ``dt * max eig(Lambda M^-1) >= 2``: explicit Euler of the
-    NDOB diverges at this gain and sample time.
+    NDOB diverges at this gain and sample time. (Computed without eigenvalues: the bit is set when
+    ``M - (dt/2) Lambda`` is not positive definite, an equivalent condition.)
 ``OBSERVER_SLOW``
     (observer with ``observer_checks``) the contact's natural frequency with the believed
     stiffness (``K_hi`` with the robust barrier),

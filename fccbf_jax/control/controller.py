@@ -108,8 +108,9 @@ class ControllerConfig(Struct):
     ``rcond_min``: pivot ratio below which the output's status carries
     ``SINGULAR_JACOBIAN`` (:mod:`fccbf_jax.status`).
     ``observer_checks``: compute the ``OBSERVER_UNSTABLE`` / ``OBSERVER_SLOW``
-    bits each sample (observer only; an ``M^-1`` and a 6x6 ``eigvalsh``:
-    about +24 % on a float64 NDOB rollout on the CPU). ``False`` skips them.
+    bits each sample (observer only: a 6x6 Cholesky of ``M - dt/2 Lambda``,
+    which is positive definite exactly when ``dt max eig(Lambda M^-1) < 2``,
+    and one solve ``M^-1 J^T n``). ``False`` skips them.
     """
 
     safety_filter: bool = True
