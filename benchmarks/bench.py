@@ -426,6 +426,9 @@ def main(argv=None):
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--latency-calls", type=int, default=100_000, help="calls per latency variant (default: %(default)s)")
     ap.add_argument("--paced-seconds", type=float, default=60.0, help="seconds of each paced 1 kHz loop (default: %(default)s)")
+    ap.add_argument("--paced-spin", type=float, default=3e-4,
+                    help="seconds the paced loop busy-waits before each tick after sleeping (default: %(default)s; "
+                         "0.001 or more: it never sleeps, as a real-time thread on an isolated core)")
     ap.add_argument("--mjx-steps", type=int, default=300, help="horizon of the MJX baseline (it is slow on a CPU)")
     ap.add_argument("--mjx-batches", default=None, help="batch sizes of the MJX baseline (default: those of --batches, "
                     "up to 65536 on a GPU and 16 on a CPU)")
@@ -487,7 +490,7 @@ def main(argv=None):
         r["latency"] = bench_latency(args.latency_calls, log)
         save()
     if "paced" not in skip:
-        r["paced"] = bench_paced(args.paced_seconds, log)
+        r["paced"] = bench_paced(args.paced_seconds, log, spin=args.paced_spin)
         save()
     if "baseline" not in skip:
         r["baseline_mujoco_numpy"] = bench_baseline(args.steps, log)

@@ -160,13 +160,15 @@ def bench_latency(calls: int, log, keys=("fcscc", "fcscc_ndob")) -> dict:
 
 def bench_paced(seconds: float, log, variants=(("fcscc_ndob", "empty"), ("fcscc_ndob", "c_empty"),
                                                 ("fcscc_ndob", "flat_joint"), ("fcscc_ndob", "c_joint"),
-                                                ("fcscc", "c_joint")), block: float = 1.0) -> dict:
+                                                ("fcscc", "c_joint")), block: float = 1.0,
+                spin: float = 3e-4) -> dict:
     """A 1 kHz loop paced by the wall clock for ``seconds`` per variant: missed deadlines and jitter.
 
     The variants take turns in blocks of ``block`` seconds (round robin until
     each has run ``seconds``), so that a burst of the machine's own noise (the
     hypervisor, another process) falls on all of them alike instead of on
-    whichever ran at that minute.
+    whichever ran at that minute. ``spin``: see
+    :func:`fccbf_jax.deploy.realtime.paced_loop` (a period or more: never sleep).
     """
     from pathlib import Path
 
@@ -184,10 +186,12 @@ def bench_paced(seconds: float, log, variants=(("fcscc_ndob", "empty"), ("fcscc_
                 cache[key][name](i)
         for _ in range(rounds):
             for key, name in variants:
-                parts[f"{key}/{name}"].append(paced_loop(cache[key][name], ticks=ticks, period=1e-3, samples=True))
+                parts[f"{key}/{name}"].append(paced_loop(cache[key][name], ticks=ticks, period=1e-3, spin=spin,
+                                                         samples=True))
     res = {}
     for label, rs in parts.items():
         r = {"ticks": ticks * rounds, "calls": sum(x["calls"] for x in rs), "period_us": 1e3, "block_s": block,
+             "spin_s": spin,
              **{c: sum(x[c] for x in rs) for c in ("missed", "skipped", "late_wakeups", "overruns")},
              "jitter": latency_stats(np.concatenate([x["jitter_us"] for x in rs])),
              "work": latency_stats(np.concatenate([x["work_us"] for x in rs]))}
