@@ -217,8 +217,8 @@ def latency_markdown(lat: dict, paced: dict) -> list[str]:
     if paced:
         lines += ["", "Paced 1 kHz loop (sleep + spin to each millisecond tick; the variants take turns in blocks of "
                   "1 s; a late wake-up: a miss whose call started over half a period late):", "",
-                  "| controller/variant | ticks | missed | late wake-ups | overruns | jitter p99 (us) | jitter max (us) "
-                  "| work p99 (us) | work max (us) |",
+                  "| controller/variant | ticks | missed | late wake-ups | overruns | jitter p99 (us) "
+                  "| jitter max (us) | work p99 (us) | work max (us) |",
                   "|---|---|---|---|---|---|---|---|---|"]
         for name, r in paced.items():
             lines.append(f"| {name} | {r['ticks']} | {r['missed']} | {r.get('late_wakeups', '-')} | "
