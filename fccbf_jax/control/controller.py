@@ -36,9 +36,9 @@ import jax.numpy as jnp
 from .. import status as st
 from ..linalg import (
     cholesky_factor,
-    is_positive_definite,
     cholesky_solve_factored,
     dot,
+    is_positive_definite,
     lu_factor,
     lu_rcond,
     lu_solve,
