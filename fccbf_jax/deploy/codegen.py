@@ -625,6 +625,19 @@ class _Emitter:
             raise CodegenError(f"{what}: only point {what}s (every operand dimension indexed, no windows) "
                                "are translated")
 
+    def _point_coords(self, ind, idx, lead_shape, operand_shape, clamp: bool):
+        """Open a block with ``c[k]``, the operand coordinates that ``ind`` holds at the loop index ``idx``
+        (``ind`` of shape ``lead_shape + (k,)``), and ``ok``: each coordinate clamped into the operand
+        (``clamp``) or, out of range, ``ok = 0`` (the caller drops or fills that element)."""
+        k = len(operand_shape)
+        coords = [f"(int64_t){ind.at(_flat(list(idx) + [str(d)], tuple(lead_shape) + (k,)))}" for d in range(k)]
+        self.line("{ int64_t c[%d] = {%s}; int ok = 1;" % (k, ", ".join(coords)))
+        for d, n in enumerate(operand_shape):
+            if clamp:
+                self.line(f"  if (c[{d}] < 0) c[{d}] = 0; if (c[{d}] > {n - 1}) c[{d}] = {n - 1};")
+            else:
+                self.line(f"  if (c[{d}] < 0 || c[{d}] >= {n}) ok = 0;")
+
     def p_gather(self, ins, avals, dimension_numbers, slice_sizes, mode, fill_value=None, **_):
         x, ind = ins
         dn = dimension_numbers
@@ -635,17 +648,8 @@ class _Emitter:
         out = self.new(aval.shape, aval.dtype)
         idx = self.loops(aval.shape)
         k = len(x.shape)
-        coords = []
-        for d in range(k):
-            pos = _flat(list(idx) + [str(d)], tuple(aval.shape) + (k,))
-            coords.append(f"(int64_t){ind.at(pos)}")
         fill = "FILL_OR_DROP" in str(mode)
-        self.line("{ int64_t c[%d] = {%s}; int ok = 1;" % (k, ", ".join(coords)))
-        for d, n in enumerate(x.shape):
-            if fill:
-                self.line(f"  if (c[{d}] < 0 || c[{d}] >= {n}) ok = 0;")
-            else:
-                self.line(f"  if (c[{d}] < 0) c[{d}] = 0; if (c[{d}] > {n - 1}) c[{d}] = {n - 1};")
+        self._point_coords(ind, idx, aval.shape, x.shape, clamp=not fill)
         fv = _literal(fill_value if fill_value is not None else (np.nan if _is_float(aval.dtype) else 0), aval.dtype)
         src = _flat([f"c[{d}]" for d in range(k)], x.shape)
         self.line(f"  {out.name}[{_flat(idx, aval.shape)}] = ok ? {x.at(src)} : {fv}; }}")
@@ -664,14 +668,7 @@ class _Emitter:
         self.line(f"for (int i = 0; i < {max(out.size, 1)}; i++) {out.name}[i] = {x.at('i')};")
         idx = self.loops(upd.shape, "j")
         k = len(x.shape)
-        coords = [f"(int64_t){ind.at(_flat(list(idx) + [str(d)], tuple(upd.shape) + (k,)))}" for d in range(k)]
-        clip = "CLIP" in str(mode) or "PROMISE" in str(mode)
-        self.line("{ int64_t c[%d] = {%s}; int ok = 1;" % (k, ", ".join(coords)))
-        for d, n in enumerate(x.shape):
-            if clip:
-                self.line(f"  if (c[{d}] < 0) c[{d}] = 0; if (c[{d}] > {n - 1}) c[{d}] = {n - 1};")
-            else:
-                self.line(f"  if (c[{d}] < 0 || c[{d}] >= {n}) ok = 0;")
+        self._point_coords(ind, idx, upd.shape, x.shape, clamp="CLIP" in str(mode) or "PROMISE" in str(mode))
         dst = f"{out.name}[{_flat([f'c[{d}]' for d in range(k)], x.shape)}]"
         val = upd.at(_flat(idx, upd.shape))
         self.line(f"  if (ok) {dst} = {dst + ' + ' if add else ''}{val}; }}")
