@@ -228,6 +228,89 @@ def bench_mjx(batches, steps, log):
     return out
 
 
+def bench_fused(dtype_names, batches, steps, block, reps, log, ref_max_batch=None):
+    """The fused closed loop (:func:`fccbf_jax.sim.fused.monte_carlo_summary`: one Pallas kernel on a GPU,
+    generated C on a CPU) beside the same loop through ``jax.vmap`` (the previous implementation), both
+    reduced to the peak force and status on the fly; float32 checked against float64 on the same draws."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    import fccbf_jax as fj
+    from fccbf_jax.sim.fused import monte_carlo_summary
+    from fccbf_jax.sim.plant import AnalyticPlant
+    from fccbf_jax.sim.rollout import loop_init, loop_step
+
+    cfg = fj.CONTROLLERS["fcscc_ndob"]
+    backend = "pallas" if jax.default_backend() == "gpu" else "c"
+    block = block or (128 if backend == "pallas" else 64)
+    out = {"steps": steps, "block": block, "backend": backend, "dtypes": {}}
+    peaks = {}
+    for dtype_name in dtype_names:
+        dtype = getattr(jnp, dtype_name)
+        sc = fj.paper_scenario("simulation", dtype=dtype)
+        params = sc.params["fcscc_ndob"]
+
+        def make_loop(k, sc=sc, params=params):
+            contact = sc.plant.replace(stiffness=jnp.stack([0 * k, 0 * k, k]))
+            plant = AnalyticPlant(robot=sc.robot, contact=contact, dt=jnp.asarray(sc.dt, k.dtype))
+            belief = fj.exact_belief(contact)
+            c0 = loop_init(plant, params, cfg, sc.reference, sc.q0, sc.qd0)
+            return c0, lambda c, i: loop_step(plant, params, belief, cfg, sc.reference, c, i)
+
+        res = {"batched": []}
+        fused = jax.jit(lambda ks: monte_carlo_summary(make_loop, ks, steps, fused=True, block=block,
+                                                       backend=backend))
+        ref = jax.jit(lambda ks: monte_carlo_summary(make_loop, ks, steps, fused=False))
+        for b in batches:
+            ks = jnp.asarray(np.random.default_rng(0).uniform(100, 2000, b), dtype)
+            entry = {"batch": b}
+            try:
+                t = time.perf_counter()
+                comp = fused.lower(ks).compile()
+                entry["compile_s"] = time.perf_counter() - t
+                got = jax.block_until_ready(comp(ks))
+                sec = _median_time(lambda: comp(ks), reps if b <= 65536 else 1)
+            except Exception as exc:  # out of memory, a lowering the backend lacks: report and stop growing
+                entry["error"] = type(exc).__name__ + ": " + str(exc)[:400]
+                res["batched"].append(entry)
+                log(f"[fused {dtype_name}] batch {b}: {entry['error']}")
+                break
+            peak = np.asarray(got.peak_force)
+            div = (np.asarray(got.status) & fj.NONFINITE) != 0
+            peaks.setdefault(b, {})[dtype_name] = (peak, div)
+            entry.update(seconds=sec, steps_per_s=b * steps / sec, divergent_runs=int(div.sum()))
+            if ref_max_batch is None or b <= ref_max_batch:
+                try:
+                    want = jax.block_until_ready(ref(ks))
+                    rsec = _median_time(lambda: ref(ks), 1)
+                    w_peak = np.asarray(want.peak_force)
+                    ok = ~div & ((np.asarray(want.status) & fj.NONFINITE) == 0)
+                    entry.update(vmap_steps_per_s=b * steps / rsec, over_vmap=rsec / sec,
+                                 max_peak_diff_vs_vmap_N=float(np.max(np.abs(peak - w_peak)[ok])) if ok.any() else None,
+                                 status_equal_vs_vmap=bool(np.array_equal(np.asarray(got.status),
+                                                                          np.asarray(want.status))))
+                except Exception as exc:
+                    entry["vmap_error"] = type(exc).__name__ + ": " + str(exc)[:200]
+            res["batched"].append(entry)
+            log(f"[fused {dtype_name}] batch {b:6d}: {entry['steps_per_s']:.3g} steps/s ({sec:.3f} s, compile "
+                f"{entry['compile_s']:.1f} s)" + (f"; vmap {entry['vmap_steps_per_s']:.3g} steps/s, "
+                                                  f"{entry['over_vmap']:.1f}x; peak diff "
+                                                  f"{entry['max_peak_diff_vs_vmap_N']:.2e} N"
+                                                  if "vmap_steps_per_s" in entry else ""))
+        out["dtypes"][dtype_name] = res
+    for b, d in peaks.items():  # float32 against float64 on the same draws
+        if "float32" in d and "float64" in d:
+            (p32, d32), (p64, d64) = d["float32"], d["float64"]
+            ok = ~d32 & ~d64
+            out.setdefault("f32_vs_f64", []).append({
+                "batch": b, "max_peak_diff_N": float(np.max(np.abs(p32 - p64)[ok])) if ok.any() else None,
+                "runs_compared": int(ok.sum()), "divergent_f32": int(d32.sum()), "divergent_f64": int(d64.sum())})
+            e = out["f32_vs_f64"][-1]
+            log(f"[fused] batch {b}: float32 vs float64 peak force, max |diff| {e['max_peak_diff_N']} N over "
+                f"{e['runs_compared']} runs ({e['divergent_f32']} float32 / {e['divergent_f64']} float64 flagged)")
+    return out
+
+
 def bench_arms(robots, steps, mjx_steps, log):
     """Single-rollout speed of the analytic closed loop (NDOB-FCSCC, sec. V-like task, float64) on each arm,
     and of MJX compiled from the same URDF (spring contact) beside it: steps/s and the ratio."""
@@ -390,6 +473,30 @@ def to_markdown(r):
         lines.append(f"Baseline, MJX plant + the same JAX controller (float64, {mj['steps']} steps): " + "; ".join(cells) + ".")
     elif mj:
         lines.append(f"Baseline MJX plant: {mj.get('error')}.")
+    fu = r.get("fused", {})
+    if fu.get("dtypes"):
+        mjx = {e["batch"]: e["steps_per_s"] for e in r.get("baseline_mjx", {}).get("batched", []) if "steps_per_s" in e}
+        how = "one Pallas kernel" if fu.get("backend", "pallas") == "pallas" else "generated C, OpenMP over blocks"
+        lines += ["", f"Fused batched rollout (fccbf_jax.sim.fused: {how}; block {fu['block']}, {fu['steps']} "
+                  "steps, peak force and status reduced on the fly) beside the same loop through jax.vmap, and "
+                  "the MJX plant of this run (float64):", "",
+                  "| dtype | batch | kernel (steps/s) | vmap loop (steps/s) | kernel / vmap | kernel / MJX | "
+                  "max peak diff vs vmap (N) | compile (s) |", "|---|---|---|---|---|---|---|---|"]
+        for dn, d in fu["dtypes"].items():
+            for e in d["batched"]:
+                if "steps_per_s" not in e:
+                    lines.append(f"| {dn} | {e['batch']} | {e.get('error', '-')[:120]} | - | - | - | - | - |")
+                    continue
+                vm = f"{e['vmap_steps_per_s']:.3g}" if "vmap_steps_per_s" in e else "-"
+                ov = f"{e['over_vmap']:.1f}" if "over_vmap" in e else "-"
+                om = f"{e['steps_per_s'] / mjx[e['batch']]:.1f}" if e["batch"] in mjx else "-"
+                dd = e.get("max_peak_diff_vs_vmap_N")
+                lines.append(f"| {dn} | {e['batch']} | {e['steps_per_s']:.3g} | {vm} | {ov} | {om} | "
+                             f"{'-' if dd is None else f'{dd:.2e}'} | {e['compile_s']:.1f} |")
+        for e in fu.get("f32_vs_f64", []):
+            lines.append(f"\nfloat32 vs float64 (kernel, batch {e['batch']}): peak force max |diff| "
+                         f"{e['max_peak_diff_N']} N over {e['runs_compared']} runs ({e['divergent_f32']} float32 and "
+                         f"{e['divergent_f64']} float64 runs flagged NONFINITE, not compared).")
     arms = r.get("arms", {})
     if arms:
         lines += ["", "Arms, single NDOB-FCSCC rollout (float64, sec. V-like task), analytic plant beside MJX compiled "
@@ -444,11 +551,17 @@ def main(argv=None):
                     help="batch per device of the weak-scaling run (default: CPU 128, GPU 32768)")
     ap.add_argument("--shard-tune-batch", type=int, default=None,
                     help="stiffnesses of the sharded tuning step (default: CPU 0 = skipped, GPU 4096)")
+    ap.add_argument("--fused-batches", default=None,
+                    help="batch sizes of the fused rollout (default: GPU 4096,65536,262144; CPU 1024,4096)")
+    ap.add_argument("--fused-block", type=int, default=None,
+                    help="examples per program (GPU, default 128) or per C block (CPU, default 64) of the fused rollout")
+    ap.add_argument("--fused-ref-max-batch", type=int, default=None,
+                    help="largest batch at which the vmap loop runs beside the kernel (default: every batch)")
     ap.add_argument("--skip", default="", help="comma list of: rollout,projection,latency,paced,baseline,mjx,arms,"
-                                               "sharding")
+                                               "sharding,fused")
     ap.add_argument("--only", default="", help="comma list of the parts to run (default: all but those in --skip)")
     args = ap.parse_args(argv)
-    parts = {"rollout", "projection", "latency", "paced", "baseline", "mjx", "arms", "sharding"}
+    parts = {"rollout", "projection", "latency", "paced", "baseline", "mjx", "arms", "sharding", "fused"}
     only = set(filter(None, args.only.split(",")))
     skip = set(filter(None, args.skip.split(","))) | ((parts - only) if only else set())
     if (only | skip) - parts:
@@ -500,6 +613,12 @@ def main(argv=None):
         mjx_batches = ([int(b) for b in args.mjx_batches.split(",")] if args.mjx_batches else
                        [b for b in batches if b <= (65536 if gpu else 16)])
         r["baseline_mjx"] = bench_mjx(mjx_batches, args.mjx_steps, log)
+    if "fused" not in skip:
+        f_batches = ([int(b) for b in args.fused_batches.split(",")] if args.fused_batches else
+                     ([4096, 65536, 262144] if gpu else [1024, 4096]))
+        r["fused"] = bench_fused(args.dtypes.split(","), f_batches, args.steps, args.fused_block, args.reps, log,
+                                 ref_max_batch=args.fused_ref_max_batch)
+        save()
     if "arms" not in skip:
         r["arms"] = bench_arms([a for a in args.arms.split(",") if a], args.steps, args.mjx_steps, log)
         save()

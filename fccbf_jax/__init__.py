@@ -81,7 +81,13 @@ _EXPORTS = {
     ),
     "sim.rollout": (
         "INTEGRATORS", "STATIC_ARGNAMES", "LOOP_STATIC_ARGNAMES", "JOINT_LIMIT", "NONFINITE",
-        "SINGULAR_JACOBIAN", "Trajectory", "closed_loop", "rollout",
+        "SINGULAR_JACOBIAN", "Trajectory", "closed_loop", "rollout", "LoopCarry", "loop_init", "loop_step",
+    ),
+    "sim.fused": (
+        "RolloutSummary", "fused_scan", "monte_carlo_summary",
+    ),
+    "lanes": (
+        "batch_minor",
     ),
     "sim.plant": (
         "AnalyticPlant", "Observation", "Plant",
@@ -104,7 +110,7 @@ _EXPORTS = {
 }
 _WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
 _SUBMODULES = ("control", "robots", "sim", "apps", "deploy", "linalg", "environment", "status", "validation",
-               "struct", "files")
+               "struct", "files", "lanes")
 
 __all__ = sorted(_WHERE) + list(_SUBMODULES)
 __version__ = "0.1.0"

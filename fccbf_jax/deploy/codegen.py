@@ -428,6 +428,8 @@ class _Emitter:
 
     def p_broadcast_in_dim(self, ins, avals, shape, broadcast_dimensions, **_):
         x = ins[0]
+        if x.scalar is not None:   # a literal broadcast: every element is the literal, no array
+            return _Arr("", shape, avals[0].dtype, scalar=x.scalar, value=x.value)
         return self._copy(x, shape, avals[0].dtype, lambda idx: [idx[bd] if x.shape[d] != 1 else "0"
                                                                  for d, bd in enumerate(broadcast_dimensions)])
 
@@ -774,6 +776,42 @@ def _share_buffers(decls: dict, code: list[str]) -> tuple[list[str], list[str], 
     return lines, out, sum(size * itemsize for _, size, itemsize in buffers)
 
 
+def _split_body(closed, name, arg_names, out_names, decls, code, split):
+    """``code`` cut at statement boundaries into static functions of about ``split`` lines. The buffers
+    and the arguments' pointers become the fields of one context (a struct on the heap: a part sees
+    every value, and a thread its own), passed to every part."""
+    jaxpr = closed.jaxpr
+    ctx = f"{name}_ctx"
+    fields = [f"    {d.strip()}" for d in decls]
+    fields += [f"    const {_ctype(v.aval.dtype)} *{a};" for a, v in zip(arg_names, jaxpr.invars)]
+    fields += [f"    {_ctype(v.aval.dtype)} *{o};" for o, v in zip(out_names, jaxpr.outvars)]
+    names = set(arg_names) | set(out_names)
+    pattern = re.compile(r"\b(b\d+|" + "|".join(re.escape(a) for a in sorted(names, key=len, reverse=True)) + r")\b")
+    code = [pattern.sub(lambda m: "fcx->" + m.group(1), text) for text in code]
+    out = ["", f"struct {ctx} {{", *fields, "};"]
+    parts, current, depth = [], [], 0
+    for text in code:
+        current.append(text)
+        depth += text.count("{") - text.count("}")
+        if depth == 0 and len(current) >= split:
+            parts.append(current)
+            current = []
+    if current:
+        parts.append(current)
+    for k, lines in enumerate(parts):
+        out += ["", f"static void {name}_part{k}(struct {ctx} *restrict fcx) {{", *lines, "}"]
+    sig = ", ".join([f"const {_ctype(v.aval.dtype)} *{a}" for a, v in zip(arg_names, jaxpr.invars)]
+                    + [f"{_ctype(v.aval.dtype)} *{o}" for o, v in zip(out_names, jaxpr.outvars)])
+    out += ["", "/* the context's size, for the caller's allocation */",
+            f"long {name}_ctx_size(void) {{ return (long)sizeof(struct {ctx}); }}",
+            "", f"/* one call with the caller's context (from {name}_ctx_size bytes) */",
+            f"int {name}_with(void *context, {sig}) {{", f"    struct {ctx} *fcx = (struct {ctx} *)context;"]
+    out += [f"    fcx->{a} = {a};" for a in list(arg_names) + list(out_names)]
+    out += [f"    {name}_part{k}(fcx);" for k in range(len(parts))]
+    out += ["    return 0;", "}"]
+    return out
+
+
 def _signature(closed_jaxpr, name, arg_names, out_names) -> str:
     jaxpr = closed_jaxpr.jaxpr
     sig = ", ".join([f"const {_ctype(v.aval.dtype)} *restrict {a}" for a, v in zip(arg_names, jaxpr.invars)]
@@ -781,7 +819,7 @@ def _signature(closed_jaxpr, name, arg_names, out_names) -> str:
     return f"int {name}({sig})"
 
 
-def c_module(functions, *, header_comment: str = "") -> str:
+def c_module(functions, *, header_comment: str = "", split: int | None = None) -> str:
     """C99 source of several jaxprs: ``functions`` is a list of ``(closed_jaxpr, name, arg_names, out_names)``;
     each becomes ``int name(const T *arg0, ..., T *out0, ...)`` (returns 0).
 
@@ -789,7 +827,16 @@ def c_module(functions, *, header_comment: str = "") -> str:
     constants (the robot's parameters, for instance) are embedded exactly
     (hexadecimal floats). Raises :class:`CodegenError` for a primitive or a
     form it does not translate.
+
+    ``split``: cut each function's body into static functions of about that
+    many lines, which share the values through a context the caller
+    allocates: ``long name_ctx_size(void)`` and ``int name_with(void *ctx,
+    ...)`` replace ``name`` (a compiler optimises tens of thousands of lines
+    in one function superlinearly slowly: the batched body of
+    :mod:`fccbf_jax.sim.fused`). One function per module in this form.
     """
+    if split is not None and len(functions) != 1:
+        raise CodegenError("split: one function per module")
     em = _Emitter()
     bodies, docs = [], []
     for closed, name, arg_names, out_names in functions:
@@ -803,8 +850,11 @@ def c_module(functions, *, header_comment: str = "") -> str:
         for r, o, v in zip(results, out_names, jaxpr.outvars):
             em.line(f"for (int i = 0; i < {max(int(np.prod(v.aval.shape)), 1)}; i++) {o}[i] = {r.at('i')};")
         decls, code, stack_bytes = _share_buffers(em.decls, em.code)
-        bodies += ["", _signature(closed, name, arg_names, out_names) + " {", *decls, *code,
-                   "    return 0;", "}"]
+        if split is None:
+            bodies += ["", _signature(closed, name, arg_names, out_names) + " {", *decls, *code,
+                       "    return 0;", "}"]
+        else:
+            bodies += _split_body(closed, name, arg_names, out_names, decls, code, int(split))
         docs.append(f" * int {name}(...): locals about {stack_bytes} bytes of stack\n"
                     + "\n".join(f" *   {a}: {v.aval.dtype}{list(v.aval.shape)}" for a, v in zip(arg_names, jaxpr.invars))
                     + "\n" + "\n".join(f" *   {o} (out): {v.aval.dtype}{list(v.aval.shape)}"

@@ -3,15 +3,17 @@
 :mod:`.plant` (the plant interface of the closed loop, and the analytic
 plant: a robot model and a contact law), :mod:`.rollout` (one closed loop on
 ``lax.scan`` for every plant), :mod:`.batch` (vmapped batches over surfaces), :mod:`.metrics`
-(per-rollout measures) and :mod:`.mjx_plant` (MuJoCo MJX as an independent
+(per-rollout measures), :mod:`.fused` (a batched loop in one GPU kernel or
+one generated C loop) and :mod:`.mjx_plant` (MuJoCo MJX as an independent
 plant; needs ``mujoco-mjx``).
 """
 
 from .batch import ContactBatch, StiffnessDistribution, batch_rollout, contact_batch
 from .metrics import rollout_measures, summarize
 from .plant import AnalyticPlant, Observation, Plant
-from .rollout import LOOP_STATIC_ARGNAMES, STATIC_ARGNAMES, Trajectory, closed_loop, rollout
+from .rollout import (LOOP_STATIC_ARGNAMES, STATIC_ARGNAMES, LoopCarry, Trajectory, closed_loop, loop_init, loop_step,
+                      rollout)
 
 __all__ = ["ContactBatch", "StiffnessDistribution", "batch_rollout", "contact_batch", "rollout_measures",
            "summarize", "AnalyticPlant", "Observation", "Plant", "LOOP_STATIC_ARGNAMES", "STATIC_ARGNAMES",
-           "Trajectory", "closed_loop", "rollout"]
+           "Trajectory", "closed_loop", "rollout", "LoopCarry", "loop_init", "loop_step"]

@@ -29,7 +29,7 @@ its last finite value and every later sample carries the bit) and
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -50,7 +50,8 @@ from .plant import INTEGRATORS, AnalyticPlant, Plant
 from ..status import JOINT_LIMIT, NONFINITE, SINGULAR_JACOBIAN, STATUS_BITS
 from ..validation import ValidationError, check_rollout_inputs
 
-__all__ = ["Trajectory", "rollout", "closed_loop", "STATIC_ARGNAMES", "LOOP_STATIC_ARGNAMES", "STATUS_BITS",
+__all__ = ["Trajectory", "rollout", "closed_loop", "LoopCarry", "loop_init", "loop_step", "STATIC_ARGNAMES",
+           "LOOP_STATIC_ARGNAMES", "STATUS_BITS",
            "NONFINITE", "SINGULAR_JACOBIAN", "JOINT_LIMIT", "INTEGRATORS"]
 
 #: The arguments of :func:`rollout` that must be static under ``jax.jit``.
@@ -184,49 +185,74 @@ def closed_loop(
                 raise ValidationError(f"schedule{jax.tree_util.keystr(path)}: expected shape {want} "
                                       f"(steps x the gain's shape), got {tuple(jnp.shape(leaf))}")
 
-    dt = plant.dt
-    frame = reference.orientation_frame
-    state0 = plant.init(q0, qd0)
-    ctrl0 = controller_init(params, config, plant.observe(state0, frame).task)
+    carry0 = loop_init(plant, params, config, reference, q0, qd0)
 
     def body(carry, xs):
         k, noise, gains = xs
-        gains = params if gains is None else gains
-        state, ctrl, failed = carry
-        q, qd = plant.joints(state)
-        obs = plant.observe(state, frame)
-        ts, force = obs.task, obs.force
-        sensed = force if noise is None else force + noise
-        ctrl_next, out = controller_step(gains, belief, config, ctrl, ts, reference, sensed, dt)
-        state_next = plant.step(state, obs, out.tau)
-        q_next, qd_next = plant.joints(state_next)
+        return loop_step(plant, params if gains is None else gains, belief, config, reference, carry, k, noise)
 
-        finite = (
-            jnp.all(jnp.isfinite(q_next))
-            & jnp.all(jnp.isfinite(qd_next))
-            & jnp.all(jnp.isfinite(out.tau))
-            & jnp.all(jnp.isfinite(ctrl_next.observer.z))
-            & jnp.all(jnp.isfinite(ctrl_next.lag_bound))
-        )
-        failed_next = failed | ~finite
-        keep = lambda new, old: jax.tree_util.tree_map(  # noqa: E731
-            lambda a, b: jnp.where(failed_next, b, a), new, old
-        )
-        state_next, ctrl_next = keep((state_next, ctrl_next), (state, ctrl))
-
-        status = (
-            jnp.where(failed_next, NONFINITE, 0)
-            | out.status
-            | jnp.where(jnp.any((q < plant.q_min) | (q > plant.q_max)), JOINT_LIMIT, 0)
-        ).astype(jnp.int32)
-        record = _record(k, q, qd, ts, force, out, plant.normal, status, dt)
-        return (state_next, ctrl_next, failed_next), record
-
-    carry0 = (state0, ctrl0, jnp.asarray(False))
     noise = None if force_noise is None else jnp.asarray(force_noise, jnp.result_type(q0, float))
     xs = (jnp.arange(int(steps)), noise, schedule)
     _, traj = jax.lax.scan(jax.checkpoint(body) if remat else body, carry0, xs)
     return traj
+
+
+class LoopCarry(NamedTuple):
+    """What the closed loop carries from one sample to the next."""
+
+    plant: Any  # the plant's state
+    controller: Any  # the controller's state (fccbf_jax.control.controller.ControllerState)
+    failed: jax.Array  # () bool: a state or torque was not finite (the state is frozen since)
+
+
+def loop_init(plant: Plant, params: ControllerParams, config: ControllerConfig, reference: Reference, q0, qd0
+              ) -> LoopCarry:
+    """The carry of :func:`loop_step` at ``(q0, qd0)``: the plant's state and the controller's."""
+    state0 = plant.init(q0, qd0)
+    ctrl0 = controller_init(params, config, plant.observe(state0, reference.orientation_frame).task)
+    return LoopCarry(state0, ctrl0, jnp.asarray(False))
+
+
+def loop_step(plant: Plant, params: ControllerParams, belief: EnvironmentBelief, config: ControllerConfig,
+              reference: Reference, carry: LoopCarry, k, noise=None) -> tuple[LoopCarry, Trajectory]:
+    """One sample of the closed loop: the body of :func:`closed_loop`'s scan, for loops of one's own.
+
+    ``k``: the sample's index (its record's time is ``k dt``); ``noise``: the
+    force sensor's error this sample, or ``None``. Returns the next carry and
+    the sample's record (a :class:`Trajectory` without the time axis). Pure:
+    :func:`fccbf_jax.sim.fused.fused_scan` runs it in one GPU kernel.
+    """
+    dt = plant.dt
+    frame = reference.orientation_frame
+    state, ctrl, failed = carry
+    q, qd = plant.joints(state)
+    obs = plant.observe(state, frame)
+    ts, force = obs.task, obs.force
+    sensed = force if noise is None else force + noise
+    ctrl_next, out = controller_step(params, belief, config, ctrl, ts, reference, sensed, dt)
+    state_next = plant.step(state, obs, out.tau)
+    q_next, qd_next = plant.joints(state_next)
+
+    finite = (
+        jnp.all(jnp.isfinite(q_next))
+        & jnp.all(jnp.isfinite(qd_next))
+        & jnp.all(jnp.isfinite(out.tau))
+        & jnp.all(jnp.isfinite(ctrl_next.observer.z))
+        & jnp.all(jnp.isfinite(ctrl_next.lag_bound))
+    )
+    failed_next = failed | ~finite
+    keep = lambda new, old: jax.tree_util.tree_map(  # noqa: E731
+        lambda a, b: jnp.where(failed_next, b, a), new, old
+    )
+    state_next, ctrl_next = keep((state_next, ctrl_next), (state, ctrl))
+
+    status = (
+        jnp.where(failed_next, NONFINITE, 0)
+        | out.status
+        | jnp.where(jnp.any((q < plant.q_min) | (q > plant.q_max)), JOINT_LIMIT, 0)
+    ).astype(jnp.int32)
+    record = _record(k, q, qd, ts, force, out, plant.normal, status, dt)
+    return LoopCarry(state_next, ctrl_next, failed_next), record
 
 
 def _record(k, q, qd, ts: TaskState, force, out: ControlOutput, n, status, dt):
