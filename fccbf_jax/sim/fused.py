@@ -1,22 +1,31 @@
-"""A whole batched rollout as one GPU kernel (Pallas), generated from the per-example loop.
+"""A whole batched loop as one GPU kernel (Pallas) or one generated C loop, from the per-example code.
 
-Why: XLA compiles a step of the closed loop (the Puma 560, NDOB-FCSCC) into a
-few hundred fused kernels; on a GPU each sample of a batched rollout then
-launches them in turn, and every intermediate of a step makes a round trip
-through the GPU's memory. The arithmetic is a few thousand flops per step.
+Why: XLA compiles a step of the closed loop (the Puma 560, NDOB-FCSCC) into
+about 300 fused kernels; a batched rollout launches them in turn every
+sample, and every intermediate of a step makes a round trip through memory.
+The arithmetic is a few thousand operations per step.
 
 :func:`fused_scan` runs ``length`` iterations of a per-example ``body`` for a
-whole batch in one ``pallas_call``: each program of the grid takes ``block``
-examples, holds their carry in registers for the whole loop, and evaluates the
-body's jaxpr lane-wise (:mod:`fccbf_jax.lanes`: every scalar of the model one
-``(block,)`` vector, the slices and stacks resolved while tracing). Nothing
-leaves the kernel but the final carry. One source of truth: ``body`` is the
-library's own per-example code (:func:`~fccbf_jax.sim.rollout.loop_step`);
-:func:`monte_carlo_summary` is the closed loop with running summaries of
-the force and status, the quantities a Monte Carlo over stiffness reports.
+whole batch. The body's jaxpr is evaluated lane-wise (:mod:`fccbf_jax.lanes`:
+every scalar of the model one vector over a block of examples, the slices and
+stacks resolved while tracing), and then
 
-``interpret=True`` runs the same kernel with Pallas' interpreter (any backend,
-slow: for tests). The kernel computes forward only: differentiate
+* ``backend="pallas"`` (the default on a GPU): one ``pallas_call``; each
+  program of the grid takes ``block`` examples and holds their carry in
+  registers for the whole loop. Nothing leaves the kernel but the final carry.
+* ``backend="c"`` (the default on a CPU): the lane-wise body through the C
+  generator (:mod:`fccbf_jax.deploy.codegen`; one loop over the block per
+  operation, which the compiler vectorises) in a driver that runs the blocks
+  in parallel (OpenMP), called through ``jax.pure_callback``. The library is
+  built once (about 80 s for the closed loop) and cached by its source's hash.
+
+One source of truth: ``body`` is the library's own per-example code
+(:func:`~fccbf_jax.sim.rollout.loop_step`); :func:`monte_carlo_summary` is
+the closed loop with running summaries of the force and status, the
+quantities a Monte Carlo over stiffness reports.
+
+``interpret=True`` runs the Pallas kernel with Pallas' interpreter (any
+backend, slow: for tests). Both compute forward only: differentiate
 :func:`~fccbf_jax.sim.rollout.rollout` with ``jax.grad`` instead.
 """
 
@@ -77,18 +86,22 @@ def _kernel_rewrites():
 
 def fused_scan(body: Callable, carry: Any, length: int, *, block: int | None = None, backend: str | None = None,
                interpret: bool = False, num_warps: int | None = None) -> Any:
-    """``length`` iterations of ``carry = body(carry)`` for a batch, in one Pallas kernel.
+    """``length`` iterations of ``carry = body(carry)`` for a batch, fused (module docstring).
 
     ``carry``: a pytree of arrays whose last axis is the batch (batch-minor,
     as :func:`fccbf_jax.lanes.batch_minor`), per-example shapes small (the
     carry lives in registers); ``body``: the per-example function, carry to
     carry of the same structure. What the body closes over must be concrete
     (NumPy or a concrete ``jax.Array``: it is folded in while tracing); pass
-    anything traced through the carry. ``block``: examples per program (a
-    power of two). Returns the final carry, batch-minor.
+    anything traced through the carry. ``block``: examples per program or C
+    block (a power of two; default 128 for Pallas, 64 for C). ``backend``:
+    ``"pallas"`` or ``"c"`` (default: Pallas on a GPU or with ``interpret``,
+    else C). Returns the final carry, batch-minor.
     """
     if backend is None:
         backend = "pallas" if jax.default_backend() == "gpu" or interpret else "c"
+    if backend not in ("pallas", "c"):
+        raise ValidationError(f"backend must be 'pallas' or 'c', got {backend!r}")
     if block is None:
         block = 128 if backend == "pallas" else 64
     if int(length) < 1:
@@ -108,6 +121,7 @@ def fused_scan(body: Callable, carry: Any, length: int, *, block: int | None = N
     shapes = [x.shape[:-1] for x in leaves]
     dtypes = [x.dtype for x in leaves]
     example = [jax.ShapeDtypeStruct(s, d) for s, d in zip(shapes, dtypes)]
+
     def flat_body(*f):
         return jax.tree_util.tree_leaves(body(jax.tree_util.tree_unflatten(tree, f)))
 
@@ -131,10 +145,8 @@ def fused_scan(body: Callable, carry: Any, length: int, *, block: int | None = N
     step = _row_step(closed, shapes, dtypes, block)
     if backend == "pallas":
         out_rows = _pallas_rows(step, rows, int(length), block, padded, interpret, num_warps)
-    elif backend == "c":
-        out_rows = _c_rows(step, rows, int(length), block, padded)
     else:
-        raise ValidationError(f"backend must be 'pallas' or 'c', got {backend!r}")
+        out_rows = _c_rows(step, rows, int(length), block, padded)
     res, pos = [], 0
     for s, d in zip(shapes, dtypes):
         c = int(np.prod(s))
