@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["CodegenError", "jaxpr_to_c", "c_module", "c_header", "CFunction", "C_PRIMITIVES"]
+__all__ = ["CodegenError", "jaxpr_to_c", "c_module", "c_header", "CFunction", "build_library", "C_PRIMITIVES"]
 
 
 class CodegenError(ValueError):
@@ -780,11 +780,9 @@ def _split_body(closed, name, arg_names, out_names, decls, code, split):
     """``code`` cut at statement boundaries into static functions of about ``split`` lines. The buffers
     and the arguments' pointers become the fields of one context (a struct on the heap: a part sees
     every value, and a thread its own), passed to every part."""
-    jaxpr = closed.jaxpr
     ctx = f"{name}_ctx"
-    fields = [f"    {d.strip()}" for d in decls]
-    fields += [f"    const {_ctype(v.aval.dtype)} *{a};" for a, v in zip(arg_names, jaxpr.invars)]
-    fields += [f"    {_ctype(v.aval.dtype)} *{o};" for o, v in zip(out_names, jaxpr.outvars)]
+    params = _params(closed, arg_names, out_names, qualifier="")
+    fields = [f"    {d.strip()}" for d in decls] + [f"    {p};" for p in params]
     names = set(arg_names) | set(out_names)
     pattern = re.compile(r"\b(b\d+|" + "|".join(re.escape(a) for a in sorted(names, key=len, reverse=True)) + r")\b")
     code = [pattern.sub(lambda m: "fcx->" + m.group(1), text) for text in code]
@@ -800,8 +798,7 @@ def _split_body(closed, name, arg_names, out_names, decls, code, split):
         parts.append(current)
     for k, lines in enumerate(parts):
         out += ["", f"static void {name}_part{k}(struct {ctx} *restrict fcx) {{", *lines, "}"]
-    sig = ", ".join([f"const {_ctype(v.aval.dtype)} *{a}" for a, v in zip(arg_names, jaxpr.invars)]
-                    + [f"{_ctype(v.aval.dtype)} *{o}" for o, v in zip(out_names, jaxpr.outvars)])
+    sig = ", ".join(params)
     out += ["", "/* the context's size, for the caller's allocation */",
             f"long {name}_ctx_size(void) {{ return (long)sizeof(struct {ctx}); }}",
             "", f"/* one call with the caller's context (from {name}_ctx_size bytes) */",
@@ -812,11 +809,15 @@ def _split_body(closed, name, arg_names, out_names, decls, code, split):
     return out
 
 
-def _signature(closed_jaxpr, name, arg_names, out_names) -> str:
+def _params(closed_jaxpr, arg_names, out_names, qualifier="restrict ") -> list[str]:
+    """The C parameters of a generated function: ``const T *q arg`` per input, ``T *q out`` per output."""
     jaxpr = closed_jaxpr.jaxpr
-    sig = ", ".join([f"const {_ctype(v.aval.dtype)} *restrict {a}" for a, v in zip(arg_names, jaxpr.invars)]
-                    + [f"{_ctype(v.aval.dtype)} *restrict {o}" for o, v in zip(out_names, jaxpr.outvars)])
-    return f"int {name}({sig})"
+    return ([f"const {_ctype(v.aval.dtype)} *{qualifier}{a}" for a, v in zip(arg_names, jaxpr.invars)]
+            + [f"{_ctype(v.aval.dtype)} *{qualifier}{o}" for o, v in zip(out_names, jaxpr.outvars)])
+
+
+def _signature(closed_jaxpr, name, arg_names, out_names) -> str:
+    return f"int {name}({', '.join(_params(closed_jaxpr, arg_names, out_names))})"
 
 
 def c_module(functions, *, header_comment: str = "", split: int | None = None) -> str:
@@ -896,6 +897,27 @@ def _compiler() -> str:
     return cc
 
 
+def build_library(source: str, flags=("-O2",), *, build_dir=None, prefix: str = "generated") -> Path:
+    """``source`` compiled (C99, ``flags``) to a shared library, once: the library is kept in ``build_dir``
+    (default: a cache folder in the temporary directory) under a name keyed by the source's and the
+    flags' hash, so a second build of the same source is free. Raises :class:`CodegenError` with the
+    compiler's message if it fails."""
+    digest = hashlib.sha256((source + " ".join(flags)).encode()).hexdigest()[:16]
+    folder = Path(build_dir) if build_dir else Path(tempfile.gettempdir()) / "fccbf_jax_c"
+    folder.mkdir(parents=True, exist_ok=True)
+    lib = folder / f"{prefix}_{digest}.so"
+    if not lib.exists():
+        src = folder / f"{prefix}_{digest}.c"
+        src.write_text(source)
+        tmp = lib.with_suffix(f".{os.getpid()}.tmp")
+        cmd = [_compiler(), *flags, "-std=c99", "-fPIC", "-shared", "-o", str(tmp), str(src), "-lm"]
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        if res.returncode != 0:
+            raise CodegenError(f"compiling {src} failed ({' '.join(cmd)}):\n{res.stderr[-2000:]}")
+        os.replace(tmp, lib)
+    return lib
+
+
 class CFunction:
     """A generated C function compiled to a shared library and called through ``ctypes``.
 
@@ -909,19 +931,7 @@ class CFunction:
     def __init__(self, source: str, name: str, n_in: int, n_out: int, dtype=np.float64, *, build_dir=None,
                  flags=("-O2",)):
         self.source, self.name, self.dtype = source, name, np.dtype(dtype)
-        digest = hashlib.sha256((source + " ".join(flags)).encode()).hexdigest()[:16]
-        folder = Path(build_dir) if build_dir else Path(tempfile.gettempdir()) / "fccbf_jax_c"
-        folder.mkdir(parents=True, exist_ok=True)
-        lib = folder / f"generated_{digest}.so"     # one library per source: its functions share it
-        if not lib.exists():
-            src = folder / f"generated_{digest}.c"
-            src.write_text(source)
-            tmp = lib.with_suffix(f".{os.getpid()}.tmp")
-            cmd = [_compiler(), *flags, "-std=c99", "-fPIC", "-shared", "-o", str(tmp), str(src), "-lm"]
-            res = subprocess.run(cmd, capture_output=True, text=True)
-            if res.returncode != 0:
-                raise CodegenError(f"compiling {src} failed ({' '.join(cmd)}):\n{res.stderr[-2000:]}")
-            os.replace(tmp, lib)
+        lib = build_library(source, flags, build_dir=build_dir)     # one library per source: its functions share it
         self.library = lib
         self._lib = ctypes.CDLL(str(lib))
         self._fn = getattr(self._lib, name)

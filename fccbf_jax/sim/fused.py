@@ -32,11 +32,6 @@ backend, slow: for tests). Both compute forward only: differentiate
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import os
-import subprocess
-import tempfile
-from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -284,27 +279,18 @@ def _c_library(step, row_dtypes, block):
         lines.append(f"        memcpy(row{i} + b * {block}, x{i}[k], sizeof x{i}[0]);")
     lines += ["    }", "    free(ctx);", "    }", "    return failed;", "}", ""]
     source = body + "\n".join(lines)
-    key = hashlib.sha256((source + _C_OPT).encode()).hexdigest()[:16]
-    if key in _C_CACHE:
-        return _C_CACHE[key]
-    folder = Path(tempfile.gettempdir()) / "fccbf_jax_c"
-    folder.mkdir(parents=True, exist_ok=True)
-    lib = folder / f"fused_{key}.so"
-    if not lib.exists():
-        src = folder / f"fused_{key}.c"
-        src.write_text(source)
-        tmp = lib.with_suffix(f".{os.getpid()}.tmp")
-        base = [codegen._compiler(), _C_OPT, "-std=c11", "-fPIC", "-shared", "-fno-math-errno", "-o", str(tmp),
-                str(src), "-lm"]
-        for extra in (["-march=native", "-fopenmp"], ["-fopenmp"], []):   # the best the compiler takes
-            res = subprocess.run(base[:2] + extra + base[2:], capture_output=True, text=True)
-            if res.returncode == 0:
-                break
-        else:
-            raise codegen.CodegenError(f"compiling {src} failed:\n{res.stderr[-2000:]}")
-        os.replace(tmp, lib)
-    _C_CACHE[key] = _CLoop(lib, n)
-    return _C_CACHE[key]
+    err = None
+    for extra in (("-march=native", "-fopenmp"), ("-fopenmp",), ()):   # the best the compiler takes
+        try:
+            lib = codegen.build_library(source, (_C_OPT, "-fno-math-errno", *extra), prefix="fused")
+            break
+        except codegen.CodegenError as exc:
+            err = exc
+    else:
+        raise err
+    if lib not in _C_CACHE:
+        _C_CACHE[lib] = _CLoop(lib, n)
+    return _C_CACHE[lib]
 
 
 class RolloutSummary(NamedTuple):
