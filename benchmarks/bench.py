@@ -236,13 +236,13 @@ def bench_fused(dtype_names, batches, steps, block, reps, log, ref_max_batch=Non
     import numpy as np
 
     import fccbf_jax as fj
-    from fccbf_jax.sim.fused import monte_carlo_summary
+    from fccbf_jax.sim.fused import C_BLOCK, monte_carlo_summary
     from fccbf_jax.sim.plant import AnalyticPlant
     from fccbf_jax.sim.rollout import loop_init, loop_step
 
     cfg = fj.CONTROLLERS["fcscc_ndob"]
     backend = "pallas" if jax.default_backend() == "gpu" else "c"
-    block = block or (128 if backend == "pallas" else 64)
+    block = block or (128 if backend == "pallas" else C_BLOCK)
     out = {"steps": steps, "block": block, "backend": backend, "dtypes": {}}
     peaks = {}
     for dtype_name in dtype_names:
@@ -308,6 +308,62 @@ def bench_fused(dtype_names, batches, steps, block, reps, log, ref_max_batch=Non
             e = out["f32_vs_f64"][-1]
             log(f"[fused] batch {b}: float32 vs float64 peak force, max |diff| {e['max_peak_diff_N']} N over "
                 f"{e['runs_compared']} runs ({e['divergent_f32']} float32 / {e['divergent_f64']} float64 flagged)")
+    return out
+
+
+def bench_fused_grad(dtype_name, batch, steps, block, reps, log):
+    """The gradient of a tuning loss w.r.t. every gain through ``batch_rollout(fused=True)`` (generated C
+    loops, CPU) beside the same through ``jax.vmap`` (the previous implementation): forward and
+    value_and_grad times, their ratios, and the largest gradient difference."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    import fccbf_jax as fj
+    from fccbf_jax.sim.fused import C_BLOCK
+
+    dtype = getattr(jnp, dtype_name)
+    sc = fj.paper_scenario("simulation", dtype=dtype)
+    # damped J^-1 as tuning has it (fccbf-tune's default): with the paper's exact J^-1 a few runs diverge at
+    # the wrist singularity, and a diverging run's gradient is NaN and its record chaotic in either path
+    cfg, params = fj.CONTROLLERS["fcscc_ndob"].replace(singular_damping=0.05), sc.params["fcscc_ndob"]
+    params = params.replace(barrier=params.barrier.replace(smoothing=jnp.asarray(1e-2, dtype)))
+    ks = jnp.asarray(np.random.default_rng(0).uniform(100, 2000, batch), dtype)
+    contacts = fj.contact_batch(sc, ks)
+    f_d, f_max = sc.force_desired, sc.force_max
+    late = jnp.arange(steps) * sc.dt > 0.5
+
+    def loss(p, fused):
+        tr = fj.batch_rollout(sc.robot, p, contacts, sc.q0, sc.qd0, config=cfg, steps=steps, dt=sc.dt,
+                              fused=fused, block=block, fields=("force_normal",))
+        f = tr.force_normal
+        return jnp.mean(jnp.maximum(f - f_max, 0.0) ** 2) + jnp.mean(jnp.where(late, (f - f_d) ** 2, 0.0))
+
+    out = {"dtype": dtype_name, "batch": batch, "steps": steps, "block": block or C_BLOCK, "singular_damping": 0.05}
+    grads = {}
+    for name, fused in (("vmap", False), ("fused", True)):
+        fwd = jax.jit(lambda p, fused=fused: loss(p, fused))
+        vg = jax.jit(jax.value_and_grad(lambda p, fused=fused: loss(p, fused)))
+        t = time.perf_counter()
+        jax.block_until_ready(fwd(params))
+        first_fwd = time.perf_counter() - t
+        t = time.perf_counter()
+        grads[name] = jax.block_until_ready(vg(params))
+        first_vg = time.perf_counter() - t
+        t_fwd, t_vg = _median_time(lambda: fwd(params), reps), _median_time(lambda: vg(params), reps)
+        out[name] = {"forward_s": t_fwd, "value_and_grad_s": t_vg, "ratio": t_vg / t_fwd,
+                     "first_forward_s": first_fwd, "first_value_and_grad_s": first_vg,
+                     "forward_steps_per_s": batch * steps / t_fwd}
+        log(f"[fused-grad {dtype_name}] {name}: forward {t_fwd:.3f} s, value_and_grad {t_vg:.3f} s "
+            f"({t_vg / t_fwd:.2f}x; first calls {first_fwd:.1f} s and {first_vg:.1f} s with compiling)")
+    diff = [float(np.max(np.abs(np.asarray(a) - np.asarray(b)) / (np.abs(np.asarray(b)) + 1e-30)))
+            for a, b in zip(jax.tree_util.tree_leaves(grads["fused"][1]), jax.tree_util.tree_leaves(grads["vmap"][1]))
+            if np.any(np.asarray(b) != 0)]
+    out["max_rel_grad_diff"] = max(diff) if diff else None
+    out["fused_vg_over_vmap_forward"] = out["fused"]["value_and_grad_s"] / out["vmap"]["forward_s"]
+    out["fused_vg_speedup_over_vmap_vg"] = out["vmap"]["value_and_grad_s"] / out["fused"]["value_and_grad_s"]
+    log(f"[fused-grad {dtype_name}] fused value_and_grad = {out['fused_vg_over_vmap_forward']:.2f}x the vmap "
+        f"forward, {out['fused_vg_speedup_over_vmap_vg']:.1f}x faster than vmap value_and_grad; largest relative "
+        f"gradient difference {out['max_rel_grad_diff']:.2e}")
     return out
 
 
@@ -497,6 +553,20 @@ def to_markdown(r):
             lines.append(f"\nfloat32 vs float64 (kernel, batch {e['batch']}): peak force max |diff| "
                          f"{e['max_peak_diff_N']} N over {e['runs_compared']} runs ({e['divergent_f32']} float32 and "
                          f"{e['divergent_f64']} float64 runs flagged NONFINITE, not compared).")
+    fg = r.get("fused_grad")
+    if fg:
+        lines += ["", f"Gradient of a tuning loss w.r.t. every gain ({fg['dtype']}, batch {fg['batch']}, {fg['steps']} "
+                  "steps, damped J^-1 as in tuning): batch_rollout(fused=True) (generated C forward and reverse loops, block "
+                  f"{fg['block']}) beside jax.vmap:", "",
+                  "| path | forward (s) | value_and_grad (s) | value_and_grad / forward | first calls, compiling (s) |",
+                  "|---|---|---|---|---|"]
+        for name in ("vmap", "fused"):
+            e = fg[name]
+            lines.append(f"| {name} | {e['forward_s']:.3f} | {e['value_and_grad_s']:.3f} | {e['ratio']:.2f} | "
+                         f"{e['first_forward_s']:.1f} + {e['first_value_and_grad_s']:.1f} |")
+        lines.append(f"\nFused value_and_grad / vmap forward: {fg['fused_vg_over_vmap_forward']:.2f}; "
+                     f"{fg['fused_vg_speedup_over_vmap_vg']:.1f}x faster than vmap's value_and_grad; largest "
+                     f"relative gradient difference {fg['max_rel_grad_diff']:.2e}.")
     arms = r.get("arms", {})
     if arms:
         lines += ["", "Arms, single NDOB-FCSCC rollout (float64, sec. V-like task), analytic plant beside MJX compiled "
@@ -554,14 +624,16 @@ def main(argv=None):
     ap.add_argument("--fused-batches", default=None,
                     help="batch sizes of the fused rollout (default: GPU 4096,65536,262144; CPU 1024,4096)")
     ap.add_argument("--fused-block", type=int, default=None,
-                    help="examples per program (GPU, default 128) or per C block (CPU, default 64) of the fused rollout")
+                    help="examples per program (GPU, default 128) or per C block (CPU, default 8) of the fused rollouts")
     ap.add_argument("--fused-ref-max-batch", type=int, default=None,
                     help="largest batch at which the vmap loop runs beside the kernel (default: every batch)")
+    ap.add_argument("--fused-grad-batch", type=int, default=128,
+                    help="batch of the fused gradient's run (part fused-grad, CPU; default: %(default)s)")
     ap.add_argument("--skip", default="", help="comma list of: rollout,projection,latency,paced,baseline,mjx,arms,"
-                                               "sharding,fused")
+                                               "sharding,fused,fused-grad")
     ap.add_argument("--only", default="", help="comma list of the parts to run (default: all but those in --skip)")
     args = ap.parse_args(argv)
-    parts = {"rollout", "projection", "latency", "paced", "baseline", "mjx", "arms", "sharding", "fused"}
+    parts = {"rollout", "projection", "latency", "paced", "baseline", "mjx", "arms", "sharding", "fused", "fused-grad"}
     only = set(filter(None, args.only.split(",")))
     skip = set(filter(None, args.skip.split(","))) | ((parts - only) if only else set())
     if (only | skip) - parts:
@@ -618,6 +690,13 @@ def main(argv=None):
                      ([4096, 65536, 262144] if gpu else [1024, 4096]))
         r["fused"] = bench_fused(args.dtypes.split(","), f_batches, args.steps, args.fused_block, args.reps, log,
                                  ref_max_batch=args.fused_ref_max_batch)
+        save()
+    if "fused-grad" not in skip:
+        if gpu:
+            log("[fused-grad] skipped: the fused gradient is generated C (a CPU path)")
+        else:
+            r["fused_grad"] = bench_fused_grad("float64", args.fused_grad_batch, args.steps, args.fused_block,
+                                               args.reps, log)
         save()
     if "arms" not in skip:
         r["arms"] = bench_arms([a for a in args.arms.split(",") if a], args.steps, args.mjx_steps, log)

@@ -84,7 +84,7 @@ _EXPORTS = {
         "SINGULAR_JACOBIAN", "Trajectory", "closed_loop", "rollout", "LoopCarry", "loop_init", "loop_step",
     ),
     "sim.fused": (
-        "RolloutSummary", "fused_scan", "monte_carlo_summary",
+        "RolloutSummary", "fused_loop", "fused_scan", "monte_carlo_summary",
     ),
     "lanes": (
         "batch_minor",
@@ -97,6 +97,7 @@ _EXPORTS = {
     ),
     "sim.batch": (
         "ContactBatch", "StiffnessDistribution", "batch_rollout", "contact_batch", "mismatched_stiffness",
+        "BATCH_STATIC_ARGNAMES",
     ),
     "apps.scenarios": (
         "CONTROLLERS", "SCENARIOS", "Scenario", "downward_reference", "make_params", "paper_scenario",

@@ -380,6 +380,9 @@ class _Eval:
     def p_split(self, eqn, x, sizes, axis):
         return list(np.split(x, np.cumsum(sizes)[:-1], axis=axis))
 
+    def p_unstack(self, eqn, x, axis, **_):
+        return [p.reshape(p.shape[:axis] + p.shape[axis + 1:]) for p in np.split(x, x.shape[axis], axis=axis)]
+
     def p_iota(self, eqn, dtype, shape, dimension, **_):
         vals = np.broadcast_to(np.arange(shape[dimension], dtype=dtype).reshape(
             [-1 if d == dimension else 1 for d in range(len(shape))]), shape)

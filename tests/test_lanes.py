@@ -8,7 +8,7 @@ import pytest
 import fccbf_jax as fj
 from fccbf_jax.lanes import LaneError, batch_minor
 from fccbf_jax.linalg import cholesky_solve, mm, mv, solve
-from fccbf_jax.sim.fused import fused_scan, monte_carlo_summary
+from fccbf_jax.sim.fused import fused_loop, fused_scan, monte_carlo_summary
 from fccbf_jax.sim.plant import AnalyticPlant
 from fccbf_jax.sim.rollout import loop_init, loop_step
 from fccbf_jax.validation import ValidationError
@@ -167,3 +167,159 @@ def test_fused_scan_rejects_bad_input():
 
     with pytest.raises(ValidationError, match="traced value"):
         traced(2.0)
+
+
+# -- fused_loop: lax.scan with xs and ys in generated C, and its reverse mode -----------------------------
+
+def _driven(c, x):
+    """A driven pendulum with a gain in the carry (passed through), a flag and a counter; per-step outputs."""
+    q, qd, gain, hit, k = c
+    m = jnp.array([[2.0, 0.3], [0.3, 1.0]]) + 0.1 * jnp.diag(jnp.cos(q))
+    qdd = solve(m, -9.81 * jnp.sin(q) - gain * qd + x["u"])
+    qd = qd + 1e-2 * qdd
+    q = jnp.where(jnp.abs(q) > 2.5, q - 0.1 * jnp.sign(q), q + 1e-2 * qd)
+    return (q, qd, gain, hit | (jnp.max(q) > 1.0), k + 1), {"tip": jnp.stack([jnp.cos(q[0]), jnp.sin(q[1])]),
+                                                          "k": k}
+
+
+def _driven_case(n=7, length=40):
+    rng = np.random.default_rng(3)
+    q0 = jnp.asarray(rng.uniform(-1.5, 1.5, (2, n)))
+    carry = (q0, jnp.zeros_like(q0), jnp.asarray(rng.uniform(0.1, 0.5, n)), jnp.zeros(n, bool),
+             jnp.zeros(n, jnp.int32))
+    xs = {"u": jnp.asarray(rng.normal(size=(length, 2, n)))}
+    return carry, xs
+
+
+def _scan_ref(carry, xs, reverse=False):
+    return jax.vmap(lambda c, x: jax.lax.scan(_driven, c, x, reverse=reverse), in_axes=(-1, -1), out_axes=-1)(carry, xs)
+
+
+def _loop_loss(run, carry, xs):
+    c, ys = run(carry, xs)
+    w = jnp.linspace(0.0, 1.0, ys["tip"].shape[0])[:, None, None]
+    return jnp.sum(w * ys["tip"] ** 2) + jnp.sum(c[0] ** 2) + jnp.sum(c[1])
+
+
+@pytest.mark.parametrize("reverse", [False, True])
+def test_fused_loop_values_and_gradients_match_lax_scan(reverse):
+    carry, xs = _driven_case()
+
+    def fused(c, x):
+        return fused_loop(_driven, c, x, reverse=reverse, block=4)  # 7 examples in blocks of 4: padded
+
+    def ref(c, x):
+        return _scan_ref(c, x, reverse)
+
+    _close(jax.jit(fused)(carry, xs), jax.jit(ref)(carry, xs), tol=1e-12)
+
+    def grads(run, floats, argnums):
+        def loss(cf, x):
+            c = list(carry)
+            for i, v in zip(floats, cf):
+                c[i] = v
+            return _loop_loss(run, tuple(c), x)
+        return jax.jit(jax.value_and_grad(loss, argnums=argnums))(tuple(carry[i] for i in floats), xs)
+
+    # q, qd and the gain, and the inputs (the flag and the counter get none)
+    got, want = grads(fused, (0, 1, 2), (0, 1)), grads(ref, (0, 1, 2), (0, 1))
+    assert np.all(np.abs(np.asarray(want[1][0][2])) > 1e-6)     # the gain's gradient is not trivially zero
+    _close(got, want, tol=1e-11)
+    # only the start state: the unchanged gain is then left out of the reverse loop
+    _close(grads(fused, (0,), 0), grads(ref, (0,), 0), tol=1e-11)
+
+
+def test_fused_loop_gradient_matches_finite_differences():
+    carry, xs = _driven_case(n=3, length=25)
+
+    def loss(gain):
+        c = (carry[0], carry[1], gain, carry[3], carry[4])
+        return _loop_loss(lambda a, b: fused_loop(_driven, a, b, block=4), c, xs)
+
+    g = jax.jit(jax.grad(loss))(carry[2])
+    f = jax.jit(loss)
+    h = 1e-6
+    for i in range(3):
+        e = jnp.zeros(3).at[i].set(h)
+        fd = (f(carry[2] + e) - f(carry[2] - e)) / (2 * h)
+        np.testing.assert_allclose(g[i], fd, rtol=1e-6, atol=1e-9)
+
+
+def test_fused_loop_rejects_bad_input():
+    carry, xs = _driven_case(n=4, length=5)
+    with pytest.raises(ValidationError, match="block must be a power of two"):
+        fused_loop(_driven, carry, xs, block=3)
+    with pytest.raises(ValidationError, match="batch 5 differs"):
+        fused_loop(_driven, carry, {"u": jnp.ones((5, 2, 5))})
+    with pytest.raises(ValidationError, match="same leading length"):
+        fused_loop(_driven, carry, xs, length=7)
+    with pytest.raises(ValidationError, match="length must be >= 1"):
+        fused_loop(lambda c, x: (c, None), carry)
+    with pytest.raises(ValidationError, match="same structure"):
+        fused_loop(lambda c, x: (c[:2], None), carry, xs)
+    with pytest.raises(ValidationError, match="keep the shapes and dtypes"):
+        fused_loop(lambda c, x: ((c[0], c[1], c[2], c[3], c[4] * 1.0), None), carry, xs)
+
+    @jax.jit
+    def traced(g):
+        return fused_loop(lambda c, x: ((c[0] * g,) + c[1:], None), carry, xs)
+
+    with pytest.raises(ValidationError, match="traced value"):
+        traced(2.0)
+
+
+@pytest.mark.extended
+def test_fused_batch_rollout_and_its_gradient_match_the_vmap_rollout():
+    """The closed loop (Puma 560, NDOB-FCSCC, one fixed stiffness belief, sensor noise) through
+    ``batch_rollout(fused=True)``: records and the gradient of a tuning loss w.r.t. every gain equal to
+    the ``jax.vmap`` path's. Extended: the three C loops take minutes to build the first time."""
+    sc = fj.paper_scenario("simulation", dtype=jnp.float64)
+    # damped J^-1 as in tuning: the paper's exact J^-1 lets some runs diverge at the wrist singularity,
+    # and a diverging run's record is chaotic (rounding differences grow without bound)
+    cfg = fj.CONTROLLERS["fcscc_ndob"].replace(singular_damping=0.05)
+    params = sc.params["fcscc_ndob"]
+    params = params.replace(barrier=params.barrier.replace(smoothing=jnp.asarray(1e-2)))
+    ks = jnp.array([150.0, 400.0, 900.0, 1500.0, 2000.0])
+    batch = fj.contact_batch(sc, ks, model_stiffness=jnp.full_like(ks, 450.0))
+    steps = 1500
+    noise = 0.3 * jax.random.normal(jax.random.key(0), (ks.size, steps, 3))
+
+    def run(p, fused):
+        return fj.batch_rollout(sc.robot, p, batch, sc.q0, sc.qd0, config=cfg, steps=steps, dt=sc.dt,
+                                force_noise=noise, fused=fused, block=4)
+
+    def loss(p, fused):
+        f = run(p, fused).force_normal
+        return jnp.mean(jnp.maximum(f - sc.force_max + 5.0, 0.0) ** 2) + jnp.mean((f - 10.0) ** 2)
+
+    got, want = jax.jit(lambda p: run(p, True))(params), jax.jit(lambda p: run(p, False))(params)
+    assert np.max(np.asarray(want.force_normal)) > 5.0          # in contact: the comparison means something
+    _close(got, want, tol=1e-9)
+    g_got = jax.jit(jax.value_and_grad(lambda p: loss(p, True)))(params)
+    g_want = jax.jit(jax.value_and_grad(lambda p: loss(p, False)))(params)
+    assert np.abs(np.asarray(g_want[1].barrier.b)) > 0
+    _close(g_got, g_want, tol=1e-9)
+
+
+def test_batch_rollout_fields_keep_the_measures_and_bad_options_are_refused():
+    sc = fj.paper_scenario("simulation", dtype=jnp.float64)
+    cfg, params = fj.CONTROLLERS["fcscc_ndob"], sc.params["fcscc_ndob"]
+    batch = fj.contact_batch(sc, jnp.array([300.0, 1200.0]))
+    from fccbf_jax.sim.batch import batch_measures
+    from fccbf_jax.sim.metrics import MEASURE_FIELDS
+
+    def both(p):
+        full = fj.batch_rollout(sc.robot, p, batch, sc.q0, sc.qd0, config=cfg, steps=40, dt=sc.dt)
+        some = fj.batch_rollout(sc.robot, p, batch, sc.q0, sc.qd0, config=cfg, steps=40, dt=sc.dt,
+                                fields=MEASURE_FIELDS)
+        return full, some, batch_measures(full, batch, 50.0, sc.dt), batch_measures(some, batch, 50.0, sc.dt)
+
+    full, some, m_full, m_some = jax.jit(both)(params)
+    assert some.gamma_cartesian is None and some.force is None
+    _close([getattr(some, f) for f in MEASURE_FIELDS], [getattr(full, f) for f in MEASURE_FIELDS], tol=0)
+    _close(m_some, m_full, tol=0)
+    run = lambda **kw: fj.batch_rollout(sc.robot, params, batch, sc.q0, sc.qd0, config=cfg, steps=40, **kw)  # noqa: E731
+    with pytest.raises(ValidationError, match="fields: a non-empty subset"):
+        run(fields=("force_normal", "torque"))
+    with pytest.raises(ValidationError, match="takes no schedule"):
+        run(fused=True, schedule=jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (40,) + jnp.shape(x)), params))

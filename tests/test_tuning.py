@@ -173,6 +173,8 @@ def test_problem_and_weights_validate():
         CostWeights(excess=-1.0)
     with pytest.raises(ValidationError, match="unknown term"):
         CostWeights.parse("speed=3")
+    with pytest.raises(ValidationError, match="fused=True.*devices=1 and knots=0"):
+        TuningProblem(fused=True, knots=4)
     w = CostWeights.parse("tracking=2, tracking_norm=squared")
     assert w.tracking == 2.0 and w.tracking_norm == "squared" and w.excess == CostWeights().excess
 

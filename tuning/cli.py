@@ -93,6 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="damped least squares near singularities, lambda_max (0 = the paper's exact J^-1; "
                         "default: %(default)s, engaged below LU pivot ratio 0.01)")
     p.add_argument("--checkpoint-every", type=int, default=5)
+    p.add_argument("--fused", action="store_true",
+                   help="run each training batch and its gradient as generated C loops (CPU; the first build "
+                        "takes minutes, then cached): fccbf_jax.sim.fused.fused_loop")
     p.add_argument("--no-remat", action="store_true", help="do not checkpoint the scan body (more memory)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -139,7 +142,8 @@ def main(argv=None) -> int:
             barrier=args.barrier, model_stiffness=args.model_stiffness, belief_interval=interval,
             surface_offset_std=args.surface_offset_std, belief_offset=args.belief_surface_offset,
             noise_std=args.noise, bias=args.bias, force_margin=margin, risk=args.risk, cvar_alpha=args.cvar_alpha,
-            limit_margin=args.limit_margin, devices=args.devices)
+            limit_margin=args.limit_margin, devices=args.devices,
+            fused=args.fused)
         heldout_k = args.heldout_model_stiffness or args.model_stiffness or float(np.sqrt(args.k_low * args.k_high))
         if not (np.isfinite(heldout_k) and heldout_k > 0):
             raise ValidationError(f"--heldout-model-stiffness (N/m): accepted range is > 0, got {heldout_k}")

@@ -24,6 +24,7 @@ import numpy as np
 import fccbf_jax as fj
 from fccbf_jax import ValidationError
 from fccbf_jax.sim.batch import StiffnessDistribution, batch_measures, batch_rollout, contact_batch, mismatched_stiffness
+from fccbf_jax.sim.metrics import MEASURE_FIELDS
 from fccbf_jax.control.controller import ControllerConfig
 
 from .costs import TERMS, CostWeights, cost_terms, total_cost
@@ -47,7 +48,9 @@ class TuningProblem:
     controller assumes ``K (1 + U(-m, m))``. ``horizon``: steps at 1 kHz.
     ``barrier_smoothing`` (m/s^2) and ``contact_smoothing`` (m) are used for
     the gradient only. ``remat``: ``jax.checkpoint`` the scan body (less
-    memory, a little more time). ``singular_damping``, ``singular_rcond``:
+    memory, a little more time). ``fused``: each batch and its gradient as
+    generated C loops on the CPU (``batch_rollout(fused=True)``; no
+    ``knots``, one device). ``singular_damping``, ``singular_rcond``:
     damped least squares near singularities (see
     :class:`fccbf_jax.ControllerConfig`; 0 = the paper's exact ``J^-1``). The
     paper's start pose passes the Puma's wrist singularity; without damping
@@ -109,6 +112,7 @@ class TuningProblem:
     limit_margin: float = 0.0
     knots: int = 0
     devices: int = 1
+    fused: bool = False
 
     def __post_init__(self):
         if self.scenario not in fj.SCENARIOS:
@@ -140,6 +144,9 @@ class TuningProblem:
         if int(self.batch_size) % int(self.devices):
             raise ValidationError(f"batch_size {self.batch_size}: must be a multiple of devices={self.devices} "
                                   "(each device runs an equal share of the batch)")
+        if self.fused and (int(self.devices) != 1 or int(self.knots) != 0):
+            raise ValidationError(f"fused=True: runs the batch as one C loop on this host; it takes devices=1 and "
+                                  f"knots=0, got devices={self.devices}, knots={self.knots}")
         if self.risk not in RISKS:
             raise ValidationError(f"risk: accepted values are {RISKS}, got {self.risk!r}")
         if not 0 < float(self.cvar_alpha) <= 1:
@@ -265,7 +272,8 @@ class TuningProblem:
             p = decode(theta, template)
         noise = self.sensor_error(batch.size) if noise is None else noise
         traj = batch_rollout(s.robot, p, batch, s.q0, s.qd0, config=self.config, steps=self.horizon,
-                             dt=s.dt, remat=self.remat, force_noise=noise, schedule=schedule)
+                             dt=s.dt, remat=self.remat, force_noise=noise, schedule=schedule, fused=self.fused,
+                             fields=MEASURE_FIELDS)
         f_lim = p.barrier.force_max - self.limit_margin
         meas = batch_measures(traj, batch, f_lim, s.dt)
 
@@ -315,8 +323,8 @@ class TuningProblem:
         return _compiled(self.key)["population"](thetas, batch, self._smoothing(smoothing), self._noise(batch, noise))
 
     def to_dict(self) -> dict:
-        # where it runs (devices) is not part of what it computes
-        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "devices"}
+        # where and how it runs (devices, fused) is not part of what it computes
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in ("devices", "fused")}
         d["distribution"] = self.distribution.to_dict()
         d["weights"] = self.weights.to_dict()
         d["tune"] = list(self.tune)

@@ -8,12 +8,12 @@ one generated C loop) and :mod:`.mjx_plant` (MuJoCo MJX as an independent
 plant; needs ``mujoco-mjx``).
 """
 
-from .batch import ContactBatch, StiffnessDistribution, batch_rollout, contact_batch
+from .batch import BATCH_STATIC_ARGNAMES, ContactBatch, StiffnessDistribution, batch_rollout, contact_batch
 from .metrics import rollout_measures, summarize
 from .plant import AnalyticPlant, Observation, Plant
 from .rollout import (LOOP_STATIC_ARGNAMES, STATIC_ARGNAMES, LoopCarry, Trajectory, closed_loop, loop_init, loop_step,
                       rollout)
 
-__all__ = ["ContactBatch", "StiffnessDistribution", "batch_rollout", "contact_batch", "rollout_measures",
+__all__ = ["BATCH_STATIC_ARGNAMES", "ContactBatch", "StiffnessDistribution", "batch_rollout", "contact_batch", "rollout_measures",
            "summarize", "AnalyticPlant", "Observation", "Plant", "LOOP_STATIC_ARGNAMES", "STATIC_ARGNAMES",
            "Trajectory", "closed_loop", "rollout", "LoopCarry", "loop_init", "loop_step"]

@@ -39,6 +39,7 @@ __all__ = [
     "ContactBatch",
     "contact_batch",
     "batch_rollout",
+    "BATCH_STATIC_ARGNAMES",
     "mismatched_stiffness",
     "batch_measures",
 ]
@@ -224,18 +225,105 @@ def batch_rollout(
     config: ControllerConfig,
     steps: int,
     force_noise=None,
+    fused: bool = False,
+    block: int | None = None,
+    fields: tuple | None = None,
     **kwargs,
 ) -> Trajectory:
     """:func:`~fccbf_jax.sim.rollout.rollout` vmapped over a :class:`ContactBatch`
     (each sample's plant, belief and reference). ``force_noise``: optional
     ``(B, steps, 3)``. Other keywords go to ``rollout`` (a ``schedule`` of
-    gains is shared by every run)."""
+    gains is shared by every run).
+
+    ``fused=True`` (CPU) runs the whole batch as one generated C loop
+    (:func:`fccbf_jax.sim.fused.fused_loop`, ``block`` examples per vector;
+    the same numbers to rounding), and its reverse mode as two more: the
+    gradient of a tuning loss costs a fraction of the ``jax.vmap`` one's. Its
+    three C loops are built once per controller and dtype (minutes) and cached.
+    It takes no ``schedule``, and ``remat`` has no effect on it (its reverse
+    pass always recomputes one sample at a time).
+
+    ``fields``: the :class:`Trajectory` fields to record (default all); the
+    others come back ``None``. The fused loop computes only what they need
+    (a C loop's outputs are not pruned by XLA the way an unused ``jax.vmap``
+    output is): :data:`~fccbf_jax.sim.metrics.MEASURE_FIELDS` for the measures
+    of tuning and Monte Carlo. With ``jax.jit``, name ``fused``, ``block`` and
+    ``fields`` static (:data:`BATCH_STATIC_ARGNAMES`).
+    """
+    if fields is not None:
+        fields = tuple(fields)
+        unknown = sorted(set(fields) - set(Trajectory._fields))
+        if unknown or not fields:
+            raise ValidationError(f"fields: a non-empty subset of {Trajectory._fields}, got {fields!r}")
+    if fused:
+        return _fused_batch_rollout(robot, params, batch, q0, qd0, config=config, steps=steps,
+                                    force_noise=force_noise, block=block, fields=fields, **kwargs)
 
     def one(plant, belief, ref, noise):
-        return rollout(robot, params, belief, plant, ref, q0, qd0,
-                       config=config, steps=steps, force_noise=noise, **kwargs)
+        tr = rollout(robot, params, belief, plant, ref, q0, qd0,
+                     config=config, steps=steps, force_noise=noise, **kwargs)
+        return tr if fields is None else _only(tr, fields)
 
     return jax.vmap(one)(batch.plant, batch.belief, batch.reference, force_noise)
+
+
+def _only(traj, fields):
+    return traj._replace(**{f: None for f in Trajectory._fields if f not in fields})
+
+
+def _fused_batch_rollout(robot, params, batch, q0, qd0, *, config, steps, force_noise, block, fields, dt=1e-3,
+                         integrator="euler", substeps=1, remat=False, schedule=None):
+    from .fused import fused_loop
+    from .plant import AnalyticPlant
+    from .rollout import INTEGRATORS, joint_arrays, loop_init, loop_step
+    from ..validation import check_rollout_inputs
+
+    del remat  # the fused reverse pass recomputes each sample from its carry anyway
+    if schedule is not None:
+        raise ValidationError("batch_rollout(fused=True) takes no schedule; use fused=False for scheduled gains")
+    if integrator not in INTEGRATORS:
+        raise ValidationError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
+    if int(substeps) < 1:
+        raise ValidationError(f"substeps must be >= 1, got {substeps}")
+    if int(steps) < 1:
+        raise ValidationError(f"steps must be >= 1, got steps={steps}")
+    n = batch.size
+    q0, qd0 = joint_arrays(q0, qd0)
+    first = jax.tree_util.tree_map(lambda x: x[0], batch)
+    check_rollout_inputs(robot, params, first.belief, first.plant, first.reference, q0, qd0, dt, config)
+    dtype = jnp.result_type(q0, qd0, params.barrier.a, float)
+    q0, qd0 = jnp.asarray(q0, dtype), jnp.asarray(qd0, dtype)
+    if force_noise is not None and tuple(jnp.shape(force_noise)) != (n, int(steps), 3):
+        raise ValidationError(f"force_noise: expected shape {(n, int(steps), 3)}, got {tuple(jnp.shape(force_noise))}")
+
+    def plant_of(contact):
+        return AnalyticPlant(robot=robot, contact=contact, dt=jnp.asarray(dt, dtype), integrator=integrator,
+                             substeps=int(substeps))
+
+    def minor(tree):  # batch-major to batch-minor
+        return jax.tree_util.tree_map(lambda x: jnp.moveaxis(jnp.asarray(x), 0, -1), tree)
+
+    carry0 = jax.vmap(lambda plane, ref: loop_init(plant_of(plane), params, config, ref, q0, qd0),
+                      out_axes=-1)(batch.plant, batch.reference)
+    # the gains ride in the carry, one copy per run: their cotangents accumulate there (and sum over
+    # the runs through the broadcast)
+    gains = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x)[..., None], jnp.shape(x) + (n,)), params)
+    xs = (jnp.broadcast_to(jnp.arange(int(steps), dtype=jnp.int32)[:, None], (int(steps), n)),
+          None if force_noise is None else jnp.moveaxis(jnp.asarray(force_noise, dtype), 0, -1))
+
+    def body(c, x):
+        (p, plane, belief, ref), lc = c
+        k, noise = x
+        lc, rec = loop_step(plant_of(plane), p, belief, config, ref, lc, k, noise)
+        return (c[0], lc), rec if fields is None else _only(rec, fields)
+
+    carry = ((gains, minor(batch.plant), minor(batch.belief), minor(batch.reference)), carry0)
+    _, recs = fused_loop(body, carry, xs, block=block)
+    return jax.tree_util.tree_map(lambda y: jnp.moveaxis(y, -1, 0), recs)
+
+
+#: :data:`~fccbf_jax.sim.rollout.STATIC_ARGNAMES` with :func:`batch_rollout`'s own static arguments
+BATCH_STATIC_ARGNAMES = ("config", "steps", "integrator", "substeps", "remat", "fused", "block", "fields")
 
 
 def batch_measures(traj: Trajectory, batch: ContactBatch, force_max, dt):

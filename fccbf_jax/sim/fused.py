@@ -17,16 +17,24 @@ stacks resolved while tracing), and then
   generator (:mod:`fccbf_jax.deploy.codegen`; one loop over the block per
   operation, which the compiler vectorises) in a driver that runs the blocks
   in parallel (OpenMP), called through ``jax.pure_callback``. The library is
-  built once (about 80 s for the closed loop) and cached by its source's hash.
+  built once (about 30 s for the closed loop at block 8) and cached by its source's hash.
 
 One source of truth: ``body`` is the library's own per-example code
 (:func:`~fccbf_jax.sim.rollout.loop_step`); :func:`monte_carlo_summary` is
 the closed loop with running summaries of the force and status, the
 quantities a Monte Carlo over stiffness reports.
 
+:func:`fused_loop` is ``lax.scan`` with per-iteration inputs and outputs
+(the whole trajectory, say) as one generated C loop, and it is
+differentiable: its reverse mode is two more C loops (forward storing each
+iteration's carry, backward recomputing one iteration at a time and
+applying its transpose), built from ``jax.vjp`` of the same body.
+:func:`~fccbf_jax.sim.batch.batch_rollout` with ``fused=True`` and
+``TuningProblem(fused=True)`` (``fccbf-tune --fused``) run on it.
+
 ``interpret=True`` runs the Pallas kernel with Pallas' interpreter (any
-backend, slow: for tests). Both compute forward only: differentiate
-:func:`~fccbf_jax.sim.rollout.rollout` with ``jax.grad`` instead.
+backend, slow: for tests). :func:`fused_scan` and :func:`monte_carlo_summary`
+are forward only.
 """
 
 from __future__ import annotations
@@ -38,11 +46,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+from jax.custom_derivatives import SymbolicZero
 
 from .. import lanes as _lanes
 from ..validation import ValidationError
 
-__all__ = ["fused_scan", "monte_carlo_summary", "RolloutSummary"]
+__all__ = ["fused_scan", "fused_loop", "monte_carlo_summary", "RolloutSummary"]
+
+
+#: Examples per C block. Eight float64 lanes are one AVX-512 vector: each operation of the body is then
+#: about one instruction and a block's intermediates stay in L1/L2. Measured on the 2-core Xeon (float64,
+#: 3000 steps): the Monte Carlo loop at batch 4096 ran 9.9e5 steps/s with 8 against 6.6e5 with 64, and
+#: a batch of 64's value_and_grad 0.89 s with 8 against 2.68 s with 64 (4: 0.91 s).
+C_BLOCK = 8
 
 
 def _dce(closed):
@@ -89,7 +105,7 @@ def fused_scan(body: Callable, carry: Any, length: int, *, block: int | None = N
     carry of the same structure. What the body closes over must be concrete
     (NumPy or a concrete ``jax.Array``: it is folded in while tracing); pass
     anything traced through the carry. ``block``: examples per program or C
-    block (a power of two; default 128 for Pallas, 64 for C). ``backend``:
+    block (a power of two; default 128 for Pallas, :data:`C_BLOCK` for C). ``backend``:
     ``"pallas"`` or ``"c"`` (default: Pallas on a GPU or with ``interpret``,
     else C). Returns the final carry, batch-minor.
     """
@@ -98,7 +114,7 @@ def fused_scan(body: Callable, carry: Any, length: int, *, block: int | None = N
     if backend not in ("pallas", "c"):
         raise ValidationError(f"backend must be 'pallas' or 'c', got {backend!r}")
     if block is None:
-        block = 128 if backend == "pallas" else 64
+        block = 128 if backend == "pallas" else C_BLOCK
     if int(length) < 1:
         raise ValidationError(f"length must be >= 1, got {length}")
     if block < 1 or block & (block - 1):
@@ -141,7 +157,7 @@ def fused_scan(body: Callable, carry: Any, length: int, *, block: int | None = N
     if backend == "pallas":
         out_rows = _pallas_rows(step, rows, int(length), block, padded, interpret, num_warps)
     else:
-        out_rows = _c_rows(step, rows, int(length), block, padded)
+        out_rows, _ = _c_rows(step, rows, int(length), block, padded)
     res, pos = [], 0
     for s, d in zip(shapes, dtypes):
         c = int(np.prod(s))
@@ -149,6 +165,192 @@ def fused_scan(body: Callable, carry: Any, length: int, *, block: int | None = N
         pos += c
         res.append(block_rows[:, :batch].reshape(s + (batch,)).astype(d))
     return jax.tree_util.tree_unflatten(tree, res)
+
+
+def _batch_of(leaves, what, lead=0):
+    sizes = {x.shape[-1] if x.ndim > lead else None for x in leaves}
+    if len(sizes) != 1 or None in sizes:
+        raise ValidationError(f"{what}: every leaf needs the batch as its last axis (one size)"
+                              + (" after the iteration axis" if lead else "")
+                              + f", got shapes {[x.shape for x in leaves]}")
+    return sizes.pop()
+
+
+def _is_float(x):
+    return jnp.issubdtype(x.dtype, jnp.inexact)
+
+
+def fused_loop(body: Callable, carry: Any, xs: Any = None, length: int | None = None, *, reverse: bool = False,
+               block: int | None = None) -> tuple[Any, Any]:
+    """``jax.lax.scan(body, carry, xs, length, reverse)`` for a batch, as one generated C loop (CPU),
+    differentiable in reverse mode by two more generated C loops.
+
+    ``body(carry, x) -> (carry, y)`` is the per-example function (what it
+    closes over must be concrete); ``carry``'s leaves have the batch as their
+    last axis, ``xs``' leaves ``(length, ..., batch)``; returns the final
+    carry and the stacked ``ys`` ``(length, ..., batch)``, as ``lax.scan`` of
+    ``jax.vmap(body)`` would. ``block``: examples per C block (default :data:`C_BLOCK`).
+
+    Gradients (``jax.grad`` or ``jax.vjp`` of anything computed from the
+    result) flow to the floating-point leaves of ``carry`` and ``xs``. Put
+    what should get a gradient (gains, say) in the carry and return it
+    unchanged: its cotangent accumulates over the iterations. The reverse
+    pass stores the carry of every iteration (not the intermediates of the
+    body; a leaf the body returns unchanged is stored once) and recomputes
+    one iteration at a time: a C loop over the iterations forwards, one
+    backwards. Each of the three loops is built once
+    (about a minute or more for the closed loop) and cached.
+    """
+    block = C_BLOCK if block is None else int(block)
+    if block < 1 or block & (block - 1):
+        raise ValidationError(f"block must be a power of two, got {block}")
+    c_leaves, c_tree = jax.tree_util.tree_flatten(carry)
+    c_leaves = [jnp.asarray(x) for x in c_leaves]
+    x_leaves, x_tree = jax.tree_util.tree_flatten(xs)
+    x_leaves = [jnp.asarray(x) for x in x_leaves]
+    if not c_leaves:
+        raise ValidationError("carry: expected at least one array")
+    batch = _batch_of(c_leaves, "carry")
+    if x_leaves:
+        if _batch_of(x_leaves, "xs", lead=1) != batch:
+            raise ValidationError(f"xs: batch {x_leaves[0].shape[-1]} differs from the carry's {batch}")
+        lengths = {x.shape[0] for x in x_leaves}
+        if len(lengths) != 1 or (length is not None and int(length) not in lengths):
+            want = "" if length is None else f" {length}"
+            raise ValidationError(f"xs: every leaf needs the same leading length{want}, got shapes "
+                                  f"{[x.shape for x in x_leaves]}")
+        length = lengths.pop()
+    if length is None or int(length) < 1:
+        raise ValidationError(f"length must be >= 1 (or given by xs), got {length}")
+    length = int(length)
+    c_ex = [jax.ShapeDtypeStruct(x.shape[:-1], x.dtype) for x in c_leaves]
+    x_ex = [jax.ShapeDtypeStruct(x.shape[1:-1], x.dtype) for x in x_leaves]
+    nc = len(c_leaves)
+
+    def flat_body(*f):
+        c2, y = body(jax.tree_util.tree_unflatten(c_tree, f[:nc]), jax.tree_util.tree_unflatten(x_tree, f[nc:]))
+        c2_leaves, c2_tree = jax.tree_util.tree_flatten(c2)
+        if c2_tree != c_tree:
+            raise ValidationError(f"body: must return a carry of the same structure; got {c2_tree}, want {c_tree}")
+        y_leaves, y_tree = jax.tree_util.tree_flatten(y)
+        flat_body.y_tree = y_tree
+        return list(c2_leaves) + list(y_leaves)
+
+    closed, out_shape = jax.make_jaxpr(flat_body, return_shape=True)(*c_ex, *x_ex)
+    for c in closed.consts:
+        if isinstance(c, jax.core.Tracer):
+            raise ValidationError("body: closes over a traced value; pass it through the carry or xs instead")
+    got = [(tuple(o.shape), o.dtype) for o in out_shape[:nc]]
+    if got != [(tuple(e.shape), e.dtype) for e in c_ex]:
+        raise ValidationError(f"body: the carry it returns must keep the shapes and dtypes; got {got}")
+    y_tree, y_ex = flat_body.y_tree, list(out_shape[nc:])
+
+    # the float leaves get cotangents; the others (step counters, status bits) ride along
+    c_float = [_is_float(e) for e in c_ex]
+    x_float = [_is_float(e) for e in x_ex]
+    y_float = [_is_float(e) for e in y_ex]
+
+    def run(body_flat, cl, xl, y_types, rev):
+        """A C loop of ``body_flat(*carry_leaves, *x_leaves) -> carry_leaves + y_leaves`` (per example)."""
+        cl = [jnp.asarray(x) for x in cl]
+        c_types = [jax.ShapeDtypeStruct(x.shape[:-1], x.dtype) for x in cl]
+        x_types = [jax.ShapeDtypeStruct(x.shape[1:-1], x.dtype) for x in xl]
+        jx = _dce(jax.make_jaxpr(body_flat)(*c_types, *x_types))
+        padded = -(-batch // block) * block
+
+        def pad(a):
+            return a if padded == batch else jnp.concatenate(
+                [a, jnp.broadcast_to(a[..., :1], a.shape[:-1] + (padded - batch,))], axis=-1)
+
+        rows = [r for x in cl for r in pad(x.reshape(-1, batch).astype(_store_dtype(x.dtype)))]
+        x_rows = [r for x in xl for r in jnp.moveaxis(pad(x.reshape(length, -1, batch)
+                                                          .astype(_store_dtype(x.dtype))), 1, 0)]
+        y_rows_dt = [_store_dtype(t.dtype) for t in y_types for _ in range(int(np.prod(t.shape)))]
+        step = _row_step(jx, [t.shape for t in c_types + x_types], [t.dtype for t in c_types + x_types], block,
+                         out_dtypes=[t.dtype for t in c_types + y_types])
+        c_out, y_out = _c_rows(step, rows, length, block, padded, x_rows, y_rows_dt, rev)
+        res_c, pos = [], 0
+        for t in c_types:
+            n = int(np.prod(t.shape))
+            part = jnp.stack(c_out[pos:pos + n]) if n else jnp.zeros((0, padded), _store_dtype(t.dtype))
+            res_c.append(part[:, :batch].reshape(t.shape + (batch,)).astype(t.dtype))
+            pos += n
+        res_y, pos = [], 0
+        for t in y_types:
+            n = int(np.prod(t.shape))
+            part = (jnp.stack(y_out[pos:pos + n], axis=1) if n
+                    else jnp.zeros((length, 0, padded), _store_dtype(t.dtype)))
+            res_y.append(part[..., :batch].reshape((length,) + t.shape + (batch,)).astype(t.dtype))
+            pos += n
+        return res_c, res_y
+
+    def primal(cl, xl):
+        return run(flat_body, cl, xl, y_ex, reverse)
+
+    @jax.custom_vjp
+    def loop(cl, xl):
+        return primal(cl, xl)
+
+    # a carry leaf the body returns unchanged (the gains, the plant's parameters): its cotangent is the
+    # sum of the iterations' contributions, and it is needed only if the input is differentiated
+    passthrough = [o is i for o, i in zip(closed.jaxpr.outvars[:nc], closed.jaxpr.invars[:nc])]
+    perturbed = {}
+
+    def loop_fwd(cl, xl):
+        perturbed["c"] = [p.perturbed for p in cl]
+        perturbed["x"] = [p.perturbed for p in xl]
+        cl, xl = [p.value for p in cl], [p.value for p in xl]
+
+        def with_carry(*f):       # the iteration, also returning the carry it started from (but the constants)
+            out = flat_body(*f)
+            return out + [v for v, pt in zip(f[:nc], passthrough) if not pt]
+        c_out, ys = run(with_carry, cl, xl, y_ex + [e for e, pt in zip(c_ex, passthrough) if not pt], reverse)
+        return (c_out, ys[:len(y_ex)]), (ys[len(y_ex):], xl, [v for v, pt in zip(cl, passthrough) if pt])
+
+    def loop_bwd(res, ct):
+        cs, xl, consts = res     # the carry at each iteration's start (but the constants), the inputs, the constants
+        ct_c, ct_y = ct
+        nk, npt = len(cs), len(consts)
+        # what the reverse loop carries and returns: the float carry (but an unchanged one that is not
+        # differentiated), the differentiated float inputs; the outputs whose cotangent is not zero
+        c_diff = [f and (pe or not pt) for f, pe, pt in zip(c_float, perturbed["c"], passthrough)]
+        x_diff = [f and pe for f, pe in zip(x_float, perturbed["x"])]
+        y_need = [f and not isinstance(g, SymbolicZero) for f, g in zip(y_float, ct_y)]
+        ct_cf = [jnp.zeros(x.shape, x.dtype) if isinstance(g, SymbolicZero) else jnp.asarray(g, x.dtype)
+                 for g, x, d in zip(ct_c, c_leaves, c_diff) if d]
+        ct_yf = [jnp.asarray(g, e.dtype) for g, e, d in zip(ct_y, y_ex, y_need) if d]
+        nf = len(ct_cf)
+
+        def back(*f):   # cotangent of the carry after an iteration -> before it, and of the iteration's x
+            g_c2, const = list(f[:nf]), list(f[nf:nf + npt])      # the constants ride in the reverse carry
+            rest = f[nf + npt:]
+            it_k, it_p = iter(rest[:nk]), iter(const)
+            c_t = [next(it_p) if pt else next(it_k) for pt in passthrough]
+            x_t, g_y = rest[nk:nk + len(x_ex)], rest[nk + len(x_ex):]
+
+            def float_part(cf, xf):
+                it_c, it_x = iter(cf), iter(xf)
+                cc = [next(it_c) if d else v for v, d in zip(c_t, c_diff)]
+                xx = [next(it_x) if d else v for v, d in zip(x_t, x_diff)]
+                out = flat_body(*cc, *xx)
+                return [o for o, d in zip(out, c_diff + y_need) if d]
+
+            cf = [v for v, d in zip(c_t, c_diff) if d]
+            xf = [v for v, d in zip(x_t, x_diff) if d]
+            _, vjp = jax.vjp(float_part, cf, xf)
+            g_cf, g_xf = vjp(g_c2 + list(g_y))
+            return list(g_cf) + const + list(g_xf)
+
+        xf_types = [e for e, d in zip(x_ex, x_diff) if d]
+        g0, g_xs = run(back, ct_cf + list(consts), list(cs) + list(xl) + ct_yf, xf_types, not reverse)
+        it_c, it_x = iter(g0[:nf]), iter(g_xs)
+        g_c = [next(it_c) if d else None for d in c_diff]
+        g_x = [next(it_x) if d else None for d in x_diff]
+        return g_c, g_x
+
+    loop.defvjp(loop_fwd, loop_bwd, symbolic_zeros=True)
+    c_out, ys = loop(c_leaves, x_leaves)
+    return jax.tree_util.tree_unflatten(c_tree, c_out), jax.tree_util.tree_unflatten(y_tree, ys)
 
 
 #: In a fused body every intermediate is lanes (a kernel has no room for large arrays, and Triton wants
@@ -160,9 +362,11 @@ def _store_dtype(d):
     return np.dtype(np.int32) if d == np.bool_ else np.dtype(d)
 
 
-def _row_step(closed, shapes, dtypes, block):
-    """One iteration of the body on flat ``(block,)`` rows: the body's jaxpr evaluated lane-wise."""
+def _row_step(closed, shapes, dtypes, block, out_dtypes=None):
+    """One iteration of the body on flat ``(block,)`` rows: the body's jaxpr evaluated lane-wise.
+    ``shapes``/``dtypes``: the per-example inputs; ``out_dtypes``: the outputs' (default: ``dtypes``)."""
     counts = [int(np.prod(s)) for s in shapes]
+    out_dtypes = dtypes if out_dtypes is None else out_dtypes
 
     def step(*vs):
         ev = _lanes._Eval(block, rewrites=_kernel_rewrites(), packed_size=_BODY_PACKED_SIZE)
@@ -175,7 +379,7 @@ def _row_step(closed, shapes, dtypes, block):
             pos += c
             ins.append(arr.reshape(s))
         out = []
-        for r, d in zip(ev.run_closed(closed, ins), dtypes):
+        for r, d in zip(ev.run_closed(closed, ins), out_dtypes, strict=True):
             for e in ev.lanes(r).reshape(-1):
                 e = ev.widen(e, d)
                 out.append(e.astype(_store_dtype(d)) if d == np.bool_ else e)
@@ -212,31 +416,65 @@ def _pallas_rows(step, rows, length, block, padded, interpret, num_warps):
     return call(*rows)
 
 
-def _c_rows(step, rows, length, block, padded):
+def _groups(dts):
+    """Row indices by dtype, in first-seen order: the per-iteration rows of one dtype share one array."""
+    out = {}
+    for i, d in enumerate(dts):
+        out.setdefault(np.dtype(d), []).append(i)
+    return list(out.items())
+
+
+def _c_rows(step, rows, length, block, padded, x_rows=(), y_dtypes=(), reverse=False):
     """The loop as generated C: the body's lane-wise jaxpr through :mod:`fccbf_jax.deploy.codegen`
     (each scalar operation a loop over ``block`` examples, which the compiler vectorises), inside a
     driver that runs every block's ``length`` iterations (blocks in parallel with OpenMP where the
-    compiler has it), called through ``jax.pure_callback``."""
-    lib = _c_library(step, [(r.dtype, ) for r in rows], block)
-    dts = [np.dtype(r.dtype) for r in rows]
+    compiler has it), called through ``jax.pure_callback``.
+
+    ``rows``: the carry, one ``(padded,)`` vector per scalar; ``x_rows``: the per-iteration inputs, one
+    ``(length, padded)`` array per scalar; the step maps carry and input rows to carry and output
+    rows (``y_dtypes``, each returned as ``(length, padded)``). ``reverse`` runs the iterations from
+    the last: input and output ``t`` belong to iteration ``t`` either way, as in ``lax.scan``. The
+    C loop reads and writes the per-iteration rows of one dtype as one ``(length, n_blocks, rows,
+    block)`` array: what a block needs at an iteration is contiguous."""
+    c_dts = [np.dtype(r.dtype) for r in rows]
+    x_dts = [np.dtype(r.dtype) for r in x_rows]
+    y_dts = [np.dtype(d) for d in y_dtypes]
+    lib = _c_library(step, c_dts, x_dts, y_dts, block)
+    nb = padded // block
+    x_groups, y_groups = _groups(x_dts), _groups(y_dts)
+    x_packed = [jnp.stack([x_rows[i] for i in idx], axis=1).reshape(length, len(idx), nb, block).transpose(0, 2, 1, 3)
+                for _, idx in x_groups]
+
+    def pointers(arrays):
+        return (ctypes.c_void_p * max(len(arrays), 1))(*[a.ctypes.data for a in arrays])
 
     def host(*arrays):
-        bufs = [np.array(a, dtype=d, order="C", copy=True) for a, d in zip(arrays, dts)]
-        rc = lib.fn(ctypes.c_int64(padded // block), ctypes.c_int64(length), *[b.ctypes.data for b in bufs])
+        carry = [np.array(a, dtype=d, order="C", copy=True) for a, d in zip(arrays[:len(rows)], c_dts)]
+        xs = [np.ascontiguousarray(a, dtype=d) for a, (d, _) in zip(arrays[len(rows):], x_groups)]
+        ys = [np.empty((length, nb, len(idx), block), d) for d, idx in y_groups]
+        rc = lib.fn(ctypes.c_int64(nb), ctypes.c_int64(length), ctypes.c_int64(padded),
+                    ctypes.c_int64(1 if reverse else 0), pointers(carry), pointers(xs), pointers(ys))
         if rc != 0:
             raise RuntimeError(f"fused C loop returned {rc}")
-        return bufs
+        return carry + ys
 
-    shapes = [jax.ShapeDtypeStruct((padded,), r.dtype) for r in rows]
-    return jax.pure_callback(host, shapes, *rows)
+    shapes = ([jax.ShapeDtypeStruct((padded,), d) for d in c_dts]
+              + [jax.ShapeDtypeStruct((length, nb, len(idx), block), d) for d, idx in y_groups])
+    out = jax.pure_callback(host, shapes, *rows, *x_packed, vmap_method="sequential")
+    y_rows = [None] * len(y_dts)
+    for packed, (_, idx) in zip(out[len(rows):], y_groups):
+        flat = packed.transpose(0, 2, 1, 3).reshape(length, len(idx), padded)
+        for p, i in enumerate(idx):
+            y_rows[i] = flat[:, p]
+    return out[:len(rows)], y_rows
 
 
 class _CLoop:
-    def __init__(self, path, n_rows):
+    def __init__(self, path):
         self._lib = ctypes.CDLL(str(path))
         self.fn = self._lib.fccbf_fused_loop
         self.fn.restype = ctypes.c_int
-        self.fn.argtypes = [ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * n_rows
+        self.fn.argtypes = [ctypes.c_int64] * 4 + [ctypes.c_void_p] * 3
 
 
 _C_CACHE: dict = {}
@@ -244,20 +482,24 @@ _C_SPLIT = 400       # lines per generated function (compile time grows superlin
 _C_OPT = "-O2"
 
 
-def _c_library(step, row_dtypes, block):
+def _c_library(step, c_dts, x_dts, y_dts, block):
+    """The step as a C body (``codegen.c_module``, split) in a driver
+    ``int fccbf_fused_loop(n_blocks, length, padded, reverse, void **carry, void **xs, void **ys)``:
+    ``carry[i]`` the ``(padded,)`` row of carry scalar ``i`` (updated in place), ``xs[g]`` and ``ys[g]``
+    the ``(length, n_blocks, rows, block)`` inputs and outputs of dtype group ``g`` (:func:`_groups`)."""
     from ..deploy import codegen
 
-    avals = [jax.ShapeDtypeStruct((block,), d) for (d,) in row_dtypes]
+    avals = [jax.ShapeDtypeStruct((block,), d) for d in c_dts + x_dts]
     closed = jax.make_jaxpr(step)(*avals)
-    n = len(avals)
-    body = codegen.c_module([(closed, "fccbf_fused_body", [f"arg_in{i}" for i in range(n)],
-                              [f"arg_out{i}" for i in range(n)])],
+    nc, nx, ny = len(c_dts), len(x_dts), len(y_dts)
+    body = codegen.c_module([(closed, "fccbf_fused_body", [f"arg_in{i}" for i in range(nc + nx)],
+                              [f"arg_out{i}" for i in range(nc + ny)])],
                             header_comment="one iteration of a fused loop, every operation over a block",
                             split=_C_SPLIT)
-    ctypes_ = [codegen._ctype(np.dtype(d)) for (d,) in row_dtypes]
-    row_args = ", ".join(f"{t} *row{i}" for i, t in enumerate(ctypes_))
+    ct = [codegen._ctype(d) for d in c_dts]
     lines = ["", "#include <stdint.h>", "#include <stdlib.h>", "#include <string.h>",
-             f"int fccbf_fused_loop(int64_t n_blocks, int64_t length, {row_args}) {{",
+             "int fccbf_fused_loop(int64_t n_blocks, int64_t length, int64_t padded, int64_t reverse,",
+             "                     void **carry, void **xs, void **ys) {",
              "    int failed = 0;",
              "#pragma omp parallel reduction(|:failed)",
              "    {",
@@ -266,17 +508,28 @@ def _c_library(step, row_dtypes, block):
              "#pragma omp for schedule(static)",
              "    for (int64_t b = 0; b < n_blocks; b++) {",
              "        if (!ctx) continue;"]
-    for i, t in enumerate(ctypes_):
+    for i, t in enumerate(ct):
         lines += [f"        {t} x{i}[2][{block}];",
-                  f"        memcpy(x{i}[0], row{i} + b * {block}, sizeof x{i}[0]);"]
-    call = ", ".join(["ctx"] + [f"x{i}[k]" for i in range(n)] + [f"x{i}[1 - k]" for i in range(n)])
+                  f"        memcpy(x{i}[0], ({t} *)carry[{i}] + b * {block}, sizeof x{i}[0]);"]
+    # the per-iteration rows of one dtype: one (length, n_blocks, rows, block) array (see _c_rows)
+    x_at, y_at = [None] * nx, [None] * ny
+    for g, (d, idx) in enumerate(_groups(x_dts)):
+        for p, j in enumerate(idx):
+            x_at[j] = f"(const {codegen._ctype(d)} *)xs[{g}] + (step * {len(idx)} + {p}) * {block}"
+    for g, (d, idx) in enumerate(_groups(y_dts)):
+        for p, j in enumerate(idx):
+            y_at[j] = f"({codegen._ctype(d)} *)ys[{g}] + (step * {len(idx)} + {p}) * {block}"
+    args = ["ctx"] + [f"x{i}[k]" for i in range(nc)] + x_at + [f"x{i}[1 - k]" for i in range(nc)] + y_at
     lines += ["        int k = 0;",
-              "        for (int64_t t = 0; t < length; t++) {",
-              f"            failed |= fccbf_fused_body_with({call});",
+              "        for (int64_t s = 0; s < length; s++) {",
+              "            int64_t t = reverse ? length - 1 - s : s;",
+              "            int64_t step = t * n_blocks + b;",
+              "            (void)step;",
+              f"            failed |= fccbf_fused_body_with({', '.join(args)});",
               "            k = 1 - k;",
               "        }"]
-    for i in range(n):
-        lines.append(f"        memcpy(row{i} + b * {block}, x{i}[k], sizeof x{i}[0]);")
+    for i, t in enumerate(ct):
+        lines.append(f"        memcpy(({t} *)carry[{i}] + b * {block}, x{i}[k], sizeof x{i}[0]);")
     lines += ["    }", "    free(ctx);", "    }", "    return failed;", "}", ""]
     source = body + "\n".join(lines)
     err = None
@@ -289,7 +542,7 @@ def _c_library(step, row_dtypes, block):
     else:
         raise err
     if lib not in _C_CACHE:
-        _C_CACHE[lib] = _CLoop(lib, n)
+        _C_CACHE[lib] = _CLoop(lib)
     return _C_CACHE[lib]
 
 

@@ -16,7 +16,11 @@ import numpy as np
 
 from .rollout import JOINT_LIMIT, NONFINITE, SINGULAR_JACOBIAN
 
-__all__ = ["summarize", "settling_time", "Measures", "rollout_measures"]
+__all__ = ["summarize", "settling_time", "Measures", "rollout_measures", "MEASURE_FIELDS"]
+
+#: The :class:`~fccbf_jax.sim.rollout.Trajectory` fields :func:`rollout_measures` reads (what a
+#: ``batch_rollout(fields=...)`` for tuning or a Monte Carlo needs to record)
+MEASURE_FIELDS = ("time", "pose", "force_normal", "gamma", "status")
 
 
 class Measures(NamedTuple):
@@ -48,7 +52,8 @@ class Measures(NamedTuple):
 
 
 def rollout_measures(traj, force_desired, force_max, reference_position, normal, dt) -> Measures:
-    """:class:`Measures` of one trajectory (pure JAX; vmap it over a batch).
+    """:class:`Measures` of one trajectory (pure JAX; vmap it over a batch); it reads the fields
+    :data:`MEASURE_FIELDS` of ``traj`` only.
 
     The contact window starts at the first sample with ``F > 0``; where it
     starts is not differentiated (``stop_gradient``), the forces inside it are.
