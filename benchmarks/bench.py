@@ -297,6 +297,15 @@ def bench_fused(dtype_names, batches, steps, block, reps, log, ref_max_batch=Non
                                                   f"{entry['over_vmap']:.1f}x; peak diff "
                                                   f"{entry['max_peak_diff_vs_vmap_N']:.2e} N"
                                                   if "vmap_steps_per_s" in entry else ""))
+        if backend == "c":   # one rollout: a block of one, scalar C (the default block for a batch of 1)
+            k1 = jnp.asarray([250.0], dtype)
+            one = jax.jit(lambda ks: monte_carlo_summary(make_loop, ks, steps, fused=True, backend="c"))
+            got, want = jax.block_until_ready(one(k1)), jax.block_until_ready(ref(k1))
+            sec, rsec = _median_time(lambda: one(k1), max(reps, 3)), _median_time(lambda: ref(k1), max(reps, 3))
+            res["single"] = {"steps_per_s": steps / sec, "vmap_steps_per_s": steps / rsec, "over_vmap": rsec / sec,
+                             "peak_diff_vs_vmap_N": float(abs(got.peak_force[0] - want.peak_force[0]))}
+            log(f"[fused {dtype_name}] single rollout: {steps / sec:.3g} steps/s (scalar C), vmap loop "
+                f"{steps / rsec:.3g}; peak diff {res['single']['peak_diff_vs_vmap_N']:.2e} N")
         out["dtypes"][dtype_name] = res
     for b, d in peaks.items():  # float32 against float64 on the same draws
         if "float32" in d and "float64" in d:
@@ -549,6 +558,12 @@ def to_markdown(r):
                 dd = e.get("max_peak_diff_vs_vmap_N")
                 lines.append(f"| {dn} | {e['batch']} | {e['steps_per_s']:.3g} | {vm} | {ov} | {om} | "
                              f"{'-' if dd is None else f'{dd:.2e}'} | {e['compile_s']:.1f} |")
+        for dn, d in fu["dtypes"].items():
+            if "single" in d:
+                e = d["single"]
+                lines.append(f"\nSingle rollout ({dn}), generated C with a block of one: {e['steps_per_s']:.3g} steps/s "
+                             f"against {e['vmap_steps_per_s']:.3g} for the same loop through XLA ({e['over_vmap']:.1f}x); "
+                             f"peak force difference {e['peak_diff_vs_vmap_N']:.2e} N.")
         for e in fu.get("f32_vs_f64", []):
             lines.append(f"\nfloat32 vs float64 (kernel, batch {e['batch']}): peak force max |diff| "
                          f"{e['max_peak_diff_N']} N over {e['runs_compared']} runs ({e['divergent_f32']} float32 and "

@@ -105,7 +105,7 @@ def fused_scan(body: Callable, carry: Any, length: int, *, block: int | None = N
     carry of the same structure. What the body closes over must be concrete
     (NumPy or a concrete ``jax.Array``: it is folded in while tracing); pass
     anything traced through the carry. ``block``: examples per program or C
-    block (a power of two; default 128 for Pallas, :data:`C_BLOCK` for C). ``backend``:
+    block (a power of two; default 128 for Pallas, :data:`C_BLOCK` for C, less for a smaller batch). ``backend``:
     ``"pallas"`` or ``"c"`` (default: Pallas on a GPU or with ``interpret``,
     else C). Returns the final carry, batch-minor.
     """
@@ -113,22 +113,17 @@ def fused_scan(body: Callable, carry: Any, length: int, *, block: int | None = N
         backend = "pallas" if jax.default_backend() == "gpu" or interpret else "c"
     if backend not in ("pallas", "c"):
         raise ValidationError(f"backend must be 'pallas' or 'c', got {backend!r}")
-    if block is None:
-        block = 128 if backend == "pallas" else C_BLOCK
     if int(length) < 1:
         raise ValidationError(f"length must be >= 1, got {length}")
-    if block < 1 or block & (block - 1):
-        raise ValidationError(f"block must be a power of two, got {block}")
-
     leaves, tree = jax.tree_util.tree_flatten(carry)
     leaves = [jnp.asarray(x) for x in leaves]
     if not leaves:
         raise ValidationError("carry: expected at least one array")
-    sizes = {x.shape[-1] if x.ndim else None for x in leaves}
-    if len(sizes) != 1 or None in sizes:
-        raise ValidationError(f"carry: every leaf needs the batch as its last axis (one size), got shapes "
-                              f"{[x.shape for x in leaves]}")
-    (batch,) = sizes
+    batch = _batch_of(leaves, "carry")
+    if block is None:
+        block = 128 if backend == "pallas" else _c_block(batch)
+    if block < 1 or block & (block - 1):
+        raise ValidationError(f"block must be a power of two, got {block}")
     shapes = [x.shape[:-1] for x in leaves]
     dtypes = [x.dtype for x in leaves]
     example = [jax.ShapeDtypeStruct(s, d) for s, d in zip(shapes, dtypes)]
@@ -167,6 +162,12 @@ def fused_scan(body: Callable, carry: Any, length: int, *, block: int | None = N
     return jax.tree_util.tree_unflatten(tree, res)
 
 
+def _c_block(batch):
+    """The default C block: :data:`C_BLOCK`, or the power of two at or above a smaller batch (a single
+    rollout runs as scalar code, no padding)."""
+    return min(C_BLOCK, 1 << max(int(batch) - 1, 0).bit_length())
+
+
 def _batch_of(leaves, what, lead=0):
     sizes = {x.shape[-1] if x.ndim > lead else None for x in leaves}
     if len(sizes) != 1 or None in sizes:
@@ -189,7 +190,8 @@ def fused_loop(body: Callable, carry: Any, xs: Any = None, length: int | None = 
     closes over must be concrete); ``carry``'s leaves have the batch as their
     last axis, ``xs``' leaves ``(length, ..., batch)``; returns the final
     carry and the stacked ``ys`` ``(length, ..., batch)``, as ``lax.scan`` of
-    ``jax.vmap(body)`` would. ``block``: examples per C block (default :data:`C_BLOCK`).
+    ``jax.vmap(body)`` would. ``block``: examples per C block (default :data:`C_BLOCK`, or the
+    power of two at or above a smaller batch).
 
     Gradients (``jax.grad`` or ``jax.vjp`` of anything computed from the
     result) flow to the floating-point leaves of ``carry`` and ``xs``. Put
@@ -201,9 +203,6 @@ def fused_loop(body: Callable, carry: Any, xs: Any = None, length: int | None = 
     backwards. Each of the three loops is built once
     (about a minute or more for the closed loop) and cached.
     """
-    block = C_BLOCK if block is None else int(block)
-    if block < 1 or block & (block - 1):
-        raise ValidationError(f"block must be a power of two, got {block}")
     c_leaves, c_tree = jax.tree_util.tree_flatten(carry)
     c_leaves = [jnp.asarray(x) for x in c_leaves]
     x_leaves, x_tree = jax.tree_util.tree_flatten(xs)
@@ -211,6 +210,9 @@ def fused_loop(body: Callable, carry: Any, xs: Any = None, length: int | None = 
     if not c_leaves:
         raise ValidationError("carry: expected at least one array")
     batch = _batch_of(c_leaves, "carry")
+    block = _c_block(batch) if block is None else int(block)
+    if block < 1 or block & (block - 1):
+        raise ValidationError(f"block must be a power of two, got {block}")
     if x_leaves:
         if _batch_of(x_leaves, "xs", lead=1) != batch:
             raise ValidationError(f"xs: batch {x_leaves[0].shape[-1]} differs from the carry's {batch}")
