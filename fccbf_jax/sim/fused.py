@@ -200,8 +200,10 @@ def fused_loop(body: Callable, carry: Any, xs: Any = None, length: int | None = 
     pass stores the carry of every iteration (not the intermediates of the
     body; a leaf the body returns unchanged is stored once) and recomputes
     one iteration at a time: a C loop over the iterations forwards, one
-    backwards. Each of the three loops is built once
-    (about a minute or more for the closed loop) and cached.
+    backwards; its memory is the changing carry times ``length`` times the
+    batch (what a plain ``jax.checkpoint`` of the step stores). Each of the
+    three loops is built once (about a minute or more for the closed loop)
+    and cached.
     """
     c_leaves, c_tree = jax.tree_util.tree_flatten(carry)
     c_leaves = [jnp.asarray(x) for x in c_leaves]
