@@ -55,9 +55,9 @@ __all__ = ["fused_scan", "fused_loop", "monte_carlo_summary", "RolloutSummary"]
 
 
 #: Examples per C block. Eight float64 lanes are one AVX-512 vector: each operation of the body is then
-#: about one instruction and a block's intermediates stay in L1/L2. Measured on the 2-core Xeon (float64,
-#: 3000 steps): the Monte Carlo loop at batch 4096 ran 9.9e5 steps/s with 8 against 6.6e5 with 64, and
-#: a batch of 64's value_and_grad 0.89 s with 8 against 2.68 s with 64 (4: 0.91 s).
+#: about one instruction and a block's intermediates stay in L2. Measured on the 2-core Xeon (float64,
+#: 3000 steps, ``python -m benchmarks --only fused``): the Monte Carlo loop at batch 4096 ran 9.9e5 steps/s
+#: with 8 against 6.6e5 with 64 (README).
 C_BLOCK = 8
 
 
