@@ -115,13 +115,15 @@ def fused_scan(body: Callable, carry: Any, length: int, *, block: int | None = N
         raise ValidationError(f"backend must be 'pallas' or 'c', got {backend!r}")
     if int(length) < 1:
         raise ValidationError(f"length must be >= 1, got {length}")
+    if backend == "c":   # the C loop without per-iteration inputs or outputs
+        return fused_loop(lambda c, _: (body(c), None), carry, length=int(length), block=block)[0]
     leaves, tree = jax.tree_util.tree_flatten(carry)
     leaves = [jnp.asarray(x) for x in leaves]
     if not leaves:
         raise ValidationError("carry: expected at least one array")
     batch = _batch_of(leaves, "carry")
     if block is None:
-        block = 128 if backend == "pallas" else _c_block(batch)
+        block = 128
     if block < 1 or block & (block - 1):
         raise ValidationError(f"block must be a power of two, got {block}")
     shapes = [x.shape[:-1] for x in leaves]
@@ -149,10 +151,7 @@ def fused_scan(body: Callable, carry: Any, length: int, *, block: int | None = N
             flat = jnp.concatenate([flat, jnp.broadcast_to(flat[:, :1], (flat.shape[0], padded - batch))], axis=1)
         rows.extend(flat[i] for i in range(flat.shape[0]))
     step = _row_step(closed, shapes, dtypes, block)
-    if backend == "pallas":
-        out_rows = _pallas_rows(step, rows, int(length), block, padded, interpret, num_warps)
-    else:
-        out_rows, _ = _c_rows(step, rows, int(length), block, padded)
+    out_rows = _pallas_rows(step, rows, int(length), block, padded, interpret, num_warps)
     res, pos = [], 0
     for s, d in zip(shapes, dtypes):
         c = int(np.prod(s))
