@@ -228,10 +228,12 @@ def bench_mjx(batches, steps, log):
     return out
 
 
-def bench_fused(dtype_names, batches, steps, block, reps, log, ref_max_batch=None):
-    """The fused closed loop (:func:`fccbf_jax.sim.fused.monte_carlo_summary`: one Pallas kernel on a GPU,
-    generated C on a CPU) beside the same loop through ``jax.vmap`` (the previous implementation), both
-    reduced to the peak force and status on the fly; float32 checked against float64 on the same draws."""
+def bench_fused(dtype_names, batches, steps, block, reps, log, ref_max_batch=None, backend=None):
+    """The fused closed loop (:func:`fccbf_jax.sim.fused.monte_carlo_summary`: one generated CUDA kernel on a
+    GPU with nvcc, else one Pallas kernel; generated C on a CPU) beside the same loop through ``jax.vmap``
+    (the previous implementation), both reduced to the peak force and status on the fly; float32 checked
+    against float64 on the same draws. The first compile of the CUDA kernel includes its nvcc build (the
+    build is per dtype, not per batch, and cached)."""
     import jax.numpy as jnp
     import numpy as np
 
@@ -240,9 +242,12 @@ def bench_fused(dtype_names, batches, steps, block, reps, log, ref_max_batch=Non
     from fccbf_jax.sim.plant import AnalyticPlant
     from fccbf_jax.sim.rollout import loop_init, loop_step
 
+    from fccbf_jax.sim import fused_cuda
+
     cfg = fj.CONTROLLERS["fcscc_ndob"]
-    backend = "pallas" if jax.default_backend() == "gpu" else "c"
-    block = block or (128 if backend == "pallas" else C_BLOCK)
+    if backend is None:
+        backend = ("cuda" if fused_cuda.available() else "pallas") if jax.default_backend() == "gpu" else "c"
+    block = block or {"pallas": 128, "c": C_BLOCK, "cuda": fused_cuda.THREADS}[backend]
     out = {"steps": steps, "block": block, "backend": backend, "dtypes": {}}
     peaks = {}
     for dtype_name in dtype_names:
@@ -541,7 +546,8 @@ def to_markdown(r):
     fu = r.get("fused", {})
     if fu.get("dtypes"):
         mjx = {e["batch"]: e["steps_per_s"] for e in r.get("baseline_mjx", {}).get("batched", []) if "steps_per_s" in e}
-        how = "one Pallas kernel" if fu.get("backend", "pallas") == "pallas" else "generated C, OpenMP over blocks"
+        how = {"pallas": "one Pallas kernel", "cuda": "one generated CUDA kernel, a thread per example",
+               "c": "generated C, OpenMP over blocks"}[fu.get("backend", "pallas")]
         lines += ["", f"Fused batched rollout (fccbf_jax.sim.fused: {how}; block {fu['block']}, {fu['steps']} "
                   "steps, peak force and status reduced on the fly) beside the same loop through jax.vmap, and "
                   "the MJX plant of this run (float64):", "",
@@ -640,6 +646,8 @@ def main(argv=None):
                     help="batch sizes of the fused rollout (default: GPU 4096,65536,262144; CPU 1024,4096)")
     ap.add_argument("--fused-block", type=int, default=None,
                     help="examples per program (GPU, default 128) or per C block (CPU, default 8) of the fused rollouts")
+    ap.add_argument("--fused-backend", choices=("cuda", "pallas", "c"), default=None,
+                    help="backend of part fused (default: cuda on a GPU where nvcc is found, else pallas; c on a CPU)")
     ap.add_argument("--fused-ref-max-batch", type=int, default=None,
                     help="largest batch at which the vmap loop runs beside the kernel (default: every batch)")
     ap.add_argument("--fused-grad-batch", type=int, default=128,
@@ -704,7 +712,7 @@ def main(argv=None):
         f_batches = ([int(b) for b in args.fused_batches.split(",")] if args.fused_batches else
                      ([4096, 65536, 262144] if gpu else [1024, 4096]))
         r["fused"] = bench_fused(args.dtypes.split(","), f_batches, args.steps, args.fused_block, args.reps, log,
-                                 ref_max_batch=args.fused_ref_max_batch)
+                                 ref_max_batch=args.fused_ref_max_batch, backend=args.fused_backend)
         save()
     if "fused-grad" not in skip:
         if gpu:

@@ -820,7 +820,7 @@ def _signature(closed_jaxpr, name, arg_names, out_names) -> str:
     return f"int {name}({', '.join(_params(closed_jaxpr, arg_names, out_names))})"
 
 
-def c_module(functions, *, header_comment: str = "", split: int | None = None) -> str:
+def c_module(functions, *, header_comment: str = "", split: int | None = None, device: bool = False) -> str:
     """C99 source of several jaxprs: ``functions`` is a list of ``(closed_jaxpr, name, arg_names, out_names)``;
     each becomes ``int name(const T *arg0, ..., T *out0, ...)`` (returns 0).
 
@@ -835,9 +835,15 @@ def c_module(functions, *, header_comment: str = "", split: int | None = None) -
     ...)`` replace ``name`` (a compiler optimises tens of thousands of lines
     in one function superlinearly slowly: the batched body of
     :mod:`fccbf_jax.sim.fused`). One function per module in this form.
+
+    ``device``: CUDA C++ instead, every function, helper and constant
+    ``static __device__`` (the functions inlined), for a kernel that includes
+    the source (:mod:`fccbf_jax.sim.fused_cuda`); not with ``split``.
     """
     if split is not None and len(functions) != 1:
         raise CodegenError("split: one function per module")
+    if split is not None and device:
+        raise CodegenError("split: not for device code")
     em = _Emitter()
     bodies, docs = [], []
     for closed, name, arg_names, out_names in functions:
@@ -852,8 +858,10 @@ def c_module(functions, *, header_comment: str = "", split: int | None = None) -
             em.line(f"for (int i = 0; i < {max(int(np.prod(v.aval.shape)), 1)}; i++) {o}[i] = {r.at('i')};")
         decls, code, stack_bytes = _share_buffers(em.decls, em.code)
         if split is None:
-            bodies += ["", _signature(closed, name, arg_names, out_names) + " {", *decls, *code,
-                       "    return 0;", "}"]
+            sig = _signature(closed, name, arg_names, out_names)
+            if device:
+                sig = "static __device__ __forceinline__ " + sig.replace("*restrict ", "*__restrict__ ")
+            bodies += ["", sig + " {", *decls, *code, "    return 0;", "}"]
         else:
             bodies += _split_body(closed, name, arg_names, out_names, decls, code, int(split))
         docs.append(f" * int {name}(...): locals about {stack_bytes} bytes of stack\n"
@@ -869,12 +877,18 @@ def c_module(functions, *, header_comment: str = "", split: int | None = None) -
         "#include <math.h>",
         "#include <stdint.h>",
         "",
-        *sorted(em.helpers),
-        *em.consts,
+        *[_on_device(h) if device else h for h in sorted(em.helpers)],
+        *[_on_device(k) if device else k for k in em.consts],
         *bodies,
         "",
     ]
     return "\n".join(parts)
+
+
+def _on_device(text: str) -> str:
+    """A helper function or constant of :func:`c_module` as CUDA device code."""
+    return re.sub(r"^static (?=\w)", "static __device__ ", text.lstrip("\n"), flags=re.M).replace(
+        "restrict ", "__restrict__ ")
 
 
 def jaxpr_to_c(closed_jaxpr, name: str, arg_names, out_names, *, header_comment: str = "") -> str:

@@ -13,6 +13,11 @@ stacks resolved while tracing), and then
 * ``backend="pallas"`` (the default on a GPU): one ``pallas_call``; each
   program of the grid takes ``block`` examples and holds their carry in
   registers for the whole loop. Nothing leaves the kernel but the final carry.
+* ``backend="cuda"`` (the default on a CUDA GPU where ``nvcc`` is found):
+  the body through the C generator at a block of one, as one CUDA kernel
+  with a thread per example (:mod:`fccbf_jax.sim.fused_cuda`; ``block`` is
+  the threads per CUDA block). It compiles in seconds where Triton takes
+  minutes.
 * ``backend="c"`` (the default on a CPU): the lane-wise body through the C
   generator (:mod:`fccbf_jax.deploy.codegen`; one loop over the block per
   operation, which the compiler vectorises) in a driver that runs the blocks
@@ -104,15 +109,25 @@ def fused_scan(body: Callable, carry: Any, length: int, *, block: int | None = N
     carry lives in registers); ``body``: the per-example function, carry to
     carry of the same structure. What the body closes over must be concrete
     (NumPy or a concrete ``jax.Array``: it is folded in while tracing); pass
-    anything traced through the carry. ``block``: examples per program or C
-    block (a power of two; default 128 for Pallas, :data:`C_BLOCK` for C, less for a smaller batch). ``backend``:
-    ``"pallas"`` or ``"c"`` (default: Pallas on a GPU or with ``interpret``,
-    else C). Returns the final carry, batch-minor.
+    anything traced through the carry. ``block``: examples per program, C
+    block or CUDA block (a power of two; default 128 for Pallas and CUDA, :data:`C_BLOCK` for C, less for a
+    smaller batch). ``backend``: ``"cuda"``, ``"pallas"`` or ``"c"`` (default: CUDA on a GPU where nvcc
+    is found, else Pallas; Pallas with ``interpret``; C on a CPU). Returns the final carry, batch-minor.
     """
     if backend is None:
-        backend = "pallas" if jax.default_backend() == "gpu" or interpret else "c"
-    if backend not in ("pallas", "c"):
-        raise ValidationError(f"backend must be 'pallas' or 'c', got {backend!r}")
+        if interpret:
+            backend = "pallas"
+        elif jax.default_backend() == "gpu":
+            from . import fused_cuda
+
+            backend = "cuda" if fused_cuda.available() else "pallas"
+        else:
+            backend = "c"
+    if backend not in ("pallas", "c", "cuda"):
+        raise ValidationError(f"backend must be 'pallas', 'cuda' or 'c', got {backend!r}")
+    if backend == "cuda" and jax.default_backend() != "gpu":
+        raise ValidationError(f"backend='cuda' needs a CUDA GPU as JAX's default backend, not "
+                              f"{jax.default_backend()!r}")
     if int(length) < 1:
         raise ValidationError(f"length must be >= 1, got {length}")
     if backend == "c":   # the C loop without per-iteration inputs or outputs
@@ -141,6 +156,9 @@ def fused_scan(body: Callable, carry: Any, length: int, *, block: int | None = N
         if isinstance(c, jax.core.Tracer):
             raise ValidationError("body: closes over a traced value; pass it through the carry instead")
     closed = _dce(closed)
+    if backend == "cuda":
+        return jax.tree_util.tree_unflatten(tree, _cuda_scan(closed, leaves, shapes, dtypes, batch, int(length),
+                                                             block))
 
     # the operands: one (batch,) vector per scalar of the carry (booleans as int32)
     padded = -(-batch // block) * block
@@ -269,7 +287,7 @@ def fused_loop(body: Callable, carry: Any, xs: Any = None, length: int | None = 
         x_rows = [r for x in xl for r in jnp.moveaxis(pad(x.reshape(length, -1, batch)
                                                           .astype(_store_dtype(x.dtype))), 1, 0)]
         y_rows_dt = [_store_dtype(t.dtype) for t in y_types for _ in range(int(np.prod(t.shape)))]
-        step = _row_step(jx, [t.shape for t in c_types + x_types], [t.dtype for t in c_types + x_types], block,
+        step = _row_step(jx, [t.shape for t in c_types + x_types], [t.dtype for t in c_types + x_types], 1,
                          out_dtypes=[t.dtype for t in c_types + y_types])
         c_out, y_out = _c_rows(step, rows, length, block, padded, x_rows, y_rows_dt, rev)
         res_c, pos = [], 0
@@ -359,6 +377,37 @@ def fused_loop(body: Callable, carry: Any, xs: Any = None, length: int | None = 
 #: In a fused body every intermediate is lanes (a kernel has no room for large arrays, and Triton wants
 #: power-of-two blocks); only one larger than this many elements per example would be kept whole.
 _BODY_PACKED_SIZE = 1 << 16
+
+
+def _cuda_scan(closed, leaves, shapes, dtypes, batch, length, threads):
+    """:func:`fused_scan` as one CUDA kernel (:mod:`fccbf_jax.sim.fused_cuda`): the carry's scalars
+    grouped by dtype into ``(rows, batch)`` arrays, one thread per example, ``threads`` per CUDA block."""
+    from . import fused_cuda
+
+    rows = [r for x, d in zip(leaves, dtypes) for r in x.reshape(-1, batch).astype(_store_dtype(d))]
+    body, row_dts = _scalar_body(closed, shapes, dtypes)
+    groups = _groups(row_dts)
+    packed = [jnp.stack([rows[i] for i in idx]) for _, idx in groups]
+    out = fused_cuda.loop_call(body, row_dts, length, packed, threads=threads)
+    out_rows = [None] * len(rows)
+    for arr, (_, idx) in zip(out, groups):
+        for p, i in enumerate(idx):
+            out_rows[i] = arr[p]
+    res, pos = [], 0
+    for s, d in zip(shapes, dtypes):
+        c = int(np.prod(s))
+        part = jnp.stack(out_rows[pos:pos + c]) if c else jnp.zeros((0, batch), _store_dtype(d))
+        pos += c
+        res.append(part.reshape(s + (batch,)).astype(d))
+    return res
+
+
+def _scalar_body(closed, shapes, dtypes):
+    """The body's jaxpr at a block of one (``closed``: per example, ``shapes``/``dtypes`` its carry):
+    one ``(1,)`` row per scalar of the carry in and out; returns it and the rows' dtypes."""
+    row_dts = [_store_dtype(d) for s, d in zip(shapes, dtypes) for _ in range(int(np.prod(s)))]
+    step = _row_step(closed, shapes, dtypes, 1)
+    return jax.make_jaxpr(step)(*[jax.ShapeDtypeStruct((1,), d) for d in row_dts]), row_dts
 
 
 def _store_dtype(d):
@@ -481,64 +530,69 @@ class _CLoop:
 
 
 _C_CACHE: dict = {}
-_C_SPLIT = 400       # lines per generated function (compile time grows superlinearly with a function's size)
 _C_OPT = "-O2"
+# -fno-trapping-math lets the compiler turn the body's selects into branch-free code (it changes no result:
+# nothing here reads the floating-point exception flags); math stays IEEE, so the NaN checks hold
+_C_FLAGS = (_C_OPT, "-fno-math-errno", "-fno-trapping-math")
 
 
 def _c_library(step, c_dts, x_dts, y_dts, block):
-    """The step as a C body (``codegen.c_module``, split) in a driver
+    """The step (``step``: one example, a ``(1,)`` row per scalar) as scalar C (``codegen.c_module``, one
+    inlined function) in a driver
     ``int fccbf_fused_loop(n_blocks, length, padded, reverse, void **carry, void **xs, void **ys)``:
     ``carry[i]`` the ``(padded,)`` row of carry scalar ``i`` (updated in place), ``xs[g]`` and ``ys[g]``
-    the ``(length, n_blocks, rows, block)`` inputs and outputs of dtype group ``g`` (:func:`_groups`)."""
+    the ``(length, n_blocks, rows, block)`` inputs and outputs of dtype group ``g`` (:func:`_groups`).
+
+    Blocks run in parallel (OpenMP); within a block, each iteration runs the scalar body for each of its
+    ``block`` examples in turn (an ``omp simd`` loop, which a compiler may vectorise), so the body's
+    intermediates live in registers, not in memory."""
     from ..deploy import codegen
 
-    avals = [jax.ShapeDtypeStruct((block,), d) for d in c_dts + x_dts]
+    avals = [jax.ShapeDtypeStruct((1,), d) for d in c_dts + x_dts]
     closed = jax.make_jaxpr(step)(*avals)
     nc, nx, ny = len(c_dts), len(x_dts), len(y_dts)
     body = codegen.c_module([(closed, "fccbf_fused_body", [f"arg_in{i}" for i in range(nc + nx)],
                               [f"arg_out{i}" for i in range(nc + ny)])],
-                            header_comment="one iteration of a fused loop, every operation over a block",
-                            split=_C_SPLIT)
+                            header_comment="one iteration of a fused loop, one example")
+    body = body.replace("\nint fccbf_fused_body(",
+                        "\nstatic inline __attribute__((always_inline)) int fccbf_fused_body(", 1)
     ct = [codegen._ctype(d) for d in c_dts]
-    lines = ["", "#include <stdint.h>", "#include <stdlib.h>", "#include <string.h>",
+    lines = ["", "#include <stdint.h>", "#include <string.h>",
              "int fccbf_fused_loop(int64_t n_blocks, int64_t length, int64_t padded, int64_t reverse,",
              "                     void **carry, void **xs, void **ys) {",
-             "    int failed = 0;",
-             "#pragma omp parallel reduction(|:failed)",
-             "    {",
-             "    void *ctx = malloc((size_t)fccbf_fused_body_ctx_size());",
-             "    if (!ctx) failed = 1;",
-             "#pragma omp for schedule(static)",
-             "    for (int64_t b = 0; b < n_blocks; b++) {",
-             "        if (!ctx) continue;"]
+             "    (void)padded; (void)xs; (void)ys;",
+             "#pragma omp parallel for schedule(static)",
+             "    for (int64_t b = 0; b < n_blocks; b++) {"]
     for i, t in enumerate(ct):
-        lines += [f"        {t} x{i}[2][{block}];",
-                  f"        memcpy(x{i}[0], ({t} *)carry[{i}] + b * {block}, sizeof x{i}[0]);"]
+        lines += [f"        {t} x{i}[{block}];",
+                  f"        memcpy(x{i}, ({t} *)carry[{i}] + b * {block}, sizeof x{i});"]
     # the per-iteration rows of one dtype: one (length, n_blocks, rows, block) array (see _c_rows)
     x_at, y_at = [None] * nx, [None] * ny
     for g, (d, idx) in enumerate(_groups(x_dts)):
         for p, j in enumerate(idx):
-            x_at[j] = f"(const {codegen._ctype(d)} *)xs[{g}] + (step * {len(idx)} + {p}) * {block}"
+            x_at[j] = f"(const {codegen._ctype(d)} *)xs[{g}] + (step * {len(idx)} + {p}) * {block} + l"
     for g, (d, idx) in enumerate(_groups(y_dts)):
         for p, j in enumerate(idx):
-            y_at[j] = f"({codegen._ctype(d)} *)ys[{g}] + (step * {len(idx)} + {p}) * {block}"
-    args = ["ctx"] + [f"x{i}[k]" for i in range(nc)] + x_at + [f"x{i}[1 - k]" for i in range(nc)] + y_at
-    lines += ["        int k = 0;",
-              "        for (int64_t s = 0; s < length; s++) {",
-              "            int64_t t = reverse ? length - 1 - s : s;",
-              "            int64_t step = t * n_blocks + b;",
+            y_at[j] = f"({codegen._ctype(d)} *)ys[{g}] + (step * {len(idx)} + {p}) * {block} + l"
+    args = [f"&u{i}" for i in range(nc)] + x_at + [f"&w{i}" for i in range(nc)] + y_at
+    lines += ["        for (int64_t s = 0; s < length; s++) {",
+              "            const int64_t t = reverse ? length - 1 - s : s;",
+              "            const int64_t step = t * n_blocks + b;",
               "            (void)step;",
-              f"            failed |= fccbf_fused_body_with({', '.join(args)});",
-              "            k = 1 - k;",
+              "#pragma omp simd",
+              f"            for (int l = 0; l < {block}; l++) {{"]
+    lines += [f"                {t} u{i} = x{i}[l], w{i};" for i, t in enumerate(ct)]
+    lines += [f"                fccbf_fused_body({', '.join(args)});",
+              "                " + " ".join(f"x{i}[l] = w{i};" for i in range(nc)),
+              "            }",
               "        }"]
-    for i, t in enumerate(ct):
-        lines.append(f"        memcpy(({t} *)carry[{i}] + b * {block}, x{i}[k], sizeof x{i}[0]);")
-    lines += ["    }", "    free(ctx);", "    }", "    return failed;", "}", ""]
+    lines += [f"        memcpy(({t} *)carry[{i}] + b * {block}, x{i}, sizeof x{i});" for i, t in enumerate(ct)]
+    lines += ["    }", "    return 0;", "}", ""]
     source = body + "\n".join(lines)
     err = None
     for extra in (("-march=native", "-fopenmp"), ("-fopenmp",), ()):   # the best the compiler takes
         try:
-            lib = codegen.build_library(source, (_C_OPT, "-fno-math-errno", *extra), prefix="fused")
+            lib = codegen.build_library(source, (*_C_FLAGS, *extra), prefix="fused")
             break
         except codegen.CodegenError as exc:
             err = exc

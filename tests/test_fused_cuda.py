@@ -1,0 +1,116 @@
+"""The CUDA backend of the fused loop, on a machine without a GPU: the generated kernel run on the host
+(CUDA's qualifiers defined away, a loop over the threads) against the vmap loop, the full source through
+nvcc where there is one, and the errors. The GPU run itself is ``benchmarks/fused_smoke.py``."""
+
+import ctypes
+import shutil
+import subprocess
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fccbf_jax.deploy import codegen
+from fccbf_jax.sim import fused_cuda
+from fccbf_jax.sim.fused import _dce, _groups, _scalar_body, fused_scan
+from fccbf_jax.validation import ValidationError
+
+from test_lanes import _close, _pendulum
+
+# what a CUDA compiler provides, for the host: one thread at a time
+_HOST_PRELUDE = """
+#include <stdint.h>
+#define __global__
+#define __device__
+#define __forceinline__ inline
+#define __launch_bounds__(n)
+#define __restrict__ __restrict
+struct fccbf_dim { int64_t x; };
+static fccbf_dim blockIdx, blockDim, threadIdx;
+"""
+
+
+def _pendulum_carry(n):
+    q0 = jnp.stack([jnp.linspace(-2.0, 2.0, n), jnp.linspace(0.5, -0.5, n)])
+    return (q0, jnp.zeros_like(q0), jnp.zeros(n, bool), jnp.zeros(n, jnp.int32))
+
+
+def _program(body, carry):
+    leaves, tree = jax.tree_util.tree_flatten(carry)
+    shapes, dtypes = [x.shape[:-1] for x in leaves], [x.dtype for x in leaves]
+    flat = lambda *f: jax.tree_util.tree_leaves(body(jax.tree_util.tree_unflatten(tree, f)))  # noqa: E731
+    closed = _dce(jax.make_jaxpr(flat)(*[jax.ShapeDtypeStruct(s, d) for s, d in zip(shapes, dtypes)]))
+    jaxpr, row_dts = _scalar_body(closed, shapes, dtypes)
+    return jaxpr, row_dts, leaves, tree
+
+
+def test_generated_kernel_run_on_the_host_matches_the_vmap_loop(tmp_path):
+    cxx = shutil.which("g++") or shutil.which("c++")
+    if cxx is None:
+        pytest.skip("no C++ compiler")
+    n, steps, threads = 13, 300, 4           # 13 examples in CUDA blocks of 4: the last block is partly idle
+    carry = _pendulum_carry(n)
+    jaxpr, row_dts, leaves, tree = _program(_pendulum, carry)
+    groups = _groups(row_dts)
+    src = fused_cuda.kernel_source(jaxpr, row_dts, "k", threads)
+    ctypes_of = {np.dtype(np.float64): "double", np.dtype(np.int32): "int32_t"}
+    params = ", ".join(f"{ctypes_of[d]} *g{g}" for g, (d, _) in enumerate(groups))
+    args = ", ".join(f"g{g}" for g in range(len(groups)))
+    harness = (f'extern "C" void run(int64_t n, int64_t length, {params}) {{\n'
+               f"    blockDim.x = {threads};\n"
+               f"    for (int64_t b = 0; b < (n + {threads - 1}) / {threads} + 1; b++)   // one block too many\n"
+               f"        for (int64_t t = 0; t < {threads}; t++) {{\n"
+               f"            blockIdx.x = b; threadIdx.x = t; k_kernel(n, length, {args});\n"
+               "        }\n}\n")
+    (tmp_path / "k.cpp").write_text(_HOST_PRELUDE + src + harness)
+    res = subprocess.run([cxx, "-O1", "-std=c++17", "-shared", "-fPIC", "-o", str(tmp_path / "k.so"),
+                          str(tmp_path / "k.cpp")], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr[-3000:]
+    lib = ctypes.CDLL(str(tmp_path / "k.so"))
+    rows = [np.asarray(r) for x in leaves for r in np.asarray(x).reshape(-1, n).astype(
+        np.int32 if x.dtype == np.bool_ else x.dtype)]
+    arrays = [np.ascontiguousarray(np.stack([rows[i] for i in idx])) for _, idx in groups]
+    lib.run(ctypes.c_int64(n), ctypes.c_int64(steps), *[a.ctypes.data_as(ctypes.c_void_p) for a in arrays])
+    out_rows = [None] * len(rows)
+    for a, (_, idx) in zip(arrays, groups):
+        for p, i in enumerate(idx):
+            out_rows[i] = a[p]
+    got, pos = [], 0
+    for x in leaves:
+        c = int(np.prod(x.shape[:-1]))
+        got.append(np.stack(out_rows[pos:pos + c]).reshape(x.shape).astype(x.dtype))
+        pos += c
+    got = jax.tree_util.tree_unflatten(tree, got)
+    want = jax.vmap(lambda c: jax.lax.fori_loop(0, steps, lambda _, x: _pendulum(x), c),
+                    in_axes=-1, out_axes=-1)(carry)
+    assert np.any(np.asarray(got[2])) and not np.all(np.asarray(got[2]))
+    _close(got, want, tol=1e-12)
+
+
+def test_full_source_compiles_with_nvcc(tmp_path):
+    nvcc = fused_cuda.nvcc_path()
+    if nvcc is None:
+        pytest.skip("no nvcc")
+    jaxpr, row_dts, _, _ = _program(_pendulum, _pendulum_carry(4))
+    src = fused_cuda.kernel_source(jaxpr, row_dts, "k") + fused_cuda.handler_source(row_dts, "k")
+    (tmp_path / "k.cu").write_text(src)
+    res = subprocess.run([nvcc, "-c", "-arch=sm_80", "-std=c++17", "-Xcompiler", "-fPIC",
+                          f"-I{jax.ffi.include_dir()}", "-o", str(tmp_path / "k.o"), str(tmp_path / "k.cu")],
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr[-3000:]
+
+
+def test_device_code_and_errors():
+    jaxpr = jax.make_jaxpr(lambda x: (jnp.sin(x) * 2.0,))(jax.ShapeDtypeStruct((3,), jnp.float64))
+    src = codegen.c_module([(jaxpr, "f", ["x"], ["y"])], device=True)
+    assert "static __device__ __forceinline__ int f(const double *__restrict__ x" in src
+    assert " restrict " not in src and "*restrict " not in src
+    with pytest.raises(codegen.CodegenError, match="split"):
+        codegen.c_module([(jaxpr, "f", ["x"], ["y"])], device=True, split=100)
+    if jax.default_backend() != "gpu":
+        assert not fused_cuda.available()
+        with pytest.raises(ValidationError, match="backend='cuda' needs a CUDA GPU"):
+            fused_scan(_pendulum, _pendulum_carry(4), 3, backend="cuda")
+    with pytest.raises(ValidationError, match="backend must be"):
+        fused_scan(_pendulum, _pendulum_carry(4), 3, backend="metal")
