@@ -77,3 +77,15 @@ def test_static_options_are_checked():
         fj.ControllerConfig(metric="l1")
     with pytest.raises(ValueError, match="scenario"):
         fj.paper_scenario("lab")
+
+
+@pytest.mark.parametrize("fused", [False, True])
+def test_batch_rollout_refuses_bad_integrator_options_on_both_paths(sc, fused):
+    batch = fj.contact_batch(sc, jnp.array([300.0, 500.0]))
+    p, cfg = sc.params["fcscc_ndob"], fj.CONTROLLERS["fcscc_ndob"]
+    run = lambda **kw: fj.batch_rollout(sc.robot, p, batch, sc.q0, sc.qd0, config=cfg, steps=3,  # noqa: E731
+                                        dt=sc.dt, fused=fused, **kw)
+    with pytest.raises(fj.ValidationError, match="integrator must be one of"):
+        run(integrator="bogus")
+    with pytest.raises(fj.ValidationError, match="substeps must be >= 1"):
+        run(substeps=0)

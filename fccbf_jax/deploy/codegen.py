@@ -911,25 +911,34 @@ def _compiler() -> str:
     return cc
 
 
-def build_library(source: str, flags=("-O2",), *, build_dir=None, prefix: str = "generated") -> Path:
-    """``source`` compiled (C99, ``flags``) to a shared library, once: the library is kept in ``build_dir``
-    (default: a cache folder in the temporary directory) under a name keyed by the source's and the
-    flags' hash, so a second build of the same source is free. Raises :class:`CodegenError` with the
-    compiler's message if it fails."""
-    digest = hashlib.sha256((source + " ".join(flags)).encode()).hexdigest()[:16]
-    folder = Path(build_dir) if build_dir else Path(tempfile.gettempdir()) / "fccbf_jax_c"
-    folder.mkdir(parents=True, exist_ok=True)
-    lib = folder / f"{prefix}_{digest}.so"
+def cached_build(source: str, command, *, key: str, build_dir=None, folder: str = "fccbf_jax_c",
+                 prefix: str = "generated", suffix: str = ".c", error=None) -> Path:
+    """``source`` built to a shared library once: kept in ``build_dir`` (default: ``folder`` in the
+    temporary directory) under a name keyed by the hash of the source and ``key`` (the flags), so a
+    second build of the same source is free. ``command(src, out)`` is the compiler's argument list;
+    a failure raises ``error`` (default :class:`CodegenError`) with the compiler's message."""
+    digest = hashlib.sha256((source + key).encode()).hexdigest()[:16]
+    where = Path(build_dir) if build_dir else Path(tempfile.gettempdir()) / folder
+    where.mkdir(parents=True, exist_ok=True)
+    lib = where / f"{prefix}_{digest}.so"
     if not lib.exists():
-        src = folder / f"{prefix}_{digest}.c"
+        src = where / f"{prefix}_{digest}{suffix}"
         src.write_text(source)
         tmp = lib.with_suffix(f".{os.getpid()}.tmp")
-        cmd = [_compiler(), *flags, "-std=c99", "-fPIC", "-shared", "-o", str(tmp), str(src), "-lm"]
+        cmd = command(src, tmp)
         res = subprocess.run(cmd, capture_output=True, text=True)
         if res.returncode != 0:
-            raise CodegenError(f"compiling {src} failed ({' '.join(cmd)}):\n{res.stderr[-2000:]}")
+            raise (error or CodegenError)(f"compiling {src} failed ({' '.join(cmd)}):\n{res.stderr[-3000:]}")
         os.replace(tmp, lib)
     return lib
+
+
+def build_library(source: str, flags=("-O2",), *, build_dir=None, prefix: str = "generated") -> Path:
+    """``source`` compiled (C99, ``flags``) to a shared library, once (:func:`cached_build`, in
+    ``fccbf_jax_c``). Raises :class:`CodegenError` with the compiler's message if it fails."""
+    return cached_build(source, lambda src, out: [_compiler(), *flags, "-std=c99", "-fPIC", "-shared", "-o",
+                                                  str(out), str(src), "-lm"],
+                        key=" ".join(flags), build_dir=build_dir, prefix=prefix)
 
 
 class CFunction:

@@ -275,16 +275,13 @@ def _fused_batch_rollout(robot, params, batch, q0, qd0, *, config, steps, force_
                          integrator="euler", substeps=1, remat=False, schedule=None):
     from .fused import fused_loop
     from .plant import AnalyticPlant
-    from .rollout import INTEGRATORS, joint_arrays, loop_init, loop_step
+    from .rollout import check_integration, joint_arrays, loop_init, loop_step
     from ..validation import check_rollout_inputs
 
     del remat  # the fused reverse pass recomputes each sample from its carry anyway
     if schedule is not None:
         raise ValidationError("batch_rollout(fused=True) takes no schedule; use fused=False for scheduled gains")
-    if integrator not in INTEGRATORS:
-        raise ValidationError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
-    if int(substeps) < 1:
-        raise ValidationError(f"substeps must be >= 1, got {substeps}")
+    check_integration(integrator, substeps)
     if int(steps) < 1:
         raise ValidationError(f"steps must be >= 1, got steps={steps}")
     n = batch.size

@@ -29,8 +29,6 @@ import ctypes
 import hashlib
 import os
 import shutil
-import subprocess
-import tempfile
 from pathlib import Path
 
 import jax
@@ -69,12 +67,6 @@ def _arch() -> str:
     return f"sm_{major}{minor}"
 
 
-_CTYPE = {np.dtype(np.float64): "double", np.dtype(np.float32): "float", np.dtype(np.int32): "int32_t",
-          np.dtype(np.int64): "int64_t", np.dtype(np.uint32): "uint32_t", np.dtype(np.uint8): "uint8_t",
-          np.dtype(np.int8): "int8_t", np.dtype(np.int16): "int16_t", np.dtype(np.uint16): "uint16_t",
-          np.dtype(np.uint64): "uint64_t"}
-
-
 def kernel_source(body_closed, row_dtypes, name: str, threads: int = THREADS) -> str:
     """CUDA C++ of the loop's kernel ``{name}_kernel(n, length, g0, g1, ...)``: ``body_closed`` (one
     iteration, one scalar per row in and out, as ``(1,)`` arrays) through ``codegen.c_module(...,
@@ -88,9 +80,9 @@ def kernel_source(body_closed, row_dtypes, name: str, threads: int = THREADS) ->
                               [f"out_{i}" for i in range(nr)])],
                             header_comment="one iteration of a fused loop, one example", device=True)
     groups = _groups(row_dtypes)
-    ct = [_CTYPE[np.dtype(d)] for d in row_dtypes]
+    ct = [codegen._ctype(d) for d in row_dtypes]
     where = {r: (g, p) for g, (_, idx) in enumerate(groups) for p, r in enumerate(idx)}
-    params = ", ".join(f"{_CTYPE[np.dtype(d)]} *__restrict__ g{g}" for g, (d, _) in enumerate(groups))
+    params = ", ".join(f"{codegen._ctype(d)} *__restrict__ g{g}" for g, (d, _) in enumerate(groups))
     k = [f"extern \"C\" __global__ void __launch_bounds__({threads}) {name}_kernel(int64_t n, int64_t length, "
          f"{params}) {{",
          "    const int64_t i = (int64_t)blockIdx.x * blockDim.x + threadIdx.x;",
@@ -109,11 +101,12 @@ def handler_source(row_dtypes, name: str, threads: int = THREADS) -> str:
     """The XLA FFI handler ``name`` that launches ``{name}_kernel`` on XLA's stream: one ``(rows, n)``
     array per dtype group in and out (aliased; copied first where XLA did not alias them), attribute
     ``length``."""
+    from ..deploy import codegen
     from .fused import _groups
 
     groups = _groups(row_dtypes)
     ng = len(groups)
-    gtypes = [_CTYPE[np.dtype(d)] for d, _ in groups]
+    gtypes = [codegen._ctype(d) for d, _ in groups]
     rows_per = ", ".join(str(len(idx)) for _, idx in groups)
     h = ["#include <cuda_runtime.h>",
          "#include <string>",
@@ -169,19 +162,11 @@ def build(source: str, *, arch: str, flags=("-O3",), build_dir=None) -> Path:
                               "(or use backend='pallas')")
     cmd = [nvcc, *flags, f"-arch={arch}", "-std=c++17", "-shared", "-Xcompiler", "-fPIC",
            f"-I{jax.ffi.include_dir()}"]
-    digest = hashlib.sha256((source + " ".join(cmd)).encode()).hexdigest()[:16]
-    folder = Path(build_dir) if build_dir else Path(tempfile.gettempdir()) / "fccbf_jax_cuda"
-    folder.mkdir(parents=True, exist_ok=True)
-    lib = folder / f"fused_{digest}.so"
-    if not lib.exists():
-        src = folder / f"fused_{digest}.cu"
-        src.write_text(source)
-        tmp = lib.with_suffix(f".{os.getpid()}.tmp")
-        res = subprocess.run([*cmd, "-o", str(tmp), str(src)], capture_output=True, text=True)
-        if res.returncode != 0:
-            raise RuntimeError(f"nvcc failed on {src} ({' '.join(cmd)}):\n{res.stderr[-3000:]}")
-        os.replace(tmp, lib)
-    return lib
+    from ..deploy.codegen import cached_build
+
+    return cached_build(source, lambda src, out: [*cmd, "-o", str(out), str(src)], key=" ".join(cmd),
+                        build_dir=build_dir, folder="fccbf_jax_cuda", prefix="fused", suffix=".cu",
+                        error=RuntimeError)
 
 
 def loop_call(body_closed, row_dtypes, length: int, groups_in, *, threads: int = THREADS, flags=("-O3",)):

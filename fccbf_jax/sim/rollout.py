@@ -85,6 +85,14 @@ class Trajectory(NamedTuple):
     status: jax.Array  # (T,) int32 status bits
 
 
+def check_integration(integrator: str, substeps: int) -> None:
+    """The integrator options of :func:`rollout` (and of ``batch_rollout``'s fused path), by name."""
+    if integrator not in INTEGRATORS:
+        raise ValidationError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
+    if int(substeps) < 1:
+        raise ValidationError(f"substeps must be >= 1, got {substeps}")
+
+
 def rollout(
     robot,
     params: ControllerParams,
@@ -122,10 +130,7 @@ def rollout(
     schedule's samples are checked in ``jit`` by the ``INADMISSIBLE_PARAMS``
     bit).
     """
-    if integrator not in INTEGRATORS:
-        raise ValidationError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
-    if int(substeps) < 1:
-        raise ValidationError(f"substeps must be >= 1, got {substeps}")
+    check_integration(integrator, substeps)
     q0, qd0 = joint_arrays(q0, qd0)
     check_rollout_inputs(robot, params, belief, plant, reference, q0, qd0, dt, config)
     # one dtype for the loop's state: the state's and the parameters' promoted together
