@@ -243,10 +243,10 @@ def bench_fused(dtype_names, batches, steps, block, reps, log, ref_max_batch=Non
     from fccbf_jax.sim.rollout import loop_init, loop_step
 
     from fccbf_jax.sim import fused_cuda
+    from fccbf_jax.sim.fused import default_backend
 
     cfg = fj.CONTROLLERS["fcscc_ndob"]
-    if backend is None:
-        backend = ("cuda" if fused_cuda.available() else "pallas") if jax.default_backend() == "gpu" else "c"
+    backend = backend or default_backend()
     block = block or {"pallas": 128, "c": C_BLOCK, "cuda": fused_cuda.THREADS}[backend]
     out = {"steps": steps, "block": block, "backend": backend, "dtypes": {}}
     peaks = {}

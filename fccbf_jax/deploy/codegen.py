@@ -820,7 +820,8 @@ def _signature(closed_jaxpr, name, arg_names, out_names) -> str:
     return f"int {name}({', '.join(_params(closed_jaxpr, arg_names, out_names))})"
 
 
-def c_module(functions, *, header_comment: str = "", split: int | None = None, device: bool = False) -> str:
+def c_module(functions, *, header_comment: str = "", split: int | None = None, inline: bool = False,
+             device: bool = False) -> str:
     """C99 source of several jaxprs: ``functions`` is a list of ``(closed_jaxpr, name, arg_names, out_names)``;
     each becomes ``int name(const T *arg0, ..., T *out0, ...)`` (returns 0).
 
@@ -836,14 +837,16 @@ def c_module(functions, *, header_comment: str = "", split: int | None = None, d
     in one function superlinearly slowly: the batched body of
     :mod:`fccbf_jax.sim.fused`). One function per module in this form.
 
+    ``inline``: each function ``static inline`` and always inlined, for a
+    driver in the same source (:mod:`fccbf_jax.sim.fused`); not with ``split``.
     ``device``: CUDA C++ instead, every function, helper and constant
     ``static __device__`` (the functions inlined), for a kernel that includes
     the source (:mod:`fccbf_jax.sim.fused_cuda`); not with ``split``.
     """
     if split is not None and len(functions) != 1:
         raise CodegenError("split: one function per module")
-    if split is not None and device:
-        raise CodegenError("split: not for device code")
+    if split is not None and (device or inline):
+        raise CodegenError("split: not for inlined or device code")
     em = _Emitter()
     bodies, docs = [], []
     for closed, name, arg_names, out_names in functions:
@@ -861,6 +864,8 @@ def c_module(functions, *, header_comment: str = "", split: int | None = None, d
             sig = _signature(closed, name, arg_names, out_names)
             if device:
                 sig = "static __device__ __forceinline__ " + sig.replace("*restrict ", "*__restrict__ ")
+            elif inline:
+                sig = "static inline __attribute__((always_inline)) " + sig
             bodies += ["", sig + " {", *decls, *code, "    return 0;", "}"]
         else:
             bodies += _split_body(closed, name, arg_names, out_names, decls, code, int(split))

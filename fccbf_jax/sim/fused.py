@@ -10,7 +10,7 @@ whole batch. The body's jaxpr is evaluated lane-wise (:mod:`fccbf_jax.lanes`:
 every scalar of the model one vector over a block of examples, the slices and
 stacks resolved while tracing), and then
 
-* ``backend="pallas"`` (the default on a GPU): one ``pallas_call``; each
+* ``backend="pallas"`` (the default on a GPU without ``nvcc``): one ``pallas_call``; each
   program of the grid takes ``block`` examples and holds their carry in
   registers for the whole loop. Nothing leaves the kernel but the final carry.
 * ``backend="cuda"`` (the default on a CUDA GPU where ``nvcc`` is found):
@@ -18,11 +18,13 @@ stacks resolved while tracing), and then
   with a thread per example (:mod:`fccbf_jax.sim.fused_cuda`; ``block`` is
   the threads per CUDA block). It compiles in seconds where Triton takes
   minutes.
-* ``backend="c"`` (the default on a CPU): the lane-wise body through the C
-  generator (:mod:`fccbf_jax.deploy.codegen`; one loop over the block per
-  operation, which the compiler vectorises) in a driver that runs the blocks
-  in parallel (OpenMP), called through ``jax.pure_callback``. The library is
-  built once (about 30 s for the closed loop at block 8) and cached by its source's hash.
+* ``backend="c"`` (the default on a CPU): the same scalar C (the body at a
+  block of one, through :mod:`fccbf_jax.deploy.codegen`, inlined) in a
+  driver that runs blocks of examples in parallel (OpenMP) and, per
+  iteration, the body for each example of a block in turn, so its
+  intermediates stay in registers; called through ``jax.pure_callback``.
+  The library is built once (about 10 s for the closed loop) and cached by
+  its source's hash.
 
 One source of truth: ``body`` is the library's own per-example code
 (:func:`~fccbf_jax.sim.rollout.loop_step`); :func:`monte_carlo_summary` is
@@ -100,6 +102,16 @@ def _kernel_rewrites():
     return {"is_finite": is_finite, "integer_pow": integer_pow, "square": square}
 
 
+def default_backend() -> str:
+    """The backend :func:`fused_scan` picks here: ``"cuda"`` on a CUDA GPU where ``nvcc`` is found,
+    ``"pallas"`` on another GPU, ``"c"`` on a CPU."""
+    if jax.default_backend() != "gpu":
+        return "c"
+    from . import fused_cuda
+
+    return "cuda" if fused_cuda.available() else "pallas"
+
+
 def fused_scan(body: Callable, carry: Any, length: int, *, block: int | None = None, backend: str | None = None,
                interpret: bool = False, num_warps: int | None = None) -> Any:
     """``length`` iterations of ``carry = body(carry)`` for a batch, fused (module docstring).
@@ -115,14 +127,7 @@ def fused_scan(body: Callable, carry: Any, length: int, *, block: int | None = N
     is found, else Pallas; Pallas with ``interpret``; C on a CPU). Returns the final carry, batch-minor.
     """
     if backend is None:
-        if interpret:
-            backend = "pallas"
-        elif jax.default_backend() == "gpu":
-            from . import fused_cuda
-
-            backend = "cuda" if fused_cuda.available() else "pallas"
-        else:
-            backend = "c"
+        backend = "pallas" if interpret else default_backend()
     if backend not in ("pallas", "c", "cuda"):
         raise ValidationError(f"backend must be 'pallas', 'cuda' or 'c', got {backend!r}")
     if backend == "cuda" and jax.default_backend() != "gpu":
@@ -170,13 +175,7 @@ def fused_scan(body: Callable, carry: Any, length: int, *, block: int | None = N
         rows.extend(flat[i] for i in range(flat.shape[0]))
     step = _row_step(closed, shapes, dtypes, block)
     out_rows = _pallas_rows(step, rows, int(length), block, padded, interpret, num_warps)
-    res, pos = [], 0
-    for s, d in zip(shapes, dtypes):
-        c = int(np.prod(s))
-        block_rows = jnp.stack(out_rows[pos:pos + c]) if c else jnp.zeros((0, padded), _store_dtype(d))
-        pos += c
-        res.append(block_rows[:, :batch].reshape(s + (batch,)).astype(d))
-    return jax.tree_util.tree_unflatten(tree, res)
+    return jax.tree_util.tree_unflatten(tree, _leaves_of_rows(out_rows, shapes, dtypes, batch))
 
 
 def _c_block(batch):
@@ -290,12 +289,7 @@ def fused_loop(body: Callable, carry: Any, xs: Any = None, length: int | None = 
         step = _row_step(jx, [t.shape for t in c_types + x_types], [t.dtype for t in c_types + x_types], 1,
                          out_dtypes=[t.dtype for t in c_types + y_types])
         c_out, y_out = _c_rows(step, rows, length, block, padded, x_rows, y_rows_dt, rev)
-        res_c, pos = [], 0
-        for t in c_types:
-            n = int(np.prod(t.shape))
-            part = jnp.stack(c_out[pos:pos + n]) if n else jnp.zeros((0, padded), _store_dtype(t.dtype))
-            res_c.append(part[:, :batch].reshape(t.shape + (batch,)).astype(t.dtype))
-            pos += n
+        res_c = _leaves_of_rows(c_out, [t.shape for t in c_types], [t.dtype for t in c_types], batch)
         res_y, pos = [], 0
         for t in y_types:
             n = int(np.prod(t.shape))
@@ -393,12 +387,18 @@ def _cuda_scan(closed, leaves, shapes, dtypes, batch, length, threads):
     for arr, (_, idx) in zip(out, groups):
         for p, i in enumerate(idx):
             out_rows[i] = arr[p]
+    return _leaves_of_rows(out_rows, shapes, dtypes, batch)
+
+
+def _leaves_of_rows(rows, shapes, dtypes, batch):
+    """The carry's leaves ``shape + (batch,)`` back from one row per scalar (rows possibly padded past
+    ``batch``), in their own dtypes."""
     res, pos = [], 0
     for s, d in zip(shapes, dtypes):
         c = int(np.prod(s))
-        part = jnp.stack(out_rows[pos:pos + c]) if c else jnp.zeros((0, batch), _store_dtype(d))
+        part = jnp.stack(rows[pos:pos + c])[:, :batch] if c else jnp.zeros((0, batch), _store_dtype(d))
         pos += c
-        res.append(part.reshape(s + (batch,)).astype(d))
+        res.append(part.reshape(tuple(s) + (batch,)).astype(d))
     return res
 
 
@@ -530,10 +530,9 @@ class _CLoop:
 
 
 _C_CACHE: dict = {}
-_C_OPT = "-O2"
 # -fno-trapping-math lets the compiler turn the body's selects into branch-free code (it changes no result:
 # nothing here reads the floating-point exception flags); math stays IEEE, so the NaN checks hold
-_C_FLAGS = (_C_OPT, "-fno-math-errno", "-fno-trapping-math")
+_C_FLAGS = ("-O2", "-fno-math-errno", "-fno-trapping-math")
 
 
 def _c_library(step, c_dts, x_dts, y_dts, block):
@@ -553,9 +552,7 @@ def _c_library(step, c_dts, x_dts, y_dts, block):
     nc, nx, ny = len(c_dts), len(x_dts), len(y_dts)
     body = codegen.c_module([(closed, "fccbf_fused_body", [f"arg_in{i}" for i in range(nc + nx)],
                               [f"arg_out{i}" for i in range(nc + ny)])],
-                            header_comment="one iteration of a fused loop, one example")
-    body = body.replace("\nint fccbf_fused_body(",
-                        "\nstatic inline __attribute__((always_inline)) int fccbf_fused_body(", 1)
+                            header_comment="one iteration of a fused loop, one example", inline=True)
     ct = [codegen._ctype(d) for d in c_dts]
     lines = ["", "#include <stdint.h>", "#include <string.h>",
              "int fccbf_fused_loop(int64_t n_blocks, int64_t length, int64_t padded, int64_t reverse,",

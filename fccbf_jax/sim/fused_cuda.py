@@ -39,8 +39,7 @@ from ..validation import ValidationError
 #: threads per CUDA block (examples per block)
 THREADS = 128
 
-_REGISTERED: dict[str, Path] = {}    # FFI target name -> its library (kept loaded)
-_LIBS: list = []
+_REGISTERED: dict[str, ctypes.CDLL] = {}    # FFI target name -> its library (kept loaded)
 
 
 def nvcc_path() -> str | None:
@@ -181,9 +180,8 @@ def loop_call(body_closed, row_dtypes, length: int, groups_in, *, threads: int =
     if name not in _REGISTERED:
         path = build(src, arch=_arch(), flags=flags)
         lib = ctypes.cdll.LoadLibrary(str(path))
-        _LIBS.append(lib)
         jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, name)), platform="CUDA")
-        _REGISTERED[name] = path
+        _REGISTERED[name] = lib
     call = jax.ffi.ffi_call(name, [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in groups_in],
                             input_output_aliases={g: g for g in range(len(groups_in))})
     return call(*groups_in, length=np.int64(length))
