@@ -242,6 +242,7 @@ def bench_fused(dtype_names, batches, steps, block, reps, log, ref_max_batch=Non
     from fccbf_jax.sim.plant import AnalyticPlant
     from fccbf_jax.sim.rollout import loop_init, loop_step
 
+    from fccbf_jax.sim import fused as fused_mod
     from fccbf_jax.sim import fused_cuda
     from fccbf_jax.sim.fused import default_backend
 
@@ -284,6 +285,19 @@ def bench_fused(dtype_names, batches, steps, block, reps, log, ref_max_batch=Non
             div = (np.asarray(got.status) & fj.NONFINITE) != 0
             peaks.setdefault(b, {})[dtype_name] = (peak, div)
             entry.update(seconds=sec, steps_per_s=b * steps / sec, divergent_runs=int(div.sum()))
+            if backend == "c" and fused_mod.C_LANES > 1:   # the scalar C body beside the vector one
+                lanes, fused_mod.C_LANES = fused_mod.C_LANES, 0
+                try:
+                    scalar = jax.jit(lambda ks: monte_carlo_summary(make_loop, ks, steps, fused=True, block=block,
+                                                                    backend="c")).lower(ks).compile()
+                finally:
+                    fused_mod.C_LANES = lanes
+                s_got = jax.block_until_ready(scalar(ks))
+                s_sec = _median_time(lambda: scalar(ks), reps)
+                entry.update(lanes=lanes, libmvec=fused_mod.C_LIBMVEC, scalar_c_steps_per_s=b * steps / s_sec,
+                             over_scalar_c=s_sec / sec,
+                             identical_to_scalar_c=all(np.array_equal(np.asarray(u), np.asarray(v))
+                                                       for u, v in zip(got, s_got)))
             if ref_max_batch is None or b <= ref_max_batch:
                 try:
                     want = jax.block_until_ready(ref(ks))
@@ -298,7 +312,11 @@ def bench_fused(dtype_names, batches, steps, block, reps, log, ref_max_batch=Non
                     entry["vmap_error"] = type(exc).__name__ + ": " + str(exc)[:200]
             res["batched"].append(entry)
             log(f"[fused {dtype_name}] batch {b:6d}: {entry['steps_per_s']:.3g} steps/s ({sec:.3f} s, compile "
-                f"{entry['compile_s']:.1f} s)" + (f"; vmap {entry['vmap_steps_per_s']:.3g} steps/s, "
+                f"{entry['compile_s']:.1f} s)" + (f"; scalar C {entry['scalar_c_steps_per_s']:.3g} steps/s, "
+                                                  f"{entry['over_scalar_c']:.2f}x, identical "
+                                                  f"{entry['identical_to_scalar_c']} (libmvec {entry['libmvec']})"
+                                                  if "scalar_c_steps_per_s" in entry else "")
+                + (f"; vmap {entry['vmap_steps_per_s']:.3g} steps/s, "
                                                   f"{entry['over_vmap']:.1f}x; peak diff "
                                                   f"{entry['max_peak_diff_vs_vmap_N']:.2e} N"
                                                   if "vmap_steps_per_s" in entry else ""))
@@ -333,6 +351,7 @@ def bench_fused_grad(dtype_name, batch, steps, block, reps, log):
     import numpy as np
 
     import fccbf_jax as fj
+    from fccbf_jax.sim import fused as fused_mod
     from fccbf_jax.sim.fused import C_BLOCK
 
     dtype = getattr(jnp, dtype_name)
@@ -352,17 +371,25 @@ def bench_fused_grad(dtype_name, batch, steps, block, reps, log):
         f = tr.force_normal
         return jnp.mean(jnp.maximum(f - f_max, 0.0) ** 2) + jnp.mean(jnp.where(late, (f - f_d) ** 2, 0.0))
 
-    out = {"dtype": dtype_name, "batch": batch, "steps": steps, "block": block or C_BLOCK, "singular_damping": 0.05}
+    out = {"dtype": dtype_name, "batch": batch, "steps": steps, "block": block or C_BLOCK, "singular_damping": 0.05,
+           "lanes": fused_mod.C_LANES, "libmvec": fused_mod.C_LIBMVEC}
     grads = {}
-    for name, fused in (("vmap", False), ("fused", True)):
+    lanes = fused_mod.C_LANES
+    # the scalar C body (one example per call) beside the vector one, as the previous implementation
+    runs = (("vmap", False, lanes), ("fused", True, lanes)) + ((("fused_scalar", True, 0),) if lanes > 1 else ())
+    for name, fused, run_lanes in runs:
         fwd = jax.jit(lambda p, fused=fused: loss(p, fused))
         vg = jax.jit(jax.value_and_grad(lambda p, fused=fused: loss(p, fused)))
-        t = time.perf_counter()
-        jax.block_until_ready(fwd(params))
-        first_fwd = time.perf_counter() - t
-        t = time.perf_counter()
-        grads[name] = jax.block_until_ready(vg(params))
-        first_vg = time.perf_counter() - t
+        fused_mod.C_LANES = run_lanes     # read while tracing: the first calls below build with it
+        try:
+            t = time.perf_counter()
+            jax.block_until_ready(fwd(params))
+            first_fwd = time.perf_counter() - t
+            t = time.perf_counter()
+            grads[name] = jax.block_until_ready(vg(params))
+            first_vg = time.perf_counter() - t
+        finally:
+            fused_mod.C_LANES = lanes
         t_fwd, t_vg = _median_time(lambda: fwd(params), reps), _median_time(lambda: vg(params), reps)
         out[name] = {"forward_s": t_fwd, "value_and_grad_s": t_vg, "ratio": t_vg / t_fwd,
                      "first_forward_s": first_fwd, "first_value_and_grad_s": first_vg,
@@ -378,6 +405,12 @@ def bench_fused_grad(dtype_name, batch, steps, block, reps, log):
     log(f"[fused-grad {dtype_name}] fused value_and_grad = {out['fused_vg_over_vmap_forward']:.2f}x the vmap "
         f"forward, {out['fused_vg_speedup_over_vmap_vg']:.1f}x faster than vmap value_and_grad; largest relative "
         f"gradient difference {out['max_rel_grad_diff']:.2e}")
+    if "fused_scalar" in out:
+        out["fused_over_scalar_vg"] = out["fused_scalar"]["value_and_grad_s"] / out["fused"]["value_and_grad_s"]
+        out["identical_to_scalar_c"] = all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(
+            jax.tree_util.tree_leaves(grads["fused"]), jax.tree_util.tree_leaves(grads["fused_scalar"])))
+        log(f"[fused-grad {dtype_name}] vector C body: value_and_grad {out['fused_over_scalar_vg']:.2f}x faster than "
+            f"the scalar C body; value and gradient identical: {out['identical_to_scalar_c']}")
     return out
 
 
@@ -565,6 +598,15 @@ def to_markdown(r):
                 lines.append(f"| {dn} | {e['batch']} | {e['steps_per_s']:.3g} | {vm} | {ov} | {om} | "
                              f"{'-' if dd is None else f'{dd:.2e}'} | {e['compile_s']:.1f} |")
         for dn, d in fu["dtypes"].items():
+            for e in d["batched"]:
+                if "scalar_c_steps_per_s" in e:
+                    lines.append(f"\nC body in vectors of {e['lanes']} examples ({dn}, batch {e['batch']}): "
+                                 f"{e['steps_per_s']:.3g} steps/s against {e['scalar_c_steps_per_s']:.3g} for the "
+                                 f"scalar C body, one example per call, in this run ({e['over_scalar_c']:.2f}x); "
+                                 f"results identical: {e['identical_to_scalar_c']}"
+                                 + (" (glibc's vector math, libmvec, within a few ulp of libm)."
+                                    if e.get("libmvec") else " (libm lane by lane)."))
+        for dn, d in fu["dtypes"].items():
             if "single" in d:
                 e = d["single"]
                 lines.append(f"\nSingle rollout ({dn}), generated C with a block of one: {e['steps_per_s']:.3g} steps/s "
@@ -581,13 +623,22 @@ def to_markdown(r):
                   f"{fg['block']}) beside jax.vmap:", "",
                   "| path | forward (s) | value_and_grad (s) | value_and_grad / forward | first calls, compiling (s) |",
                   "|---|---|---|---|---|"]
-        for name in ("vmap", "fused"):
+        for name in ("vmap", "fused", "fused_scalar"):
+            if name not in fg:
+                continue
             e = fg[name]
             lines.append(f"| {name} | {e['forward_s']:.3f} | {e['value_and_grad_s']:.3f} | {e['ratio']:.2f} | "
                          f"{e['first_forward_s']:.1f} + {e['first_value_and_grad_s']:.1f} |")
         lines.append(f"\nFused value_and_grad / vmap forward: {fg['fused_vg_over_vmap_forward']:.2f}; "
                      f"{fg['fused_vg_speedup_over_vmap_vg']:.1f}x faster than vmap's value_and_grad; largest "
                      f"relative gradient difference {fg['max_rel_grad_diff']:.2e}.")
+        if "fused_over_scalar_vg" in fg:
+            lines.append(f"\nfused: the C body in vectors of {fg['lanes']} examples; fused_scalar: the scalar C body, "
+                         f"one example per call (the previous implementation), in this run: value_and_grad "
+                         f"{fg['fused_over_scalar_vg']:.2f}x faster, value and gradient identical: "
+                         f"{fg['identical_to_scalar_c']}"
+                         + (" (glibc's vector math, libmvec, within a few ulp of libm)." if fg.get("libmvec")
+                            else " (libm lane by lane)."))
     arms = r.get("arms", {})
     if arms:
         lines += ["", "Arms, single NDOB-FCSCC rollout (float64, sec. V-like task), analytic plant beside MJX compiled "

@@ -229,6 +229,26 @@ def test_fused_loop_values_and_gradients_match_lax_scan(reverse):
     _close(grads(fused, (0,), 0), grads(ref, (0,), 0), tol=1e-11)
 
 
+def test_fused_loop_through_pure_callback_equals_the_ffi_call(monkeypatch):
+    from fccbf_jax.sim import fused, fused_c_ffi
+
+    if not fused_c_ffi.available():
+        pytest.skip(f"the FFI handler does not build here: {fused_c_ffi.why_not()}")
+    carry, xs = _driven_case(n=6, length=20)
+
+    def value_and_grad(c, x):
+        def loss(q0, gain):
+            return _loop_loss(lambda a, b: fused_loop(_driven, a, b, block=4), (q0, c[1], gain, c[3], c[4]), x)
+        return jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))(c[0], c[2])
+
+    got = {}
+    for ffi in (True, False):
+        monkeypatch.setattr(fused, "C_FFI", ffi)
+        got[ffi] = value_and_grad(carry, xs)
+    for a, b in zip(jax.tree_util.tree_leaves(got[True]), jax.tree_util.tree_leaves(got[False]), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_fused_loop_gradient_matches_finite_differences():
     carry, xs = _driven_case(n=3, length=25)
 

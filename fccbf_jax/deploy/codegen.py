@@ -938,12 +938,13 @@ def cached_build(source: str, command, *, key: str, build_dir=None, folder: str 
     return lib
 
 
-def build_library(source: str, flags=("-O2",), *, build_dir=None, prefix: str = "generated") -> Path:
-    """``source`` compiled (C99, ``flags``) to a shared library, once (:func:`cached_build`, in
-    ``fccbf_jax_c``). Raises :class:`CodegenError` with the compiler's message if it fails."""
+def build_library(source: str, flags=("-O2",), *, build_dir=None, prefix: str = "generated", libs=()) -> Path:
+    """``source`` compiled (C99, ``flags``) to a shared library linked with ``libs`` (``-lname``) and libm,
+    once (:func:`cached_build`, in ``fccbf_jax_c``). Raises :class:`CodegenError` with the compiler's
+    message if it fails."""
     return cached_build(source, lambda src, out: [_compiler(), *flags, "-std=c99", "-fPIC", "-shared", "-o",
-                                                  str(out), str(src), "-lm"],
-                        key=" ".join(flags), build_dir=build_dir, prefix=prefix)
+                                                  str(out), str(src), *libs, "-lm"],
+                        key=" ".join((*flags, *libs)), build_dir=build_dir, prefix=prefix)
 
 
 class CFunction:

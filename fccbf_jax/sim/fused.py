@@ -18,13 +18,17 @@ stacks resolved while tracing), and then
   with a thread per example (:mod:`fccbf_jax.sim.fused_cuda`; ``block`` is
   the threads per CUDA block). It compiles in seconds where Triton takes
   minutes.
-* ``backend="c"`` (the default on a CPU): the same scalar C (the body at a
-  block of one, through :mod:`fccbf_jax.deploy.codegen`, inlined) in a
-  driver that runs blocks of examples in parallel (OpenMP) and, per
-  iteration, the body for each example of a block in turn, so its
-  intermediates stay in registers; called through ``jax.pure_callback``.
-  The library is built once (about 10 s for the closed loop) and cached by
-  its source's hash.
+* ``backend="c"`` (the default on a CPU): the body at a block of one as C
+  in GCC's vector extensions (:mod:`fccbf_jax.deploy.vector_c`: every value
+  one vector of :data:`C_LANES` examples, glibc's vector math for ``sin``
+  and its kind, :data:`C_LIBMVEC`), in a driver that runs blocks of
+  examples in parallel (OpenMP) and, per iteration, the body on the block's
+  examples a vector at a time, so its intermediates stay in registers;
+  called through ``jax.pure_callback``. Where the vector form does not
+  apply (a block smaller than a vector, an operation it lacks, a compiler
+  without vector types) the scalar C of :mod:`fccbf_jax.deploy.codegen`
+  runs the body one example at a time. The library is built once (about
+  10 s for the closed loop) and cached by its source's hash.
 
 One source of truth: ``body`` is the library's own per-example code
 (:func:`~fccbf_jax.sim.rollout.loop_step`); :func:`monte_carlo_summary` is
@@ -47,6 +51,7 @@ are forward only.
 from __future__ import annotations
 
 import ctypes
+import os
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -56,15 +61,15 @@ from jax import lax
 from jax.custom_derivatives import SymbolicZero
 
 from .. import lanes as _lanes
+from . import fused_c_ffi
 from ..validation import ValidationError
 
 __all__ = ["fused_scan", "fused_loop", "monte_carlo_summary", "RolloutSummary"]
 
 
-#: Examples per C block. Eight float64 lanes are one AVX-512 vector: each operation of the body is then
-#: about one instruction and a block's intermediates stay in L2. Measured on the 2-core Xeon (float64,
-#: 3000 steps, ``python -m benchmarks --only fused``): the Monte Carlo loop at batch 4096 ran 9.9e5 steps/s
-#: with 8 against 6.6e5 with 64 (README).
+#: Examples per C block: the unit of the OpenMP loop and of the per-step rows' layout; the body runs on
+#: it :data:`C_LANES` examples at a time (two vectors of four). Measured with an earlier C (every operation
+#: a loop over the block) on the 2-core Xeon, float64, batch 4096: 9.9e5 steps/s at 8 against 6.6e5 at 64.
 C_BLOCK = 8
 
 
@@ -218,8 +223,8 @@ def fused_loop(body: Callable, carry: Any, xs: Any = None, length: int | None = 
     one iteration at a time: a C loop over the iterations forwards, one
     backwards; its memory is the changing carry times ``length`` times the
     batch (what a plain ``jax.checkpoint`` of the step stores). Each of the
-    three loops is built once (about a minute or more for the closed loop)
-    and cached.
+    three loops is built once (for the closed loop on a 2-core VM, about
+    10 s for the forward and 50 s for the other two) and cached.
     """
     c_leaves, c_tree = jax.tree_util.tree_flatten(carry)
     c_leaves = [jnp.asarray(x) for x in c_leaves]
@@ -270,11 +275,15 @@ def fused_loop(body: Callable, carry: Any, xs: Any = None, length: int | None = 
     x_float = [_is_float(e) for e in x_ex]
     y_float = [_is_float(e) for e in y_ex]
 
-    def run(body_flat, cl, xl, y_types, rev):
-        """A C loop of ``body_flat(*carry_leaves, *x_leaves) -> carry_leaves + y_leaves`` (per example)."""
+    def run(body_flat, cl, xl, y_types, rev, pre=None):
+        """A C loop of ``body_flat(*carry_leaves, *x_leaves) -> carry_leaves + y_leaves`` (per example).
+        ``pre``: ``(arrays, rows, types)``, the first x leaves (``types``: per example) as rows of another
+        loop's packed outputs (``_c_rows``' ``x_pre``). Returns the carry and y leaves, and the y rows
+        as packed with their places (``_layout``)."""
         cl = [jnp.asarray(x) for x in cl]
+        pre_arrays, pre_rows, pre_types = pre if pre is not None else ([], [], [])
         c_types = [jax.ShapeDtypeStruct(x.shape[:-1], x.dtype) for x in cl]
-        x_types = [jax.ShapeDtypeStruct(x.shape[1:-1], x.dtype) for x in xl]
+        x_types = list(pre_types) + [jax.ShapeDtypeStruct(x.shape[1:-1], x.dtype) for x in xl]
         jx = _dce(jax.make_jaxpr(body_flat)(*c_types, *x_types))
         padded = -(-batch // block) * block
 
@@ -288,7 +297,8 @@ def fused_loop(body: Callable, carry: Any, xs: Any = None, length: int | None = 
         y_rows_dt = [_store_dtype(t.dtype) for t in y_types for _ in range(int(np.prod(t.shape)))]
         step = _row_step(jx, [t.shape for t in c_types + x_types], [t.dtype for t in c_types + x_types], 1,
                          out_dtypes=[t.dtype for t in c_types + y_types])
-        c_out, y_out = _c_rows(step, rows, length, block, padded, x_rows, y_rows_dt, rev)
+        c_out, y_out, y_packed = _c_rows(step, rows, length, block, padded, x_rows, y_rows_dt, rev,
+                                         (pre_arrays, pre_rows) if pre_rows else None)
         res_c = _leaves_of_rows(c_out, [t.shape for t in c_types], [t.dtype for t in c_types], batch)
         res_y, pos = [], 0
         for t in y_types:
@@ -297,10 +307,10 @@ def fused_loop(body: Callable, carry: Any, xs: Any = None, length: int | None = 
                     else jnp.zeros((length, 0, padded), _store_dtype(t.dtype)))
             res_y.append(part[..., :batch].reshape((length,) + t.shape + (batch,)).astype(t.dtype))
             pos += n
-        return res_c, res_y
+        return res_c, res_y, (y_packed, [(a, p, d) for (a, _, p), d in zip(_layout(y_rows_dt), y_rows_dt)])
 
     def primal(cl, xl):
-        return run(flat_body, cl, xl, y_ex, reverse)
+        return run(flat_body, cl, xl, y_ex, reverse)[:2]
 
     @jax.custom_vjp
     def loop(cl, xl):
@@ -319,13 +329,19 @@ def fused_loop(body: Callable, carry: Any, xs: Any = None, length: int | None = 
         def with_carry(*f):       # the iteration, also returning the carry it started from (but the constants)
             out = flat_body(*f)
             return out + [v for v, pt in zip(f[:nc], passthrough) if not pt]
-        c_out, ys = run(with_carry, cl, xl, y_ex + [e for e, pt in zip(c_ex, passthrough) if not pt], reverse)
-        return (c_out, ys[:len(y_ex)]), (ys[len(y_ex):], xl, [v for v, pt in zip(cl, passthrough) if pt])
+        c_out, ys, (packed, places) = run(with_carry, cl, xl, y_ex + [e for e, pt in zip(c_ex, passthrough) if not pt],
+                                          reverse)
+        # the carries stay in the loop's packed outputs, which the reverse loop reads as they are
+        perturbed["cs_rows"] = places[sum(int(np.prod(e.shape)) for e in y_ex):]   # static: where they are
+        return (c_out, ys[:len(y_ex)]), (packed, xl, [v for v, pt in zip(cl, passthrough) if pt])
 
     def loop_bwd(res, ct):
-        cs, xl, consts = res     # the carry at each iteration's start (but the constants), the inputs, the constants
+        # the carry at each iteration's start (but the constants; packed rows), the inputs, the constants
+        cs_packed, xl, consts = res
+        cs_rows = perturbed["cs_rows"]
         ct_c, ct_y = ct
-        nk, npt = len(cs), len(consts)
+        k_ex = [e for e, pt in zip(c_ex, passthrough) if not pt]
+        nk, npt = len(k_ex), len(consts)
         # what the reverse loop carries and returns: the float carry (but an unchanged one that is not
         # differentiated), the differentiated float inputs; the outputs whose cotangent is not zero
         c_diff = [f and (pe or not pt) for f, pe, pt in zip(c_float, perturbed["c"], passthrough)]
@@ -357,7 +373,8 @@ def fused_loop(body: Callable, carry: Any, xs: Any = None, length: int | None = 
             return list(g_cf) + const + list(g_xf)
 
         xf_types = [e for e, d in zip(x_ex, x_diff) if d]
-        g0, g_xs = run(back, ct_cf + list(consts), list(cs) + list(xl) + ct_yf, xf_types, not reverse)
+        g0, g_xs, _ = run(back, ct_cf + list(consts), list(xl) + ct_yf, xf_types, not reverse,
+                          pre=(cs_packed, cs_rows, k_ex))
         it_c, it_x = iter(g0[:nf]), iter(g_xs)
         g_c = [next(it_c) if d else None for d in c_diff]
         g_x = [next(it_x) if d else None for d in x_diff]
@@ -476,53 +493,72 @@ def _groups(dts):
     return list(out.items())
 
 
-def _c_rows(step, rows, length, block, padded, x_rows=(), y_dtypes=(), reverse=False):
-    """The loop as generated C: the body's lane-wise jaxpr through :mod:`fccbf_jax.deploy.codegen`
-    (each scalar operation a loop over ``block`` examples, which the compiler vectorises), inside a
-    driver that runs every block's ``length`` iterations (blocks in parallel with OpenMP where the
-    compiler has it), called through ``jax.pure_callback``.
+def _c_rows(step, rows, length, block, padded, x_rows=(), y_dtypes=(), reverse=False, x_pre=None):
+    """The loop as generated C (:func:`_c_library`: the body on vectors of examples, or one example at a
+    time), inside a driver that runs every block's ``length`` iterations (blocks in parallel with
+    OpenMP where the compiler has it), called as an XLA FFI custom call (:mod:`fccbf_jax.sim.fused_c_ffi`,
+    :data:`C_FFI`) or else through ``jax.pure_callback``.
 
     ``rows``: the carry, one ``(padded,)`` vector per scalar; ``x_rows``: the per-iteration inputs, one
     ``(length, padded)`` array per scalar; the step maps carry and input rows to carry and output
     rows (``y_dtypes``, each returned as ``(length, padded)``). ``reverse`` runs the iterations from
     the last: input and output ``t`` belong to iteration ``t`` either way, as in ``lax.scan``. The
     C loop reads and writes the per-iteration rows of one dtype as one ``(length, n_blocks, rows,
-    block)`` array: what a block needs at an iteration is contiguous."""
+    block)`` array: what a block needs at an iteration is contiguous. ``x_pre``: ``(arrays, rows)``,
+    input rows already in that form (another loop's packed outputs, the third value returned here),
+    ``rows`` a list of ``(array, position, dtype)``; they are the step's first inputs, before ``x_rows``.
+    Returns the carry rows, the output rows and the packed outputs."""
+    pre_arrays, pre_rows = x_pre if x_pre is not None else ([], [])
     c_dts = [np.dtype(r.dtype) for r in rows]
-    x_dts = [np.dtype(r.dtype) for r in x_rows]
+    x_dts = [np.dtype(d) for _, _, d in pre_rows] + [np.dtype(r.dtype) for r in x_rows]
     y_dts = [np.dtype(d) for d in y_dtypes]
-    lib = _c_library(step, c_dts, x_dts, y_dts, block)
+    layout = ([(a, pre_arrays[a].shape[2], p) for a, p, _ in pre_rows]
+              + _layout(x_dts[len(pre_rows):], first=len(pre_arrays)))
+    lib = _c_library(step, c_dts, x_dts, y_dts, block, layout if pre_rows else None)
     nb = padded // block
-    x_groups, y_groups = _groups(x_dts), _groups(y_dts)
-    x_packed = [jnp.stack([x_rows[i] for i in idx], axis=1).reshape(length, len(idx), nb, block).transpose(0, 2, 1, 3)
-                for _, idx in x_groups]
+    y_groups = _groups(y_dts)
+    x_packed = list(pre_arrays) + [
+        jnp.stack([x_rows[i] for i in idx], axis=1).reshape(length, len(idx), nb, block).transpose(0, 2, 1, 3)
+        for _, idx in _groups(x_dts[len(pre_rows):])]
+    y_types = [jax.ShapeDtypeStruct((length, nb, len(idx), block), d) for d, idx in y_groups]
+    if C_FFI and jax.default_backend() == "cpu" and fused_c_ffi.available():   # on XLA's buffers
+        out = fused_c_ffi.loop_call(lib.path, rows, x_packed, y_types, n_blocks=nb, length=length, padded=padded,
+                                    reverse=reverse)
+    else:
+        out = jax.pure_callback(_host_loop(lib, c_dts, [a.dtype for a in x_packed], y_groups, length, nb, padded,
+                                           reverse),
+                                [jax.ShapeDtypeStruct((padded,), d) for d in c_dts] + y_types, *rows, *x_packed,
+                                vmap_method="sequential")
+    y_rows = [None] * len(y_dts)
+    for packed, (_, idx) in zip(out[len(rows):], y_groups):
+        flat = packed.transpose(0, 2, 1, 3).reshape(length, len(idx), padded)
+        for p, i in enumerate(idx):
+            y_rows[i] = flat[:, p]
+    return out[:len(rows)], y_rows, list(out[len(rows):])
 
+
+def _host_loop(lib, c_dts, x_dtypes, y_groups, length, nb, padded, reverse):
+    """The loop as a host function of NumPy arrays, for ``jax.pure_callback``."""
     def pointers(arrays):
         return (ctypes.c_void_p * max(len(arrays), 1))(*[a.ctypes.data for a in arrays])
 
     def host(*arrays):
-        carry = [np.array(a, dtype=d, order="C", copy=True) for a, d in zip(arrays[:len(rows)], c_dts)]
-        xs = [np.ascontiguousarray(a, dtype=d) for a, (d, _) in zip(arrays[len(rows):], x_groups)]
-        ys = [np.empty((length, nb, len(idx), block), d) for d, idx in y_groups]
+        nc = len(c_dts)
+        carry = [np.array(a, dtype=d, order="C", copy=True) for a, d in zip(arrays[:nc], c_dts)]
+        xs = [np.ascontiguousarray(a, dtype=d) for a, d in zip(arrays[nc:], x_dtypes)]
+        ys = [np.empty((length, nb, len(idx), padded // nb), d) for d, idx in y_groups]
         rc = lib.fn(ctypes.c_int64(nb), ctypes.c_int64(length), ctypes.c_int64(padded),
                     ctypes.c_int64(1 if reverse else 0), pointers(carry), pointers(xs), pointers(ys))
         if rc != 0:
             raise RuntimeError(f"fused C loop returned {rc}")
         return carry + ys
 
-    shapes = ([jax.ShapeDtypeStruct((padded,), d) for d in c_dts]
-              + [jax.ShapeDtypeStruct((length, nb, len(idx), block), d) for d, idx in y_groups])
-    out = jax.pure_callback(host, shapes, *rows, *x_packed, vmap_method="sequential")
-    y_rows = [None] * len(y_dts)
-    for packed, (_, idx) in zip(out[len(rows):], y_groups):
-        flat = packed.transpose(0, 2, 1, 3).reshape(length, len(idx), padded)
-        for p, i in enumerate(idx):
-            y_rows[i] = flat[:, p]
-    return out[:len(rows)], y_rows
+    return host
 
 
 class _CLoop:
     def __init__(self, path):
+        self.path = path
         self._lib = ctypes.CDLL(str(path))
         self.fn = self._lib.fccbf_fused_loop
         self.fn.restype = ctypes.c_int
@@ -535,24 +571,102 @@ _C_CACHE: dict = {}
 _C_FLAGS = ("-O2", "-fno-math-errno", "-fno-trapping-math")
 
 
-def _c_library(step, c_dts, x_dts, y_dts, block):
-    """The step (``step``: one example, a ``(1,)`` row per scalar) as scalar C (``codegen.c_module``, one
-    inlined function) in a driver
+def _env_lanes() -> int:
+    text = os.environ.get("FCCBF_C_LANES", "4")
+    if not text.strip().isdigit():
+        raise ValidationError(f"FCCBF_C_LANES must be a non-negative integer (0: the scalar C body), got {text!r}")
+    return int(text)
+
+
+#: Examples per vector in the fused C loop's vector form (GCC vector extensions,
+#: :mod:`fccbf_jax.deploy.vector_c`; environment variable ``FCCBF_C_LANES``): four float64 lanes are one
+#: AVX2 register. 0 (or a count that does not divide the block) keeps the scalar C, one example per call
+#: of the body.
+C_LANES = _env_lanes()
+#: Whether the vector form calls glibc's vector math (libmvec: ``sin``, ``exp``, ``pow``, ... on four
+#: float64 lanes per call, within 4 ulp) where the compiler targets AVX2 and the library links; else each
+#: lane calls libm, and the vector form's results equal the scalar C's bit for bit. Environment variable
+#: ``FCCBF_LIBMVEC=0`` turns it off.
+C_LIBMVEC = os.environ.get("FCCBF_LIBMVEC", "1") != "0"
+#: Whether XLA calls the C loop as an FFI custom call on its own buffers (:mod:`fccbf_jax.sim.fused_c_ffi`;
+#: where a C++ compiler builds the handler) rather than through ``jax.pure_callback``. Environment
+#: variable ``FCCBF_C_FFI=0`` turns it off.
+C_FFI = os.environ.get("FCCBF_C_FFI", "1") != "0"
+
+
+def _c_library(step, c_dts, x_dts, y_dts, block, x_layout=None):
+    """The step (``step``: one example, a ``(1,)`` row per scalar) in a C driver
     ``int fccbf_fused_loop(n_blocks, length, padded, reverse, void **carry, void **xs, void **ys)``:
     ``carry[i]`` the ``(padded,)`` row of carry scalar ``i`` (updated in place), ``xs[g]`` and ``ys[g]``
     the ``(length, n_blocks, rows, block)`` inputs and outputs of dtype group ``g`` (:func:`_groups`).
 
-    Blocks run in parallel (OpenMP); within a block, each iteration runs the scalar body for each of its
-    ``block`` examples in turn (an ``omp simd`` loop, which a compiler may vectorise), so the body's
+    Blocks run in parallel (OpenMP); within a block, each iteration runs the body on the block's
+    examples :data:`C_LANES` at a time, every value of the body one vector of that many examples
+    (:func:`fccbf_jax.deploy.vector_c.vector_function`), or, where the body has an operation that form
+    lacks, the block is smaller than a vector, or the compiler refuses vector types, one example at a time
+    through the scalar C of :func:`fccbf_jax.deploy.codegen.c_module`. Either way the body's
     intermediates live in registers, not in memory."""
     from ..deploy import codegen
 
     avals = [jax.ShapeDtypeStruct((1,), d) for d in c_dts + x_dts]
     closed = jax.make_jaxpr(step)(*avals)
-    nc, nx, ny = len(c_dts), len(x_dts), len(y_dts)
-    body = codegen.c_module([(closed, "fccbf_fused_body", [f"arg_in{i}" for i in range(nc + nx)],
-                              [f"arg_out{i}" for i in range(nc + ny)])],
-                            header_comment="one iteration of a fused loop, one example", inline=True)
+    sources = [lambda: _c_scalar_source(closed, c_dts, x_dts, y_dts, block, x_layout)]
+    if C_LANES > 1 and block % C_LANES == 0:
+        sources.insert(0, lambda: _c_vector_source(closed, c_dts, x_dts, y_dts, block, C_LANES, x_layout))
+    err = None
+    attempts = [(("-march=native", "-fopenmp"), ()), (("-fopenmp",), ()), ((), ())]   # the best the compiler takes
+    if C_LIBMVEC:
+        attempts.insert(0, (("-march=native", "-fopenmp", "-DFCCBF_LIBMVEC"), ("-lmvec",)))
+    for make_source in sources:
+        try:
+            source = make_source()
+        except codegen.CodegenError as exc:    # an operation the vector form lacks: the scalar C
+            err = exc
+            continue
+        for extra, libs in attempts:
+            try:
+                lib = codegen.build_library(source, (*_C_FLAGS, *extra), prefix="fused", libs=libs)
+                break
+            except codegen.CodegenError as exc:
+                err = exc
+        else:
+            continue
+        break
+    else:
+        raise err
+    if lib not in _C_CACHE:
+        _C_CACHE[lib] = _CLoop(lib)
+    return _C_CACHE[lib]
+
+
+def _layout(dts, first=0):
+    """Where each row lives in the per-dtype packed arrays (:func:`_groups`): ``(array, rows in it, position)``,
+    the arrays numbered from ``first``."""
+    out = [None] * len(dts)
+    for g, (_, idx) in enumerate(_groups(dts)):
+        for p, j in enumerate(idx):
+            out[j] = (first + g, len(idx), p)
+    return out
+
+
+def _row_pointers(x_dts, y_dts, block, x_layout=None):
+    """The C pointer expressions of each input and output row at lane ``l`` of step ``step``; ``x_layout``
+    (default :func:`_layout`) places the input rows."""
+    from ..deploy import codegen
+
+    x_layout = _layout(x_dts) if x_layout is None else x_layout
+    x_at = [f"(const {codegen._ctype(d)} *)xs[{a}] + (step * {n} + {p}) * {block} + l"
+            for d, (a, n, p) in zip(x_dts, x_layout)]
+    y_at = [f"({codegen._ctype(d)} *)ys[{a}] + (step * {n} + {p}) * {block} + l"
+            for d, (a, n, p) in zip(y_dts, _layout(y_dts))]
+    return x_at, y_at
+
+
+def _driver(c_dts, block, inner, head="#pragma omp simd", stride=1):
+    """The loop over blocks (parallel) and steps around ``inner`` (the lines of one iteration at lane ``l``
+    of a block, which reads and writes the block's carry ``x{i}[block]``)."""
+    from ..deploy import codegen
+
     ct = [codegen._ctype(d) for d in c_dts]
     lines = ["", "#include <stdint.h>", "#include <string.h>",
              "int fccbf_fused_loop(int64_t n_blocks, int64_t length, int64_t padded, int64_t reverse,",
@@ -563,41 +677,57 @@ def _c_library(step, c_dts, x_dts, y_dts, block):
     for i, t in enumerate(ct):
         lines += [f"        {t} x{i}[{block}];",
                   f"        memcpy(x{i}, ({t} *)carry[{i}] + b * {block}, sizeof x{i});"]
-    # the per-iteration rows of one dtype: one (length, n_blocks, rows, block) array (see _c_rows)
-    x_at, y_at = [None] * nx, [None] * ny
-    for g, (d, idx) in enumerate(_groups(x_dts)):
-        for p, j in enumerate(idx):
-            x_at[j] = f"(const {codegen._ctype(d)} *)xs[{g}] + (step * {len(idx)} + {p}) * {block} + l"
-    for g, (d, idx) in enumerate(_groups(y_dts)):
-        for p, j in enumerate(idx):
-            y_at[j] = f"({codegen._ctype(d)} *)ys[{g}] + (step * {len(idx)} + {p}) * {block} + l"
-    args = [f"&u{i}" for i in range(nc)] + x_at + [f"&w{i}" for i in range(nc)] + y_at
     lines += ["        for (int64_t s = 0; s < length; s++) {",
               "            const int64_t t = reverse ? length - 1 - s : s;",
               "            const int64_t step = t * n_blocks + b;",
               "            (void)step;",
-              "#pragma omp simd",
-              f"            for (int l = 0; l < {block}; l++) {{"]
-    lines += [f"                {t} u{i} = x{i}[l], w{i};" for i, t in enumerate(ct)]
-    lines += [f"                fccbf_fused_body({', '.join(args)});",
-              "                " + " ".join(f"x{i}[l] = w{i};" for i in range(nc)),
+              head,
+              f"            for (int l = 0; l < {block}; {'l++' if stride == 1 else f'l += {stride}'}) {{",
+              *["                " + x for x in inner],
               "            }",
               "        }"]
     lines += [f"        memcpy(({t} *)carry[{i}] + b * {block}, x{i}, sizeof x{i});" for i, t in enumerate(ct)]
     lines += ["    }", "    return 0;", "}", ""]
-    source = body + "\n".join(lines)
-    err = None
-    for extra in (("-march=native", "-fopenmp"), ("-fopenmp",), ()):   # the best the compiler takes
-        try:
-            lib = codegen.build_library(source, (*_C_FLAGS, *extra), prefix="fused")
-            break
-        except codegen.CodegenError as exc:
-            err = exc
-    else:
-        raise err
-    if lib not in _C_CACHE:
-        _C_CACHE[lib] = _CLoop(lib)
-    return _C_CACHE[lib]
+    return "\n".join(lines)
+
+
+def _c_scalar_source(closed, c_dts, x_dts, y_dts, block, x_layout=None):
+    """The driver around the scalar C body, one example per call (an ``omp simd`` loop over the block)."""
+    from ..deploy import codegen
+
+    nc, nx, ny = len(c_dts), len(x_dts), len(y_dts)
+    body = codegen.c_module([(closed, "fccbf_fused_body", [f"arg_in{i}" for i in range(nc + nx)],
+                              [f"arg_out{i}" for i in range(nc + ny)])],
+                            header_comment="one iteration of a fused loop, one example", inline=True)
+    ct = [codegen._ctype(d) for d in c_dts]
+    x_at, y_at = _row_pointers(x_dts, y_dts, block, x_layout)
+    args = [f"&u{i}" for i in range(nc)] + x_at + [f"&w{i}" for i in range(nc)] + y_at
+    inner = ([f"{t} u{i} = x{i}[l], w{i};" for i, t in enumerate(ct)]
+             + [f"fccbf_fused_body({', '.join(args)});", " ".join(f"x{i}[l] = w{i};" for i in range(nc))])
+    return body + _driver(c_dts, block, inner)
+
+
+def _c_vector_source(closed, c_dts, x_dts, y_dts, block, lanes, x_layout=None):
+    """The driver around the vector C body: ``lanes`` examples per call, each value one vector."""
+    from ..deploy import vector_c
+
+    nc = len(c_dts)
+    fn, dtypes, (in_t, out_t) = vector_c.vector_function(closed, "fccbf_fused_body", lanes)
+    x_at, y_at = _row_pointers(x_dts, y_dts, block, x_layout)
+    inner = [f"{t} u{i}, w{i}; memcpy(&u{i}, x{i} + l, sizeof u{i});" for i, t in enumerate(in_t[:nc])]
+    inner += [f"{t} xv{j}; memcpy(&xv{j}, {p}, sizeof xv{j});" for j, (t, p) in enumerate(zip(in_t[nc:], x_at))]
+    inner += [f"{t} yv{j};" for j, t in enumerate(out_t[nc:])]
+    args = ([f"&u{i}" for i in range(nc)] + [f"&xv{j}" for j in range(len(x_at))]
+            + [f"&w{i}" for i in range(nc)] + [f"&yv{j}" for j in range(len(y_at))])
+    inner += [f"fccbf_fused_body({', '.join(args)});"]
+    inner += [f"memcpy(x{i} + l, &w{i}, sizeof w{i});" for i in range(nc)]
+    inner += [f"memcpy({p}, &yv{j}, sizeof yv{j});" for j, p in enumerate(y_at)]
+    head = ["/* Generated by fccbf_jax.sim.fused from the jaxpr of one iteration; do not edit.",
+            f" * One iteration of a fused loop, {lanes} examples at a time (GCC vector extensions). */",
+            "#include <math.h>", "#include <stdint.h>", "#include <string.h>",
+            vector_c.vector_types(lanes, dtypes)]
+    return "\n".join(head) + "\n" + fn + _driver(c_dts, block, inner, head="    /* a vector of examples */",
+                                                    stride=lanes)
 
 
 class RolloutSummary(NamedTuple):
