@@ -197,6 +197,23 @@ static void fccbf_eigh(int n, const double *a_in, double *vecs, double *vals) {
 """
 
 
+def walk_jaxpr(jaxpr, consts, args, literal, emit):
+    """Translate ``jaxpr`` equation by equation: ``consts`` and ``args`` are the translated values of its
+    constants and inputs, ``literal(value, dtype)`` translates a literal, ``emit(eqn, ins)`` an equation
+    (returns its translated outputs). Returns the translated outputs of the jaxpr."""
+    from jax.extend import core as jcore
+
+    env = dict(zip(jaxpr.constvars, consts))
+    env.update(zip(jaxpr.invars, args))
+
+    def read(v):
+        return literal(v.val, v.aval.dtype) if isinstance(v, jcore.Literal) else env[v]
+
+    for eqn in jaxpr.eqns:
+        env.update(zip(eqn.outvars, emit(eqn, [read(v) for v in eqn.invars])))
+    return [read(v) for v in jaxpr.outvars]
+
+
 class _Emitter:
     def __init__(self):
         self.decls: dict[str, tuple[str, int, int]] = {}   # value name: (C type, elements, bytes each)
@@ -247,25 +264,8 @@ class _Emitter:
 
     # -- jaxprs ---------------------------------------------------------------------------------------------
     def inline(self, jaxpr, consts, args) -> list[_Arr]:
-        from jax.extend import core as jcore
-
-        env = {}
-        for v, c in zip(jaxpr.constvars, consts):
-            env[v] = c if isinstance(c, _Arr) else self.const(np.asarray(c))
-        for v, a in zip(jaxpr.invars, args):
-            env[v] = a
-
-        def read(v):
-            if isinstance(v, jcore.Literal):
-                return self.const(np.asarray(v.val, v.aval.dtype))
-            return env[v]
-
-        for eqn in jaxpr.eqns:
-            ins = [read(v) for v in eqn.invars]
-            outs = self.eqn(eqn, ins)
-            for v, o in zip(eqn.outvars, outs):
-                env[v] = o
-        return [read(v) for v in jaxpr.outvars]
+        return walk_jaxpr(jaxpr, [c if isinstance(c, _Arr) else self.const(np.asarray(c)) for c in consts], args,
+                          lambda value, dtype: self.const(np.asarray(value, dtype)), self.eqn)
 
     def eqn(self, eqn, ins) -> list[_Arr]:
         name = eqn.primitive.name

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .codegen import _BINARY, _INLINE, _UNARY, CodegenError, _ctype, _is_float, _literal
+from .codegen import _BINARY, _INLINE, _UNARY, CodegenError, _ctype, _is_float, _literal, walk_jaxpr
 
 __all__ = ["vector_function", "vector_types"]
 
@@ -155,28 +155,15 @@ class _VecEmitter:
 
     # -- jaxprs ---------------------------------------------------------------------------------------------
     def inline(self, jaxpr, consts, args) -> list[_Val]:
-        from jax.extend import core as jcore
+        consts = [c if isinstance(c, _Val) else self.const(np.asarray(c), np.asarray(c).dtype) for c in consts]
+        return walk_jaxpr(jaxpr, consts, args, self.const, self.checked_eqn)
 
-        env = {}
-        for v, c in zip(jaxpr.constvars, consts):
-            env[v] = c if isinstance(c, _Val) else self.const(np.asarray(c), np.asarray(c).dtype)
-        for v, a in zip(jaxpr.invars, args):
-            env[v] = a
-
-        def read(v):
-            if isinstance(v, jcore.Literal):
-                return self.const(v.val, v.aval.dtype)
-            return env[v]
-
-        for eqn in jaxpr.eqns:
-            for v in list(eqn.invars) + list(eqn.outvars):
-                if int(np.prod(v.aval.shape)) != 1:
-                    raise CodegenError(f"vector C: primitive {eqn.primitive.name!r} on shape {v.aval.shape}; "
-                                       "only single elements")
-            outs = self.eqn(eqn, [read(v) for v in eqn.invars])
-            for v, o in zip(eqn.outvars, outs):
-                env[v] = o
-        return [read(v) for v in jaxpr.outvars]
+    def checked_eqn(self, eqn, ins) -> list[_Val]:
+        for v in list(eqn.invars) + list(eqn.outvars):
+            if int(np.prod(v.aval.shape)) != 1:
+                raise CodegenError(f"vector C: primitive {eqn.primitive.name!r} on shape {v.aval.shape}; "
+                                   "only single elements")
+        return self.eqn(eqn, ins)
 
     def eqn(self, eqn, ins) -> list[_Val]:
         name, p = eqn.primitive.name, eqn.params

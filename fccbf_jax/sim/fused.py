@@ -24,7 +24,9 @@ stacks resolved while tracing), and then
   and its kind, :data:`C_LIBMVEC`), in a driver that runs blocks of
   examples in parallel (OpenMP) and, per iteration, the body on the block's
   examples a vector at a time, so its intermediates stay in registers;
-  called through ``jax.pure_callback``. Where the vector form does not
+  XLA calls it as an FFI custom call on its own buffers
+  (:mod:`fccbf_jax.sim.fused_c_ffi`; else through ``jax.pure_callback``).
+  Where the vector form does not
   apply (a block smaller than a vector, an operation it lacks, a compiler
   without vector types) the scalar C of :mod:`fccbf_jax.deploy.codegen`
   runs the body one example at a time. The library is built once (about
@@ -598,7 +600,8 @@ def _c_library(step, c_dts, x_dts, y_dts, block, x_layout=None):
     """The step (``step``: one example, a ``(1,)`` row per scalar) in a C driver
     ``int fccbf_fused_loop(n_blocks, length, padded, reverse, void **carry, void **xs, void **ys)``:
     ``carry[i]`` the ``(padded,)`` row of carry scalar ``i`` (updated in place), ``xs[g]`` and ``ys[g]``
-    the ``(length, n_blocks, rows, block)`` inputs and outputs of dtype group ``g`` (:func:`_groups`).
+    the ``(length, n_blocks, rows, block)`` inputs and outputs of dtype group ``g`` (:func:`_groups`; the
+    inputs where ``x_layout`` places them, if given: one ``(array, rows in it, position)`` per input row).
 
     Blocks run in parallel (OpenMP); within a block, each iteration runs the body on the block's
     examples :data:`C_LANES` at a time, every value of the body one vector of that many examples
