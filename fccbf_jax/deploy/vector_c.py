@@ -19,6 +19,10 @@ lane, so its results are those of the scalar C). Anything else raises
 :class:`~fccbf_jax.deploy.codegen.CodegenError`, and the caller keeps the
 scalar C.
 
+Where the compiler targets AVX2 and ``FCCBF_LIBMVEC`` is defined, the libm
+functions on four float64 lanes call glibc's vector versions (libmvec,
+within 4 ulp) instead of libm once per lane.
+
 Booleans are masks: a vector of int64, all bits set for true (what a vector
 comparison gives). The generated function is
 ``static inline void name(const T0 *in0, ..., T *out0, ...)``, one vector per
@@ -59,18 +63,14 @@ def _ivname(dtype) -> str:
 def vector_types(lanes: int, dtypes) -> str:
     """Typedefs of the vectors of ``lanes`` elements for ``dtypes`` (and the mask and the signed integers of
     each width they need)."""
-    names = {}
-    for d in dtypes:
-        d = np.dtype(d)
+    names = {_ivname(np.int64): ("int64_t", 8)}      # name: (C element type, bytes)
+    for d in map(np.dtype, dtypes):
         if d != np.bool_:
-            names[_vname(d)] = _ctype(d)
-            names[_ivname(d)] = _INT_OF_WIDTH[d.itemsize]
-    names[_ivname(np.int64)] = "int64_t"
+            names[_vname(d)] = (_ctype(d), d.itemsize)
+            names[_ivname(d)] = (_INT_OF_WIDTH[d.itemsize], d.itemsize)
     out = [f"typedef int64_t {MASK} __attribute__((vector_size({8 * lanes})));"]
-    for name, ct in sorted(names.items()):
-        size = {"double": 8, "float": 4, "int64_t": 8, "int32_t": 4, "int16_t": 2, "int8_t": 1, "uint64_t": 8,
-                "uint32_t": 4, "uint16_t": 2, "uint8_t": 1}[ct]
-        out.append(f"typedef {ct} {name} __attribute__((vector_size({size * lanes})));")
+    out += [f"typedef {ct} {name} __attribute__((vector_size({size * lanes})));"
+            for name, (ct, size) in sorted(names.items())]
     return "\n".join(out)
 
 
