@@ -7,6 +7,7 @@ Reports, never asserts. Writes ``results.json`` and ``results.md`` to --out.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -228,6 +229,19 @@ def bench_mjx(batches, steps, log):
     return out
 
 
+@contextlib.contextmanager
+def _c_lanes(lanes):
+    """The fused C loop's vector width (``fused.C_LANES``, read while tracing) set for a block: 0 is the
+    scalar C body."""
+    from fccbf_jax.sim import fused
+
+    saved, fused.C_LANES = fused.C_LANES, lanes
+    try:
+        yield
+    finally:
+        fused.C_LANES = saved
+
+
 def bench_fused(dtype_names, batches, steps, block, reps, log, ref_max_batch=None, backend=None):
     """The fused closed loop (:func:`fccbf_jax.sim.fused.monte_carlo_summary`: one generated CUDA kernel on a
     GPU with nvcc, else one Pallas kernel; generated C on a CPU) beside the same loop through ``jax.vmap``
@@ -286,12 +300,10 @@ def bench_fused(dtype_names, batches, steps, block, reps, log, ref_max_batch=Non
             peaks.setdefault(b, {})[dtype_name] = (peak, div)
             entry.update(seconds=sec, steps_per_s=b * steps / sec, divergent_runs=int(div.sum()))
             if backend == "c" and fused_mod.C_LANES > 1:   # the scalar C body beside the vector one
-                lanes, fused_mod.C_LANES = fused_mod.C_LANES, 0
-                try:
+                lanes = fused_mod.C_LANES
+                with _c_lanes(0):
                     scalar = jax.jit(lambda ks: monte_carlo_summary(make_loop, ks, steps, fused=True, block=block,
                                                                     backend="c")).lower(ks).compile()
-                finally:
-                    fused_mod.C_LANES = lanes
                 s_got = jax.block_until_ready(scalar(ks))
                 s_sec = _median_time(lambda: scalar(ks), reps)
                 entry.update(lanes=lanes, libmvec=fused_mod.C_LIBMVEC, scalar_c_steps_per_s=b * steps / s_sec,
@@ -380,16 +392,13 @@ def bench_fused_grad(dtype_name, batch, steps, block, reps, log):
     for name, fused, run_lanes in runs:
         fwd = jax.jit(lambda p, fused=fused: loss(p, fused))
         vg = jax.jit(jax.value_and_grad(lambda p, fused=fused: loss(p, fused)))
-        fused_mod.C_LANES = run_lanes     # read while tracing: the first calls below build with it
-        try:
+        with _c_lanes(run_lanes):     # read while tracing: the first calls below build with it
             t = time.perf_counter()
             jax.block_until_ready(fwd(params))
             first_fwd = time.perf_counter() - t
             t = time.perf_counter()
             grads[name] = jax.block_until_ready(vg(params))
             first_vg = time.perf_counter() - t
-        finally:
-            fused_mod.C_LANES = lanes
         t_fwd, t_vg = _median_time(lambda: fwd(params), reps), _median_time(lambda: vg(params), reps)
         out[name] = {"forward_s": t_fwd, "value_and_grad_s": t_vg, "ratio": t_vg / t_fwd,
                      "first_forward_s": first_fwd, "first_value_and_grad_s": first_vg,
@@ -517,6 +526,10 @@ def bench_sharding(total_batch, per_device, steps, dtype_name, tune_batch, log):
     return res
 
 
+def _math_note(libmvec) -> str:
+    return " (glibc's vector math, libmvec, within a few ulp of libm)." if libmvec else " (libm lane by lane)."
+
+
 def to_markdown(r):
     m = r["machine"]
     gpu = m["backend"] == "gpu"
@@ -603,9 +616,7 @@ def to_markdown(r):
                     lines.append(f"\nC body in vectors of {e['lanes']} examples ({dn}, batch {e['batch']}): "
                                  f"{e['steps_per_s']:.3g} steps/s against {e['scalar_c_steps_per_s']:.3g} for the "
                                  f"scalar C body, one example per call, in this run ({e['over_scalar_c']:.2f}x); "
-                                 f"results identical: {e['identical_to_scalar_c']}"
-                                 + (" (glibc's vector math, libmvec, within a few ulp of libm)."
-                                    if e.get("libmvec") else " (libm lane by lane)."))
+                                 f"results identical: {e['identical_to_scalar_c']}{_math_note(e.get('libmvec'))}")
         for dn, d in fu["dtypes"].items():
             if "single" in d:
                 e = d["single"]
@@ -636,9 +647,7 @@ def to_markdown(r):
             lines.append(f"\nfused: the C body in vectors of {fg['lanes']} examples; fused_scalar: the scalar C body, "
                          f"one example per call (the previous implementation), in this run: value_and_grad "
                          f"{fg['fused_over_scalar_vg']:.2f}x faster, value and gradient identical: "
-                         f"{fg['identical_to_scalar_c']}"
-                         + (" (glibc's vector math, libmvec, within a few ulp of libm)." if fg.get("libmvec")
-                            else " (libm lane by lane)."))
+                         f"{fg['identical_to_scalar_c']}{_math_note(fg.get('libmvec'))}")
     arms = r.get("arms", {})
     if arms:
         lines += ["", "Arms, single NDOB-FCSCC rollout (float64, sec. V-like task), analytic plant beside MJX compiled "

@@ -130,27 +130,24 @@ class _VecEmitter:
     def lane_helper(self, name, template, arg_dtypes, out_dtype) -> str:
         """A function applying the scalar C ``template`` to each lane (``{a}``, ``{b}``: the operands)."""
         key = f"fv_{name}_{'_'.join(np.dtype(d).name for d in arg_dtypes)}"
+        if key in self.helpers:
+            return key
+        params = ", ".join(f"{_vname(d)} {'ab'[k]}" for k, d in enumerate(arg_dtypes))
+        expr = template.format(**{"ab"[k]: f"{'ab'[k]}[i]" for k in range(len(arg_dtypes))})
+        vt = _vname(out_dtype)
+        text = (f"static inline {vt} {key}({params}) {{\n"
+                f"    {vt} r;\n"
+                f"    for (int i = 0; i < {self.lanes}; i++) r[i] = ({_ctype(out_dtype)}){expr};\n"
+                "    return r;\n}")
         mvec = _LIBMVEC.get(name) if self.lanes == 4 and all(np.dtype(d) == np.float64 for d in
                                                              (*arg_dtypes, out_dtype)) else None
-        if key not in self.helpers and mvec:
-            params = ", ".join(f"{_vname(d)} {'ab'[k]}" for k, d in enumerate(arg_dtypes))
+        if mvec:      # glibc's vector version where the build targets AVX2, else the loop over the lanes
             names = ", ".join("ab"[k] for k in range(len(arg_dtypes)))
-            expr = template.format(**{"ab"[k]: f"{'ab'[k]}[i]" for k in range(len(arg_dtypes))})
-            self.helpers[key] = (f"#if defined(__AVX2__) && defined(FCCBF_LIBMVEC)\n"
-                                 f"extern fv_float64 {mvec}({', '.join('fv_float64' for _ in arg_dtypes)});\n"
-                                 f"static inline fv_float64 {key}({params}) {{ return {mvec}({names}); }}\n"
-                                 f"#else\n"
-                                 f"static inline fv_float64 {key}({params}) {{\n"
-                                 f"    fv_float64 r;\n"
-                                 f"    for (int i = 0; i < {self.lanes}; i++) r[i] = (double){expr};\n"
-                                 "    return r;\n}\n#endif")
-        if key not in self.helpers:
-            params = ", ".join(f"{_vname(d)} {'ab'[k]}" for k, d in enumerate(arg_dtypes))
-            expr = template.format(**{"ab"[k]: f"{'ab'[k]}[i]" for k in range(len(arg_dtypes))})
-            self.helpers[key] = (f"static inline {_vname(out_dtype)} {key}({params}) {{\n"
-                                 f"    {_vname(out_dtype)} r;\n"
-                                 f"    for (int i = 0; i < {self.lanes}; i++) r[i] = ({_ctype(out_dtype)}){expr};\n"
-                                 "    return r;\n}")
+            text = (f"#if defined(__AVX2__) && defined(FCCBF_LIBMVEC)\n"
+                    f"extern fv_float64 {mvec}({', '.join('fv_float64' for _ in arg_dtypes)});\n"
+                    f"static inline fv_float64 {key}({params}) {{ return {mvec}({names}); }}\n"
+                    f"#else\n{text}\n#endif")
+        self.helpers[key] = text
         return key
 
     # -- jaxprs ---------------------------------------------------------------------------------------------

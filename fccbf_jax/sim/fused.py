@@ -516,7 +516,7 @@ def _c_rows(step, rows, length, block, padded, x_rows=(), y_dtypes=(), reverse=F
     y_dts = [np.dtype(d) for d in y_dtypes]
     layout = ([(a, pre_arrays[a].shape[2], p) for a, p, _ in pre_rows]
               + _layout(x_dts[len(pre_rows):], first=len(pre_arrays)))
-    lib = _c_library(step, c_dts, x_dts, y_dts, block, layout if pre_rows else None)
+    lib = _c_library(step, c_dts, x_dts, y_dts, block, layout)
     nb = padded // block
     y_groups = _groups(y_dts)
     x_packed = list(pre_arrays) + [
