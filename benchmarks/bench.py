@@ -355,6 +355,59 @@ def bench_fused(dtype_names, batches, steps, block, reps, log, ref_max_batch=Non
     return out
 
 
+def bench_batch_grad_xla(dtype_name, batch, steps, reps, log):
+    """The batched tuning loss's value_and_grad through the ``jax.vmap`` rollout (XLA), plain and with
+    ``jax.checkpoint`` of each step, beside its forward: the gradient path on a GPU, where the fused
+    reverse mode (generated C) does not run."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    import fccbf_jax as fj
+
+    dtype = getattr(jnp, dtype_name)
+    sc = fj.paper_scenario("simulation", dtype=dtype)
+    cfg, params = fj.CONTROLLERS["fcscc_ndob"].replace(singular_damping=0.05), sc.params["fcscc_ndob"]
+    params = params.replace(barrier=params.barrier.replace(smoothing=jnp.asarray(1e-2, dtype)))
+    ks = jnp.asarray(np.random.default_rng(0).uniform(100, 2000, batch), dtype)
+    contacts = fj.contact_batch(sc, ks)
+    late = jnp.arange(steps) * sc.dt > 0.5
+    f_d, f_max = sc.force_desired, sc.force_max   # concrete, outside the traced loss
+
+    def loss(p, remat):
+        tr = fj.batch_rollout(sc.robot, p, contacts, sc.q0, sc.qd0, config=cfg, steps=steps, dt=sc.dt,
+                              remat=remat, fields=("force_normal",))
+        f = tr.force_normal
+        return jnp.mean(jnp.maximum(f - f_max, 0.0) ** 2) + jnp.mean(jnp.where(late, (f - f_d) ** 2, 0.0))
+
+    out = {"dtype": dtype_name, "batch": batch, "steps": steps}
+    fwd = jax.jit(lambda p: loss(p, False))
+    t = time.perf_counter()
+    jax.block_until_ready(fwd(params))
+    out["forward_first_s"] = time.perf_counter() - t
+    out["forward_s"] = _median_time(lambda: fwd(params), reps)
+    grads = {}
+    for key, remat in (("plain", False), ("checkpoint", True)):
+        vg = jax.jit(jax.value_and_grad(lambda p, remat=remat: loss(p, remat)))
+        try:
+            t = time.perf_counter()
+            grads[key] = jax.block_until_ready(vg(params))
+            first = time.perf_counter() - t
+            sec = _median_time(lambda: vg(params), reps)
+        except Exception as exc:  # out of memory (the plain gradient stores every step's residuals)
+            out[key] = {"error": type(exc).__name__ + ": " + str(exc)[:300]}
+            log(f"[grad {dtype_name}] batch {batch} {key}: {out[key]['error']}")
+            continue
+        out[key] = {"value_and_grad_s": sec, "first_s": first, "ratio": sec / out["forward_s"]}
+        log(f"[grad {dtype_name}] batch {batch} {key}: forward {out['forward_s']:.3f} s, value_and_grad "
+            f"{sec:.3f} s ({sec / out['forward_s']:.2f}x; first call {first:.1f} s)")
+    if len(grads) == 2:
+        out["finite"] = bool(all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree_util.tree_leaves(grads)))
+        out["max_abs_diff_plain_vs_checkpoint"] = float(max(
+            np.max(np.abs(np.asarray(a) - np.asarray(b))) for a, b in
+            zip(jax.tree_util.tree_leaves(grads["plain"]), jax.tree_util.tree_leaves(grads["checkpoint"]))))
+    return out
+
+
 def bench_fused_grad(dtype_name, batch, steps, block, reps, log):
     """The gradient of a tuning loss w.r.t. every gain through ``batch_rollout(fused=True)`` (generated C
     loops, CPU) beside the same through ``jax.vmap`` (the previous implementation): forward and
@@ -775,8 +828,9 @@ def main(argv=None):
                                  ref_max_batch=args.fused_ref_max_batch, backend=args.fused_backend)
         save()
     if "fused-grad" not in skip:
-        if gpu:
-            log("[fused-grad] skipped: the fused gradient is generated C (a CPU path)")
+        if gpu:   # the fused reverse mode is generated C (a CPU path): the XLA vmap gradient, plain and remat
+            r["grad_gpu"] = {dt: bench_batch_grad_xla(dt, args.fused_grad_batch, args.steps, args.reps, log)
+                             for dt in args.dtypes.split(",")}
         else:
             r["fused_grad"] = bench_fused_grad("float64", args.fused_grad_batch, args.steps, args.fused_block,
                                                args.reps, log)

@@ -114,3 +114,40 @@ def test_device_code_and_errors():
             fused_scan(_pendulum, _pendulum_carry(4), 3, backend="cuda")
     with pytest.raises(ValidationError, match="backend must be"):
         fused_scan(_pendulum, _pendulum_carry(4), 3, backend="metal")
+
+
+@pytest.mark.skipif(not fused_cuda.available(), reason="needs a CUDA GPU and nvcc")
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_kernel_on_the_gpu_matches_the_vmap_loop(dtype):
+    """On a GPU: the generated kernel run through XLA's FFI equals the vmap loop (pendulum, 300 examples,
+    not a multiple of the block), and the closed loop's peak forces and status bits equal the vmap loop's."""
+    import fccbf_jax as fj
+    from fccbf_jax.sim.fused import monte_carlo_summary
+    from fccbf_jax.sim.plant import AnalyticPlant
+    from fccbf_jax.sim.rollout import loop_init, loop_step
+
+    n, steps = 300, 200
+    carry = jax.tree_util.tree_map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x,
+                                   _pendulum_carry(n))
+    got = jax.jit(lambda c: fused_scan(_pendulum, c, steps, backend="cuda"))(carry)
+    want = jax.vmap(lambda c: jax.lax.fori_loop(0, steps, lambda _, x: _pendulum(x), c),
+                    in_axes=-1, out_axes=-1)(carry)
+    _close(got, want, tol=1e-9 if dtype == jnp.float64 else 2e-3)   # nvcc contracts to FMAs
+
+    sc = fj.paper_scenario("simulation", dtype=dtype)
+    cfg, params = fj.CONTROLLERS["fcscc_ndob"], sc.params["fcscc_ndob"]
+
+    def make_loop(k):
+        contact = sc.plant.replace(stiffness=jnp.stack([0 * k, 0 * k, k]))
+        plant = AnalyticPlant(robot=sc.robot, contact=contact, dt=jnp.asarray(sc.dt, k.dtype))
+        c0 = loop_init(plant, params, cfg, sc.reference, sc.q0, sc.qd0)
+        return c0, lambda c, i: loop_step(plant, params, fj.exact_belief(contact), cfg, sc.reference, c, i)
+
+    ks = jnp.linspace(100.0, 2000.0, 300).astype(dtype)
+    a = jax.jit(lambda k: monte_carlo_summary(make_loop, k, 600, fused=True, backend="cuda"))(ks)
+    b = jax.jit(lambda k: monte_carlo_summary(make_loop, k, 600, fused=False))(ks)
+    ok = (np.asarray(b.status) & fj.NONFINITE) == 0
+    assert ok.sum() > 250
+    np.testing.assert_array_equal(np.asarray(a.status)[ok], np.asarray(b.status)[ok])
+    np.testing.assert_allclose(np.asarray(a.peak_force)[ok], np.asarray(b.peak_force)[ok],
+                               rtol=1e-6 if dtype == jnp.float64 else 5e-3, atol=0)

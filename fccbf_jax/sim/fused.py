@@ -76,9 +76,14 @@ C_BLOCK = 8
 
 
 def _dce(closed):
-    from jax._src.interpreters import partial_eval as pe
+    """``closed`` without the equations its outputs do not need (JAX's own dead-code elimination; it has
+    no public name, so a JAX without it keeps every equation: slower C, the same numbers)."""
+    try:
+        from jax._src.interpreters import partial_eval as pe
 
-    jaxpr, _ = pe.dce_jaxpr(closed.jaxpr, [True] * len(closed.jaxpr.outvars), instantiate=True)
+        jaxpr, _ = pe.dce_jaxpr(closed.jaxpr, [True] * len(closed.jaxpr.outvars), instantiate=True)
+    except (ImportError, AttributeError, TypeError):
+        return closed
     return jax.extend.core.ClosedJaxpr(jaxpr, closed.consts)
 
 
