@@ -18,7 +18,8 @@ What the controller does when a bit is set:
     this sample's torque was not finite (a non-finite task state, or
     parameters that make the arithmetic fail): ``tau`` is the last finite
     torque the controller returned (before the first: the gravity/bias torque
-    of the initial state, or zero if that is not finite). It is a defined
+    of the initial state; zero wherever the held torque is not finite itself, so
+    the torque returned is always finite). It is a defined
     answer for one sample, not a recovery: stop the robot if it persists.
 ``SINGULAR_JACOBIAN``
     the LU pivot ratio of ``J`` is below ``ControllerConfig.rcond_min``.

@@ -219,6 +219,132 @@ def test_exported_c_runs_in_a_cpp_host(ndob_rt, ndob_replay, tmp_path):
     np.testing.assert_allclose(own[:20, :6], want[:20, :6], rtol=1e-9, atol=1e-9)
 
 
+# -- the boundary of every step: lengths, dtypes and non-finite values (issue 26) --------------------------------
+
+@pytest.fixture(scope="module")
+def c_step(ndob_rt):
+    if shutil.which("cc") is None:
+        pytest.skip("no C compiler")
+    return ndob_rt[2].compile_c()
+
+
+@pytest.fixture(scope="module")
+def exported(ndob_rt, tmp_path_factory):
+    from fccbf_jax.deploy.realtime import load_exported
+
+    return load_exported(ndob_rt[2].export(tmp_path_factory.mktemp("boundary") / "export"))
+
+
+def _steps(ctrl, c, exp):
+    """The three steps as ``f(state, meas)``."""
+    return {"xla": ctrl, "c": c, "exported": exp.step}
+
+
+@pytest.mark.parametrize("which", ["xla", "c", "exported"])
+@pytest.mark.parametrize("bad, match", [
+    ("short state", r"state: expected a flat array of shape \(17,\)"),
+    ("long meas", r"meas: expected a flat array of shape \(15,\)"),
+    ("float32 state", "state: expected dtype float64"),
+    ("float32 meas", "meas: expected dtype float64"),
+    ("matrix meas", r"meas: expected a flat array"),
+])
+def test_every_step_checks_its_inputs(ndob_rt, c_step, exported, which, bad, match):
+    sc, tr, ctrl = ndob_rt
+    q, qd, f = np.asarray(tr.q[100]), np.asarray(tr.qd[100]), np.asarray(tr.force[100])
+    state, meas = np.asarray(ctrl.init(q, qd)), ctrl.measurement(q, qd, f)
+    state, meas = {"short state": (state[:-1], meas), "long meas": (state, np.append(meas, 0.3)),
+                   "float32 state": (state.astype(np.float32), meas),
+                   "float32 meas": (state, meas.astype(np.float32)),
+                   "matrix meas": (state, meas[None, :])}[bad]
+    with pytest.raises(ValueError, match=match):     # fj.ValidationError (a ValueError) or the loader's own
+        _steps(ctrl, c_step, exported)[which](state, meas)
+
+
+def test_parts_gains_and_setpoint_are_checked_before_c_reads_them(ndob_rt, c_step):
+    """The issue's cases: a short setpoint pose, a short init q, a short q with a long qd, short gains."""
+    sc, tr, ctrl = ndob_rt
+    q, qd, f = np.asarray(tr.q[100]), np.asarray(tr.qd[100]), np.asarray(tr.force[100])
+    ref = sc.reference
+    with pytest.raises(fj.ValidationError, match=r"reference.pose: expected shape \(6,\)"):
+        ctrl.set_setpoint(ref.replace(pose=ref.pose[:3]))
+    with pytest.raises(fj.ValidationError, match=r"q: expected shape \(6,\)"):
+        c_step.init(q[:5], qd)
+    with pytest.raises(fj.ValidationError, match=r"q: expected shape \(6,\)"):
+        c_step.measurement(q[:5], np.append(qd, 0.3), f)
+    with pytest.raises(fj.ValidationError, match="force: expected real numbers"):
+        ctrl.measurement(q, qd, np.array(["1", "2", "3"]))
+    good, state = ctrl.gains, np.asarray(ctrl.init(q, qd))
+    try:
+        ctrl.gains = good[:-4]
+        for step in (c_step, ctrl):
+            with pytest.raises(fj.ValidationError, match=r"gains: expected a flat array of shape \(60,\)"):
+                step(state, c_step.measurement(q, qd, f))
+    finally:
+        ctrl.gains = good
+    out, _ = c_step(state, c_step.measurement(q, qd, f))
+    assert np.all(np.isfinite(out))
+
+
+def test_a_nan_held_torque_and_a_nan_sample_give_a_finite_torque(ndob_rt, c_step, exported):
+    """The held torque itself NaN (a state carried across a fault) and the sample non-finite: every step
+    returns zero torque with HOLD and NONFINITE_INPUT, never NaN."""
+    sc, tr, ctrl = ndob_rt
+    q, qd, f = np.asarray(tr.q[100]), np.asarray(tr.qd[100]), np.asarray(tr.force[100])
+    state = np.asarray(ctrl.init(q, qd)).copy()
+    state[-6:] = np.nan                                   # last_tau
+    meas = ctrl.measurement(np.full(6, np.nan), qd, f)
+    for name, step in _steps(ctrl, c_step, exported).items():
+        out, new = (np.asarray(x) for x in step(state, meas))
+        assert np.array_equal(out[:6], np.zeros(6)), (name, out[:6])
+        bits = int(out[6])
+        assert bits & fj.status.HOLD and bits & fj.status.NONFINITE_INPUT, (name, fj.describe_status(bits))
+        assert np.all(np.isfinite(new[-6:])), name
+
+
+try:
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as hst
+except ImportError:      # hypothesis is a test extra
+    given = None
+
+
+if given is not None:
+    @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+    @given(which=hst.sampled_from(["state", "meas"]), length_delta=hst.integers(-17, 17),
+           dtype=hst.sampled_from(["float64", "float32", "int64", "float16"]),
+           nans=hst.lists(hst.integers(0, 40), max_size=4), stride=hst.sampled_from([1, 2]),
+           inf=hst.booleans())
+    def test_fuzz_the_c_step_boundary_against_the_xla_step(ndob_rt, c_step, which, length_delta, dtype, nans,
+                                                           stride, inf):
+        """Random lengths, dtypes, NaN/inf positions and strides: the C step refuses exactly what the XLA step
+        refuses, with the same message, and where both run they return the same torque and bits, finite."""
+        sc, tr, ctrl = ndob_rt
+        q, qd, f = np.asarray(tr.q[200]), np.asarray(tr.qd[200]), np.asarray(tr.force[200])
+        args = {"state": np.asarray(ctrl.init(q, qd)), "meas": ctrl.measurement(q, qd, f)}
+        base = args[which]
+        n = max(base.size + length_delta, 0)
+        arr = np.resize(base, n * stride)[::stride].astype(dtype)        # a strided view where stride > 1
+        if np.issubdtype(arr.dtype, np.floating):
+            for i in nans:
+                if i < n:
+                    arr[i] = np.inf if inf else np.nan
+        args[which] = arr
+        outcome = {}
+        for name, step in (("xla", ctrl), ("c", c_step)):
+            try:
+                out, new = step(args["state"], args["meas"])
+                outcome[name] = (np.asarray(out), np.asarray(new))
+            except fj.ValidationError as exc:
+                outcome[name] = str(exc)
+        if isinstance(outcome["xla"], str) or isinstance(outcome["c"], str):
+            assert outcome["xla"] == outcome["c"]
+            return
+        (ox, nx), (oc, nc) = outcome["xla"], outcome["c"]
+        assert np.all(np.isfinite(ox[:6])) and np.all(np.isfinite(oc[:6]))
+        assert int(ox[6]) == int(oc[6]), (fj.describe_status(ox[6]), fj.describe_status(oc[6]))
+        np.testing.assert_allclose(oc[:6], ox[:6], rtol=1e-12, atol=1e-9)
+
+
 # -- the NumPy reference ----------------------------------------------------------------------------------------
 
 NUMPY_CONFIGS = {

@@ -381,9 +381,11 @@ def controller_step(
         tau = tau_nominal
         violation = dot(hs.normal, tau_nominal) - hs.offset
 
-    # a non-finite task state or torque: the last finite torque instead
+    # a non-finite task state or torque: the last finite torque instead, zero if that is not finite either
+    # (a state the caller built or carried across a fault): the torque returned is always finite
     tau_ok = ts_ok & jnp.all(jnp.isfinite(tau))
-    tau = jnp.where(tau_ok, tau, state.last_tau)
+    held = jnp.where(jnp.all(jnp.isfinite(state.last_tau)), state.last_tau, 0.0)
+    tau = jnp.where(tau_ok, tau, held)
     active = jnp.logical_and(config.safety_filter, violation > 0)
     status = (
         jnp.where(input_ok, 0, st.NONFINITE_INPUT)

@@ -24,14 +24,11 @@ only: a C or C++ host (a robot driver's 1 kHz callback) compiles it as it is.
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import heapq
 import math
 import os
 import re
 import shutil
-import subprocess
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -909,42 +906,49 @@ def c_header(functions, *, guard: str = "FCCBF_GENERATED_H", extra: str = "") ->
                       f"#endif  /* {guard} */", ""])
 
 
-def _compiler() -> str:
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+def _compiler() -> list[str]:
+    """The C compiler's command: ``$CC`` (split into words, so ``CC="ccache gcc"`` works), else ``cc``,
+    ``gcc`` or ``clang`` on the PATH."""
+    import shlex
+
+    env = os.environ.get("CC")
+    if env:
+        try:
+            words = shlex.split(env)
+        except ValueError as exc:
+            raise CodegenError(f"CC={env!r}: not a command line ({exc})") from None
+        exe = shutil.which(words[0]) if words else None
+        if exe is None:
+            raise CodegenError(f"CC={env!r}: {words[0] if words else 'empty'!r} is not an executable "
+                               "(set CC to a C compiler, or unset it to use cc/gcc/clang)")
+        return [exe, *words[1:]]
+    cc = shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
     if not cc:
         raise CodegenError("no C compiler found (set CC, or install gcc or clang)")
-    return cc
-
-
-def cached_build(source: str, command, *, key: str, build_dir=None, folder: str = "fccbf_jax_c",
-                 prefix: str = "generated", suffix: str = ".c", error=None) -> Path:
-    """``source`` built to a shared library once: kept in ``build_dir`` (default: ``folder`` in the
-    temporary directory) under a name keyed by the hash of the source and ``key`` (the flags), so a
-    second build of the same source is free. ``command(src, out)`` is the compiler's argument list;
-    a failure raises ``error`` (default :class:`CodegenError`) with the compiler's message."""
-    digest = hashlib.sha256((source + key).encode()).hexdigest()[:16]
-    where = Path(build_dir) if build_dir else Path(tempfile.gettempdir()) / folder
-    where.mkdir(parents=True, exist_ok=True)
-    lib = where / f"{prefix}_{digest}.so"
-    if not lib.exists():
-        src = where / f"{prefix}_{digest}{suffix}"
-        src.write_text(source)
-        tmp = lib.with_suffix(f".{os.getpid()}.tmp")
-        cmd = command(src, tmp)
-        res = subprocess.run(cmd, capture_output=True, text=True)
-        if res.returncode != 0:
-            raise (error or CodegenError)(f"compiling {src} failed ({' '.join(cmd)}):\n{res.stderr[-3000:]}")
-        os.replace(tmp, lib)
-    return lib
+    return [cc]
 
 
 def build_library(source: str, flags=("-O2",), *, build_dir=None, prefix: str = "generated", libs=()) -> Path:
     """``source`` compiled (C99, ``flags``) to a shared library linked with ``libs`` (``-lname``) and libm,
-    once (:func:`cached_build`, in ``fccbf_jax_c``). Raises :class:`CodegenError` with the compiler's
-    message if it fails."""
-    return cached_build(source, lambda src, out: [_compiler(), *flags, "-std=c99", "-fPIC", "-shared", "-o",
+    once (:func:`fccbf_jax.jaxc.cache.cached_build`: the user's verified build cache). Raises
+    :class:`CodegenError` with the compiler's message if it fails."""
+    from ..jaxc.cache import cached_build
+
+    cc = _compiler()
+    return cached_build(source, lambda src, out: [*cc, *flags, "-std=c99", "-fPIC", "-shared", "-o",
                                                   str(out), str(src), *libs, "-lm"],
-                        key=" ".join((*flags, *libs)), build_dir=build_dir, prefix=prefix)
+                        key=" ".join((*cc[1:], *flags, *libs)), compiler=cc[0], build_dir=build_dir,
+                        folder="c", prefix=prefix, what="generated C", error=CodegenError)
+
+
+def load_library(path) -> ctypes.CDLL:
+    """A library of :func:`build_library` loaded (``dlopen``), or a :class:`CodegenError` that says why not
+    (a compiler that builds for another machine, ``CC="gcc -m32"`` say)."""
+    try:
+        return ctypes.CDLL(str(path))
+    except OSError as exc:
+        raise CodegenError(f"the generated library {path} cannot be loaded ({exc}); was it built for this "
+                           f"machine? (CC={os.environ.get('CC', '')!r})") from None
 
 
 class CFunction:
@@ -962,7 +966,7 @@ class CFunction:
         self.source, self.name, self.dtype = source, name, np.dtype(dtype)
         lib = build_library(source, flags, build_dir=build_dir)     # one library per source: its functions share it
         self.library = lib
-        self._lib = ctypes.CDLL(str(lib))
+        self._lib = load_library(lib)
         self._fn = getattr(self._lib, name)
         self._fn.restype = ctypes.c_int
         self._fn.argtypes = [ctypes.c_void_p] * (n_in + n_out)

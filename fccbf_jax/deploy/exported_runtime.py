@@ -48,9 +48,24 @@ class ExportedController:
                                                        spec("meas")).compile()
         self._init = jax.jit(self._init_exp.call).lower(spec("gains"), spec("meas")).compile()
 
+        self._sizes = {i["name"]: int(i["shape"][0]) for i in self.meta["step"]["inputs"]}
+
+    def _check(self, name, a):
+        """``a`` as input ``name``: exactly the shape and dtype of ``controller.json`` (never converted:
+        a float64 array for a float32 step, or a short one, is refused)."""
+        arr = a if isinstance(a, (np.ndarray, jax.Array)) else np.asarray(a)
+        size = self._sizes[name]
+        if tuple(arr.shape) != (size,):
+            raise ValueError(f"{name}: expected a flat array of shape ({size},), got shape {tuple(arr.shape)}")
+        if arr.dtype != self.dtype:
+            raise ValueError(f"{name}: expected dtype {self.dtype.name} (the exported controller's), got "
+                             f"{arr.dtype}")
+        return arr
+
     def init(self, meas):
-        return self._init(self.gains, np.asarray(meas, self.dtype))
+        return self._init(self._check("gains", self.gains), self._check("meas", meas))
 
     def step(self, state, meas):
         """``(out, state)``: ``out = [tau (n), status, h, h_dot, violation, force (3)]``."""
-        return self._step(self.gains, state, self.setpoint, np.asarray(meas, self.dtype))
+        return self._step(self._check("gains", self.gains), self._check("state", state),
+                          self._check("setpoint", self.setpoint), self._check("meas", meas))

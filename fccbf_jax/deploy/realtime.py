@@ -67,7 +67,7 @@ from ..status import STATUS_BITS
 from ..validation import ValidationError, check_belief, check_controller_params
 from .codegen import CodegenError
 
-__all__ = ["RealtimeController", "CStep", "flat_task_state", "load_exported", "paced_loop", "latency_stats", "EXPORT_FORMAT"]
+__all__ = ["RealtimeController", "CStep", "check_flat", "flat_task_state", "load_exported", "paced_loop", "latency_stats", "EXPORT_FORMAT"]
 
 EXPORT_FORMAT = "fccbf-jax-exported-controller/1"
 OUT_FIELDS = ("tau", "status", "h", "h_dot", "violation", "force")
@@ -77,6 +77,33 @@ def flat_task_state(ts: TaskState) -> np.ndarray:
     """``[pose, velocity, J (row-major), Jdot qd, M, bias, qd]`` of a task state, one vector
     (``ts.q`` is not part of it: the task mode serves arms of 6 joints)."""
     return np.concatenate([np.ravel(np.asarray(x)) for x in ts[:7]])
+
+
+def check_flat(name: str, a, size: int, dtype) -> np.ndarray:
+    """``a`` as the flat input ``name`` of a controller step: shape ``(size,)`` and ``dtype`` exactly.
+
+    The compiled step and the generated C read exactly ``size`` numbers of ``dtype`` from each input
+    (the sizes that ``controller.json`` records): a shorter array would be read past its end, a float32
+    one reinterpreted. Every entry point (the XLA step, :class:`CStep`, the exported step) checks its
+    inputs here; non-finite values are the controller's to handle (``NONFINITE_INPUT``), not an error."""
+    dtype = np.dtype(dtype)
+    arr = a if isinstance(a, (np.ndarray, jax.Array)) else np.asarray(a)
+    if tuple(arr.shape) != (size,):
+        raise ValidationError(f"{name}: expected a flat array of shape ({size},), got shape {tuple(arr.shape)}")
+    if arr.dtype != dtype:
+        raise ValidationError(f"{name}: expected dtype {dtype.name} (the controller's), got {arr.dtype}; "
+                              f"convert with np.asarray(x, np.{dtype.name})")
+    return arr
+
+
+def _part(name: str, a, shape: tuple) -> np.ndarray:
+    """One named part of a measurement or setpoint: real numbers of exactly ``shape``."""
+    arr = np.asarray(a)
+    if arr.dtype == np.bool_ or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        raise ValidationError(f"{name}: expected real numbers, got dtype {arr.dtype}")
+    if arr.shape != tuple(shape):
+        raise ValidationError(f"{name}: expected shape {tuple(shape)}, got {arr.shape}")
+    return arr
 
 
 def _leaf_layout(tree) -> list[dict]:
@@ -137,16 +164,31 @@ class RealtimeController:
         return jax.tree_util.tree_map(lambda x: jnp.asarray(x, self.dtype), tree)
 
     def pack_setpoint(self, reference: Reference) -> jax.Array:
-        return jnp.concatenate([jnp.asarray(x, self.dtype) for x in
-                                (reference.pose, reference.velocity, reference.acceleration, reference.force)])
+        """``setpoint`` ``(24,)`` from a :class:`Reference` (pose, velocity, acceleration and force, each
+        ``(6,)``: checked, so that the step never reads a short setpoint)."""
+        parts = [_part(f"reference.{k}", getattr(reference, k), (6,))
+                 for k in ("pose", "velocity", "acceleration", "force")]
+        return jnp.concatenate([jnp.asarray(x, self.dtype) for x in parts])
 
     def measurement(self, *parts) -> np.ndarray:
-        """``meas`` from ``(q, qd, force)`` (joint mode) or ``(task_state, force)`` (task mode)."""
+        """``meas`` from ``(q, qd, force)`` (joint mode) or ``(task_state, force)`` (task mode); each part
+        is checked against its own shape (``q`` and ``qd`` ``(n,)``, ``force`` ``(3,)``; the task state's
+        fields), so a short ``q`` cannot shift the others into its place."""
+        n = self.n
         if self.mode == "joint":
+            if len(parts) != 3:
+                raise ValidationError(f"measurement: expected (q, qd, force), got {len(parts)} parts")
             q, qd, force = parts
-            return np.concatenate([np.asarray(q), np.asarray(qd), np.asarray(force)]).astype(self.dtype)
-        ts, force = parts
-        return np.concatenate([flat_task_state(ts), np.asarray(force)]).astype(self.dtype)
+            flat = [_part("q", q, (n,)), _part("qd", qd, (n,)), _part("force", force, (3,))]
+        else:
+            if len(parts) != 2:
+                raise ValidationError(f"measurement: expected (task_state, force), got {len(parts)} parts")
+            ts, force = parts
+            shapes = {"pose": (6,), "velocity": (6,), "jacobian": (6, n), "jdot_qd": (6,), "mass": (n, n),
+                      "bias": (n,), "qd": (n,)}
+            flat = [_part(f"task_state.{k}", x, shape) for (k, shape), x in zip(shapes.items(), ts[:7])]
+            flat.append(_part("force", force, (3,)))
+        return np.concatenate([np.ravel(x) for x in flat]).astype(self.dtype)
 
     def _unpack(self, gains, setpoint, meas):
         params, belief, frame = self._unravel(gains)
@@ -195,11 +237,29 @@ class RealtimeController:
 
     def init(self, *parts) -> jax.Array:
         """Initial state from ``(q, qd)`` (joint mode) or a task state (task mode)."""
-        return self._init(self.gains, self.init_measurement(*parts))
+        gains, _ = self.fixed_inputs()
+        return self._init(gains, check_flat("meas", self.init_measurement(*parts), self.meas_size, self.dtype))
+
+    def fixed_inputs(self):
+        """``(gains, setpoint)``, checked against the step's layout when they change (:func:`check_flat`:
+        someone may assign ``ctrl.gains`` directly)."""
+        checked = getattr(self, "_checked", (None, None))
+        if checked[0] is not self.gains or checked[1] is not self.setpoint:
+            check_flat("gains", self.gains, self._specs["gains"].shape[0], self.dtype)
+            check_flat("setpoint", self.setpoint, 24, self.dtype)
+            self._checked = (self.gains, self.setpoint)
+        return self.gains, self.setpoint
+
+    def check_inputs(self, state, meas):
+        """``state`` and ``meas`` checked against the step's layout (:func:`check_flat`)."""
+        return (check_flat("state", state, self.state_size, self.dtype),
+                check_flat("meas", meas, self.meas_size, self.dtype))
 
     def __call__(self, state, meas):
         """One sample: ``(out, state)``; ``meas`` from :meth:`measurement` (or built by hand)."""
-        return self._step(self.gains, state, self.setpoint, meas)
+        state, meas = self.check_inputs(state, meas)
+        gains, setpoint = self.fixed_inputs()
+        return self._step(gains, state, setpoint, meas)
 
     def set_gains(self, params: ControllerParams | None = None, belief: EnvironmentBelief | None = None):
         """New gains or belief for the next calls (same shapes; nothing recompiles)."""
@@ -208,9 +268,11 @@ class RealtimeController:
         belief = old_b if belief is None else belief
         check_controller_params(params, self.n)
         check_belief(belief)
-        self.gains = ravel_pytree((self._cast(params), self._cast(belief), frame))[0]
+        gains = ravel_pytree((self._cast(params), self._cast(belief), frame))[0]
+        self.gains = check_flat("gains (params and belief)", gains, self._specs["gains"].shape[0], self.dtype)
 
     def set_setpoint(self, reference: Reference):
+        """A new reference for the next calls (checked: :meth:`pack_setpoint`)."""
         self.setpoint = self.pack_setpoint(reference)
 
     @staticmethod
@@ -345,13 +407,11 @@ class CStep:
         self._out = np.empty(ctrl.out_size, self.dtype)
         self._state_out = np.empty(ctrl.state_size, self.dtype)
         self._addr = tuple(a.ctypes.data for a in (self._state_in, self._meas_in, self._out, self._state_out))
-        self._shapes = ((ctrl.state_size,), (ctrl.meas_size,))
 
     def _fixed(self):
         g, sp, g_np, sp_np, g_addr, sp_addr = self._cache
-        if g is not self.ctrl.gains or sp is not self.ctrl.setpoint:
-            g_np = np.ascontiguousarray(self.ctrl.gains, self.dtype)
-            sp_np = np.ascontiguousarray(self.ctrl.setpoint, self.dtype)
+        if g is not self.ctrl.gains or sp is not self.ctrl.setpoint:   # new arrays: checked before C reads them
+            g_np, sp_np = (np.ascontiguousarray(x) for x in self.ctrl.fixed_inputs())
             g_addr, sp_addr = g_np.ctypes.data, sp_np.ctypes.data
             self._cache = (self.ctrl.gains, self.ctrl.setpoint, g_np, sp_np, g_addr, sp_addr)
         return g_np, sp_np, g_addr, sp_addr
@@ -363,16 +423,15 @@ class CStep:
     def init(self, *parts):
         """Initial state from ``(q, qd)`` (joint mode) or a task state (task mode), by the C init."""
         g, _, _, _ = self._fixed()
-        meas = np.ascontiguousarray(self.ctrl.init_measurement(*parts), self.dtype)
+        meas = np.ascontiguousarray(check_flat("meas", self.ctrl.init_measurement(*parts), self.ctrl.meas_size,
+                                               self.dtype))
         state = np.empty(self.ctrl.state_size, self.dtype)
         self.init_fn(g, meas, state)
         return state
 
     def __call__(self, state, meas):
         _, _, g_addr, sp_addr = self._fixed()
-        if np.shape(state) != self._shapes[0] or np.shape(meas) != self._shapes[1]:
-            raise ValidationError(f"C step: state must have shape {self._shapes[0]} and meas "
-                                  f"{self._shapes[1]}, got {np.shape(state)} and {np.shape(meas)}")
+        state, meas = self.ctrl.check_inputs(state, meas)
         self._state_in[:] = state
         self._meas_in[:] = meas
         s_addr, m_addr, o_addr, n_addr = self._addr

@@ -565,8 +565,10 @@ def _host_loop(lib, c_dts, x_dtypes, y_groups, length, nb, padded, reverse):
 
 class _CLoop:
     def __init__(self, path):
+        from ..deploy.codegen import load_library
+
         self.path = path
-        self._lib = ctypes.CDLL(str(path))
+        self._lib = load_library(path)
         self.fn = self._lib.fccbf_fused_loop
         self.fn.restype = ctypes.c_int
         self.fn.argtypes = [ctypes.c_int64] * 4 + [ctypes.c_void_p] * 3

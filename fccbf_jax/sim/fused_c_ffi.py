@@ -109,7 +109,8 @@ def available() -> bool:
         return True
     if "error" in _STATE:
         return False
-    from ..deploy.codegen import CodegenError, cached_build
+    from ..deploy.codegen import CodegenError
+    from ..jaxc.cache import CacheError, cached_build
 
     cxx = _cxx()
     if cxx is None:
@@ -117,11 +118,12 @@ def available() -> bool:
         return False
     cmd = [cxx, "-O2", "-std=c++17", "-fPIC", "-shared", f"-I{jax.ffi.include_dir()}"]
     try:
-        path = cached_build(_HANDLER, lambda src, out: [*cmd, "-o", str(out), str(src), "-ldl"], key=" ".join(cmd),
-                            prefix="ffi_handler", suffix=".cc")
+        path = cached_build(_HANDLER, lambda src, out: [*cmd, "-o", str(out), str(src), "-ldl"],
+                            key=" ".join(cmd[1:]) + " jaxlib " + jax.__version__, compiler=cxx, folder="ffi",
+                            prefix="ffi_handler", suffix=".cc", what="the C FFI handler", error=CodegenError)
         lib = ctypes.cdll.LoadLibrary(str(path))
         jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(getattr(lib, TARGET)), platform="cpu")
-    except (CodegenError, OSError, AttributeError) as exc:
+    except (CodegenError, CacheError, OSError, AttributeError) as exc:
         _STATE["error"] = f"{type(exc).__name__}: {exc}"[:2000]
         return False
     _STATE["lib"] = lib

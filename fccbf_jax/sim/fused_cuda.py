@@ -16,8 +16,8 @@ on blocks. ``nvcc`` sees scalar C.
 
 Build: ``nvcc`` (``$NVCC``, ``$CUDA_HOME/bin/nvcc``, the ``PATH``, or
 ``/usr/local/cuda/bin/nvcc``), for the GPU's own architecture, with the FFI
-headers of the installed ``jaxlib``; once per source, cached in
-``$TMPDIR/fccbf_jax_cuda`` under the hash of the source and the command.
+headers of the installed ``jaxlib``; once per source, in the user's verified
+build cache (:mod:`fccbf_jax.jaxc.cache`, folder ``cuda``).
 Floating point stays IEEE (no ``--use_fast_math``: the NaN and singularity
 checks need it); ``nvcc`` contracts ``a * b + c`` to fused multiply-adds, so
 results differ from the XLA loop in the last bits.
@@ -161,11 +161,11 @@ def build(source: str, *, arch: str, flags=("-O3",), build_dir=None) -> Path:
                               "(or use backend='pallas')")
     cmd = [nvcc, *flags, f"-arch={arch}", "-std=c++17", "-shared", "-Xcompiler", "-fPIC",
            f"-I{jax.ffi.include_dir()}"]
-    from ..deploy.codegen import cached_build
+    from ..jaxc.cache import cached_build
 
-    return cached_build(source, lambda src, out: [*cmd, "-o", str(out), str(src)], key=" ".join(cmd),
-                        build_dir=build_dir, folder="fccbf_jax_cuda", prefix="fused", suffix=".cu",
-                        error=RuntimeError)
+    return cached_build(source, lambda src, out: [*cmd, "-o", str(out), str(src)],
+                        key=" ".join(cmd[1:]) + " jaxlib " + jax.__version__, compiler=nvcc, build_dir=build_dir,
+                        folder="cuda", prefix="fused", suffix=".cu", what="the fused CUDA loop", error=RuntimeError)
 
 
 def loop_call(body_closed, row_dtypes, length: int, groups_in, *, threads: int = THREADS, flags=("-O3",)):
