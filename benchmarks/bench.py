@@ -769,6 +769,12 @@ def main(argv=None):
                                                "sharding,fused,fused-grad")
     ap.add_argument("--only", default="", help="comma list of the parts to run (default: all but those in --skip)")
     args = ap.parse_args(argv)
+    try:
+        batch_lists = {name: _int_list(name, getattr(args, name.lstrip("-").replace("-", "_")))
+                       for name in ("--batches", "--mjx-batches", "--fused-batches")}
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     parts = {"rollout", "projection", "latency", "paced", "baseline", "mjx", "arms", "sharding", "fused", "fused-grad"}
     only = set(filter(None, args.only.split(",")))
     skip = set(filter(None, args.skip.split(","))) | ((parts - only) if only else set())
@@ -786,24 +792,43 @@ def main(argv=None):
     if args.no_async_dispatch:
         jax.config.update("jax_cpu_enable_async_dispatch", False)
     jax.config.update("jax_enable_x64", True)
-    from fccbf_jax.apps.reproduce import prepare_output_dir
+    from fccbf_jax.files import OutputFolder
 
     try:
-        out = prepare_output_dir(args.out, args.force)
-    except FileExistsError as exc:
+        claim = OutputFolder(args.out, args.force)
+    except OSError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    with claim as out:
+        return _run(args, out, skip, batch_lists)
+
+
+def _int_list(flag, text):
+    """``"1,16,256"`` as a list of positive integers (None where the option was not given)."""
+    if text is None:
+        return None
+    try:
+        vals = [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise ValueError(f"{flag}: expected a comma-separated list of integers >= 1, got {text!r}") from None
+    if not vals or min(vals) < 1:
+        raise ValueError(f"{flag}: expected a comma-separated list of integers >= 1, got {text!r}")
+    return vals
+
+
+def _run(args, out, skip, batch_lists) -> int:
+    from fccbf_jax.files import write_text_atomic
+
     gpu = jax.default_backend() == "gpu"
-    batches = ([int(b) for b in args.batches.split(",")] if args.batches else
-               ([1, 16, 256, 4096, 16384, 65536] if gpu else [1, 16, 256, 1024, 4096]))
+    batches = batch_lists["--batches"] or ([1, 16, 256, 4096, 16384, 65536] if gpu else [1, 16, 256, 1024, 4096])
     log = lambda s: print(s, flush=True)  # noqa: E731
     r = {"machine": machine_info(), "steps": args.steps, "targets": TARGETS, "dtypes": {},
          "setup": {"pin_cpu": args.pin_cpu, "async_dispatch": not args.no_async_dispatch}}
     log(f"machine: {r['machine']}")
     for dt in ([] if "rollout" in skip else args.dtypes.split(",")):
         r["dtypes"][dt] = bench_dtype(dt, batches, args.steps, args.reps, log)
-        (out / "results.json").write_text(json.dumps(r, indent=2))
-    save = lambda: (out / "results.json").write_text(json.dumps(r, indent=2))  # noqa: E731
+        write_text_atomic(out / "results.json", json.dumps(r, indent=2))
+    save = lambda: write_text_atomic(out / "results.json", json.dumps(r, indent=2))  # noqa: E731
     if "projection" not in skip:
         r["projection"] = bench_projection(4096, log)
         save()
@@ -818,12 +843,10 @@ def main(argv=None):
         save()
     if "mjx" not in skip:
         # vmapped MJX on a CPU is slower than unbatched (126 vs 512 steps/s at batch 16): keep it small there
-        mjx_batches = ([int(b) for b in args.mjx_batches.split(",")] if args.mjx_batches else
-                       [b for b in batches if b <= (65536 if gpu else 16)])
+        mjx_batches = batch_lists["--mjx-batches"] or [b for b in batches if b <= (65536 if gpu else 16)]
         r["baseline_mjx"] = bench_mjx(mjx_batches, args.mjx_steps, log)
     if "fused" not in skip:
-        f_batches = ([int(b) for b in args.fused_batches.split(",")] if args.fused_batches else
-                     ([4096, 65536, 262144] if gpu else [1024, 4096]))
+        f_batches = batch_lists["--fused-batches"] or ([4096, 65536, 262144] if gpu else [1024, 4096])
         r["fused"] = bench_fused(args.dtypes.split(","), f_batches, args.steps, args.fused_block, args.reps, log,
                                  ref_max_batch=args.fused_ref_max_batch, backend=args.fused_backend)
         save()
@@ -846,6 +869,6 @@ def main(argv=None):
                                        (4096 if gpu else 0), log)
     save()
     md = to_markdown(r)
-    (out / "results.md").write_text(md)
+    write_text_atomic(out / "results.md", md)
     print(md)
     return 0

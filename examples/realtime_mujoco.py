@@ -49,27 +49,34 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     import jax
-    import numpy as np
 
     jax.config.update("jax_enable_x64", True)
     import fccbf_jax as fj
-    from fccbf_jax.files import prepare_output_dir, save_figure_atomic, write_text_atomic
-    from fccbf_jax.robots.mjcf import arm_to_mjcf, mujoco_compatible
-    from fccbf_jax.deploy.realtime import RealtimeController, load_exported, paced_loop
-    from fccbf_jax.control.robust import default_force_margin
+    from fccbf_jax.files import OutputFolder
 
     try:
         if not (args.seconds > 0 and args.stiffness > 0 and args.noise >= 0 and 0 < args.belief[0] <= args.belief[1]):
             raise fj.ValidationError("--seconds, --stiffness > 0, --noise >= 0 and 0 < K_LOW <= K_HIGH are required")
-        out = prepare_output_dir(args.out, args.force)
+        try:
+            import mujoco
+        except ImportError:
+            raise fj.ValidationError("this example needs the mujoco package (pip install -e '.[mjx]')") from None
+        claim = OutputFolder(args.out, args.force)
     except (fj.ValidationError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    try:
-        import mujoco
-    except ImportError:
-        print("error: this example needs the mujoco package (pip install -e '.[mjx]')", file=sys.stderr)
-        return 2
+    with claim as out:
+        return _run(args, out, mujoco)
+
+
+def _run(args, out, mujoco) -> int:
+    import numpy as np
+
+    import fccbf_jax as fj
+    from fccbf_jax.files import save_figure_atomic, write_text_atomic
+    from fccbf_jax.robots.mjcf import arm_to_mjcf, mujoco_compatible
+    from fccbf_jax.deploy.realtime import RealtimeController, load_exported, paced_loop
+    from fccbf_jax.control.robust import default_force_margin
 
     sc = fj.paper_scenario("simulation")
     plant = sc.plant.replace(stiffness=sc.plant.stiffness.at[2].set(args.stiffness))

@@ -343,6 +343,7 @@ if given is not None:
         assert np.all(np.isfinite(ox[:6])) and np.all(np.isfinite(oc[:6]))
         assert int(ox[6]) == int(oc[6]), (fj.describe_status(ox[6]), fj.describe_status(oc[6]))
         np.testing.assert_allclose(oc[:6], ox[:6], rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(nc, nx, rtol=1e-12, atol=1e-9)
 
 
 # -- the NumPy reference ----------------------------------------------------------------------------------------

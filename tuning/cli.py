@@ -28,7 +28,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="paper scenario whose gains are the start (default: %(default)s, sec. VI: F_d = F_max = 10 N)")
     p.add_argument("--robot", default="puma560", metavar="NAME|FILE.urdf",
                    help="the arm: puma560 (default), panda, ur3, ur5, ur10 (optional example-robot-data "
-                        "package) or a URDF file with its default tool link")
+                        "package) or a URDF file (with --tool)")
+    p.add_argument("--tool", default=None, metavar="FRAME",
+                   help="tool link of the URDF (default: the packaged arm's flange or TCP; required with a URDF file)")
     p.add_argument("--controller", choices=("fcscc_ndob", "fcscc"), default="fcscc_ndob",
                    help="fcscc_ndob: force from the observer; fcscc: force sensor (default: %(default)s)")
     p.add_argument("--metric", choices=("task", "torque"), default="task")
@@ -103,6 +105,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    from fccbf_jax.apps.cli import run_command
+
+    return run_command(_main, args)
+
+
+def _main(args) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -112,19 +120,23 @@ def main(argv=None) -> int:
     from fccbf_jax import ValidationError
     from fccbf_jax.control.robust import default_force_margin
     from fccbf_jax.sim.batch import StiffnessDistribution
-    from fccbf_jax.apps.montecarlo import format_table, monte_carlo, plot_monte_carlo
-    from fccbf_jax.apps.params_io import FORMAT, config_to_dict, params_to_dict
-    from fccbf_jax.files import check_output_dir, prepare_output_dir, write_text_atomic
+    from fccbf_jax.files import OutputFolder, check_output_dir
 
     from .costs import CostWeights
-    from .optimize import CHECKPOINT, tune
-    from .params import describe
-    from .plots import plot_before_after, plot_loss
+    from .optimize import CHECKPOINT, check_tune_options
     from .problem import TuningProblem
-    from .search import cma_es, random_search
 
     log = lambda s: print(s, flush=True)  # noqa: E731
-    try:
+    try:   # every option, the problem and the checkpoint checked before anything is compiled or written
+        if args.holdout < 0:
+            raise ValidationError(f"--holdout (runs): accepted range is >= 0 (0 skips the check), got {args.holdout}")
+        if not 0 <= args.seed < 2**32 or not 0 <= args.holdout_seed < 2**32:
+            raise ValidationError(f"--seed/--holdout-seed: accepted range is 0 .. 2**32 - 1, got {args.seed}, "
+                                  f"{args.holdout_seed}")
+        if args.heldout_model_stiffness is not None and not (np.isfinite(args.heldout_model_stiffness)
+                                                             and args.heldout_model_stiffness > 0):
+            raise ValidationError(f"--heldout-model-stiffness (N/m): accepted range is a finite number > 0, got "
+                                  f"{args.heldout_model_stiffness}")
         groups = (("poles", "observer_gain", "mass", "damping", "stiffness") + (("margin",) if args.barrier == "robust" else ())
                   if args.tune is None else tuple(s.strip() for s in args.tune.split(",") if s.strip()))
         interval = None if args.belief_k_low is None and args.belief_k_high is None else (
@@ -133,7 +145,7 @@ def main(argv=None) -> int:
         margin = (args.force_margin if args.force_margin is not None
                   else default_force_margin(fj_controllers[args.controller].force_source, args.noise, args.bias))
         problem = TuningProblem(
-            scenario=args.scenario, robot=args.robot, controller=args.controller, metric=args.metric,
+            scenario=args.scenario, robot=args.robot, tool=args.tool, controller=args.controller, metric=args.metric,
             distribution=StiffnessDistribution(args.k_low, args.k_high, args.k_dist), batch_size=args.batch,
             reference=args.reference, mismatch=args.mismatch, horizon=args.horizon,
             barrier_smoothing=args.smoothing, contact_smoothing=args.contact_smoothing,
@@ -144,22 +156,36 @@ def main(argv=None) -> int:
             noise_std=args.noise, bias=args.bias, force_margin=margin, risk=args.risk, cvar_alpha=args.cvar_alpha,
             limit_margin=args.limit_margin, devices=args.devices,
             fused=args.fused)
-        heldout_k = args.heldout_model_stiffness or args.model_stiffness or float(np.sqrt(args.k_low * args.k_high))
-        if not (np.isfinite(heldout_k) and heldout_k > 0):
-            raise ValidationError(f"--heldout-model-stiffness (N/m): accepted range is > 0, got {heldout_k}")
-        if args.resume:
-            from pathlib import Path
-
-            out = Path(args.out)
-            if not (out / CHECKPOINT).exists():
-                raise ValidationError(f"--resume: no {CHECKPOINT} in {out}")
-            check_output_dir(out, force=True)  # writable (the checkpoint is rewritten)
-        else:
-            out = prepare_output_dir(args.out, args.force)
+        heldout_k = (args.heldout_model_stiffness if args.heldout_model_stiffness is not None
+                     else args.model_stiffness if args.model_stiffness is not None
+                     else float(np.sqrt(args.k_low) * np.sqrt(args.k_high)))
+        problem.scene          # the arm, its tool and its start pose (inverse kinematics): refused here if wrong
         theta0 = problem.initial_theta()
-    except (ValidationError, FileExistsError, OSError) as exc:
+        check_output_dir(args.out, force=args.force or args.resume)     # usable, before reading a checkpoint in it
+        check_tune_options(problem, theta0, optimizer=args.optimizer, steps=args.steps, lr=args.lr,
+                           clip=args.clip or None, lr_schedule=args.lr_schedule, max_delta=args.max_delta,
+                           budget_s=args.budget, checkpoint_every=args.checkpoint_every, out=args.out,
+                           resume=args.resume)
+        claim = OutputFolder(args.out, args.force or args.resume, keep=(CHECKPOINT,))
+    except (ValidationError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    with claim as out:
+        return _run(args, out, problem, theta0, heldout_k, log)
+
+
+def _run(args, out, problem, theta0, heldout_k, log) -> int:
+    import numpy as np
+
+    from fccbf_jax import ValidationError
+    from fccbf_jax.apps.montecarlo import format_table, monte_carlo, plot_monte_carlo
+    from fccbf_jax.apps.params_io import FORMAT, VERSION, config_to_dict, params_to_dict
+    from fccbf_jax.files import write_text_atomic
+
+    from .optimize import tune
+    from .params import describe
+    from .plots import plot_before_after, plot_loss
+    from .search import cma_es, random_search
 
     t_all = time.perf_counter()
     cfg = problem.config
@@ -227,7 +253,7 @@ def main(argv=None) -> int:
               baseline_name={"random": "random search", "cmaes": "CMA-ES"}.get(args.baseline, ""))
 
     doc = {
-        "format": FORMAT, "version": 1, "scenario": problem.scenario, "robot": problem.robot,
+        "format": FORMAT, "version": VERSION, "scenario": problem.scenario, "robot": problem.robot,
         "controller": config_to_dict(cfg),
         "params": params_to_dict(params["tuned"]),
         "initial": params_to_dict(params["paper"]),

@@ -166,6 +166,22 @@ def _theta_at(snapshots, t, theta0):
     return idx, (theta0 if idx < 0 else snapshots[idx]["theta"])
 
 
+def check_compare(problem, methods, *, budget_s, seeds, heldout):
+    """The options of :func:`compare` against their ranges (before anything compiles)."""
+    from fccbf_jax import ValidationError
+
+    if not (np.isfinite(budget_s) and budget_s > 0):
+        raise ValidationError(f"--budget (seconds per run): accepted range is a finite number > 0, got {budget_s}")
+    bad = [m for m in methods if m not in METHODS]
+    if bad or not methods:
+        raise ValidationError(f"--methods: accepted values are {METHODS}, got {list(methods)}")
+    if int(seeds) < 1:
+        raise ValidationError(f"--seeds: accepted range is >= 1, got {seeds}")
+    if int(heldout) < 1 or int(heldout) % problem.batch_size:
+        raise ValidationError(f"--heldout (runs): accepted is a positive multiple of the batch "
+                              f"({problem.batch_size}), got {heldout}")
+
+
 def compare(problem, methods=METHODS, *, budget_s=180.0, seeds=(0, 1, 2), report_times=None, heldout=64,
             heldout_seed=12345, log=print, on_run=None) -> dict:
     """Run every method for every seed; score the held-out draws at ``report_times``.
@@ -173,13 +189,7 @@ def compare(problem, methods=METHODS, *, budget_s=180.0, seeds=(0, 1, 2), report
     ``on_run(doc)``, if given, is called after every (seed, method) run with the document so far (its
     ``runs`` hold the finished ones), so that a long comparison can save its progress.
     """
-    from fccbf_jax import ValidationError
-
-    if not budget_s > 0:
-        raise ValidationError(f"budget: accepted range is > 0 seconds, got {budget_s}")
-    bad = [m for m in methods if m not in METHODS]
-    if bad or not methods:
-        raise ValidationError(f"methods: accepted values are {METHODS}, got {list(methods)}")
+    check_compare(problem, methods, budget_s=budget_s, seeds=len(seeds), heldout=heldout)
     times = sorted({t for t in (report_times or REPORT_TIMES) if t < budget_s} | {float(budget_s)})
     draws = heldout_draws(problem, heldout, heldout_seed)
     log(f"compiling for {', '.join(methods)} ...")
@@ -321,27 +331,39 @@ def main(argv=None) -> int:
 
     jax.config.update("jax_enable_x64", True)
     from fccbf_jax import ValidationError
-    from fccbf_jax.files import prepare_output_dir, write_text_atomic
+    from fccbf_jax.files import OutputFolder
 
     log = lambda s: print(s, flush=True)  # noqa: E731
     try:
         over = {k: v for k, v in (("horizon", args.horizon), ("batch_size", args.batch)) if v is not None}
         problem = make_problem(args.problem, **over)
         methods = tuple(s.strip() for s in args.methods.split(",") if s.strip())
-        out = prepare_output_dir(args.out, args.force)
-        t_all = time.perf_counter()
-        log(f"tuning.compare: problem {args.problem}, {methods}, {args.budget:g} s each, seeds 0..{args.seeds - 1}, "
-            f"{jax.local_device_count()} {jax.default_backend()} device(s); writing {out}")
-        partial = out / "partial.json"   # the finished runs so far; removed once compare.json is written
-
-        def save_partial(doc):
-            write_text_atomic(partial, json.dumps(doc, indent=1) + "\n")
-
-        doc = compare(problem, methods, budget_s=args.budget, seeds=tuple(range(args.seeds)), heldout=args.heldout,
-                      heldout_seed=args.heldout_seed, log=log, on_run=save_partial)
-    except (ValidationError, FileExistsError, OSError) as exc:
+        check_compare(problem, methods, budget_s=args.budget, seeds=args.seeds, heldout=args.heldout)
+        claim = OutputFolder(args.out, args.force)
+    except (ValidationError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    from fccbf_jax.apps.cli import run_command
+
+    with claim as out:
+        return run_command(lambda a: _run(a, out, problem, methods, log), args)
+
+
+def _run(args, out, problem, methods, log) -> int:
+    import jax
+
+    from fccbf_jax.files import write_text_atomic
+
+    t_all = time.perf_counter()
+    log(f"tuning.compare: problem {args.problem}, {methods}, {args.budget:g} s each, seeds 0..{args.seeds - 1}, "
+        f"{jax.local_device_count()} {jax.default_backend()} device(s); writing {out}")
+    partial = out / "partial.json"   # the finished runs so far; removed once compare.json is written
+
+    def save_partial(doc):
+        write_text_atomic(partial, json.dumps(doc, indent=1) + "\n")
+
+    doc = compare(problem, methods, budget_s=args.budget, seeds=tuple(range(args.seeds)), heldout=args.heldout,
+                  heldout_seed=args.heldout_seed, log=log, on_run=save_partial)
     doc["problem_name"] = args.problem
     doc["total_s"] = time.perf_counter() - t_all
     import platform

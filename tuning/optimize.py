@@ -53,17 +53,18 @@ def make_optimizer(name: str = "adam", lr: float = 0.05, clip: float | None = 1.
     """
     if name not in OPTIMIZERS:
         raise ValidationError(f"optimizer: accepted values are {OPTIMIZERS}, got {name!r}")
-    if not lr > 0:
-        raise ValidationError(f"learning rate: accepted range is > 0, got {lr}")
-    if clip is not None and not clip > 0:
-        raise ValidationError(f"clip (global gradient norm): accepted range is > 0 (or None), got {clip}")
+    if not (np.isfinite(lr) and lr > 0):
+        raise ValidationError(f"--lr (learning rate): accepted range is a finite number > 0, got {lr}")
+    if clip is not None and not (np.isfinite(clip) and clip > 0):
+        raise ValidationError(f"--clip (global gradient norm): accepted range is a finite number > 0 (0 or None: "
+                              f"off), got {clip}")
     if lr_schedule not in LR_SCHEDULES:
         raise ValidationError(f"lr_schedule: accepted values are {LR_SCHEDULES}, got {lr_schedule!r}")
     if lr_schedule == "cosine" and not (steps is not None and int(steps) >= 1):
         raise ValidationError(f"steps: the cosine schedule needs the number of steps (>= 1), got {steps}")
-    if max_delta is not None and not max_delta > 0:
-        raise ValidationError(f"max_delta (trust region, log units per step): accepted range is > 0 (or None), "
-                              f"got {max_delta}")
+    if max_delta is not None and not (np.isfinite(max_delta) and max_delta > 0):
+        raise ValidationError(f"--max-delta (trust region, log units per step): accepted range is a finite number "
+                              f"> 0 (or None), got {max_delta}")
     if name == "lbfgs":
         return optax.lbfgs()
     rate = optax.cosine_decay_schedule(lr, int(steps), alpha=0.01) if lr_schedule == "cosine" else lr
@@ -186,6 +187,35 @@ def _read_checkpoint(path, theta_like, opt_state_like) -> dict:
     return dict(meta, theta=theta, best_theta=best, opt_state=opt)
 
 
+def check_tune_options(problem, theta0, *, optimizer="adam", steps=60, lr=0.05, clip=1.0, lr_schedule="constant",
+                       max_delta=None, budget_s=None, checkpoint_every=5, out=None, resume=False):
+    """Every option of :func:`tune` against its range, and the checkpoint to resume from against them,
+    before anything is compiled or written: ``(optimizer, settings, loaded checkpoint or None)``."""
+    if isinstance(steps, bool) or int(steps) != steps or int(steps) < 0:
+        raise ValidationError(f"--steps (optimiser steps): accepted range is an integer >= 0, got {steps}")
+    if budget_s is not None and not (np.isfinite(budget_s) and budget_s > 0):
+        raise ValidationError(f"--budget (seconds): accepted range is a finite number > 0 (or none), got {budget_s}")
+    if isinstance(checkpoint_every, bool) or int(checkpoint_every) != checkpoint_every or int(checkpoint_every) < 1:
+        raise ValidationError(f"--checkpoint-every (steps): accepted range is an integer >= 1, got {checkpoint_every}")
+    opt = make_optimizer(optimizer, lr, clip, lr_schedule=lr_schedule, steps=steps, max_delta=max_delta)
+    settings = {"problem": json.loads(json.dumps(problem.to_dict(), default=str)),
+                "optimizer": optimizer, "lr": lr, "clip": clip}
+    if lr_schedule != "constant" or max_delta is not None:
+        settings.update(lr_schedule=lr_schedule, max_delta=max_delta, steps=int(steps))
+    loaded = None
+    if resume:
+        out = Path(out) if out is not None else None
+        if out is None or not (out / CHECKPOINT).exists():
+            raise ValidationError(f"--resume: no {CHECKPOINT} in {out}")
+        loaded = load_checkpoint(out / CHECKPOINT, theta0, opt.init(theta0))
+        if loaded["settings"] != settings:
+            diff = sorted(k for k in set(settings) | set(loaded["settings"])
+                          if settings.get(k) != loaded["settings"].get(k))
+            raise ValidationError(f"--resume: the checkpoint in {out} was made with other settings ({', '.join(diff)}); "
+                                  "rerun with the same options or start in a new --out")
+    return opt, settings, loaded
+
+
 def tune(problem, *, theta0=None, optimizer="adam", steps=60, lr=0.05, clip=1.0, lr_schedule="constant",
          max_delta=None, budget_s=None, out=None, resume=False, checkpoint_every=5, progress=True, log=print) -> dict:
     """Minimise ``problem.loss`` from ``theta0`` (default: the paper's gains).
@@ -199,28 +229,14 @@ def tune(problem, *, theta0=None, optimizer="adam", steps=60, lr=0.05, clip=1.0,
     ``snapshots`` (``time_s``, ``loss``, ``rollouts``, ``theta`` each time the
     best loss improved), ``rollouts`` (rollouts evaluated) and ``step``.
     """
-    if int(steps) < 0:
-        raise ValidationError(f"steps: accepted range is >= 0, got {steps}")
-    if budget_s is not None and not budget_s > 0:
-        raise ValidationError(f"budget_s: accepted range is > 0 seconds (or None), got {budget_s}")
     theta0 = problem.initial_theta() if theta0 is None else theta0
-    opt = make_optimizer(optimizer, lr, clip, lr_schedule=lr_schedule, steps=steps, max_delta=max_delta)
-    settings = {"problem": json.loads(json.dumps(problem.to_dict(), default=str)),
-                "optimizer": optimizer, "lr": lr, "clip": clip}
-    if lr_schedule != "constant" or max_delta is not None:
-        settings.update(lr_schedule=lr_schedule, max_delta=max_delta, steps=int(steps))
+    opt, settings, loaded = check_tune_options(problem, theta0, optimizer=optimizer, steps=steps, lr=lr, clip=clip,
+                                               lr_schedule=lr_schedule, max_delta=max_delta, budget_s=budget_s,
+                                               checkpoint_every=checkpoint_every, out=out, resume=resume)
     out = Path(out) if out is not None else None
     state = {"step": 0, "rollouts": 0, "history": [], "best_loss": float("inf"), "elapsed_s": 0.0,
              "theta": theta0, "best_theta": theta0, "opt_state": opt.init(theta0), "settings": settings}
-    if resume:
-        if out is None or not (out / CHECKPOINT).exists():
-            raise ValidationError(f"resume: no {CHECKPOINT} in {out}")
-        loaded = load_checkpoint(out / CHECKPOINT, theta0, state["opt_state"])
-        if loaded["settings"] != settings:
-            diff = sorted(k for k in set(settings) | set(loaded["settings"])
-                          if settings.get(k) != loaded["settings"].get(k))
-            raise ValidationError(f"resume: the checkpoint in {out} was made with other settings ({', '.join(diff)}); "
-                                  "rerun with the same options or start in a new --out")
+    if loaded is not None:
         state.update(loaded)
         log(f"resuming from step {state['step']} ({state['rollouts']} rollouts, best loss {state['best_loss']:.5g})")
 
@@ -286,7 +302,7 @@ def tune(problem, *, theta0=None, optimizer="adam", steps=60, lr=0.05, clip=1.0,
         state["theta"], state["opt_state"] = theta, opt_state
         state["elapsed_s"] = time.perf_counter() - t_start
         bar.update(k + 1, f"loss {loss_f:.4g} (best {state['best_loss']:.4g}) peak {entry['peak_max_N']:.2f} N")
-        if out is not None and (state["step"] % max(int(checkpoint_every), 1) == 0 or state["step"] == int(steps)):
+        if out is not None and (state["step"] % int(checkpoint_every) == 0 or state["step"] == int(steps)):
             _save_checkpoint(out, state)
     if out is not None and (int(steps) == 0 or state["step"] < int(steps)):
         _save_checkpoint(out, state)

@@ -40,8 +40,9 @@ class TuningProblem:
     """Everything that defines the loss (hashable: jitted functions are cached per problem).
 
     ``scenario``: a paper scenario name (gains start from its values);
-    ``robot``: the arm (a name of :data:`fccbf_jax.ROBOTS` or a URDF file with
-    its default tool), default the paper's Puma 560.
+    ``robot``: the arm (a name of :data:`fccbf_jax.ROBOTS` or a URDF file),
+    default the paper's Puma 560; ``tool``: its tool link (required with a
+    URDF file; default: a packaged arm's flange or TCP).
     ``controller``: ``"fcscc_ndob"`` (observer) or ``"fcscc"`` (force sensor).
     ``batch_size`` stiffnesses are drawn stratified from ``distribution``
     with ``seed`` (fixed across steps unless ``resample``). ``mismatch``: the
@@ -83,6 +84,7 @@ class TuningProblem:
 
     scenario: str = "experiment"
     robot: str = "puma560"
+    tool: str | None = None
     controller: str = "fcscc_ndob"
     metric: str = "task"
     distribution: StiffnessDistribution = StiffnessDistribution()
@@ -165,7 +167,11 @@ class TuningProblem:
     # -- what the problem is built from -------------------------------------------------
     @functools.cached_property
     def scene(self) -> fj.Scenario:
-        return fj.paper_scenario(self.scenario, robot=self.robot)
+        if self.tool is None and not self.robot.endswith(".urdf"):
+            return fj.paper_scenario(self.scenario, robot=self.robot)
+        from fccbf_jax.robots.registry import load_robot
+
+        return fj.paper_scenario(self.scenario, robot=load_robot(self.robot, self.tool))
 
     @property
     def config(self) -> ControllerConfig:
@@ -329,6 +335,8 @@ class TuningProblem:
         d["weights"] = self.weights.to_dict()
         d["tune"] = list(self.tune)
         d["belief_interval"] = list(self.belief_interval)
+        if d["tool"] is None:   # as before the field existed: older checkpoints still resume
+            del d["tool"]
         return d
 
 

@@ -16,15 +16,44 @@ def _enable_x64(dtype: str):
 
 def _robot(args):
     """``"puma560"`` (the paper's arm and start) or the model that ``--robot``/``--tool`` name."""
-    if args.robot == "puma560" and args.tool is None:
+    name = args.robot or "puma560"
+    if name == "puma560" and args.tool is None:
         return "puma560"
     from ..robots.registry import load_robot
 
-    return load_robot(args.robot, args.tool)
+    return load_robot(name, args.tool)
+
+
+def _refuse(exc) -> int:
+    """A refused command: one line on stderr, exit status 2 (nothing was created)."""
+    print(f"error: {exc}", file=sys.stderr)
+    return 2
+
+
+#: the most runs one Monte Carlo command takes (its per-run records are kept in memory and in the JSON)
+MAX_RUNS = 10_000_000
+
+
+def _check_common(args):
+    """The options several commands share, each against its own range (before derived values are)."""
+    from ..validation import ValidationError
+
+    if getattr(args, "n", None) is not None and not 1 <= args.n <= MAX_RUNS:
+        raise ValidationError(f"--n (runs): accepted range is 1 .. {MAX_RUNS:g}, got {args.n}")
+    if getattr(args, "seed", None) is not None and not 0 <= args.seed < 2**32:
+        raise ValidationError(f"--seed: accepted range is 0 .. 2**32 - 1, got {args.seed}")
+    std = getattr(args, "surface_offset_std", None)
+    if std is not None and not (np.isfinite(std) and 0 <= std <= 1.0):
+        raise ValidationError(f"--surface-offset-std (m): accepted range is 0 .. 1, got {std}")
+    sd = getattr(args, "singular_damping", None)
+    if sd is not None and not (np.isfinite(sd) and sd >= 0):
+        raise ValidationError(f"--singular-damping: accepted range is a finite number >= 0, got {sd}")
+    if getattr(args, "params", None) is not None and str(args.params).strip() == "":
+        raise ValidationError("--params: empty path; name a params file (as written by fccbf-tune)")
 
 
 def _add_robot_args(p):
-    p.add_argument("--robot", default="puma560", metavar="NAME|FILE.urdf",
+    p.add_argument("--robot", default=None, metavar="NAME|FILE.urdf",
                    help="puma560 (default), panda, ur3, ur5, ur10 (URDFs of the optional example-robot-data "
                         "package), or a URDF file; the start pose above the surface is found by inverse kinematics")
     p.add_argument("--tool", default=None, metavar="FRAME", help="tool link of the URDF (default: the arm's flange "
@@ -35,53 +64,69 @@ def _cmd_reproduce(args) -> int:
     _enable_x64(args.dtype)
     import jax.numpy as jnp
 
-    from ..files import check_output_dir
+    from ..files import OutputFolder
     from ..validation import ValidationError
     from .reproduce import format_table, reproduce
+    from .scenarios import paper_scenario
 
     scenarios = ("simulation", "experiment") if args.scenario == "all" else (args.scenario,)
-    outs = {name: (args.out if len(scenarios) == 1 else f"{args.out}/{name}") for name in scenarios}
-    try:  # every output folder is checked before anything is computed or written
+    try:  # every option, the arm and its start pose checked before anything is computed or written
         if args.k_interval is not None:
             lo, hi = args.k_interval
             if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo <= hi):
                 raise ValidationError(f"--k-interval: accepted is 0 < LOW <= HIGH (N/m), got {lo} {hi}")
             if args.barrier != "robust":
                 raise ValidationError("--k-interval: only the robust barrier uses it (add --barrier robust)")
-        for out in outs.values():
-            check_output_dir(out, args.force)
         robot = _robot(args)
+        if robot != "puma560":
+            paper_scenario(scenarios[0], dtype=getattr(jnp, args.dtype), robot=robot)   # the start pose exists
+        claim = OutputFolder(args.out, args.force)
     except (ValidationError, OSError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    for name, out in outs.items():
-        print(f"[{name}] {getattr(robot, 'name', robot)}: rolling out 3 controllers x 2 metrics (3 s at 1 kHz, {args.barrier} barrier), writing {out}")
-        res = reproduce(name, out, force=args.force, metric=args.metric, dtype=getattr(jnp, args.dtype),
-                        barrier=args.barrier, interval=args.k_interval, robot=robot)
-        print(format_table(res["all"]))
-        print(f"wrote {res['out']}/summary.json, metrics.json and figures")
+        return _refuse(exc)
+    with claim as out:
+        for name in scenarios:
+            sub = out if len(scenarios) == 1 else out / name
+            print(f"[{name}] {getattr(robot, 'name', robot)}: rolling out 3 controllers x 2 metrics (3 s at 1 kHz, "
+                  f"{args.barrier} barrier), writing {sub}")
+            res = reproduce(name, sub, force=True, metric=args.metric, dtype=getattr(jnp, args.dtype),
+                            barrier=args.barrier, interval=args.k_interval, robot=robot)
+            print(format_table(res["all"]))
+            print(f"wrote {res['out']}/summary.json, metrics.json and figures")
     return 0
 
 
 def _cmd_mjx(args) -> int:
     _enable_x64("float64")
-    from .reproduce_mjx import run_mjx
+    from ..files import OutputFolder
+    from ..validation import ValidationError
 
-    print(f"MJX plants, {args.steps} steps at 1 kHz, {args.barrier} barrier, writing {args.out} "
-          "(MJX on a CPU takes minutes)")
-    try:
+    try:   # the options, MuJoCo and the arm's URDF checked before anything is written
         if args.steps < 1:
-            raise ValueError(f"--steps: accepted range is >= 1, got {args.steps}")
-        if args.robot != "puma560" or args.tool is not None:
-            from .reproduce_mjx import run_mjx_arm
+            raise ValidationError(f"--steps: accepted range is >= 1, got {args.steps}")
+        try:
+            import mujoco  # noqa: F401
+            from mujoco import mjx  # noqa: F401
+        except ImportError as exc:
+            raise ValidationError(f"mjx: needs MuJoCo MJX ({exc}); install it with pip install 'fccbf-jax[mjx]'") \
+                from None
+        arm = args.robot not in (None, "puma560") or args.tool is not None
+        if arm:
+            from .reproduce_mjx import check_mjx_arm
 
-            run_mjx_arm(args.robot, args.out, force=args.force, steps=args.steps, tool=args.tool)
+            check_mjx_arm(args.robot or "puma560", args.tool)
+        claim = OutputFolder(args.out, args.force)
+    except (ValidationError, OSError) as exc:
+        return _refuse(exc)
+    from .reproduce_mjx import run_mjx, run_mjx_arm
+
+    print(f"MJX plants, {args.steps} steps at 1 kHz, {args.barrier} barrier, writing {claim.path} "
+          "(MJX on a CPU takes minutes)")
+    with claim as out:
+        if arm:
+            run_mjx_arm(args.robot or "puma560", out, force=True, steps=args.steps, tool=args.tool, barrier=args.barrier)
         else:
-            run_mjx(args.out, force=args.force, steps=args.steps, barrier=args.barrier)
-    except (FileExistsError, ValueError, OSError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    print(f"wrote {args.out}/mjx_summary.json and mjx_forces.png")
+            run_mjx(out, force=True, steps=args.steps, barrier=args.barrier)
+    print(f"wrote {out}/mjx_summary.json and mjx_forces.png")
     return 0
 
 
@@ -102,23 +147,23 @@ def _json_safe(x):
 
 def _cmd_montecarlo(args) -> int:
     _enable_x64("float64")
-    import json
 
     import jax.numpy as jnp
 
     from ..control.robust import default_force_margin
+    from ..files import DEFAULT_NEED_BYTES, OutputFolder
     from ..sim.batch import StiffnessDistribution
     from ..validation import (
         ValidationError,
         check_controller_params,
         check_observer_stability,
     )
-    from .montecarlo import check_draws, format_table, monte_carlo, plot_monte_carlo
-    from .params_io import config_to_dict, load_params
-    from .reproduce import prepare_output_dir, write_text_atomic
+    from .montecarlo import check_draws
+    from .params_io import load_params
     from .scenarios import CONTROLLERS, paper_scenario
 
     try:
+        _check_common(args)
         dist = StiffnessDistribution(args.k_low, args.k_high, args.k_dist)
         interval = (args.belief_k_low if args.belief_k_low is not None else args.k_low,
                     args.belief_k_high if args.belief_k_high is not None else args.k_high)
@@ -145,14 +190,27 @@ def _cmd_montecarlo(args) -> int:
             params, config, doc = None, CONTROLLERS[key], None
         if args.label in ("paper", "paper_told_K"):
             raise ValidationError(f"--label: {args.label!r} is the name of a baseline column; choose another")
-        if doc is not None and args.robot == "puma560" and args.tool is None and doc.get("robot", "puma560") != "puma560":
-            args.robot = doc["robot"]  # the arm the params were tuned for
+        if doc is not None:    # the arm the params were tuned for, unless another one is named
+            tuned_for = doc.get("robot", "puma560")
+            if args.robot is not None and args.robot != tuned_for:
+                raise ValidationError(f"--robot {args.robot}: the params file {args.params} was tuned for "
+                                      f"{tuned_for!r}; drop --robot or pass params of that arm")
+            args.robot = tuned_for
+        barrier = args.barrier or (config.barrier if doc is not None else "robust")
+        if barrier != "robust":
+            given = [flag for flag, v in (("--force-margin", args.force_margin), ("--belief-k-low", args.belief_k_low),
+                                          ("--belief-k-high", args.belief_k_high),
+                                          ("--belief-surface-offset", args.belief_surface_offset),
+                                          ("--law-exponent", args.law_exponent)) if v is not None]
+            if given:
+                raise ValidationError(f"{', '.join(given)}: only the robust barrier uses "
+                                      f"{'it' if len(given) == 1 else 'them'} (this run's barrier is {barrier}; add "
+                                      "--barrier robust or drop the option)")
         scenario = paper_scenario(scenario_name, robot=_robot(args))
         key = "fcscc_ndob" if config.force_source == "observer" else "fcscc"
         paper_params = scenario.params[key]
         if params is None:
             params = paper_params
-        barrier = args.barrier or (config.barrier if doc is not None else "robust")
         margin = (args.force_margin if args.force_margin is not None
                   else default_force_margin(config.force_source, args.noise, args.bias))
         # a robust params file keeps its (tuned) margin unless --force-margin overrides it
@@ -163,10 +221,23 @@ def _cmd_montecarlo(args) -> int:
         check_controller_params(params, scenario.robot.n_joints)
         if config.force_source == "observer":
             check_observer_stability(scenario.robot, params, scenario.q0, scenario.dt)
-        out = prepare_output_dir(args.out, args.force)
-    except (ValidationError, FileExistsError, OSError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        n_cols = 2 + bool(args.exact_baseline)
+        claim = OutputFolder(args.out, args.force, need_bytes=DEFAULT_NEED_BYTES + 400 * n_cols * args.n)
+    except (ValidationError, OSError) as exc:
+        return _refuse(exc)
+    with claim as out:
+        return _montecarlo_run(args, out, scenario, config, params, paper_params, barrier, doc, dist, interval,
+                               offset, law_exp)
+
+
+def _montecarlo_run(args, out, scenario, config, params, paper_params, barrier, doc, dist, interval, offset,
+                    law_exp) -> int:
+    import json
+
+    from .montecarlo import format_table, monte_carlo, plot_monte_carlo
+    from .params_io import config_to_dict
+    from ..files import write_text_atomic
+
     paper_cfg = config.replace(barrier="paper")
     candidates = {"paper": (paper_params, paper_cfg)}
     label = args.label or ("robust" if barrier == "robust" and doc is None else ("tuned" if doc is not None else None))
@@ -176,15 +247,11 @@ def _cmd_montecarlo(args) -> int:
         candidates["paper_told_K"] = (paper_params, paper_cfg, True)
     print(f"Monte Carlo: {args.n} held-out runs x {len(candidates)} candidates on scenario {scenario.name!r}, "
           f"controller {config.label}, writing {out}")
-    try:
-        res = monte_carlo(scenario, candidates, args.n, seed=args.seed, distribution=dist, steps=args.steps,
-                          chunk=args.chunk, devices=args.devices, mismatch=args.mismatch, model_stiffness=args.model_stiffness,
-                          surface_offset_std=args.surface_offset_std, noise_std=args.noise, bias=args.bias,
-                          belief_interval=interval, belief_offset=offset, law=args.contact, law_exponent=law_exp,
-                          reference=args.reference, reference_depth=args.reference_depth)
-    except ValidationError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    res = monte_carlo(scenario, candidates, args.n, seed=args.seed, distribution=dist, steps=args.steps,
+                      chunk=args.chunk, devices=args.devices, mismatch=args.mismatch, model_stiffness=args.model_stiffness,
+                      surface_offset_std=args.surface_offset_std, noise_std=args.noise, bias=args.bias,
+                      belief_interval=interval, belief_offset=offset, law=args.contact, law_exponent=law_exp,
+                      reference=args.reference, reference_depth=args.reference_depth)
     table = format_table(res)
     print(table)
     keys = ("n", "seed", "steps", "reference", "reference_depth_m", "belief", "model_stiffness_N_per_m", "mismatch",
@@ -290,7 +357,33 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    return run_command(args.func, args)
+
+
+def run_command(func, args) -> int:
+    """``func(args)`` with the failures a run can meet after its checks as one line each, no traceback:
+    a full disk or another OS error while writing (exit 1; a folder the run created is removed), a
+    compiler that cannot build the generated code or a build cache that cannot be used safely (exit 1),
+    an interrupt (exit 130)."""
+    from ..deploy.codegen import CodegenError
+    from ..jaxc.cache import CacheError
+    from ..validation import ValidationError
+
+    try:
+        return func(args)
+    except ValidationError as exc:        # refused inside a library call the command made
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except (CodegenError, CacheError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:
+        where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
+        print(f"error: {exc.strerror or exc}{where}; what this run had written was removed", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("interrupted; what this run had written was removed", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

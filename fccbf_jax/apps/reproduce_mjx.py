@@ -167,31 +167,52 @@ def _plot(trajs, fmax_a, fmax_b, fmax_u, path):
     plt.close(fig)
 
 
-def run_mjx_arm(robot: str, out, force=False, steps=3000, progress=print, urdf: str | None = None,
-                tool: str | None = None) -> dict:
-    """A URDF arm (``robot``: a packaged name or a ``.urdf`` file) on MJX compiled from the same URDF,
-    against the analytic plant of :mod:`fccbf_jax.robots.tree`, sec. V-like task, the paper's spring
-    contact (controllers told the true stiffness): peak and final force of each controller on both plants."""
+def check_mjx_arm(robot: str, tool: str | None = None):
+    """``(tree, URDF path, MuJoCo model, scenario)`` of a URDF arm for :func:`run_mjx_arm`, or a
+    ValidationError that names what is wrong (the arm, its tool, its start pose, MuJoCo's compile)."""
     from ..robots.registry import load_robot, urdf_path
     from ..robots.urdf import mujoco_model
-    from ..sim.mjx_plant import mjx_arm
+    from ..validation import ValidationError
     from .scenarios import paper_scenario
 
-    out = prepare_output_dir(out, force)
     tree = load_robot(robot, tool)
     path = robot if str(robot).endswith(".urdf") else urdf_path(robot)
     with open(path, encoding="utf-8") as fh:
         text = fh.read()
     sc = paper_scenario("simulation", robot=tree)
-    marm, _ = mjx_arm(mujoco_model(text, tree, timestep=sc.dt))
+    try:
+        model = mujoco_model(text, tree, timestep=sc.dt)
+    except ValidationError:
+        raise
+    except Exception as exc:       # MuJoCo's compiler refused the model
+        raise ValidationError(f"--robot {robot}: MuJoCo cannot compile this URDF ({str(exc)[:300]})") from None
+    return tree, path, model, sc
+
+
+def run_mjx_arm(robot: str, out, force=False, steps=3000, progress=print, urdf: str | None = None,
+                tool: str | None = None, barrier: str = "paper", interval=(100.0, 1000.0)) -> dict:
+    """A URDF arm (``robot``: a packaged name or a ``.urdf`` file) on MJX compiled from the same URDF,
+    against the analytic plant of :mod:`fccbf_jax.robots.tree`, sec. V-like task, the paper's spring
+    contact: peak and final force of each controller on both plants. ``barrier``: the FCSCC runs'
+    barrier; the paper's is told the true stiffness, the robust one only ``interval`` (N/m)."""
+    from ..sim.mjx_plant import mjx_arm
+
+    out = prepare_output_dir(out, force)
+    tree, path, model, sc = check_mjx_arm(robot, tool)
+    marm, _ = mjx_arm(model)
+    belief = sc.belief if barrier == "paper" else sc.interval_belief(*interval)
     res = {"robot": tree.name, "urdf": str(path), "tool": tree.tool_name, "n_joints": tree.n_joints, "steps": steps,
-           "belief": "the true stiffness (exact)", "force_max_N": sc.force_max, "runs": {}}
+           "barrier": barrier,
+           "belief": ("the true stiffness (exact)" if barrier == "paper" else
+                      f"the robust barrier told K in [{interval[0]:g}, {interval[1]:g}] N/m"),
+           "force_max_N": sc.force_max, "runs": {}}
     trajs = {}
     for key, cfg in CONTROLLERS.items():
+        cfg = cfg if not cfg.safety_filter else cfg.replace(barrier=barrier)
         t = time.perf_counter()
-        tm = _mjx_run(marm, sc.params[key], sc.belief, sc.reference, sc.q0, sc.qd0, config=cfg, steps=steps,
+        tm = _mjx_run(marm, sc.params[key], belief, sc.reference, sc.q0, sc.qd0, config=cfg, steps=steps,
                       contact="spring", spring=sc.plant)
-        ta = _run(sc.robot, sc.params[key], sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg,
+        ta = _run(sc.robot, sc.params[key], belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg,
                   steps=steps)
         pm, pa = _peaks(tm), _peaks(ta)
         res["runs"][key] = {"mjx": pm, "analytic": pa,
@@ -203,11 +224,11 @@ def run_mjx_arm(robot: str, out, force=False, steps=3000, progress=print, urdf: 
         progress(f"  {tree.name} {key:<11s} MJX peak {pm['peak_force_N']:.4f} N final {pm['final_force_N']:.4f} N | "
                  f"analytic {pa['peak_force_N']:.4f} / {pa['final_force_N']:.4f} N")
     write_text_atomic(out / "mjx_summary.json", json.dumps(res, indent=2) + "\n")
-    _plot_arm(trajs, sc.force_max, tree.name, out / "mjx_forces.png")
+    _plot_arm(trajs, sc.force_max, tree.name, out / "mjx_forces.png", barrier)
     return res
 
 
-def _plot_arm(trajs, f_max, name, path):
+def _plot_arm(trajs, f_max, name, path, barrier="paper"):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -222,7 +243,8 @@ def _plot_arm(trajs, f_max, name, path):
     ax.axhline(f_max, color="k", ls=":", lw=0.8, label="$F_{max}$")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("contact force (N)")
-    ax.set_title(f"{name}: analytic vs MJX plant, sec. V-like task, told the true K", fontsize=9)
+    told = "the paper's barrier told the true K" if barrier == "paper" else "the robust barrier told an interval"
+    ax.set_title(f"{name}: analytic vs MJX plant, sec. V-like task, {told}", fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
     save_figure_atomic(fig, path, dpi=120)

@@ -131,8 +131,15 @@ def arm_placement(robot, name: str | None = None) -> tuple:
     ``q = 0`` clipped to the limits, under the tool, which must point down.
     """
     from ..robots.ik import inverse_kinematics
+    from ..validation import ValidationError
 
+    if robot.n_joints < 6:
+        raise ValidationError(f"robot: the controllers need at least 6 joints for a 6-D task (position and "
+                              f"orientation); {robot.name} with tool {getattr(robot, 'tool_name', None)!r} has "
+                              f"{robot.n_joints} (is the tool link on the arm's last link?)")
     task = ARM_TASKS.get(name or robot.name)
+    if task is not None and len(task["seed"]) != robot.n_joints:   # the packaged arm with joints locked
+        task = dict(task, seed=_seed_like(task["seed"], robot))
     if task is None:
         seed = np.clip(np.zeros(robot.n_joints), np.asarray(robot.q_min), np.asarray(robot.q_max))
         pose = np.asarray(robot.forward_kinematics(seed))
@@ -140,6 +147,13 @@ def arm_placement(robot, name: str | None = None) -> tuple:
     xy, surface = task["xy"], task["surface"]
     q0 = inverse_kinematics(robot, [xy[0], xy[1], surface + 0.1], TOOL_DOWN, np.asarray(task["seed"], float))
     return xy, surface, q0
+
+
+def _seed_like(seed, robot):
+    """A packaged arm's seed for a model of it with other joints (some locked): its first joints' values,
+    zeros past its end, clipped to the model's limits (the inverse kinematics says if it finds no pose)."""
+    vals = list(seed[:robot.n_joints]) + [0.0] * max(robot.n_joints - len(seed), 0)
+    return np.clip(np.asarray(vals, float), np.asarray(robot.q_min), np.asarray(robot.q_max))
 
 
 def paper_scenario(name: str = "simulation", dtype=None, robot: str | object = "puma560") -> Scenario:

@@ -32,6 +32,7 @@ from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .. import status as st
 from ..linalg import (
@@ -123,6 +124,13 @@ class ControllerConfig(Struct):
     observer_checks: bool = True
 
     def __post_init__(self):
+        for f in dataclasses.fields(self):   # a flag is a bool, a number a finite real (not "no", not inf)
+            v = getattr(self, f.name)
+            if f.type in (bool, "bool") and not isinstance(v, (bool, np.bool_)):
+                raise ValidationError(f"{f.name}: expected true or false, got {v!r}")
+            if f.type in (float, "float") and (isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.number))
+                                               or not np.isfinite(v)):
+                raise ValidationError(f"{f.name}: expected a finite number, got {v!r}")
         if not (self.singular_damping >= 0 and self.singular_rcond > 0):
             raise ValidationError(
                 f"singular_damping must be >= 0 and singular_rcond > 0, got {self.singular_damping}, {self.singular_rcond}"

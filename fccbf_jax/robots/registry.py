@@ -69,6 +69,8 @@ def load_robot(name: str, tool: str | None = None, **kwargs):
 
         return puma560()
     if str(name).endswith(".urdf"):
+        if not os.path.exists(name):
+            raise ValidationError(f"URDF file not found: {name}")
         if tool is None:
             raise ValidationError("tool: a URDF file needs the name of its tool link (--tool FRAME)")
         return load_urdf(name, tool, **kwargs)

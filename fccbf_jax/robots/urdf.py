@@ -29,13 +29,40 @@ __all__ = ["load_urdf", "parse_urdf_string", "urdf_for_mujoco", "mujoco_model"]
 _MOVABLE = ("revolute", "continuous", "prismatic")
 
 
-def _floats(text, default, name):
+def _floats(text, default, name, size=3):
     if text is None:
         return np.asarray(default, float)
     try:
-        return np.asarray([float(x) for x in text.split()], float)
+        vals = np.asarray([float(x) for x in text.split()], float)
     except ValueError:
         raise ValidationError(f"URDF: {name}={text!r} is not a list of numbers") from None
+    if vals.shape != (size,) or not np.all(np.isfinite(vals)):
+        raise ValidationError(f"URDF: {name}={text!r}: expected {size} finite numbers")
+    return vals
+
+
+def _number(el, key, default, name, *, low=None, allow_inf=False):
+    """Attribute ``key`` of ``el`` as one number (``default`` if absent): finite (or +-inf where
+    ``allow_inf``), ``>= low`` where given; anything else is a ValidationError naming the entry."""
+    text = el.get(key) if el is not None else None
+    if text is None:
+        return float(default)
+    try:
+        v = float(text)
+    except ValueError:
+        raise ValidationError(f"URDF: {name} {key}={text!r} is not a number") from None
+    if np.isnan(v) or (np.isinf(v) and not allow_inf):
+        raise ValidationError(f"URDF: {name} {key}={text!r}: expected a finite number")
+    if low is not None and v < low:
+        raise ValidationError(f"URDF: {name} {key}={text!r}: accepted range is >= {low}")
+    return v
+
+
+def _child(el, tag, what):
+    c = el.find(tag)
+    if c is None:
+        raise ValidationError(f"URDF: {what} has no <{tag}> element")
+    return c
 
 
 def _rpy(rpy):
@@ -104,23 +131,33 @@ def parse_urdf_string(text: str, tool: str, *, lock: dict | None = None, keep_al
         raise ValidationError(f"URDF: the root element must be <robot>, got <{root.tag}>")
     links = {}
     for el in root.findall("link"):
+        lname = el.get("name")
+        if not lname:
+            raise ValidationError("URDF: a <link> has no name")
         inertial = el.find("inertial")
         if inertial is None:
-            links[el.get("name")] = (0.0, np.zeros(3), np.zeros((3, 3)), np.eye(4))
+            links[lname] = (0.0, np.zeros(3), np.zeros((3, 3)), np.eye(4))
             continue
         mass_el, inertia_el = inertial.find("mass"), inertial.find("inertia")
-        mass = float(mass_el.get("value", 0.0)) if mass_el is not None else 0.0
+        mass = _number(mass_el, "value", 0.0, f"link {lname!r} mass", low=0.0)
         ii = np.zeros((3, 3))
         if inertia_el is not None:
-            g = lambda k: float(inertia_el.get(k, 0.0))  # noqa: E731
+            g = lambda k: _number(inertia_el, k, 0.0, f"link {lname!r} inertia")  # noqa: E731
             ii = np.array([[g("ixx"), g("ixy"), g("ixz")], [g("ixy"), g("iyy"), g("iyz")],
                            [g("ixz"), g("iyz"), g("izz")]])
-        links[el.get("name")] = (mass, np.zeros(3), ii, _origin(inertial, "inertial"))
+            if np.linalg.eigvalsh(ii).min() < -1e-12 * max(1.0, np.abs(ii).max()):
+                raise ValidationError(f"URDF: link {lname!r} inertia is not positive semi-definite "
+                                      f"(eigenvalues {np.linalg.eigvalsh(ii).round(9).tolist()})")
+        links[lname] = (mass, np.zeros(3), ii, _origin(inertial, f"link {lname} inertial"))
     joints = {}
     children = {}
     for el in root.findall("joint"):
         jname, jtype = el.get("name"), el.get("type")
-        parent, child = el.find("parent").get("link"), el.find("child").get("link")
+        parent = _child(el, "parent", f"joint {jname!r}").get("link")
+        child = _child(el, "child", f"joint {jname!r}").get("link")
+        if parent not in links or child not in links:
+            raise ValidationError(f"URDF: joint {jname!r} joins {parent!r} and {child!r}, not both links of the "
+                                  "file")
         if jtype not in _MOVABLE + ("fixed",):
             raise ValidationError(f"URDF joint {jname!r}: type {jtype!r} is not supported "
                                   f"(accepted: {_MOVABLE + ('fixed',)})")
@@ -134,9 +171,12 @@ def parse_urdf_string(text: str, tool: str, *, lock: dict | None = None, keep_al
         lim = el.find("limit")
         lo, hi, effort = -np.inf, np.inf, np.inf
         if lim is not None:
-            effort = float(lim.get("effort", np.inf))
+            effort = _number(lim, "effort", np.inf, f"joint {jname!r} limit", low=0.0, allow_inf=True)
             if jtype != "continuous":
-                lo, hi = float(lim.get("lower", -np.inf)), float(lim.get("upper", np.inf))
+                lo = _number(lim, "lower", -np.inf, f"joint {jname!r} limit", allow_inf=True)
+                hi = _number(lim, "upper", np.inf, f"joint {jname!r} limit", allow_inf=True)
+                if lo > hi:
+                    raise ValidationError(f"URDF: joint {jname!r} limit lower={lo} > upper={hi}")
         joints[jname] = dict(type=jtype, parent=parent, child=child, origin=_origin(el, f"joint {jname}"),
                              axis=axis, lower=lo, upper=hi, effort=effort)
         children.setdefault(parent, []).append(jname)
@@ -220,10 +260,18 @@ def parse_urdf_string(text: str, tool: str, *, lock: dict | None = None, keep_al
 def load_urdf(path, tool: str, **kwargs) -> KinematicTree:
     """:func:`parse_urdf_string` of the file ``path``."""
     path = os.fspath(path)
+    if os.path.isdir(path):
+        raise ValidationError(f"URDF {path}: is a folder, not a file")
     if not os.path.isfile(path):
         raise ValidationError(f"URDF file not found: {path}")
-    with open(path, encoding="utf-8") as fh:
-        return parse_urdf_string(fh.read(), tool, **kwargs)
+    try:
+        with open(path, encoding="utf-8") as fh:
+            text = fh.read()
+    except UnicodeDecodeError:
+        raise ValidationError(f"URDF {path}: not a text file (not UTF-8)") from None
+    except OSError as exc:
+        raise ValidationError(f"URDF {path}: cannot be read ({exc.strerror})") from None
+    return parse_urdf_string(text, tool, **kwargs)
 
 
 def _rpy_of(rot):

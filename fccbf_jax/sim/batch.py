@@ -51,6 +51,11 @@ DISTRIBUTIONS = ("log-uniform", "uniform")
 REFERENCE_MODES = ("per_stiffness", "fixed", "depth")
 
 
+#: the stiffest surface a distribution may draw (N/m): far past any contact a 1 kHz loop can meet (steel on
+#: steel at a tool is about 1e8), and small enough that products of it stay finite
+MAX_STIFFNESS = 1e10
+
+
 @dataclasses.dataclass(frozen=True)
 class StiffnessDistribution(Struct):
     """Normal stiffness of the plant (N/m), uniform or log-uniform on ``[low, high]``."""
@@ -62,9 +67,11 @@ class StiffnessDistribution(Struct):
     def __post_init__(self):
         if self.kind not in DISTRIBUTIONS:
             raise ValidationError(f"stiffness distribution kind: accepted values are {DISTRIBUTIONS}, got {self.kind!r}")
-        if not (np.isfinite(self.low) and np.isfinite(self.high)) or self.low <= 0 or self.high < self.low:
+        if not (np.isfinite(self.low) and np.isfinite(self.high)) or self.low <= 0 or self.high < self.low \
+                or self.high > MAX_STIFFNESS:
             raise ValidationError(
-                f"stiffness range (N/m): accepted is 0 < low <= high < inf, got low={self.low}, high={self.high}"
+                f"stiffness range (N/m, --k-low/--k-high): accepted is 0 < low <= high <= {MAX_STIFFNESS:g}, got "
+                f"low={self.low}, high={self.high}"
             )
 
     def sample(self, key, n: int, dtype=None) -> jax.Array:
