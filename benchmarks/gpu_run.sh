@@ -4,7 +4,7 @@
 # and jax.checkpoint; the fused reverse mode is generated C for the CPU). Each part gets what is left of
 # a deadline, so the call ends inside its limit and what ran is kept.
 #
-#   benchmarks/gpu_run.sh OUTDIR [SECONDS]      (default 560 s in all)
+#   benchmarks/gpu_run.sh OUTDIR [SECONDS]      (default 560 s in all; GRAD_BATCH, GRAD_DTYPES)
 #
 # Writes OUTDIR/env.txt, OUTDIR/run.log and one results.json per part (fused/, mjx/, grad/).
 set -u
@@ -43,7 +43,7 @@ part tests 30 python3 -m pytest -q -p no:xdist -o addopts="" tests/test_fused_cu
 # 3. MJX with the same controller, at the fused loop's batches
 part mjx 60 python3 -m benchmarks --only mjx --reps 1 --mjx-batches 4096,65536 --out "$out/mjx"
 # 4. the batched gradient of the tuning loss at a tuner's batch
-part grad 60 python3 -m benchmarks --only fused-grad --dtypes float32,float64 --reps 2 \
+part grad 60 python3 -m benchmarks --only fused-grad --dtypes "${GRAD_DTYPES:-float32}" --reps 2 \
     --fused-grad-batch "${GRAD_BATCH:-1024}" --out "$out/grad"
 rm -f "$out"/*/results.md
 echo "== done after $(( budget - $(left) )) s" | tee -a "$log"

@@ -79,5 +79,5 @@ def test_float32_and_errors(tmp_path):
     loop = jax.make_jaxpr(lambda x: jax.lax.while_loop(lambda v: v[0, 0] < 3, lambda v: v + 1, x))(spec)
     with pytest.raises(CodegenError, match="'while'"):
         jaxpr_to_c(loop, "loop", ("x",), ("y",))
-    with pytest.raises(CodegenError, match="compiling"):
+    with pytest.raises(CodegenError, match="building generated C failed"):
         CFunction("int broken(", "broken", 0, 0, build_dir=tmp_path)

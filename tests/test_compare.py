@@ -100,7 +100,7 @@ def test_adam_schedule_and_trust_region_validate():
         make_optimizer("adam", lr_schedule="step")
     with pytest.raises(ValidationError, match="steps"):
         make_optimizer("adam", lr_schedule="cosine")
-    with pytest.raises(ValidationError, match="max_delta"):
+    with pytest.raises(ValidationError, match="max-delta"):
         make_optimizer("adam", max_delta=0.0)
 
 

@@ -308,7 +308,11 @@ def test_commands_name_a_bad_robot(tmp_path, capsys):
         assert main(argv) == 2
         assert "robot: accepted names are" in capsys.readouterr().err
     assert main(["reproduce", "--robot", str(tmp_path / "arm.urdf"), "--out", str(tmp_path / "u")]) == 2
+    assert "URDF file not found" in capsys.readouterr().err
+    (tmp_path / "arm.urdf").write_text("<robot name='r'/>")
+    assert main(["reproduce", "--robot", str(tmp_path / "arm.urdf"), "--out", str(tmp_path / "u")]) == 2
     assert "--tool FRAME" in capsys.readouterr().err
+    (tmp_path / "arm.urdf").unlink()
     assert tune_main(["--robot", "nope", "--out", str(tmp_path / "t")]) == 2
     assert "robot: accepted names are" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())  # nothing written
