@@ -51,6 +51,17 @@ What the controller does when a bit is set:
     1e7 in 3 s, safe but short of the target. Raise ``Lambda`` (within
     ``OBSERVER_UNSTABLE``) or use a force sensor on such surfaces.
 
+``BELIEF_VIOLATED``
+    (robust barrier) the measurements contradicted what the controller was
+    told, from that sample on (sticky): the stiffness they prove (the secant
+    from the point where the force reading established contact) exceeds
+    ``K_hi``, contact was established where no stated surface can be
+    (``s_hat + delta < 0``), or the reading is below what the softest stated
+    surface gives at the smallest stated penetration. The barrier keeps
+    working from the measurements (its stiffness bound raised to what they
+    prove, its geometry from the contact point); the interval, offset or
+    normal the controller was told should be revisited.
+
 The rollout's own bits: ``NONFINITE`` (the simulated state or torque stopped
 being finite; the state is frozen at its last finite value and every later
 sample carries the bit) and ``JOINT_LIMIT`` (a joint outside its range).
@@ -71,6 +82,7 @@ __all__ = [
     "BAD_SAMPLE_TIME",
     "OBSERVER_UNSTABLE",
     "OBSERVER_SLOW",
+    "BELIEF_VIOLATED",
     "STATUS_BITS",
     "WARNING_BITS",
     "describe_status",
@@ -86,6 +98,7 @@ INADMISSIBLE_PARAMS = 64
 BAD_SAMPLE_TIME = 128
 OBSERVER_UNSTABLE = 256
 OBSERVER_SLOW = 512
+BELIEF_VIOLATED = 1024
 
 STATUS_BITS = {
     "NONFINITE": NONFINITE,
@@ -98,6 +111,7 @@ STATUS_BITS = {
     "BAD_SAMPLE_TIME": BAD_SAMPLE_TIME,
     "OBSERVER_UNSTABLE": OBSERVER_UNSTABLE,
     "OBSERVER_SLOW": OBSERVER_SLOW,
+    "BELIEF_VIOLATED": BELIEF_VIOLATED,
 }
 
 #: Every bit except ``FILTER_ACTIVE`` (which is normal operation).

@@ -118,6 +118,8 @@ def check_controller_params(params, n_joints: int):
     _positive("barrier.smoothing", bp.smoothing, allow_zero=True)
     _shape("barrier.force_margin", bp.force_margin, ())
     _positive("barrier.force_margin (N)", bp.force_margin, allow_zero=True)
+    _shape("barrier.contact_force", bp.contact_force, ())
+    _positive("barrier.contact_force (N; 0: automatic)", bp.contact_force, allow_zero=True)
     fm, fmax = _concrete(bp.force_margin), _concrete(bp.force_max)
     if fm is not None and fmax is not None and fm >= fmax:
         raise ValidationError(f"barrier.force_margin: accepted range is 0 <= margin < F_max = {fmax} N, got {fm}")

@@ -242,7 +242,7 @@ def _steps(ctrl, c, exp):
 
 @pytest.mark.parametrize("which", ["xla", "c", "exported"])
 @pytest.mark.parametrize("bad, match", [
-    ("short state", r"state: expected a flat array of shape \(17,\)"),
+    ("short state", r"state: expected a flat array of shape \(36,\)"),
     ("long meas", r"meas: expected a flat array of shape \(15,\)"),
     ("float32 state", "state: expected dtype float64"),
     ("float32 meas", "meas: expected dtype float64"),
@@ -277,7 +277,7 @@ def test_parts_gains_and_setpoint_are_checked_before_c_reads_them(ndob_rt, c_ste
     try:
         ctrl.gains = good[:-4]
         for step in (c_step, ctrl):
-            with pytest.raises(fj.ValidationError, match=r"gains: expected a flat array of shape \(60,\)"):
+            with pytest.raises(fj.ValidationError, match=r"gains: expected a flat array of shape \(61,\)"):
                 step(state, c_step.measurement(q, qd, f))
     finally:
         ctrl.gains = good
@@ -291,14 +291,15 @@ def test_a_nan_held_torque_and_a_nan_sample_give_a_finite_torque(ndob_rt, c_step
     sc, tr, ctrl = ndob_rt
     q, qd, f = np.asarray(tr.q[100]), np.asarray(tr.qd[100]), np.asarray(tr.force[100])
     state = np.asarray(ctrl.init(q, qd)).copy()
-    state[-6:] = np.nan                                   # last_tau
+    n = 6
+    state[n + 5:2 * n + 5] = np.nan                       # last_tau (the layout of controller.json)
     meas = ctrl.measurement(np.full(6, np.nan), qd, f)
     for name, step in _steps(ctrl, c_step, exported).items():
         out, new = (np.asarray(x) for x in step(state, meas))
         assert np.array_equal(out[:6], np.zeros(6)), (name, out[:6])
         bits = int(out[6])
         assert bits & fj.status.HOLD and bits & fj.status.NONFINITE_INPUT, (name, fj.describe_status(bits))
-        assert np.all(np.isfinite(new[-6:])), name
+        assert np.all(np.isfinite(new[n + 5:2 * n + 5])), name
 
 
 try:

@@ -337,6 +337,16 @@ def test_urdf_numbers_are_checked(tmp_path, kw, match):
     assert load_urdf(_write_text(tmp_path / "ok.urdf", _chain_urdf()), "l6").n_joints == 6
 
 
+def test_an_arm_without_mass_is_refused_not_singular(tmp_path):
+    from fccbf_jax.robots.urdf import load_urdf
+
+    massless = _chain_urdf().replace('<mass value="1.0"/>', '<mass value="0"/>').replace('ixx="0.01" iyy="0.01" izz="0.01"',
+                                                                                       'ixx="0" iyy="0" izz="0"')
+    tree = load_urdf(_write_text(tmp_path / "m.urdf", massless), "l6")
+    with pytest.raises(fj.ValidationError, match="inertia is singular|inverse kinematics"):
+        fj.paper_scenario("simulation", robot=tree)
+
+
 def _write_text(path, text):
     path.write_text(text)
     return path

@@ -72,19 +72,20 @@ def test_fast_root():
 
 
 def test_stiffness_bound_is_an_upper_bound_of_the_truth():
-    """K_bar >= K for any true penetration within the offset bound, and the
-    interval's ends where the secant says nothing or too much."""
+    """K_bar >= K for any lower bound of the true penetration (the one measured from the point where the
+    force established contact is short of the truth by the penetration there), and the interval's ends
+    where the secant says nothing or too much; a proven stiffness raises the cap."""
     sc = fj.paper_scenario("experiment")
     bel = sc.interval_belief(100.0, 2000.0, surface_offset=0.01)
     rng = np.random.default_rng(0)
     for _ in range(50):
         k = rng.uniform(100, 2000)
-        e = rng.uniform(-0.01, 0.01)  # true surface this much deeper than believed
         s_true = rng.uniform(0, 0.1)
-        depth = s_true + e
-        kb = float(fj.stiffness_bound(bel, k * s_true, depth))
+        short = rng.uniform(0, 0.5) * s_true      # the penetration at the anchor
+        kb = float(fj.stiffness_bound(bel, k * s_true, s_true - short))
         assert 100.0 <= kb <= 2000.0 and kb >= k * (1 - 1e-12)
-    assert float(fj.stiffness_bound(bel, 5.0, 0.005)) == 2000.0  # within the offset band: K_hi
+    assert float(fj.stiffness_bound(bel, 5.0, 0.0)) == 2000.0  # no measured penetration yet: K_hi
+    assert float(fj.stiffness_bound(bel, 5.0, 0.0, 8000.0)) == 8000.0  # an adapted cap
 
 
 @pytest.mark.parametrize("law", ["hertz", "hunt-crossley"])

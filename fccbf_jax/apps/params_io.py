@@ -37,7 +37,7 @@ __all__ = ["FORMAT", "VERSION", "params_to_dict", "params_from_dict", "config_to
 FORMAT = "fccbf-jax/params"
 #: the params files' layout version this release reads and writes
 VERSION = 1
-BARRIER_KEYS = ("a", "b", "force_max", "smoothing", "force_margin")
+BARRIER_KEYS = ("a", "b", "force_max", "smoothing", "force_margin", "contact_force")
 
 
 def params_to_dict(params: ControllerParams) -> dict:
@@ -92,7 +92,7 @@ def _strict_numbers(value, where: str) -> np.ndarray:
 
 
 def params_from_dict(d: dict, dtype=None) -> ControllerParams:
-    """Inverse of :func:`params_to_dict` (files without ``force_margin`` get 0).
+    """Inverse of :func:`params_to_dict` (files without ``force_margin`` or ``contact_force`` get 0).
 
     Every entry is checked: a missing section or value, a non-number, a
     non-positive gain or complex CBF roots raise :class:`ValidationError`
@@ -105,7 +105,8 @@ def params_from_dict(d: dict, dtype=None) -> ControllerParams:
         barrier=BarrierParams(a=e(bar, "barrier", "a"), b=e(bar, "barrier", "b"),
                               force_max=e(bar, "barrier", "force_max"),
                               smoothing=e(bar, "barrier", "smoothing", 0.0),
-                              force_margin=e(bar, "barrier", "force_margin", 0.0)),
+                              force_margin=e(bar, "barrier", "force_margin", 0.0),
+                              contact_force=e(bar, "barrier", "contact_force", 0.0)),
         observer=ObserverParams(gain=e(obs, "observer", "gain")),
     )
     if "nullspace" in d:  # a redundant arm's posture gains

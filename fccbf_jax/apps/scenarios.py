@@ -80,7 +80,7 @@ class Scenario:
 
 
 def make_params(*, mass, damping, stiffness, a, b, force_max, observer_gain, smoothing=0.0,
-                force_margin=0.0, dtype=None) -> ControllerParams:
+                force_margin=0.0, contact_force=0.0, dtype=None) -> ControllerParams:
     """:class:`ControllerParams` from scalars (impedance gains on all 6 axes)."""
     dtype = dtype or jnp.result_type(float)
     full = lambda v: jnp.broadcast_to(jnp.asarray(v, dtype), (6,))  # noqa: E731
@@ -88,7 +88,7 @@ def make_params(*, mass, damping, stiffness, a, b, force_max, observer_gain, smo
     return ControllerParams(
         impedance=ImpedanceGains(mass=full(mass), damping=full(damping), stiffness=full(stiffness)),
         barrier=BarrierParams(a=s(a), b=s(b), force_max=s(force_max), smoothing=s(smoothing),
-                              force_margin=s(force_margin)),
+                              force_margin=s(force_margin), contact_force=s(contact_force)),
         observer=ObserverParams(gain=jnp.asarray(observer_gain, dtype)),
     )
 
@@ -226,6 +226,11 @@ def _arm_scenario(name, dtype, robot) -> Scenario:
     ref = downward_reference((xy[0], xy[1], surface - f_d / k_env), f_d, dtype)
     with jax.ensure_compile_time_eval():
         mass = np.asarray(robot.mass_matrix(jnp.asarray(q0, dtype)), float)
+    if not (np.all(np.isfinite(mass)) and np.linalg.eigvalsh(0.5 * (mass + mass.T)).min() > 0):
+        from ..validation import ValidationError
+
+        raise ValidationError(f"robot: {robot.name}'s joint-space inertia is singular at its start pose (links "
+                              "without mass or inertia on the tool's chain?); the controllers need M(q) invertible")
     mass_diag = np.diag(mass)
     lam = OBSERVER_BANDWIDTH / np.diag(np.linalg.inv(mass))
     nullspace = None

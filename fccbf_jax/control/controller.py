@@ -72,7 +72,7 @@ from .ndob import (
     observer_init,
     observer_update,
 )
-from .robust import observer_normal_force, robust_constraint
+from .robust import CONTACT_VIOLATED, contact_init, observer_normal_force, robust_constraint
 from .task import TaskState
 
 __all__ = [
@@ -174,12 +174,21 @@ class ControllerState(NamedTuple):
     stiffness bound (N; 0 with a sensor or the paper's barrier).
     ``last_force`` ``(3,)`` and ``last_tau`` ``(n,)``: the last finite
     measured force and returned torque, what a non-finite sample falls back to
-    (:mod:`fccbf_jax.status`)."""
+    (:mod:`fccbf_jax.status`). ``contact``: ``(13,)``, the robust barrier's
+    contact evidence (:data:`fccbf_jax.control.robust.CONTACT_FIELDS`: contact
+    established by the force reading and where, the stiffness the
+    measurements prove, whether they contradicted the belief; zeros with the
+    paper's barrier). ``last_tau_ext`` ``(n,)``: the observer's contact-torque
+    estimate of the last sample (zeros with a sensor), from which the robust
+    barrier reconstructs the last sample's force
+    (:func:`fccbf_jax.control.robust.observer_normal_force`)."""
 
     observer: ObserverState
     lag_bound: jax.Array
     last_force: jax.Array
     last_tau: jax.Array
+    contact: jax.Array
+    last_tau_ext: jax.Array
 
 
 class ControlOutput(NamedTuple):
@@ -262,7 +271,9 @@ def controller_init(params: ControllerParams, config: ControllerConfig, ts: Task
     return ControllerState(observer=observer_init(params.observer, ts.qd),
                            lag_bound=jnp.zeros(2, dtype),
                            last_force=jnp.zeros(3, dtype),
-                           last_tau=jnp.where(jnp.all(jnp.isfinite(bias)), bias, 0.0))
+                           last_tau=jnp.where(jnp.all(jnp.isfinite(bias)), bias, 0.0),
+                           contact=contact_init(dtype),
+                           last_tau_ext=jnp.zeros_like(bias))
 
 
 def _all_finite(tree) -> jax.Array:
@@ -275,7 +286,7 @@ def _params_status(params: ControllerParams, belief: EnvironmentBelief, config: 
     bar, imp = params.barrier, params.impedance
     ok = (
         (bar.a > 0) & (bar.b > 0) & (bar.b * bar.b >= 4 * bar.a) & (bar.force_max > 0)
-        & (bar.smoothing >= 0) & (bar.force_margin >= 0)
+        & (bar.smoothing >= 0) & (bar.force_margin >= 0) & (bar.contact_force >= 0)
         & jnp.all(imp.mass > 0) & jnp.all(imp.damping > 0) & jnp.all(imp.stiffness > 0)
         & (belief.stiffness > 0)
         & _all_finite((bar, imp, belief))
@@ -368,15 +379,16 @@ def controller_step(
     if n_q > 6:  # no effect on the task acceleration, hence none on the barrier's constraint
         tau_nominal = tau_nominal + nullspace_torque(params.nullspace, ts, jac_solve_t)
 
-    lag_bound = state.lag_bound
+    lag_bound, contact = state.lag_bound, state.contact
     if config.barrier == "robust":
         n = belief.normal
-        force_normal = dot(n, force)
+        force_normal, force_late = dot(n, force), None
         if config.force_source == "observer":
-            force_normal, lag_bound = observer_normal_force(params.barrier, belief, ts, tau_ext, force_normal,
-                                                            lag_bound, params.observer.gain, jac_solve,
-                                                            jac_solve_t, mass_solve, dt)
-        hs, k_bar = robust_constraint(params.barrier, belief, ts, force_normal, lag_bound[1], tau_ext, mass_solve)
+            force_normal, lag_bound, force_late = observer_normal_force(
+                params.barrier, belief, ts, tau_ext, force_normal, lag_bound, params.observer.gain, jac_solve,
+                jac_solve_t, mass_solve, dt, contact, state.last_tau_ext)
+        hs, k_bar, contact = robust_constraint(params.barrier, belief, ts, force_normal, lag_bound[1], tau_ext,
+                                               mass_solve, contact, dt, force_late)
     else:
         hs = fccbf_constraint(params.barrier, belief.surface, ts, tau_ext, mass_solve)
         k_bar = belief.stiffness
@@ -400,6 +412,7 @@ def controller_step(
         | jnp.where(tau_ok, 0, st.HOLD)
         | jnp.where(jac_rcond < config.rcond_min, st.SINGULAR_JACOBIAN, 0)
         | jnp.where(active, st.FILTER_ACTIVE, 0)
+        | jnp.where(contact[CONTACT_VIOLATED] > 0.5, st.BELIEF_VIOLATED, 0)
         | _params_status(params, belief, config, dt)
     )
 
@@ -425,7 +438,12 @@ def controller_step(
         stiffness_bound=k_bar,
         status=status.astype(jnp.int32),
     )
+    # nor into the contact evidence
+    contact = jnp.where(input_ok & jnp.all(jnp.isfinite(contact)), contact, state.contact)
+    last_ext = state.last_tau_ext
+    if config.force_source == "observer":
+        last_ext = jnp.where(ts_ok & jnp.all(jnp.isfinite(tau_ext)), tau_ext, state.last_tau_ext)
     new_state = ControllerState(observer=new_obs, lag_bound=lag_bound,
                                 last_force=jnp.where(jnp.all(jnp.isfinite(force)), force, state.last_force),
-                                last_tau=tau)
+                                last_tau=tau, contact=contact, last_tau_ext=last_ext)
     return new_state, out

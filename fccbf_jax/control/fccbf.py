@@ -75,6 +75,13 @@ class BarrierParams(Struct):
     ``force_margin`` (N, >= 0) is used by the robust barrier only
     (:mod:`fccbf_jax.control.robust`): it is added to the force the controller uses,
     to cover sensor noise and bias (e.g. 3 sigma + |bias|).
+
+    ``contact_force`` (N, >= 0; robust barrier only): the force reading above
+    which contact is certain, a bound on the error of one sample of the force
+    used (about 5 sigma of a sensor's noise plus its bias). 0 (the default)
+    means ``10 force_margin`` within ``[0.02, 0.25] force_max``. Once the reading exceeds
+    it, the barrier takes its geometry from the measurement, not from the
+    believed plane (``docs/robust_barrier.md``).
     """
 
     a: jax.Array
@@ -82,6 +89,7 @@ class BarrierParams(Struct):
     force_max: jax.Array
     smoothing: jax.Array
     force_margin: jax.Array = 0.0
+    contact_force: jax.Array = 0.0
 
 
 

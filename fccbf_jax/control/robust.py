@@ -46,6 +46,7 @@ bound computed from ``F_hat + E1`` (a valid bound, since ``e <= E1``), so
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from ..linalg import dot, mtv, mv
@@ -54,7 +55,98 @@ from .fccbf import BarrierParams, HalfSpace, normal_acceleration_halfspace
 from .task import TaskState
 
 __all__ = ["fast_root", "stiffness_bound", "robust_constraint", "lag_bound_update", "lag_bounds_update",
-           "observer_normal_force", "default_force_margin"]
+           "observer_normal_force", "default_force_margin", "contact_threshold", "contact_init", "contact_update",
+           "CONTACT_FIELDS"]
+
+#: The entries of the controller's contact evidence (``ControllerState.contact``, ``(13,)``): whether contact
+#: is established by the force reading; where it was established (the tool position, 3); the last position
+#: before that where the reading did not show contact (3) and the force bound there; the largest stiffness
+#: the measurements prove; whether they contradicted the belief (sticky, 0/1); the tool position of the last
+#: sample (3; where the NDOB's reconstructed force of the last sample was).
+CONTACT_FIELDS = ("established", "anchor_x", "anchor_y", "anchor_z", "free_x", "free_y", "free_z",
+                  "free_force_ub", "stiffness_proven", "belief_violated", "last_x", "last_y", "last_z")
+
+
+def contact_threshold(bp: BarrierParams):
+    """The force reading (N) above which contact is certain: ``bp.contact_force``, or where that is 0,
+    ``10 force_margin`` within ``[0.02, 0.25] force_max`` (5 sigma of a sensor whose margin is the commands'
+    0.5 sigma; 2 % of the limit for the NDOB, whose margin is 0)."""
+    auto = jnp.clip(10.0 * bp.force_margin, 0.02 * bp.force_max, 0.25 * bp.force_max)
+    return jax.lax.stop_gradient(jnp.where(bp.contact_force > 0, bp.contact_force, auto))
+
+
+def contact_init(dtype):
+    """No contact established, nothing proven."""
+    return jnp.zeros(len(CONTACT_FIELDS), dtype)
+
+
+def contact_update(bp: BarrierParams, belief: EnvironmentBelief, ts: TaskState, reading, lag_bound, contact,
+                   late: bool = False):
+    """This sample's contact evidence (``docs/robust_barrier.md``, "A force reading overrides the geometry").
+
+    ``reading``: the normal force the controller reads (N): the sensor's, at the tool's position now, or
+    with ``late`` the NDOB's reconstruction of the last sample's force, at the last sample's position. Contact is *established* at the first sample
+    whose reading exceeds the threshold ``f_c`` (:func:`contact_threshold`), which bounds one reading's
+    error: the tool's position there is the *anchor*, where the true penetration is ``>= 0``; it stays
+    established while the reading is positive. From then on ``n . (p - p_anchor)`` is a lower bound of
+    the true penetration that does not depend on where the believed plane is. The last position before
+    that, where the reading did not show contact, is the *free point*: the secant from it,
+    ``(reading - f_c - F_ub(free)) / n . (p - p_free)`` while pressing, is a lower bound of the largest
+    local stiffness met (the mean value theorem, the force being 0 out of contact). The belief is
+    *violated* (sticky) when that proven stiffness exceeds ``K_hi``, when contact is established where no
+    surface of the statement can be (``s_hat + delta < 0``), or when the reading is below what the
+    softest stated surface would give at the smallest stated penetration
+    (``reading + f_c < K_lo (s_hat - delta)``).
+
+    Returns the new evidence and the measured penetration bound ``n . (p - p_anchor)`` (m; meaningful
+    where established).
+    """
+    f_c = contact_threshold(bp)
+    n, now = belief.normal, ts.pose[:3]
+    valid, anchor, free, f_free = contact[0], contact[1:4], contact[4:7], contact[7]
+    k_proven, violated, last = contact[8], contact[9], contact[10:13]
+    p = last if late else now            # where the reading was
+    proven = reading > f_c
+    keep = (valid > 0.5) & (reading > 0)
+    established = proven | keep
+    new_anchor = proven & ~keep
+    anchor = jnp.where(new_anchor, p, anchor)
+    pen = dot(n, now - anchor)
+    run = dot(n, p - free)
+    tiny = jnp.finfo(run.dtype).eps
+    ok = established & (run > tiny)
+    secant = (reading - f_c - f_free) / jnp.where(ok, run, 1.0)
+    k_proven = jnp.where(ok, jnp.maximum(k_proven, secant), k_proven)
+    # the free point follows the reading's position until the reading shows contact
+    free = jnp.where(established, free, p)
+    f_free = jnp.where(established, f_free, jnp.maximum(reading, 0.0) + f_c + lag_bound)
+    depth = dot(n, p - belief.origin)
+    early = proven & (depth + belief.surface_offset < 0)
+    missing = ~established & (reading + f_c < belief.stiffness_low * (depth - belief.surface_offset))
+    stiffer = k_proven > belief.stiffness_high
+    violated = jnp.where(early | missing | stiffer, 1.0, violated)
+    one = jnp.ones((), p.dtype)
+    new = jnp.concatenate([jnp.where(established, one, 0.0)[None], anchor, free, f_free[None], k_proven[None],
+                           violated[None], now]).astype(contact.dtype)
+    return new, pen      # differentiable where the evidence's values are (the anchor's position, say)
+
+
+#: Where the measurements prove a stiffness above ``K_hi``, the cap of the stiffness bound is this many times
+#: the proven one (times ``p_max``): at the first samples of such a contact the proof is a lower bound from a
+#: contact that began somewhere within the last sample, and the truth can be several times higher; the
+#: bound measured from the anchor, ``p_max F_ub / n . (p - p_anchor)``, takes over within a few samples.
+PROVEN_STIFFNESS_FACTOR = 4.0
+
+CONTACT_ESTABLISHED = CONTACT_FIELDS.index("established")
+CONTACT_STIFFNESS = CONTACT_FIELDS.index("stiffness_proven")
+CONTACT_VIOLATED = CONTACT_FIELDS.index("belief_violated")
+
+
+def adapted_stiffness_high(belief: EnvironmentBelief, contact):
+    """``K_hi`` raised to what the measurements prove: ``K_hi`` while they prove no more, else
+    ``PROVEN_STIFFNESS_FACTOR p_max K_proven``."""
+    proven = belief.law_exponent * contact[CONTACT_STIFFNESS]
+    return jnp.where(proven > belief.stiffness_high, PROVEN_STIFFNESS_FACTOR * proven, belief.stiffness_high)
 
 
 def fast_root(a, b):
@@ -65,14 +157,16 @@ def fast_root(a, b):
     return 0.5 * (b + jnp.where(disc > 0, jnp.sqrt(safe), 0.0))
 
 
-def stiffness_bound(belief: EnvironmentBelief, force_ub, depth):
-    """``K_bar``: upper bound of the local stiffness from the force bound and
-    the smallest possible true penetration ``depth - delta`` (m)."""
-    k_lo, k_hi = belief.stiffness_low, belief.stiffness_high
-    den = depth - belief.surface_offset
-    pos = den > 0
-    secant = belief.law_exponent * jnp.maximum(force_ub, 0.0) / jnp.where(pos, den, 1.0)
+def stiffness_bound(belief: EnvironmentBelief, force_ub, penetration, k_high=None):
+    """``K_bar``: upper bound of the local stiffness from the force bound and a lower bound of the true
+    penetration (m): ``clip(p_max F_ub / penetration, K_lo, k_high)`` where it is positive, else
+    ``k_high`` (default ``K_hi``; the adapted bound of :func:`robust_constraint` where given)."""
+    k_lo = belief.stiffness_low
+    k_hi = belief.stiffness_high if k_high is None else k_high
+    pos = penetration > 0
+    secant = belief.law_exponent * jnp.maximum(force_ub, 0.0) / jnp.where(pos, penetration, 1.0)
     return jnp.where(pos, jnp.clip(secant, k_lo, k_hi), k_hi)
+
 
 
 def robust_constraint(
@@ -83,49 +177,98 @@ def robust_constraint(
     lag_bound,
     tau_ext,
     mass_solve,
-) -> tuple[HalfSpace, jnp.ndarray]:
-    """The robust half-space of admissible torques, and ``K_bar`` (N/m).
+    contact,
+    dt,
+    force_late=None,
+) -> tuple[HalfSpace, jnp.ndarray, jnp.ndarray]:
+    """The robust half-space of admissible torques, ``K_bar`` (N/m) and the new contact evidence.
 
     ``force_normal``: the normal force the controller uses (sensor or NDOB,
-    N); ``lag_bound``: the observer's lag bound ``E`` (0 for a sensor).
+    N); ``lag_bound``: the observer's lag bound ``E`` (0 for a sensor);
+    ``contact``: the evidence of the last sample (:func:`contact_update`); ``dt``: the sample time (s);
+    ``force_late``: the NDOB's reconstruction of the last sample's normal force
+    (:func:`observer_normal_force`; None with a sensor). With it the force bound is also
+    ``F_late + margin + K_hi' v+ dt`` (what the force can have grown since, ``K_hi'`` the adapted bound),
+    and the larger of the two bounds is used.
+
+    Where contact is established by the force reading, the barrier's geometry is the measurement's: no
+    distance term, and the stiffness bound from the penetration measured since the anchor; before, the
+    stiffness bound is the (adapted) ``K_hi`` and the distance to the earliest stated surface brakes the
+    approach. ``K_hi`` is raised to what the measurements prove (:func:`adapted_stiffness_high`).
     """
     n = belief.normal
     depth = dot(n, ts.pose[:3] - belief.origin)
     v = dot(n, ts.velocity[:3])
     force_ub = force_normal + bp.force_margin + lag_bound
+    # the evidence is read from what bounds the force from below: the sensor's reading, or the NDOB's
+    # reconstruction of the last sample (its filtered estimate lags above a falling force)
+    reading = force_normal if force_late is None else force_late
+    contact, pen = contact_update(bp, belief, ts, reading, lag_bound, contact, late=force_late is not None)
+    established = contact[CONTACT_ESTABLISHED] > 0.5
+    k_high = adapted_stiffness_high(belief, contact)
+    if force_late is not None:
+        force_ub = jnp.maximum(force_ub, force_late + bp.force_margin + k_high * jnp.maximum(v, 0.0) * dt)
     h = bp.force_max - force_ub
-    k_bar = stiffness_bound(belief, force_ub, depth)
+    k_bar = stiffness_bound(belief, force_ub, jnp.where(established, pen, 0.0), k_high)
     lam = fast_root(bp.a, bp.b)
     rate = bp.a / lam  # the slow root
-    dist = -(depth + belief.surface_offset)  # to the earliest possible surface
+    # to the earliest possible surface; none where the force reading says contact, whatever the plane says
+    dist = jnp.where(established, 0.0, -(depth + belief.surface_offset))
     approaching = dist > 0
     v_cap = lam * h / k_bar + rate * jnp.maximum(dist, 0.0)
     v_cap_rate = jnp.where(approaching, rate * v, lam * jnp.maximum(v, 0.0))  # worst case of -d v_cap / dt
     beta = rate * (v_cap - v) - v_cap_rate
+    # well above the speed limit (the stiffness bound was just raised, or a surface came earlier than
+    # stated; by more than one reading's error f_c can move the limit): slow to the limit within the
+    # penetration the limit leaves at K_bar, h / K_bar, but no faster than stopping within a sample
+    room = jnp.maximum(h, 0.0) / k_bar
+    tiny = jnp.finfo(room.dtype).tiny
+    v_pos, cap_pos = jnp.maximum(v, 0.0), jnp.maximum(v_cap, 0.0)
+    brake = jnp.minimum((v_pos * v_pos - cap_pos * cap_pos) / (2.0 * jnp.maximum(room, tiny)), v_pos / dt)
+    far = v - v_cap > lam * contact_threshold(bp) / k_bar
+    beta = jnp.where(far, jnp.minimum(beta, -brake), beta)
     g, offset = normal_acceleration_halfspace(n, ts, tau_ext, mass_solve, beta)
-    return HalfSpace(normal=g, offset=offset, h=h, h_dot=-k_bar * v), k_bar
+    return HalfSpace(normal=g, offset=offset, h=h, h_dot=-k_bar * v), k_bar, contact
 
 
-def lag_bound_update(lag_bound, bandwidth, k_high, v, depth, surface_offset, dt):
-    """One exact sample of ``E' = K_hi v+ [d <= 0] - L E`` (``d = -(depth + delta)``)."""
-    rate = jnp.where(depth + surface_offset >= 0, k_high * jnp.maximum(v, 0.0), 0.0)
+def lag_bound_update(lag_bound, bandwidth, k_high, v, contact_possible, dt):
+    """One exact sample of ``E' = K_hi v+ [contact possible] - L E``."""
+    rate = jnp.where(contact_possible, k_high * jnp.maximum(v, 0.0), 0.0)
     decay = jnp.exp(-bandwidth * dt)
     gain = jnp.where(bandwidth > 0, (1.0 - decay) / jnp.where(bandwidth > 0, bandwidth, 1.0), dt)
     return decay * lag_bound + gain * rate
 
 
-def lag_bounds_update(bp: BarrierParams, belief: EnvironmentBelief, lag, bandwidth, force_normal, v, depth, dt):
-    """``(E1, E2)`` one sample on (module docstring): ``E1`` grown with ``K_hi``,
-    ``E2`` with the stiffness bound that ``F_hat + E1`` gives."""
-    e1 = lag_bound_update(lag[0], bandwidth, belief.stiffness_high, v, depth, belief.surface_offset, dt)
-    k1 = stiffness_bound(belief, force_normal + bp.force_margin + e1, depth)
-    e2 = lag_bound_update(lag[1], bandwidth, k1, v, depth, belief.surface_offset, dt)
+def lag_bounds_update(bp: BarrierParams, belief: EnvironmentBelief, lag, bandwidth, force_normal, v, depth, dt,
+                      contact=None, penetration=None):
+    """``(E1, E2)`` one sample on (module docstring): ``E1`` grown with the (adapted) ``K_hi``, ``E2`` with
+    the stiffness bound that ``F_hat + E1`` gives. Contact is possible where the stated surface can be
+    (``depth + delta >= 0``), where contact is established, or where the estimate reads a tenth of the
+    contact threshold or more (a surface earlier than stated); ``penetration``: the measured penetration
+    bound where contact is established (:func:`contact_update`)."""
+    contact = contact_init(depth.dtype) if contact is None else contact
+    established = contact[CONTACT_ESTABLISHED] > 0.5
+    possible = (depth + belief.surface_offset >= 0) | established | (force_normal > 0.1 * contact_threshold(bp))
+    k_high = adapted_stiffness_high(belief, contact)
+    e1 = lag_bound_update(lag[0], bandwidth, k_high, v, possible, dt)
+    pen = jnp.where(established, 0.0 if penetration is None else penetration, 0.0)
+    k1 = stiffness_bound(belief, force_normal + bp.force_margin + e1, pen, k_high)
+    e2 = lag_bound_update(lag[1], bandwidth, k1, v, possible, dt)
     return jnp.stack([e1, jnp.minimum(e2, e1)])
 
 
 def observer_normal_force(bp: BarrierParams, belief: EnvironmentBelief, ts: TaskState, tau_ext, plain, lag, gain,
-                          jacobian_solve, jacobian_solve_t, mass_solve, dt):
-    """The NDOB's normal-force estimate and its lag bounds ``(E1, E2)`` for this sample.
+                          jacobian_solve, jacobian_solve_t, mass_solve, dt, contact=None, last_tau_ext=None):
+    """The NDOB's normal-force estimate, its lag bounds ``(E1, E2)`` and the normal force of the last
+    sample reconstructed from the observer (N) for this sample.
+
+    The reconstruction inverts the observer's one-sample update: with the plant and the observer on the
+    same model, ``d_hat(k+1) = d_hat(k) + dt Lambda M^-1 (d(k) - d_hat(k))`` exactly, so the contact torque
+    of the last sample is ``tau_e(k-1) = tau_e_hat(k-1) + M Lambda^-1 (tau_e_hat(k) - tau_e_hat(k-1)) / dt``
+    (``last_tau_ext``: the estimate of the last sample; ``M`` of this one). It is what the observer has
+    learnt from the last sample's acceleration, one sample late and unfiltered: the robust barrier takes
+    it as a second upper bound of the force (:func:`robust_constraint`), so that a contact stiffer than
+    stated is seen within a sample, not after the observer's lag ``1 / L``.
 
     The estimate is ``x^T tau_e_hat / (n^T J_v x)`` with ``x = J^-1 [n; 0]``
     (``jacobian_solve``, damped or not): equal to ``n . J^-T tau_e_hat`` where
@@ -144,8 +287,15 @@ def observer_normal_force(bp: BarrierParams, belief: EnvironmentBelief, ts: Task
     # the observer's bandwidth for a normal force: n^T J^-T Lambda M^-1 J_v^T n
     bandwidth = dot(n, jacobian_solve_t(gain * mass_solve(mtv(ts.jacobian[:3], n)))[:3])
     depth = dot(n, ts.pose[:3] - belief.origin)
-    lag = lag_bounds_update(bp, belief, lag, bandwidth, force_normal, dot(n, ts.velocity[:3]), depth, dt)
-    return force_normal, lag
+    contact = contact_init(depth.dtype) if contact is None else contact
+    pen = dot(n, ts.pose[:3] - contact[1:4])
+    lag = lag_bounds_update(bp, belief, lag, bandwidth, force_normal, dot(n, ts.velocity[:3]), depth, dt, contact,
+                            pen)
+    last = tau_ext if last_tau_ext is None else last_tau_ext
+    tau_late = last + mv(ts.mass, (tau_ext - last) / gain) / dt
+    plain_late = dot(n, jacobian_solve_t(tau_late)[:3])
+    late = jnp.where(ok, dot(x, tau_late) / jnp.where(ok, normal_gain, 1.0), plain_late)
+    return force_normal, lag, late
 
 
 def default_force_margin(force_source: str, noise_std: float, bias: float) -> float:
