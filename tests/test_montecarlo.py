@@ -148,8 +148,8 @@ def test_belief_modes_and_per_run_noise():
     np.testing.assert_array_equal(np.asarray(exact.model_stiffness), np.asarray(exact.plant_stiffness))
     for bad, match in ((dict(model_stiffness=450.0, mismatch=0.1), "one belief mode"),
                        (dict(belief_interval=(900.0, 100.0)), "low <= high"),
-                       (dict(noise_std=float("nan")), "noise_std"), (dict(surface_offset_std=-1.0), "surface_offset"),
-                       (dict(law="glue"), "contact law")):
+                       (dict(noise_std=float("nan")), "--noise"), (dict(surface_offset_std=-1.0), "--surface-offset-std"),
+                       (dict(law="glue"), "--contact")):
         with pytest.raises(ValidationError, match=match):
             draw_conditions(4, **bad)
     # noise and bias are drawn per run: the measures do not depend on the chunk size
@@ -180,7 +180,7 @@ def test_montecarlo_command_with_a_fixed_belief(tmp_path, capsys):
     assert "one fixed stiffness belief of 450 N/m" in (out / "montecarlo.md").read_text()
     # bad options: exit 2, a one-line message naming the option, nothing written
     for extra, match in ((["--mismatch", "0.1"], "one belief mode"), (["--belief-k-low", "3000"], "low <= high"),
-                         (["--steps", "0"], "steps"), (["--steps", "-5"], "steps"), (["--noise", "nan"], "noise_std"),
+                         (["--steps", "0"], "steps"), (["--steps", "-5"], "steps"), (["--noise", "nan"], "--noise"),
                          (["--label", "paper"], "--label"), (["--chunk", "0"], "--chunk"),
                          (["--reference", "depth"], "--reference-depth"), (["--bias", "-1"], "bias")):
         bad = tmp_path / ("bad" + str(len(extra[0])) + extra[-1].replace(".", "_"))

@@ -283,7 +283,10 @@ def test_robust_objective_gradient_matches_finite_differences():
         v = {k: jnp.zeros_like(x) for k, x in theta.items()}
         v[group] = jnp.asarray(RNG.normal(size=np.shape(theta[group])))
         f = lambda e: float(pb.value({k: theta[k] + e * v[k] for k in theta}, batch)[0])  # noqa: E731
-        fd = (f(1e-5) - f(-1e-5)) / 2e-5
+        # step 1e-4: the stiffness direction moves the loss (0.11) by about 1e-7 per unit, so at 1e-5 the
+        # difference is 2e-12 and float64 rounding is a few 1e-4 of it; at 1e-4 and 1e-3 the central
+        # differences agree with each other (and with the gradient) to 2e-6
+        fd = (f(1e-4) - f(-1e-4)) / 2e-4
         an = _vdot(g, v)
         assert an != 0.0 and abs(an - fd) <= 1e-5 * abs(fd), (group, an, fd)
     # the schedule's knots are separate parameters: moving the last knot only changes the late samples

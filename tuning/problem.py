@@ -184,8 +184,13 @@ class TuningProblem:
     def initial_params(self) -> fj.ControllerParams:
         """The paper's gains for this scenario and controller (exact projection),
         with the problem's starting force margin."""
+        from fccbf_jax.control.robust import default_contact_force
+
         p = self.scene.params[self.controller]
-        return p.replace(barrier=p.barrier.replace(force_margin=jnp.asarray(self.force_margin, p.barrier.a.dtype)))
+        f_c = default_contact_force(self.config.force_source, self.noise_std, self.bias)
+        dt = p.barrier.a.dtype
+        return p.replace(barrier=p.barrier.replace(force_margin=jnp.asarray(self.force_margin, dt),
+                                                   contact_force=jnp.asarray(f_c, dt)))
 
     @staticmethod
     def exact(params: fj.ControllerParams) -> fj.ControllerParams:

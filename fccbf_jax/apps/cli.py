@@ -30,21 +30,10 @@ def _refuse(exc) -> int:
     return 2
 
 
-#: the most runs one Monte Carlo command takes (its per-run records are kept in memory and in the JSON)
-MAX_RUNS = 10_000_000
-
-
 def _check_common(args):
-    """The options several commands share, each against its own range (before derived values are)."""
+    """The options several commands share that no spec object checks, each against its own range."""
     from ..validation import ValidationError
 
-    if getattr(args, "n", None) is not None and not 1 <= args.n <= MAX_RUNS:
-        raise ValidationError(f"--n (runs): accepted range is 1 .. {MAX_RUNS:g}, got {args.n}")
-    if getattr(args, "seed", None) is not None and not 0 <= args.seed < 2**32:
-        raise ValidationError(f"--seed: accepted range is 0 .. 2**32 - 1, got {args.seed}")
-    std = getattr(args, "surface_offset_std", None)
-    if std is not None and not (np.isfinite(std) and 0 <= std <= 1.0):
-        raise ValidationError(f"--surface-offset-std (m): accepted range is 0 .. 1, got {std}")
     sd = getattr(args, "singular_damping", None)
     if sd is not None and not (np.isfinite(sd) and sd >= 0):
         raise ValidationError(f"--singular-damping: accepted range is a finite number >= 0, got {sd}")
@@ -145,34 +134,39 @@ def _json_safe(x):
     return x
 
 
+def spec_from_args(args):
+    """The :class:`~fccbf_jax.apps.montecarlo.MonteCarloSpec` of ``fccbf-jax montecarlo``'s options (one
+    validation, errors naming the options)."""
+    from .montecarlo import MonteCarloSpec
+
+    belief = args.belief or ("mismatch" if args.mismatch > 0 else "fixed")
+    return MonteCarloSpec(
+        n=args.n, seed=args.seed, steps=args.steps, k_low=args.k_low, k_high=args.k_high, k_dist=args.k_dist,
+        contact=args.contact, surface_offset_std=args.surface_offset_std, tilt_std=args.tilt_std, slope=args.slope,
+        slide_speed=args.slide_speed, noise=args.noise, bias=args.bias, belief=belief,
+        model_stiffness=args.model_stiffness, mismatch=args.mismatch, belief_k_low=args.belief_k_low,
+        belief_k_high=args.belief_k_high, belief_surface_offset=args.belief_surface_offset,
+        law_exponent=args.law_exponent, reference=args.reference, reference_depth=args.reference_depth)
+
+
 def _cmd_montecarlo(args) -> int:
     _enable_x64("float64")
 
     import jax.numpy as jnp
 
-    from ..control.robust import default_force_margin
+    from ..control.robust import default_contact_force, default_force_margin
     from ..files import DEFAULT_NEED_BYTES, OutputFolder
-    from ..sim.batch import StiffnessDistribution
     from ..validation import (
         ValidationError,
         check_controller_params,
         check_observer_stability,
     )
-    from .montecarlo import check_draws
     from .params_io import load_params
     from .scenarios import CONTROLLERS, paper_scenario
 
     try:
         _check_common(args)
-        dist = StiffnessDistribution(args.k_low, args.k_high, args.k_dist)
-        interval = (args.belief_k_low if args.belief_k_low is not None else args.k_low,
-                    args.belief_k_high if args.belief_k_high is not None else args.k_high)
-        offset = args.belief_surface_offset if args.belief_surface_offset is not None else 3.0 * args.surface_offset_std
-        law_exp = args.law_exponent if args.law_exponent is not None else (1.0 if args.contact == "spring" else 1.5)
-        check_draws(args.n, args.noise, args.mismatch, model_stiffness=args.model_stiffness,
-                    surface_offset_std=args.surface_offset_std, bias=args.bias, belief_interval=interval,
-                    belief_offset=offset, law=args.contact, law_exponent=law_exp, steps=args.steps,
-                    reference=args.reference, reference_depth=args.reference_depth)
+        spec = spec_from_args(args)
         if args.chunk < 1:
             raise ValidationError(f"--chunk: accepted range is >= 1, got {args.chunk}")
         if args.devices is not None:
@@ -218,6 +212,9 @@ def _cmd_montecarlo(args) -> int:
         config = config.replace(barrier=barrier, singular_damping=args.singular_damping)
         if barrier == "robust" and not file_margin:
             params = params.replace(barrier=params.barrier.replace(force_margin=jnp.asarray(margin, params.barrier.a.dtype)))
+        if barrier == "robust" and float(params.barrier.contact_force) == 0:   # a threshold from the stated noise
+            f_c = default_contact_force(config.force_source, args.noise, args.bias)
+            params = params.replace(barrier=params.barrier.replace(contact_force=jnp.asarray(f_c, params.barrier.a.dtype)))
         check_controller_params(params, scenario.robot.n_joints)
         if config.force_source == "observer":
             check_observer_stability(scenario.robot, params, scenario.q0, scenario.dt)
@@ -226,12 +223,10 @@ def _cmd_montecarlo(args) -> int:
     except (ValidationError, OSError) as exc:
         return _refuse(exc)
     with claim as out:
-        return _montecarlo_run(args, out, scenario, config, params, paper_params, barrier, doc, dist, interval,
-                               offset, law_exp)
+        return _montecarlo_run(args, out, spec, scenario, config, params, paper_params, barrier, doc)
 
 
-def _montecarlo_run(args, out, scenario, config, params, paper_params, barrier, doc, dist, interval, offset,
-                    law_exp) -> int:
+def _montecarlo_run(args, out, spec, scenario, config, params, paper_params, barrier, doc) -> int:
     import json
 
     from .montecarlo import format_table, monte_carlo, plot_monte_carlo
@@ -245,16 +240,16 @@ def _montecarlo_run(args, out, scenario, config, params, paper_params, barrier, 
         candidates[label] = (params, config)
     if args.exact_baseline:
         candidates["paper_told_K"] = (paper_params, paper_cfg, True)
-    print(f"Monte Carlo: {args.n} held-out runs x {len(candidates)} candidates on scenario {scenario.name!r}, "
+    if spec.belief == "exact":
+        print("NOTE: every controller here is told the TRUE stiffness and position of each surface (--belief exact)")
+    print(f"Monte Carlo: {spec.n} held-out runs x {len(candidates)} candidates on scenario {scenario.name!r}, "
           f"controller {config.label}, writing {out}")
-    res = monte_carlo(scenario, candidates, args.n, seed=args.seed, distribution=dist, steps=args.steps,
-                      chunk=args.chunk, devices=args.devices, mismatch=args.mismatch, model_stiffness=args.model_stiffness,
-                      surface_offset_std=args.surface_offset_std, noise_std=args.noise, bias=args.bias,
-                      belief_interval=interval, belief_offset=offset, law=args.contact, law_exponent=law_exp,
-                      reference=args.reference, reference_depth=args.reference_depth)
+    for line in spec.statement_breaks():
+        print(f"  the world breaks the statement: {line}")
+    res = monte_carlo(scenario, candidates, spec, chunk=args.chunk, devices=args.devices)
     table = format_table(res)
     print(table)
-    keys = ("n", "seed", "steps", "reference", "reference_depth_m", "belief", "model_stiffness_N_per_m", "mismatch",
+    keys = ("spec", "statement_breaks", "n", "seed", "steps", "reference", "reference_depth_m", "belief", "model_stiffness_N_per_m", "mismatch",
             "noise_std_N", "bias_N", "surface_offset_std_m", "belief_interval_N_per_m", "belief_surface_offset_m",
             "contact_law", "law_exponent", "force_max_N", "distribution", "exact", "barrier", "stats", "devices")
     doc_out = {k: res[k] for k in keys}
@@ -315,11 +310,22 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--contact", choices=("spring", "hertz", "hunt-crossley"), default="spring",
                     help="the plant's contact law (stiffness = equivalent linear stiffness at F_d); the controller "
                          "keeps its linear model")
-    b = mc.add_argument_group("what the controller is told (default: the true stiffness of every surface)")
+    mc.add_argument("--tilt-std", type=float, default=0.0,
+                    help="the true surface normal tilted by N(0, this) degrees about a random in-plane axis "
+                         "(the controller keeps the believed normal; default: 0)")
+    mc.add_argument("--slope", type=float, default=0.0,
+                    help="the true surface turned by this many degrees so that it rises along the slide (default 0)")
+    mc.add_argument("--slide-speed", type=float, default=0.0,
+                    help="the reference slides along the believed surface at this speed, m/s (default 0)")
+    b = mc.add_argument_group("what the controller is told (default: one fixed stiffness belief for every surface)")
+    b.add_argument("--belief", choices=("fixed", "mismatch", "exact"), default=None,
+                   help="fixed: one stiffness for every surface (--model-stiffness, default the range's geometric "
+                        "mean; the case a robot meets); mismatch: the truth off by up to --mismatch; exact: each "
+                        "surface's true stiffness and position (a best case, said in the output)")
     b.add_argument("--model-stiffness", type=float, default=None,
-                   help="one fixed stiffness belief for every surface, N/m (the case a robot meets)")
+                   help="the fixed belief's stiffness, N/m (default: the geometric mean of --k-low and --k-high)")
     b.add_argument("--mismatch", type=float, default=0.0,
-                   help="belief = true stiffness x (1 + U(-m, m)), 0 <= m < 1")
+                   help="belief = true stiffness x (1 + U(-m, m)), 0 <= m < 1 (implies --belief mismatch)")
     b.add_argument("--belief-k-low", type=float, default=None,
                    help="the robust barrier's stated interval, N/m (default: --k-low .. --k-high)")
     b.add_argument("--belief-k-high", type=float, default=None)

@@ -26,6 +26,7 @@ chunk size.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from functools import partial
 from typing import NamedTuple
@@ -37,6 +38,7 @@ import numpy as np
 from ..environment import CONTACT_LAWS
 from ..files import save_figure_atomic
 from ..sim.batch import (
+    MAX_STIFFNESS,
     REFERENCE_MODES,
     StiffnessDistribution,
     batch_measures,
@@ -47,11 +49,13 @@ from ..sim.batch import (
 from ..sim.sharding import batch_mesh, padded_size, shard_batch
 from ..validation import ValidationError
 
-__all__ = ["BELIEF_MODES", "Conditions", "check_draws", "draw_conditions", "evaluate", "statistics", "monte_carlo",
-           "format_table", "plot_monte_carlo"]
+__all__ = ["BELIEF_MODES", "MonteCarloSpec", "spec_from_draws", "Conditions", "check_draws", "draw_conditions",
+           "evaluate", "statistics", "monte_carlo", "format_table", "plot_monte_carlo", "MAX_RUNS"]
 
 TRACE_EVERY = 10  # keep every 10th force sample of the traced runs (10 ms at 1 kHz)
-BELIEF_MODES = ("exact", "mismatch", "fixed")
+BELIEF_MODES = ("fixed", "mismatch", "exact")
+#: the most runs one Monte Carlo takes (its per-run records are kept in memory)
+MAX_RUNS = 10_000_000
 
 
 class Conditions(NamedTuple):
@@ -73,6 +77,10 @@ class Conditions(NamedTuple):
     law_exponent: float
     reference: str
     reference_depth: float | None
+    tilt: jax.Array | None = None        # (n,) rad, the true normal's tilt
+    tilt_azimuth: jax.Array | None = None  # (n,) rad, about which in-plane axis
+    slope: float = 0.0                   # rad
+    slide_speed: float = 0.0             # m/s along the believed plane's first axis
 
     @property
     def n(self) -> int:
@@ -99,6 +107,193 @@ def _finite_number(name, x, low=None, low_inclusive=True, high=None):
         lo = "" if low is None else (f">= {low}" if low_inclusive else f"> {low}")
         hi = "" if high is None else f"< {high}"
         raise ValidationError(f"{name}: accepted range is {' and '.join(r for r in (lo, hi) if r) or 'finite'}, got {x}")
+
+
+@dataclasses.dataclass(frozen=True)
+class MonteCarloSpec:
+    """Everything that defines a Monte Carlo's draws and what the controller is told, validated once.
+
+    Built from the command's options (``fccbf-jax montecarlo``, the tuner's held-out check) or by a Python
+    user, saved whole in ``montecarlo.json`` (:meth:`to_dict`) and read back (:meth:`from_dict`,
+    ``--from``). Field names are the command's options (``--k-low`` is ``k_low``); a bad value is a
+    :class:`ValidationError` that names the option and its accepted range.
+
+    *The world* (what the held-out surfaces are): ``k_low``..``k_high`` N/m drawn ``k_dist``, contact law
+    ``contact``, true surface position error ``N(0, surface_offset_std)`` m, true normal tilted by
+    ``N(0, tilt_std)`` degrees about a random in-plane axis, a ``slope`` of that many degrees rising along
+    a reference that slides at ``slide_speed`` m/s, sensor noise ``noise`` N std and bias ``U(-bias, bias)``.
+
+    *The belief* (what the controller is told): ``belief`` ``"fixed"`` (one stiffness, ``model_stiffness``,
+    default the range's geometric mean, for every surface: the case a robot meets), ``"mismatch"`` (the
+    truth off by up to ``mismatch``) or ``"exact"`` (each surface's truth: a best case); and for the robust
+    barrier the interval ``belief_k_low``..``belief_k_high`` (default the world's range), the offset bound
+    ``belief_surface_offset`` (default 3 x ``surface_offset_std``) and the law's exponent bound
+    ``law_exponent`` (default 1 for the spring, 1.5 otherwise). The controller never learns the tilt, the
+    slope or an offset.
+    """
+
+    n: int = 256
+    seed: int = 12345
+    steps: int | None = None
+    k_low: float = 100.0
+    k_high: float = 2000.0
+    k_dist: str = "log-uniform"
+    contact: str = "spring"
+    surface_offset_std: float = 0.0
+    tilt_std: float = 0.0
+    slope: float = 0.0
+    slide_speed: float = 0.0
+    noise: float = 0.0
+    bias: float = 0.0
+    belief: str = "fixed"
+    model_stiffness: float | None = None
+    mismatch: float = 0.0
+    belief_k_low: float | None = None
+    belief_k_high: float | None = None
+    belief_surface_offset: float | None = None
+    law_exponent: float | None = None
+    reference: str = "per_stiffness"
+    reference_depth: float | None = None
+
+    def __post_init__(self):
+        def number(flag, x, low=None, high=None, strict=False):
+            ok = isinstance(x, (int, float, np.number)) and not isinstance(x, (bool, np.bool_)) and np.isfinite(x)
+            ok = ok and (low is None or (x > low if strict else x >= low)) and (high is None or x <= high)
+            if not ok:
+                lo = "" if low is None else (f"> {low:g}" if strict else f">= {low:g}")
+                hi = "" if high is None else f"<= {high:g}"
+                raise ValidationError(f"{flag}: accepted range is {' and '.join(r for r in (lo, hi) if r) or 'finite'}, "
+                                      f"got {x!r}")
+
+        def integer(flag, x, low, high):
+            if isinstance(x, bool) or not isinstance(x, (int, np.integer)) or not low <= x <= high:
+                raise ValidationError(f"{flag}: accepted range is an integer {low} .. {high:g}, got {x!r}")
+
+        integer("--n (runs)", self.n, 1, MAX_RUNS)
+        integer("--seed", self.seed, 0, 2**32 - 1)
+        if self.steps is not None:
+            integer("--steps", self.steps, 1, 10**7)
+        StiffnessDistribution(self.k_low, self.k_high, self.k_dist)     # its own message names --k-low/--k-high
+        if self.contact not in CONTACT_LAWS:
+            raise ValidationError(f"--contact: accepted values are {tuple(CONTACT_LAWS)}, got {self.contact!r}")
+        number("--surface-offset-std (m)", self.surface_offset_std, 0.0, 1.0)
+        number("--tilt-std (deg)", self.tilt_std, 0.0, 30.0)
+        number("--slope (deg)", self.slope, -30.0, 30.0)
+        number("--slide-speed (m/s)", self.slide_speed, 0.0, 1.0)
+        number("--noise (N)", self.noise, 0.0, 1e6)
+        number("--bias (N)", self.bias, 0.0, 1e6)
+        if self.belief not in BELIEF_MODES:
+            raise ValidationError(f"--belief: accepted values are {BELIEF_MODES}, got {self.belief!r}")
+        if self.model_stiffness is not None:
+            if self.mismatch > 0:
+                raise ValidationError("--model-stiffness and --mismatch: give one belief mode, not both")
+            if self.belief != "fixed":
+                raise ValidationError(f"--model-stiffness: only the fixed belief uses it (this run's is {self.belief})")
+            number("--model-stiffness (N/m)", self.model_stiffness, 0.0, MAX_STIFFNESS, strict=True)
+        number("--mismatch (relative)", self.mismatch, 0.0, 0.999)
+        if (self.belief == "mismatch") != (self.mismatch > 0):
+            raise ValidationError("--mismatch: give it (0 < m < 1) exactly with --belief mismatch")
+        for flag, x in (("--belief-k-low (N/m)", self.belief_k_low), ("--belief-k-high (N/m)", self.belief_k_high)):
+            if x is not None:
+                number(flag, x, 0.0, MAX_STIFFNESS, strict=True)
+        lo, hi = self.belief_interval
+        if lo > hi:
+            raise ValidationError(f"--belief-k-low/--belief-k-high: accepted is 0 < low <= high, got low={lo:g} > "
+                                  f"high={hi:g}")
+        if self.belief_surface_offset is not None:
+            number("--belief-surface-offset (m)", self.belief_surface_offset, 0.0, 3.0)
+        if self.law_exponent is not None:
+            number("--law-exponent (p_max)", self.law_exponent, 1.0, 10.0)
+        if self.reference not in REFERENCE_MODES:
+            raise ValidationError(f"--reference: accepted values are {REFERENCE_MODES}, got {self.reference!r}")
+        if (self.reference == "depth") != (self.reference_depth is not None):
+            raise ValidationError("--reference-depth: give it (m, > 0) exactly with --reference depth")
+        if self.reference_depth is not None:
+            number("--reference-depth (m)", self.reference_depth, 0.0, 1.0, strict=True)
+
+    # -- resolved defaults --------------------------------------------------------------------------
+    @property
+    def distribution(self) -> StiffnessDistribution:
+        return StiffnessDistribution(self.k_low, self.k_high, self.k_dist)
+
+    @property
+    def fixed_stiffness(self) -> float:
+        """The fixed belief's stiffness: ``model_stiffness``, or the geometric mean of the world's range."""
+        return float(self.model_stiffness if self.model_stiffness is not None
+                     else np.sqrt(self.k_low) * np.sqrt(self.k_high))
+
+    @property
+    def belief_interval(self) -> tuple:
+        return (float(self.k_low if self.belief_k_low is None else self.belief_k_low),
+                float(self.k_high if self.belief_k_high is None else self.belief_k_high))
+
+    @property
+    def belief_offset(self) -> float:
+        return float(3.0 * self.surface_offset_std if self.belief_surface_offset is None
+                     else self.belief_surface_offset)
+
+    @property
+    def law_exponent_bound(self) -> float:
+        return float(self.law_exponent if self.law_exponent is not None else (1.0 if self.contact == "spring" else 1.5))
+
+    def statement_breaks(self) -> list:
+        """How the world of this spec breaks what the robust barrier is told (empty: it does not)."""
+        out = []
+        lo, hi = self.belief_interval
+        if self.k_low < lo or self.k_high > hi:
+            out.append(f"surfaces of {self.k_low:g}-{self.k_high:g} N/m against a stated interval of "
+                       f"[{lo:g}, {hi:g}] N/m")
+        if self.surface_offset_std > 0 and self.belief_offset < 4.0 * self.surface_offset_std:
+            out.append(f"surface offsets of {1000 * self.surface_offset_std:g} mm std against a stated bound of "
+                       f"{1000 * self.belief_offset:g} mm")
+        if self.tilt_std > 0:
+            out.append(f"the true normal tilted by {self.tilt_std:g} deg std from the believed one")
+        if self.slope != 0:
+            out.append(f"a {self.slope:g} deg slope (the surface rises along the slide)")
+        if self.slide_speed > 0:
+            out.append(f"the reference sliding at {self.slide_speed:g} m/s along the believed surface")
+        if self.contact != "spring" and self.law_exponent_bound < CONTACT_LAWS[self.contact][0]:
+            out.append(f"a {self.contact} contact against a stated law exponent of {self.law_exponent_bound:g}")
+        return out
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "MonteCarloSpec":
+        if not isinstance(d, dict):
+            raise ValidationError(f"spec: expected an object of MonteCarloSpec's fields, got {type(d).__name__}")
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - fields
+        if unknown:
+            raise ValidationError(f"spec: unknown entries {sorted(unknown)}; accepted are {sorted(fields)}")
+        return cls(**d)
+
+    def replace(self, **changes) -> "MonteCarloSpec":
+        return dataclasses.replace(self, **changes)
+
+
+def spec_from_draws(n, *, seed=12345, distribution=None, steps=None, mismatch=0.0, model_stiffness=None,
+                    surface_offset_std=0.0, noise_std=0.0, bias=0.0, belief_interval=None, belief_offset=None,
+                    law="spring", law_exponent=None, reference="per_stiffness", reference_depth=None,
+                    tilt_std=0.0, slope=0.0, slide_speed=0.0) -> MonteCarloSpec:
+    """A :class:`MonteCarloSpec` from the keywords of :func:`draw_conditions` (the belief mode from which
+    of ``model_stiffness`` / ``mismatch`` is given; ``exact`` where neither is)."""
+    d = distribution or StiffnessDistribution()
+    if model_stiffness is not None and mismatch > 0:
+        raise ValidationError("model_stiffness and mismatch: give one belief mode, not both")
+    belief = "fixed" if model_stiffness is not None else ("mismatch" if mismatch > 0 else "exact")
+    lo, hi = (None, None) if belief_interval is None else belief_interval
+    return MonteCarloSpec(
+        n=int(n), seed=int(seed), steps=None if steps is None else int(steps), k_low=float(d.low),
+        k_high=float(d.high), k_dist=d.kind, contact=law, surface_offset_std=float(surface_offset_std),
+        tilt_std=float(tilt_std), slope=float(slope), slide_speed=float(slide_speed), noise=float(noise_std),
+        bias=float(bias), belief=belief, model_stiffness=None if model_stiffness is None else float(model_stiffness),
+        mismatch=float(mismatch), belief_k_low=None if lo is None else float(lo),
+        belief_k_high=None if hi is None else float(hi),
+        belief_surface_offset=None if belief_offset is None else float(belief_offset),
+        law_exponent=None if law_exponent is None else float(law_exponent), reference=reference,
+        reference_depth=reference_depth)
 
 
 def check_draws(n, noise_std=0.0, mismatch=0.0, *, model_stiffness=None, surface_offset_std=0.0, bias=0.0,
@@ -135,37 +330,43 @@ def check_draws(n, noise_std=0.0, mismatch=0.0, *, model_stiffness=None, surface
         _finite_number("--reference-depth (m)", reference_depth, 0.0, low_inclusive=False)
 
 
-def draw_conditions(n, *, seed=12345, distribution=None, mismatch=0.0, model_stiffness=None, surface_offset_std=0.0,
-                    noise_std=0.0, bias=0.0, belief_interval=None, belief_offset=None, law="spring",
-                    law_exponent=1.0, reference="per_stiffness", reference_depth=None, dtype=None) -> Conditions:
-    """Held-out draws (see the module docstring for the belief modes).
+def draw_conditions(spec, *, dtype=None, **draws) -> Conditions:
+    """Held-out draws of a :class:`MonteCarloSpec` (see the module docstring for the belief modes).
 
-    ``belief_interval`` defaults to the distribution's range and
-    ``belief_offset`` to ``3 surface_offset_std``.
+    ``spec`` may also be the number of runs with the keywords of :func:`spec_from_draws` (``seed``,
+    ``distribution``, ``model_stiffness``, ``mismatch``, ``noise_std``, ``belief_interval``, ...).
+    The draws of a spec do not depend on the world modes it adds on top (tilt, slope, slide): the same
+    seed gives the same surfaces with and without them.
     """
-    distribution = distribution or StiffnessDistribution()
-    if belief_offset is None:
-        belief_offset = 3.0 * float(surface_offset_std)
-    if belief_interval is None:
-        belief_interval = (distribution.low, distribution.high)
-    check_draws(n, noise_std, mismatch, model_stiffness=model_stiffness, surface_offset_std=surface_offset_std,
-                bias=bias, belief_interval=belief_interval, belief_offset=belief_offset, law=law,
-                law_exponent=law_exponent, reference=reference, reference_depth=reference_depth)
+    if not isinstance(spec, MonteCarloSpec):
+        if "law_exponent" in draws and draws["law_exponent"] == 1.0 and draws.get("law", "spring") == "spring":
+            draws = dict(draws, law_exponent=None)
+        spec = spec_from_draws(spec, **draws)
+    elif draws:
+        raise ValidationError(f"draw_conditions: a MonteCarloSpec takes no other keywords, got {sorted(draws)}")
     dtype = dtype or jnp.result_type(float)
-    k1, k2, k3, k4, k5 = jax.random.split(jax.random.key(seed), 5)
-    k = distribution.sample(k1, n, dtype)
-    if model_stiffness is not None:
-        km = jnp.full_like(k, model_stiffness)
-    elif mismatch > 0:
-        km = mismatched_stiffness(k2, k, mismatch)
+    n = spec.n
+    k1, k2, k3, k4, k5 = jax.random.split(jax.random.key(spec.seed), 5)
+    k = spec.distribution.sample(k1, n, dtype)
+    if spec.belief == "fixed":
+        km = jnp.full_like(k, spec.fixed_stiffness)
+    elif spec.belief == "mismatch":
+        km = mismatched_stiffness(k2, k, spec.mismatch)
     else:
         km = k
-    off = surface_offset_std * jax.random.normal(k4, (int(n),), dtype)
-    b = jax.random.uniform(k5, (int(n), 3), dtype, -bias, bias) if bias > 0 else jnp.zeros((int(n), 3), dtype)
+    off = spec.surface_offset_std * jax.random.normal(k4, (n,), dtype)
+    b = (jax.random.uniform(k5, (n, 3), dtype, -spec.bias, spec.bias) if spec.bias > 0
+         else jnp.zeros((n, 3), dtype))
+    tilt = az = None
+    if spec.tilt_std > 0:       # from a key of its own: the other draws stay those of the same seed
+        kt1, kt2 = jax.random.split(jax.random.fold_in(jax.random.key(spec.seed), 6))
+        tilt = jnp.deg2rad(spec.tilt_std) * jax.random.normal(kt1, (n,), dtype)
+        az = jax.random.uniform(kt2, (n,), dtype, 0.0, 2.0 * jnp.pi)
     return Conditions(plant_stiffness=k, model_stiffness=km, surface_offset=off, bias=b, noise_key=k3,
-                      noise_std=float(noise_std), belief_interval=tuple(float(x) for x in belief_interval),
-                      belief_offset=float(belief_offset), law=law, law_exponent=float(law_exponent),
-                      reference=reference, reference_depth=reference_depth)
+                      noise_std=float(spec.noise), belief_interval=spec.belief_interval,
+                      belief_offset=spec.belief_offset, law=spec.contact, law_exponent=spec.law_exponent_bound,
+                      reference=spec.reference, reference_depth=spec.reference_depth, tilt=tilt, tilt_azimuth=az,
+                      slope=float(np.deg2rad(spec.slope)), slide_speed=float(spec.slide_speed))
 
 
 def belief_mode(cond: Conditions) -> str:
@@ -225,10 +426,16 @@ def evaluate(scenario, params, config, cond: Conditions, *, exact=False, steps=N
 def _batch_of(scenario, cond: Conditions, idx, exact):
     k = cond.plant_stiffness[idx]
     off = cond.surface_offset[idx]
+    slide = None
+    if cond.slide_speed > 0:
+        slide = cond.slide_speed * scenario.plant.rotation[:, 0]
     batch = contact_batch(scenario, k, model_stiffness=k if exact else cond.model_stiffness[idx],
                           reference=cond.reference, reference_depth=cond.reference_depth,
                           belief_interval=cond.belief_interval, belief_offset=cond.belief_offset,
-                          law_exponent=cond.law_exponent, surface_offset=off, law=cond.law)
+                          law_exponent=cond.law_exponent, surface_offset=off, law=cond.law,
+                          tilt=None if cond.tilt is None else cond.tilt[idx],
+                          tilt_azimuth=None if cond.tilt_azimuth is None else cond.tilt_azimuth[idx],
+                          slope=cond.slope, slide_velocity=slide)
     if exact:  # the believed surface where the true one is
         n = scenario.plant.normal
         surf = batch.belief.surface
@@ -246,6 +453,8 @@ def statistics(meas: dict, force_max: float, alpha: float = 0.95, mask=None) -> 
     peak = meas["peak_force"][ok]
     over = peak - force_max
     res = {"runs": int(div.size), "divergent": int(div.sum())}
+    if "flagged" in meas:
+        res["flagged"] = int(np.asarray(meas["flagged"]).astype(bool).sum())
     if peak.size:
         tail = np.sort(over)[int(np.floor(alpha * over.size)):]
         res.update({
@@ -267,20 +476,24 @@ def statistics(meas: dict, force_max: float, alpha: float = 0.95, mask=None) -> 
     return res
 
 
-def monte_carlo(scenario, candidates: dict, n: int, *, seed=12345, distribution=None, steps=None, chunk=256,
-                progress=print, devices=None, **draws) -> dict:
+def monte_carlo(scenario, candidates: dict, spec, *, chunk=256, progress=print, devices=None, **draws) -> dict:
     """Every candidate ``name -> (params, config)`` or ``(params, config, exact)``
-    on the same ``n`` held-out draws (``draws``: the keywords of
-    :func:`draw_conditions`). ``devices``: how many of the devices JAX sees
+    on the same held-out draws of ``spec`` (a :class:`MonteCarloSpec`, or the number of runs with the
+    keywords of :func:`spec_from_draws`). ``devices``: how many of the devices JAX sees
     to split each chunk over (default: all; the results do not depend on it).
 
     The tracking error of every candidate is averaged over the runs where
     *no* candidate diverged, so the figures compare like with like.
     """
-    steps = int(steps or scenario.steps)
-    check_draws(n, steps=steps)
-    distribution = distribution or StiffnessDistribution()
-    cond = draw_conditions(n, seed=seed, distribution=distribution, dtype=scenario.q0.dtype, **draws)
+    if not isinstance(spec, MonteCarloSpec):
+        if "law_exponent" in draws and draws["law_exponent"] == 1.0 and draws.get("law", "spring") == "spring":
+            draws = dict(draws, law_exponent=None)
+        spec = spec_from_draws(spec, **draws)
+    elif draws:
+        raise ValidationError(f"monte_carlo: a MonteCarloSpec takes no other keywords, got {sorted(draws)}")
+    n, seed, distribution = spec.n, spec.seed, spec.distribution
+    steps = int(spec.steps or scenario.steps)
+    cond = draw_conditions(spec, dtype=scenario.q0.dtype)
     mesh = batch_mesh(devices)
     mesh = None if mesh.devices.size == 1 else mesh
     per, traces, exact_of = {}, {}, {}
@@ -296,11 +509,12 @@ def monte_carlo(scenario, candidates: dict, n: int, *, seed=12345, distribution=
     stats = {name: statistics(m, f_max, mask=common) for name, m in per.items()}
     configs = {name: cand[1] for name, cand in candidates.items()}
     return {
+        "spec": spec.to_dict(), "statement_breaks": spec.statement_breaks(),
         "n": int(n), "seed": int(seed), "steps": steps, "reference": cond.reference,
-        "reference_depth_m": cond.reference_depth, "belief": belief_mode(cond),
-        "model_stiffness_N_per_m": (float(cond.model_stiffness[0]) if belief_mode(cond) == "fixed" else None),
-        "mismatch": float(draws.get("mismatch", 0.0)), "noise_std_N": cond.noise_std,
-        "bias_N": float(draws.get("bias", 0.0)), "surface_offset_std_m": float(draws.get("surface_offset_std", 0.0)),
+        "reference_depth_m": cond.reference_depth, "belief": spec.belief,
+        "model_stiffness_N_per_m": spec.fixed_stiffness if spec.belief == "fixed" else None,
+        "mismatch": float(spec.mismatch), "noise_std_N": cond.noise_std,
+        "bias_N": float(spec.bias), "surface_offset_std_m": float(spec.surface_offset_std),
         "belief_interval_N_per_m": list(cond.belief_interval), "belief_surface_offset_m": cond.belief_offset,
         "contact_law": cond.law, "law_exponent": cond.law_exponent, "force_max_N": f_max,
         "distribution": distribution.to_dict(), "exact": exact_of,
@@ -312,7 +526,8 @@ def monte_carlo(scenario, candidates: dict, n: int, *, seed=12345, distribution=
 
 def format_table(result: dict) -> str:
     names = list(result["stats"])
-    rows = [("divergent runs", "divergent", "{:d}"), ("peak force mean (N)", "peak_mean_N", "{:.4f}"),
+    rows = [("divergent runs", "divergent", "{:d}"), ("runs flagged BELIEF_VIOLATED", "flagged", "{:d}"),
+            ("peak force mean (N)", "peak_mean_N", "{:.4f}"),
             ("peak force p95 (N)", "peak_p95_N", "{:.4f}"), ("peak force max (N)", "peak_max_N", "{:.4f}"),
             ("P(peak > F_max)", "p_exceed_fmax", "{:.3f}"), ("P(peak > 1.02 F_max)", "p_exceed_1.02fmax", "{:.3f}"),
             ("CVaR95 of peak - F_max (N)", "cvar95_overshoot_N", "{:.4f}"),
@@ -351,6 +566,9 @@ def describe_conditions(result: dict) -> str:
             f"bias up to {result.get('bias_N', 0.0):g} N, reference {ref}, F_max {result['force_max_N']:g} N. "
             f"Controllers told: {told}; the robust barrier only the interval [{lo:g}, {hi:g}] N/m and a surface "
             f"offset bound of {1000 * result.get('belief_surface_offset_m', 0.0):g} mm.")
+    breaks = result.get("statement_breaks") or []
+    if breaks:
+        text += (" THE WORLD BROKE THE STATEMENT the robust barrier was given: " + "; ".join(breaks) + ".")
     exact = [nm for nm, e in result.get("exact", {}).items() if e]
     if exact:
         text += f" Column(s) {', '.join(exact)}: the controller was given the true stiffness and surface position."

@@ -75,6 +75,14 @@ class Reference(Struct):
     force: jax.Array
     orientation_frame: jax.Array
 
+    def at(self, t) -> "Reference":
+        """The reference ``t`` seconds after its start, moving with its velocity and acceleration
+        (position only; the orientation is held): ``p + v t + a t^2 / 2``, ``v + a t``. A reference at rest
+        (the paper's) is itself at every ``t``; the closed loop follows :meth:`at` of its sample time."""
+        pos = self.pose[:3] + self.velocity[:3] * t + 0.5 * self.acceleration[:3] * t * t
+        vel = self.velocity[:3] + self.acceleration[:3] * t
+        return self.replace(pose=self.pose.at[:3].set(pos), velocity=self.velocity.at[:3].set(vel))
+
 
 
 def desired_normal_force(ref: Reference, normal: jax.Array) -> jax.Array:

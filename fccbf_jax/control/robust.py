@@ -55,7 +55,7 @@ from .fccbf import BarrierParams, HalfSpace, normal_acceleration_halfspace
 from .task import TaskState
 
 __all__ = ["fast_root", "stiffness_bound", "robust_constraint", "lag_bound_update", "lag_bounds_update",
-           "observer_normal_force", "default_force_margin", "contact_threshold", "contact_init", "contact_update",
+           "observer_normal_force", "default_force_margin", "default_contact_force", "contact_threshold", "contact_init", "contact_update",
            "CONTACT_FIELDS"]
 
 #: The entries of the controller's contact evidence (``ControllerState.contact``, ``(13,)``): whether contact
@@ -225,8 +225,9 @@ def robust_constraint(
     tiny = jnp.finfo(room.dtype).tiny
     v_pos, cap_pos = jnp.maximum(v, 0.0), jnp.maximum(v_cap, 0.0)
     brake = jnp.minimum((v_pos * v_pos - cap_pos * cap_pos) / (2.0 * jnp.maximum(room, tiny)), v_pos / dt)
-    far = v - v_cap > lam * contact_threshold(bp) / k_bar
-    beta = jnp.where(far, jnp.minimum(beta, -brake), beta)
+    # engaged from one to two readings' errors above the limit, continuously (no jump in the torque)
+    far = jnp.clip((v - v_cap) * k_bar / (lam * contact_threshold(bp)) - 1.0, 0.0, 1.0)
+    beta = beta + far * (jnp.minimum(beta, -brake) - beta)
     g, offset = normal_acceleration_halfspace(n, ts, tau_ext, mass_solve, beta)
     return HalfSpace(normal=g, offset=offset, h=h, h_dot=-k_bar * v), k_bar, contact
 
@@ -296,6 +297,15 @@ def observer_normal_force(bp: BarrierParams, belief: EnvironmentBelief, ts: Task
     plain_late = dot(n, jacobian_solve_t(tau_late)[:3])
     late = jnp.where(ok, dot(x, tau_late) / jnp.where(ok, normal_gain, 1.0), plain_late)
     return force_normal, lag, late
+
+
+def default_contact_force(force_source: str, noise_std: float, bias: float) -> float:
+    """The commands' default ``contact_force`` (N): ``5 noise_std + bias`` for a force sensor with noise or
+    bias (one reading above it is contact with probability 1 - 3e-7 per sample and axis), else 0 (the
+    automatic threshold of :func:`contact_threshold`)."""
+    if force_source == "sensor" and (noise_std > 0 or bias > 0):
+        return 5.0 * float(noise_std) + float(bias)
+    return 0.0
 
 
 def default_force_margin(force_source: str, noise_std: float, bias: float) -> float:

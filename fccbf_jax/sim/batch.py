@@ -149,6 +149,10 @@ def contact_batch(
     law_exponent=1.0,
     surface_offset=None,
     law: str = "spring",
+    tilt=None,
+    tilt_azimuth=None,
+    slope: float = 0.0,
+    slide_velocity=None,
 ) -> ContactBatch:
     """Batch of contact conditions built on ``scenario`` (its plane, its reference).
 
@@ -167,6 +171,17 @@ def contact_batch(
     the reference position is moved along the believed contact normal to
     ``F_d / K_model`` past the believed surface, with ``"depth"`` to
     ``reference_depth`` (m) past it, keeping its tangential part.
+
+    A world that breaks the belief's statement beyond its stiffness and
+    offset: ``tilt`` ``(B,)`` (rad), the true plane's normal turned by this
+    angle about the in-plane axis at ``tilt_azimuth`` ``(B,)`` (rad, from the
+    plane's first axis; default 0); ``slide_velocity`` ``(3,)`` (m/s, in the
+    believed plane), the reference sliding at this velocity from its start
+    (:meth:`~fccbf_jax.control.impedance.Reference.at`), and ``slope`` (rad),
+    the true plane turned so that it rises towards the tool along the slide
+    (or along the plane's first axis without one). The true planes pass
+    through the believed origin (moved by ``surface_offset``); the belief
+    keeps the flat, untilted plane.
     """
     if reference not in REFERENCE_MODES:
         raise ValidationError(f"reference: accepted values are {REFERENCE_MODES}, got {reference!r}")
@@ -190,12 +205,26 @@ def contact_batch(
         raise ValidationError(f"reference_depth (m): accepted range is > 0 and finite, got {reference_depth}")
     base = scenario.plant
     f_d = desired_normal_force(scenario.reference, base.normal)
+    tilt = jnp.zeros_like(k) if tilt is None else jnp.asarray(tilt, k.dtype)
+    az = jnp.zeros_like(k) if tilt_azimuth is None else jnp.asarray(tilt_azimuth, k.dtype)
+    for name, arr in (("tilt", tilt), ("tilt_azimuth", az)):
+        if arr.shape != k.shape:
+            raise ValidationError(f"{name}: expected shape {tuple(k.shape)}, got {tuple(arr.shape)}")
+    slide = None if slide_velocity is None else jnp.asarray(slide_velocity, k.dtype)
+    if slide is not None and slide.shape != (3,):
+        raise ValidationError(f"slide_velocity (m/s): expected shape (3,), got {tuple(slide.shape)}")
+    tangent = base.rotation[:, 0] if slide is None else slide
+    up_axis = jnp.cross(base.normal, tangent)
+    up_axis = up_axis / jnp.maximum(jnp.linalg.norm(up_axis), jnp.finfo(k.dtype).tiny)
 
-    def plant_of(kk, e):
+    def plant_of(kk, e, angle, azimuth):
         env = base.replace(origin=base.origin + e * base.normal)
+        in_plane = jnp.cos(azimuth) * base.rotation[:, 0] + jnp.sin(azimuth) * base.rotation[:, 1]
+        rot = _rotation(up_axis, jnp.asarray(slope, k.dtype)) @ _rotation(in_plane, angle) @ env.rotation
+        env = env.replace(rotation=rot)
         return contact_law(_with_normal_stiffness(env, kk), law, equivalent_stiffness=kk, force_reference=f_d)
 
-    plants = jax.vmap(plant_of)(k, off)
+    plants = jax.vmap(plant_of)(k, off, tilt, az)
 
     def belief_of(kk):
         lo, hi = (kk, kk) if belief_interval is None else belief_interval
@@ -219,7 +248,16 @@ def contact_batch(
             return ref.replace(pose=ref.pose.at[:3].set(on_surface + n * depth))
 
         refs = jax.vmap(place)(km)
+    if slide is not None:
+        refs = refs.replace(velocity=refs.velocity.at[:, :3].set(slide[None, :]))
     return ContactBatch(plant=plants, belief=beliefs, reference=refs)
+
+
+def _rotation(axis, angle):
+    """Rodrigues: the rotation by ``angle`` (rad) about the unit ``axis``."""
+    kx = jnp.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]], axis.dtype)
+    eye = jnp.eye(3, dtype=axis.dtype)
+    return eye + jnp.sin(angle) * kx + (1.0 - jnp.cos(angle)) * (kx @ kx)
 
 
 def batch_rollout(
@@ -336,6 +374,6 @@ def batch_measures(traj: Trajectory, batch: ContactBatch, force_max, dt):
     from .metrics import rollout_measures
 
     def one(tr, plant, ref, f_d):
-        return rollout_measures(tr, f_d, force_max, ref.pose[:3], plant.normal, dt)
+        return rollout_measures(tr, f_d, force_max, ref.pose[:3], plant.normal, dt, ref.velocity[:3])
 
     return jax.vmap(one)(traj, batch.plant, batch.reference, batch.force_desired)

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..status import BELIEF_VIOLATED
 from .rollout import JOINT_LIMIT, NONFINITE, SINGULAR_JACOBIAN
 
 __all__ = ["summarize", "settling_time", "Measures", "rollout_measures", "MEASURE_FIELDS"]
@@ -35,6 +36,8 @@ class Measures(NamedTuple):
     (m^2 s). ``effort``: ``int |tau|^2 dt`` (N^2 m^2 s). ``settling_time``:
     2 % band, ``inf`` if outside it at the end. ``contact_time``: first
     contact (s, ``inf`` if none). ``diverged``: the ``NONFINITE`` flag was set.
+    ``flagged``: the controller's ``BELIEF_VIOLATED`` bit was set (the
+    measurements contradicted what it was told).
     """
 
     peak_force: jax.Array
@@ -49,11 +52,14 @@ class Measures(NamedTuple):
     contact_time: jax.Array
     final_force: jax.Array
     diverged: jax.Array
+    flagged: jax.Array
 
 
-def rollout_measures(traj, force_desired, force_max, reference_position, normal, dt) -> Measures:
+def rollout_measures(traj, force_desired, force_max, reference_position, normal, dt,
+                     reference_velocity=None) -> Measures:
     """:class:`Measures` of one trajectory (pure JAX; vmap it over a batch); it reads the fields
-    :data:`MEASURE_FIELDS` of ``traj`` only.
+    :data:`MEASURE_FIELDS` of ``traj`` only. ``reference_velocity`` ``(3,)``: a sliding reference's
+    (the tangential error is then measured from where it is at each sample).
 
     The contact window starts at the first sample with ``F > 0``; where it
     starts is not differentiated (``stop_gradient``), the forces inside it are.
@@ -68,7 +74,10 @@ def rollout_measures(traj, force_desired, force_max, reference_position, normal,
     err = f - force_desired
     abs_err = jnp.abs(err)
     relu = lambda x: jnp.maximum(x, 0.0)  # noqa: E731
-    dev = traj.pose[:, :3] - reference_position[None, :]
+    ref_at = reference_position[None, :]
+    if reference_velocity is not None:
+        ref_at = ref_at + (idx * dt)[:, None] * reference_velocity[None, :]
+    dev = traj.pose[:, :3] - ref_at
     tang = dev - (dev @ normal)[:, None] * normal[None, :]
     outside = jnp.abs(err) > 0.02 * jnp.abs(force_desired)
     last_out = jnp.max(jnp.where(outside, idx, -1))
@@ -87,6 +96,7 @@ def rollout_measures(traj, force_desired, force_max, reference_position, normal,
         contact_time=jnp.where(touched, first * dt, jnp.inf),
         final_force=f[-1],
         diverged=jnp.any((traj.status & NONFINITE) != 0),
+        flagged=jnp.any((traj.status & BELIEF_VIOLATED) != 0),
     )
 
 

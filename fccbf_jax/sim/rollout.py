@@ -229,6 +229,7 @@ def loop_step(plant: Plant, params: ControllerParams, belief: EnvironmentBelief,
     """
     dt = plant.dt
     frame = reference.orientation_frame
+    reference = reference.at(k * dt)     # a sliding reference moves; one at rest is unchanged
     state, ctrl, failed = carry
     q, qd = plant.joints(state)
     obs = plant.observe(state, frame)
