@@ -382,18 +382,18 @@ def controller_step(
     lag_bound, contact = state.lag_bound, state.contact
     if config.barrier == "robust":
         n = belief.normal
-        force_normal, force_late = dot(n, force), None
+        force_normal, force_late, force_vec = dot(n, force), None, force
         if config.force_source == "observer":
-            force_normal, lag_bound, force_late = observer_normal_force(
+            force_normal, lag_bound, force_late, force_vec = observer_normal_force(
                 params.barrier, belief, ts, tau_ext, force_normal, lag_bound, params.observer.gain, jac_solve,
                 jac_solve_t, mass_solve, dt, contact, state.last_tau_ext)
-        hs, k_bar, contact = robust_constraint(params.barrier, belief, ts, force_normal, lag_bound[1], tau_ext,
-                                               mass_solve, contact, dt, force_late)
+        hs, k_bar, contact, contact_n = robust_constraint(params.barrier, belief, ts, force_normal, lag_bound[1],
+                                                          tau_ext, mass_solve, contact, dt, force_late, force_vec)
     else:
         hs = fccbf_constraint(params.barrier, belief.surface, ts, tau_ext, mass_solve)
-        k_bar = belief.stiffness
+        k_bar, contact_n = belief.stiffness, belief.normal
     if config.safety_filter:
-        direction = projection_direction(config.metric, ts, belief.surface, hs.normal, jac_solve)
+        direction = projection_direction(config.metric, ts, contact_n, hs.normal, jac_solve)
         tau, violation = project_halfspace(
             tau_nominal, hs.normal, hs.offset, direction, params.barrier.smoothing
         )

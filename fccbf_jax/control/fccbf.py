@@ -144,12 +144,14 @@ def fccbf_constraint(
     return HalfSpace(normal=g, offset=offset, h=bp.force_max - k * s, h_dot=-k * s_dot)
 
 
-def projection_direction(metric: str, ts: TaskState, model: PlaneContact, g: jax.Array, jacobian_solve):
-    """``W^{-1} g`` for the chosen metric (see module docstring)."""
+def projection_direction(metric: str, ts: TaskState, model, g: jax.Array, jacobian_solve):
+    """``W^{-1} g`` for the chosen metric (see module docstring); ``model``: the believed plane, or the
+    contact normal itself ``(3,)`` (the robust barrier's, which may come from the force reading)."""
     if metric == "torque":
         return g
     if metric == "task":
-        dir_task = jnp.concatenate([model.normal, jnp.zeros(3, g.dtype)])
+        normal = model.normal if isinstance(model, PlaneContact) else model
+        dir_task = jnp.concatenate([normal, jnp.zeros(3, g.dtype)])
         return mv(ts.mass, jacobian_solve(dir_task))
     raise ValidationError(f"metric must be one of {METRICS}, got {metric!r}")
 

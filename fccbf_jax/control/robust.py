@@ -56,7 +56,7 @@ from .task import TaskState
 
 __all__ = ["fast_root", "stiffness_bound", "robust_constraint", "lag_bound_update", "lag_bounds_update",
            "observer_normal_force", "default_force_margin", "default_contact_force", "contact_threshold", "contact_init", "contact_update",
-           "CONTACT_FIELDS"]
+           "CONTACT_FIELDS", "contact_normal"]
 
 #: The entries of the controller's contact evidence (``ControllerState.contact``, ``(13,)``): whether contact
 #: is established by the force reading; where it was established (the tool position, 3); the last position
@@ -81,7 +81,7 @@ def contact_init(dtype):
 
 
 def contact_update(bp: BarrierParams, belief: EnvironmentBelief, ts: TaskState, reading, lag_bound, contact,
-                   late: bool = False):
+                   late: bool = False, normal=None):
     """This sample's contact evidence (``docs/robust_barrier.md``, "A force reading overrides the geometry").
 
     ``reading``: the normal force the controller reads (N): the sensor's, at the tool's position now, or
@@ -98,11 +98,16 @@ def contact_update(bp: BarrierParams, belief: EnvironmentBelief, ts: TaskState, 
     softest stated surface would give at the smallest stated penetration
     (``reading + f_c < K_lo (s_hat - delta)``).
 
+    ``normal``: the contact normal the penetrations are measured along (default the believed one; the
+    robust barrier passes the one the force reading gives, :func:`contact_normal`). The geometry checks
+    (``early``, ``missing``) use the believed plane.
+
     Returns the new evidence and the measured penetration bound ``n . (p - p_anchor)`` (m; meaningful
     where established).
     """
     f_c = contact_threshold(bp)
-    n, now = belief.normal, ts.pose[:3]
+    n_b, now = belief.normal, ts.pose[:3]
+    n = n_b if normal is None else normal
     valid, anchor, free, f_free = contact[0], contact[1:4], contact[4:7], contact[7]
     k_proven, violated, last = contact[8], contact[9], contact[10:13]
     p = last if late else now            # where the reading was
@@ -120,7 +125,7 @@ def contact_update(bp: BarrierParams, belief: EnvironmentBelief, ts: TaskState, 
     # the free point follows the reading's position until the reading shows contact
     free = jnp.where(established, free, p)
     f_free = jnp.where(established, f_free, jnp.maximum(reading, 0.0) + f_c + lag_bound)
-    depth = dot(n, p - belief.origin)
+    depth = dot(n_b, p - belief.origin)
     early = proven & (depth + belief.surface_offset < 0)
     missing = ~established & (reading + f_c < belief.stiffness_low * (depth - belief.surface_offset))
     stiffer = k_proven > belief.stiffness_high
@@ -169,6 +174,20 @@ def stiffness_bound(belief: EnvironmentBelief, force_ub, penetration, k_high=Non
 
 
 
+
+
+def contact_normal(bp: BarrierParams, belief: EnvironmentBelief, force_vec, established):
+    """The contact normal the robust barrier works along: the believed ``n`` until the force reading
+    establishes contact, then ``f_c n + F`` normalised, ``F`` the force reading's vector and ``f_c`` the
+    contact threshold (one reading's error bound): with a frictionless contact ``F`` is along the true
+    normal, so a surface tilted from the believed one (a slope, a tilt) is followed as the force grows,
+    and the reading's error turns the normal by at most about ``f_c / |F|`` rad."""
+    n = belief.normal
+    blend = contact_threshold(bp) * n + jnp.where(dot(force_vec, n) > 0, force_vec, 0.0)
+    blended = blend / jnp.maximum(jnp.linalg.norm(blend), jnp.finfo(blend.dtype).tiny)
+    return jnp.where(established, blended, n)
+
+
 def robust_constraint(
     bp: BarrierParams,
     belief: EnvironmentBelief,
@@ -180,7 +199,8 @@ def robust_constraint(
     contact,
     dt,
     force_late=None,
-) -> tuple[HalfSpace, jnp.ndarray, jnp.ndarray]:
+    force_vec=None,
+) -> tuple[HalfSpace, jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """The robust half-space of admissible torques, ``K_bar`` (N/m) and the new contact evidence.
 
     ``force_normal``: the normal force the controller uses (sensor or NDOB,
@@ -189,21 +209,30 @@ def robust_constraint(
     ``force_late``: the NDOB's reconstruction of the last sample's normal force
     (:func:`observer_normal_force`; None with a sensor). With it the force bound is also
     ``F_late + margin + K_hi' v+ dt`` (what the force can have grown since, ``K_hi'`` the adapted bound),
-    and the larger of the two bounds is used.
+    and the larger of the two bounds is used. ``force_vec`` ``(3,)``: the force reading as a vector (the
+    sensor's, or the NDOB's reconstruction of the last sample), from which the contact normal is taken
+    once contact is established (:func:`contact_normal`); None keeps the believed normal.
 
     Where contact is established by the force reading, the barrier's geometry is the measurement's: no
     distance term, and the stiffness bound from the penetration measured since the anchor; before, the
     stiffness bound is the (adapted) ``K_hi`` and the distance to the earliest stated surface brakes the
     approach. ``K_hi`` is raised to what the measurements prove (:func:`adapted_stiffness_high`).
+    Returns the half-space, ``K_bar``, the new evidence and the contact normal used.
     """
+    depth = dot(belief.normal, ts.pose[:3] - belief.origin)
     n = belief.normal
-    depth = dot(n, ts.pose[:3] - belief.origin)
+    if force_vec is not None:      # the force reading's components along the normal the barrier works along
+        n = contact_normal(bp, belief, force_vec, contact[CONTACT_ESTABLISHED] > 0.5)
+        force_normal = force_normal + jnp.maximum(dot(n, force_vec) - dot(belief.normal, force_vec), 0.0)
+        if force_late is not None:
+            force_late = dot(n, force_vec)
     v = dot(n, ts.velocity[:3])
     force_ub = force_normal + bp.force_margin + lag_bound
     # the evidence is read from what bounds the force from below: the sensor's reading, or the NDOB's
     # reconstruction of the last sample (its filtered estimate lags above a falling force)
     reading = force_normal if force_late is None else force_late
-    contact, pen = contact_update(bp, belief, ts, reading, lag_bound, contact, late=force_late is not None)
+    contact, pen = contact_update(bp, belief, ts, reading, lag_bound, contact, late=force_late is not None,
+                                  normal=n)
     established = contact[CONTACT_ESTABLISHED] > 0.5
     k_high = adapted_stiffness_high(belief, contact)
     if force_late is not None:
@@ -229,7 +258,7 @@ def robust_constraint(
     far = jnp.clip((v - v_cap) * k_bar / (lam * contact_threshold(bp)) - 1.0, 0.0, 1.0)
     beta = beta + far * (jnp.minimum(beta, -brake) - beta)
     g, offset = normal_acceleration_halfspace(n, ts, tau_ext, mass_solve, beta)
-    return HalfSpace(normal=g, offset=offset, h=h, h_dot=-k_bar * v), k_bar, contact
+    return HalfSpace(normal=g, offset=offset, h=h, h_dot=-k_bar * v), k_bar, contact, n
 
 
 def lag_bound_update(lag_bound, bandwidth, k_high, v, contact_possible, dt):
@@ -260,8 +289,8 @@ def lag_bounds_update(bp: BarrierParams, belief: EnvironmentBelief, lag, bandwid
 
 def observer_normal_force(bp: BarrierParams, belief: EnvironmentBelief, ts: TaskState, tau_ext, plain, lag, gain,
                           jacobian_solve, jacobian_solve_t, mass_solve, dt, contact=None, last_tau_ext=None):
-    """The NDOB's normal-force estimate, its lag bounds ``(E1, E2)`` and the normal force of the last
-    sample reconstructed from the observer (N) for this sample.
+    """The NDOB's normal-force estimate, its lag bounds ``(E1, E2)``, and the force of the last sample
+    reconstructed from the observer (its normal component, N, and its vector ``(3,)``) for this sample.
 
     The reconstruction inverts the observer's one-sample update: with the plant and the observer on the
     same model, ``d_hat(k+1) = d_hat(k) + dt Lambda M^-1 (d(k) - d_hat(k))`` exactly, so the contact torque
@@ -294,9 +323,9 @@ def observer_normal_force(bp: BarrierParams, belief: EnvironmentBelief, ts: Task
                             pen)
     last = tau_ext if last_tau_ext is None else last_tau_ext
     tau_late = last + mv(ts.mass, (tau_ext - last) / gain) / dt
-    plain_late = dot(n, jacobian_solve_t(tau_late)[:3])
-    late = jnp.where(ok, dot(x, tau_late) / jnp.where(ok, normal_gain, 1.0), plain_late)
-    return force_normal, lag, late
+    late_vec = jacobian_solve_t(tau_late)[:3]
+    late = jnp.where(ok, dot(x, tau_late) / jnp.where(ok, normal_gain, 1.0), dot(n, late_vec))
+    return force_normal, lag, late, late_vec
 
 
 def default_contact_force(force_source: str, noise_std: float, bias: float) -> float:
