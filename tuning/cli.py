@@ -45,6 +45,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--belief-k-high", type=float, default=None)
     b.add_argument("--surface-offset-std", type=float, default=0.0, help="training surfaces' position error std, m")
     b.add_argument("--belief-surface-offset", type=float, default=None, help="robust barrier's offset bound, m (default 3 std)")
+    b.add_argument("--tilt-std", type=float, default=0.0,
+                   help="training surfaces' true normal tilted by N(0, this) degrees (the belief keeps its normal)")
+    b.add_argument("--slope", type=float, default=0.0, help="training surfaces turned by this many degrees, rising "
+                                                          "along the slide")
+    b.add_argument("--slide-speed", type=float, default=0.0, help="the reference slides along the believed surface "
+                                                                "at this speed during training, m/s")
     b.add_argument("--noise", type=float, default=0.0, help="force-sensor noise std during training, N")
     b.add_argument("--bias", type=float, default=0.0, help="force-sensor bias bound during training, N")
     b.add_argument("--force-margin", type=float, default=None,
@@ -153,6 +159,7 @@ def _main(args) -> int:
             seed=args.seed, resample=args.resample, remat=not args.no_remat, singular_damping=args.singular_damping,
             barrier=args.barrier, model_stiffness=args.model_stiffness, belief_interval=interval,
             surface_offset_std=args.surface_offset_std, belief_offset=args.belief_surface_offset,
+            tilt_std=args.tilt_std, slope=args.slope, slide_speed=args.slide_speed,
             noise_std=args.noise, bias=args.bias, force_margin=margin, risk=args.risk, cvar_alpha=args.cvar_alpha,
             limit_margin=args.limit_margin, devices=args.devices,
             fused=args.fused)
@@ -243,7 +250,8 @@ def _run(args, out, problem, theta0, heldout_k, log) -> int:
                               distribution=problem.distribution, model_stiffness=heldout_k,
                               reference=problem.reference, steps=problem.horizon, progress=None,
                               belief_interval=problem.belief_interval, surface_offset_std=problem.surface_offset_std,
-                              belief_offset=problem.belief_offset, noise_std=problem.noise_std, bias=problem.bias)
+                              belief_offset=problem.belief_offset, noise_std=problem.noise_std, bias=problem.bias,
+                              tilt_std=problem.tilt_std, slope=problem.slope, slide_speed=problem.slide_speed)
         table = format_table(heldout)
         write_text_atomic(out / "heldout.md", table)
         log(table)

@@ -106,6 +106,9 @@ class TuningProblem:
     belief_interval: tuple | None = None
     surface_offset_std: float = 0.0
     belief_offset: float | None = None
+    tilt_std: float = 0.0
+    slope: float = 0.0
+    slide_speed: float = 0.0
     noise_std: float = 0.0
     bias: float = 0.0
     force_margin: float = 0.0
@@ -163,6 +166,10 @@ class TuningProblem:
             v = float(getattr(self, name))
             if not (np.isfinite(v) and v >= 0):
                 raise ValidationError(f"{name}: accepted range is >= 0 and finite, got {v}")
+        for flag, v, lo, hi in (("--tilt-std (deg)", self.tilt_std, 0.0, 30.0), ("--slope (deg)", self.slope, -30.0, 30.0),
+                                ("--slide-speed (m/s)", self.slide_speed, 0.0, 1.0)):
+            if not (np.isfinite(v) and lo <= v <= hi):
+                raise ValidationError(f"{flag}: accepted range is {lo:g} .. {hi:g}, got {v}")
 
     # -- what the problem is built from -------------------------------------------------
     @functools.cached_property
@@ -238,9 +245,16 @@ class TuningProblem:
         else:
             km = mismatched_stiffness(k2, k, self.mismatch) if self.mismatch > 0 else k
         off = self.surface_offset_std * jax.random.normal(k3, k.shape, dtype) if self.surface_offset_std > 0 else None
+        tilt = az = None
+        if self.tilt_std > 0:      # a key of its own: the other draws stay those of the same seed
+            kt1, kt2 = jax.random.split(jax.random.fold_in(key, 7))
+            tilt = jnp.deg2rad(self.tilt_std) * jax.random.normal(kt1, k.shape, dtype)
+            az = jax.random.uniform(kt2, k.shape, dtype, 0.0, 2.0 * jnp.pi)
+        slide = None if self.slide_speed == 0 else self.slide_speed * self.scene.plant.rotation[:, 0]
         batch = contact_batch(self.scene, k, model_stiffness=km, reference=self.reference,
                               belief_interval=self.belief_interval, belief_offset=self.belief_offset,
-                              surface_offset=off)
+                              surface_offset=off, tilt=tilt, tilt_azimuth=az, slope=np.deg2rad(self.slope),
+                              slide_velocity=slide)
         if self.contact_smoothing > 0:
             s = jnp.asarray(self.contact_smoothing, dtype)
             sm = lambda env: env.replace(smoothing=jnp.broadcast_to(s, env.smoothing.shape))  # noqa: E731
@@ -340,8 +354,9 @@ class TuningProblem:
         d["weights"] = self.weights.to_dict()
         d["tune"] = list(self.tune)
         d["belief_interval"] = list(self.belief_interval)
-        if d["tool"] is None:   # as before the field existed: older checkpoints still resume
-            del d["tool"]
+        for name, default in (("tool", None), ("tilt_std", 0.0), ("slope", 0.0), ("slide_speed", 0.0)):
+            if d[name] == default:   # as before the field existed: older checkpoints still resume
+                del d[name]
         return d
 
 
