@@ -246,10 +246,14 @@ def _montecarlo_run(args, out, spec, scenario, config, params, paper_params, bar
           f"controller {config.label}, writing {out}")
     for line in spec.statement_breaks():
         print(f"  the world breaks the statement: {line}")
-    res = monte_carlo(scenario, candidates, spec, chunk=args.chunk, devices=args.devices)
+    from .montecarlo import resolve_engine
+
+    engine, why = resolve_engine(args.engine)
+    print(f"engine: {engine} ({why})")
+    res = monte_carlo(scenario, candidates, spec, chunk=args.chunk, devices=args.devices, engine=engine)
     table = format_table(res)
     print(table)
-    keys = ("spec", "statement_breaks", "n", "seed", "steps", "reference", "reference_depth_m", "belief", "model_stiffness_N_per_m", "mismatch",
+    keys = ("spec", "statement_breaks", "engine", "n", "seed", "steps", "reference", "reference_depth_m", "belief", "model_stiffness_N_per_m", "mismatch",
             "noise_std_N", "bias_N", "surface_offset_std_m", "belief_interval_N_per_m", "belief_surface_offset_m",
             "contact_law", "law_exponent", "force_max_N", "distribution", "exact", "barrier", "stats", "devices")
     doc_out = {k: res[k] for k in keys}
@@ -350,7 +354,11 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--singular-damping", type=float, default=0.05,
                     help="damped least squares near singularities, lambda_max (0 = exact J^-1; default: %(default)s)")
     mc.add_argument("--steps", type=int, default=None, help="horizon (default: the scenario's 3000)")
-    mc.add_argument("--chunk", type=int, default=256, help="runs per compiled vmapped call")
+    mc.add_argument("--engine", choices=("auto", "fused", "vmap"), default="auto",
+                    help="fused: each chunk as one generated C loop (CPU, a C compiler; built once and cached); "
+                         "vmap: jax.vmap of the XLA loop; auto (default): fused where it runs, with the reason "
+                         "printed and saved where not")
+    mc.add_argument("--chunk", type=int, default=256, help="runs per compiled call")
     mc.add_argument("--devices", type=int, default=None,
                     help="split each chunk over this many of JAX's devices (default: all; GPUs, or hosts after "
                          "jax.distributed.initialize)")

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -50,7 +49,8 @@ from ..sim.sharding import batch_mesh, padded_size, shard_batch
 from ..validation import ValidationError
 
 __all__ = ["BELIEF_MODES", "MonteCarloSpec", "spec_from_draws", "Conditions", "check_draws", "draw_conditions",
-           "evaluate", "statistics", "monte_carlo", "format_table", "plot_monte_carlo", "MAX_RUNS"]
+           "evaluate", "statistics", "monte_carlo", "format_table", "plot_monte_carlo", "MAX_RUNS", "ENGINES",
+           "resolve_engine", "rate_upper_bound", "runs_for_rate"]
 
 TRACE_EVERY = 10  # keep every 10th force sample of the traced runs (10 ms at 1 kHz)
 BELIEF_MODES = ("fixed", "mismatch", "exact")
@@ -87,17 +87,64 @@ class Conditions(NamedTuple):
         return int(self.plant_stiffness.shape[0])
 
 
-@partial(jax.jit, static_argnames=("config", "steps", "n_traces", "noisy"))
-def _evaluate_chunk(robot, params, batch, q0, qd0, runs, noise_key, noise_std, bias, dt, *, config, steps,
-                    n_traces, noisy):
-    noise = None
-    if noisy:
-        dtype = q0.dtype
-        white = jax.vmap(lambda i: jax.random.normal(jax.random.fold_in(noise_key, i), (steps, 3), dtype))(runs)
-        noise = noise_std * white + bias[:, None, :]
-    traj = batch_rollout(robot, params, batch, q0, qd0, config=config, steps=steps, force_noise=noise, dt=dt)
-    meas = batch_measures(traj, batch, params.barrier.force_max, dt)
-    return meas, traj.force_normal[:n_traces, ::TRACE_EVERY]
+#: The Monte Carlo's engines (``--engine``): ``fused`` runs each chunk as one generated C loop
+#: (:func:`fccbf_jax.sim.batch.batch_rollout` with ``fused=True``), ``vmap`` as ``jax.vmap`` of the XLA
+#: loop, ``auto`` picks the fused loop where it runs (a CPU with a C compiler) and says why where not.
+ENGINES = ("auto", "fused", "vmap")
+
+_CHUNK_FNS: dict = {}
+
+
+def resolve_engine(engine: str = "auto") -> tuple:
+    """``(engine, reason)``: the engine a Monte Carlo runs with here, and why (``auto`` falls back to
+    ``vmap`` with the reason where the fused C loop cannot run)."""
+    if engine not in ENGINES:
+        raise ValidationError(f"--engine: accepted values are {ENGINES}, got {engine!r}")
+    if engine == "vmap":
+        return "vmap", "asked for (--engine vmap)"
+    why = None
+    if jax.default_backend() != "cpu":
+        why = (f"the fused Monte Carlo is generated C for the CPU; JAX's backend here is {jax.default_backend()} "
+               "(the CUDA kernel reduces only peak, last force and status: fccbf_jax.sim.fused.monte_carlo_summary)")
+    else:
+        from ..deploy.codegen import CodegenError, _compiler
+
+        try:
+            _compiler()
+        except CodegenError as exc:
+            why = str(exc)
+    if why is None:
+        return "fused", "a C compiler is found: each chunk runs as one generated C loop"
+    if engine == "fused":
+        raise ValidationError(f"--engine fused: cannot run here: {why}")
+    return "vmap", f"fused not available: {why}"
+
+
+def _chunk_fn(robot, config, steps, n_traces, noisy, engine, dt):
+    """The jitted chunk evaluation of one robot model, controller and horizon (cached: one compile per
+    configuration). The robot is closed over, so the fused loop sees it as the constant it is."""
+    key = (id(robot), config, steps, n_traces, noisy, engine, float(dt))
+    hit = _CHUNK_FNS.get(key)
+    if hit is not None and hit[0] is robot:
+        return hit[1]
+    from ..sim.metrics import MEASURE_FIELDS
+
+    fields = tuple(dict.fromkeys(MEASURE_FIELDS + ("force_normal",)))
+
+    def chunk(params, batch, q0, qd0, runs, noise_key, noise_std, bias):
+        noise = None
+        if noisy:
+            dtype = q0.dtype
+            white = jax.vmap(lambda i: jax.random.normal(jax.random.fold_in(noise_key, i), (steps, 3), dtype))(runs)
+            noise = noise_std * white + bias[:, None, :]
+        traj = batch_rollout(robot, params, batch, q0, qd0, config=config, steps=steps, force_noise=noise, dt=dt,
+                             fused=engine == "fused", fields=fields)
+        meas = batch_measures(traj, batch, params.barrier.force_max, dt)
+        return meas, traj.force_normal[:n_traces, ::TRACE_EVERY]
+
+    fn = jax.jit(chunk)
+    _CHUNK_FNS[key] = (robot, fn)
+    return fn
 
 
 def _finite_number(name, x, low=None, low_inclusive=True, high=None):
@@ -377,14 +424,15 @@ def belief_mode(cond: Conditions) -> str:
 
 
 def evaluate(scenario, params, config, cond: Conditions, *, exact=False, steps=None, chunk=256, n_traces=24,
-             progress=None, mesh=None):
+             progress=None, mesh=None, engine="vmap"):
     """Measures of ``params`` on the draws ``cond``, in chunks of ``chunk``.
 
     ``exact``: give this candidate's controller the true stiffness and
     surface position of every run (a best-case baseline). ``mesh``: a
     :func:`~fccbf_jax.sim.sharding.batch_mesh`; each chunk (rounded up to a
     multiple of its devices) is then split over them, with the same results.
-    Returns ``(measures as dict of NumPy arrays, force traces (n_traces, steps // 10))``.
+    ``engine``: ``"vmap"`` or ``"fused"`` (:data:`ENGINES`; resolve ``"auto"`` with :func:`resolve_engine`
+    first). Returns ``(measures as dict of NumPy arrays, force traces (n_traces, steps // 10))``.
     """
     from ..validation import check_controller_params, check_observer_stability
 
@@ -407,9 +455,8 @@ def evaluate(scenario, params, config, cond: Conditions, *, exact=False, steps=N
         if mesh is not None:
             batch, runs, bias = shard_batch((batch, runs, bias), mesh)
         t0 = time.perf_counter()
-        m, tr = _evaluate_chunk(scenario.robot, params, batch, scenario.q0, scenario.qd0, runs,
-                                cond.noise_key, cond.noise_std, bias, scenario.dt,
-                                config=config, steps=steps, n_traces=n_traces, noisy=noisy)
+        fn = _chunk_fn(scenario.robot, config, steps, n_traces, noisy, engine, scenario.dt)
+        m, tr = fn(params, batch, scenario.q0, scenario.qd0, runs, cond.noise_key, cond.noise_std, bias)
         m = jax.tree_util.tree_map(lambda x: np.asarray(x)[: stop - start], jax.block_until_ready(m))
         out.append(m)
         if traces is None:
@@ -445,6 +492,30 @@ def _batch_of(scenario, cond: Conditions, idx, exact):
     return batch
 
 
+def rate_upper_bound(failures: int, runs: int, confidence: float = 0.95) -> float:
+    """The exact (Clopper-Pearson) one-sided upper confidence bound of a rate seen ``failures`` times in
+    ``runs`` independent runs: the rate ``p`` at which seeing at most ``failures`` has probability
+    ``1 - confidence``. With no failure it is ``1 - (1 - confidence)^(1/runs)`` (about ``3 / runs`` at 95 %)."""
+    failures, runs = int(failures), int(runs)
+    if runs < 1 or not 0 <= failures <= runs:
+        raise ValidationError(f"rate_upper_bound: need 0 <= failures <= runs, runs >= 1; got {failures}, {runs}")
+    if failures == runs:
+        return 1.0
+    if failures == 0:
+        return float(1.0 - (1.0 - confidence) ** (1.0 / runs))
+    from scipy.special import betaincinv
+
+    return float(betaincinv(failures + 1, runs - failures, confidence))
+
+
+def runs_for_rate(target: float, confidence: float = 0.95) -> int:
+    """The number of runs that bounds a rate below ``target`` at ``confidence`` if none of them fails
+    (``--target-rate``)."""
+    if not 0 < target < 1:
+        raise ValidationError(f"--target-rate: accepted range is 0 < rate < 1, got {target}")
+    return int(np.ceil(np.log(1.0 - confidence) / np.log1p(-target)))
+
+
 def statistics(meas: dict, force_max: float, alpha: float = 0.95, mask=None) -> dict:
     """Aggregate figures of one candidate; ``mask`` restricts the tracking error
     to some runs (e.g. where a baseline did not diverge)."""
@@ -463,6 +534,10 @@ def statistics(meas: dict, force_max: float, alpha: float = 0.95, mask=None) -> 
             "peak_max_N": float(peak.max()),
             "p_exceed_fmax": float(np.mean(peak > force_max)),
             "p_exceed_1.02fmax": float(np.mean(peak > 1.02 * force_max)),
+            "runs_above_fmax": int(np.sum(peak > force_max)),
+            "runs_above_1.02fmax": int(np.sum(peak > 1.02 * force_max)),
+            "upper95_fmax": rate_upper_bound(int(np.sum(peak > force_max)), peak.size),
+            "upper95_1.02fmax": rate_upper_bound(int(np.sum(peak > 1.02 * force_max)), peak.size),
             f"cvar{int(alpha * 100)}_overshoot_N": float(tail.mean()) if tail.size else float(over.max()),
         })
     sel = ok if mask is None else (ok & mask)
@@ -476,15 +551,20 @@ def statistics(meas: dict, force_max: float, alpha: float = 0.95, mask=None) -> 
     return res
 
 
-def monte_carlo(scenario, candidates: dict, spec, *, chunk=256, progress=print, devices=None, **draws) -> dict:
+def monte_carlo(scenario, candidates: dict, spec, *, chunk=256, progress=print, devices=None, engine="vmap",
+                **draws) -> dict:
     """Every candidate ``name -> (params, config)`` or ``(params, config, exact)``
     on the same held-out draws of ``spec`` (a :class:`MonteCarloSpec`, or the number of runs with the
     keywords of :func:`spec_from_draws`). ``devices``: how many of the devices JAX sees
     to split each chunk over (default: all; the results do not depend on it).
 
     The tracking error of every candidate is averaged over the runs where
-    *no* candidate diverged, so the figures compare like with like.
+    *no* candidate diverged, so the figures compare like with like. ``engine``: :data:`ENGINES` (``auto``
+    is resolved here; the result records the engine and why).
     """
+    engine, engine_reason = resolve_engine(engine)
+    if engine == "fused" and devices not in (None, 1) and len(jax.devices()) > 1:
+        raise ValidationError("--engine fused runs each chunk as one C loop on this host; --devices takes 1 with it")
     if not isinstance(spec, MonteCarloSpec):
         if "law_exponent" in draws and draws["law_exponent"] == 1.0 and draws.get("law", "spring") == "spring":
             draws = dict(draws, law_exponent=None)
@@ -494,7 +574,7 @@ def monte_carlo(scenario, candidates: dict, spec, *, chunk=256, progress=print, 
     n, seed, distribution = spec.n, spec.seed, spec.distribution
     steps = int(spec.steps or scenario.steps)
     cond = draw_conditions(spec, dtype=scenario.q0.dtype)
-    mesh = batch_mesh(devices)
+    mesh = batch_mesh(1 if engine == "fused" else devices)
     mesh = None if mesh.devices.size == 1 else mesh
     per, traces, exact_of = {}, {}, {}
     for name, cand in candidates.items():
@@ -503,13 +583,14 @@ def monte_carlo(scenario, candidates: dict, spec, *, chunk=256, progress=print, 
         if progress:
             progress(f"[{name}] {n} rollouts of {steps} steps")
         per[name], traces[name] = evaluate(scenario, params, config, cond, exact=exact_of[name], steps=steps,
-                                           chunk=chunk, progress=progress, mesh=mesh)
+                                           chunk=chunk, progress=progress, mesh=mesh, engine=engine)
     common = np.logical_and.reduce([~m["diverged"].astype(bool) for m in per.values()])
     f_max = float(next(iter(candidates.values()))[0].barrier.force_max)
     stats = {name: statistics(m, f_max, mask=common) for name, m in per.items()}
     configs = {name: cand[1] for name, cand in candidates.items()}
     return {
         "spec": spec.to_dict(), "statement_breaks": spec.statement_breaks(),
+        "engine": {"name": engine, "reason": engine_reason},
         "n": int(n), "seed": int(seed), "steps": steps, "reference": cond.reference,
         "reference_depth_m": cond.reference_depth, "belief": spec.belief,
         "model_stiffness_N_per_m": spec.fixed_stiffness if spec.belief == "fixed" else None,
@@ -529,7 +610,10 @@ def format_table(result: dict) -> str:
     rows = [("divergent runs", "divergent", "{:d}"), ("runs flagged BELIEF_VIOLATED", "flagged", "{:d}"),
             ("peak force mean (N)", "peak_mean_N", "{:.4f}"),
             ("peak force p95 (N)", "peak_p95_N", "{:.4f}"), ("peak force max (N)", "peak_max_N", "{:.4f}"),
-            ("P(peak > F_max)", "p_exceed_fmax", "{:.3f}"), ("P(peak > 1.02 F_max)", "p_exceed_1.02fmax", "{:.3f}"),
+            ("runs above F_max", "runs_above_fmax", "{:d}"),
+            ("P(peak > F_max), 95 % upper bound", "upper95_fmax", "{:.2e}"),
+            ("runs above 1.02 F_max", "runs_above_1.02fmax", "{:d}"),
+            ("P(peak > 1.02 F_max), 95 % upper bound", "upper95_1.02fmax", "{:.2e}"),
             ("CVaR95 of peak - F_max (N)", "cvar95_overshoot_N", "{:.4f}"),
             ("tracking IAE mean (N s)", "tracking_iae_mean_Ns", "{:.3f}"),
             ("tracking IAE max (N s)", "tracking_iae_max_Ns", "{:.3f}"),

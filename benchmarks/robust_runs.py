@@ -1,0 +1,167 @@
+"""The robust barrier's Monte Carlo tables, run and rendered from their results files.
+
+    python -m benchmarks.robust_runs run [--n 1000] [--only NAME,...] [--out DIR]    # minutes to an hour
+    python -m benchmarks.robust_runs render                                          # the tables, from JSON
+
+``run`` calls ``fccbf-jax montecarlo`` once per configuration below (sensor and NDOB), into
+``DIR/<name>_<controller>/`` (default ``fccbf-out/robust``), and keeps a compact summary of each in
+``benchmarks/results/robust/<name>_<controller>.json`` (the columns' statistics, the spec, how the world
+broke the statement, the engine, the machine, the date and the commit; for the configurations outside the
+stated interval also each run's stiffness, peak and flag). ``render`` prints the markdown tables that
+``docs/robust_barrier.md`` holds, from those files only, so a figure there cannot drift from its run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+RESULTS = Path(__file__).parent / "results" / "robust"
+
+COMMON = ["--model-stiffness", "450", "--noise", "0.1", "--barrier", "robust"]
+#: name -> (what the table says, the montecarlo options beyond COMMON, inside the statement?)
+CONFIGS = {
+    # inside the statement (the issue-9 tables): nothing may get worse
+    "vi_k100-2000": ("sec. VI, K 100-2000 N/m", ["--scenario", "experiment"], True),
+    "vi_deep": ("sec. VI, deep reference (15 cm)", ["--scenario", "experiment", "--reference", "depth",
+                                                    "--reference-depth", "0.15", "--exact-baseline"], True),
+    "vi_k50-5000_offset5mm": ("sec. VI, K 50-5000 N/m, surface error 5 mm std (delta 15 mm)",
+                              ["--scenario", "experiment", "--k-low", "50", "--k-high", "5000",
+                               "--surface-offset-std", "0.005"], True),
+    "v_k100-2000": ("sec. V (F_max 50 N), K 100-2000 N/m", ["--scenario", "simulation"], True),
+    "vi_hertz": ("sec. VI, Hertz, K_eq 100-2000 N/m, told [100, 3000] and p_max 1.5",
+                 ["--scenario", "experiment", "--contact", "hertz", "--belief-k-high", "3000",
+                  "--law-exponent", "1.5"], True),
+    "vi_hunt-crossley": ("sec. VI, Hunt-Crossley, told [100, 3000] and p_max 1.5",
+                         ["--scenario", "experiment", "--contact", "hunt-crossley", "--belief-k-high", "3000",
+                          "--law-exponent", "1.5"], True),
+    # outside it (issue 27): the limit must hold anyway, the flag must say so
+    "vi_stiff2000-20000": ("sec. VI, K 2000-20000 N/m, told [100, 2000]",
+                           ["--scenario", "experiment", "--k-low", "2000", "--k-high", "20000", "--belief-k-low",
+                            "100", "--belief-k-high", "2000", "--exact-baseline"], False),
+    "v_stiff2000-20000": ("sec. V, K 2000-20000 N/m, told [100, 2000]",
+                          ["--scenario", "simulation", "--k-low", "2000", "--k-high", "20000", "--belief-k-low",
+                           "100", "--belief-k-high", "2000", "--exact-baseline"], False),
+    "vi_offset10mm": ("sec. VI, surface error 10 mm std, told delta = 0",
+                      ["--scenario", "experiment", "--surface-offset-std", "0.01", "--belief-surface-offset", "0",
+                       "--exact-baseline"], False),
+    "v_offset10mm": ("sec. V, surface error 10 mm std, told delta = 0",
+                     ["--scenario", "simulation", "--surface-offset-std", "0.01", "--belief-surface-offset", "0",
+                      "--exact-baseline"], False),
+    "vi_tilt10": ("sec. VI, normal tilted 10 deg std", ["--scenario", "experiment", "--tilt-std", "10",
+                                                        "--exact-baseline"], False),
+    "v_tilt10": ("sec. V, normal tilted 10 deg std", ["--scenario", "simulation", "--tilt-std", "10",
+                                                      "--exact-baseline"], False),
+    "vi_slide": ("sec. VI, sliding at 5 cm/s up a 5 deg slope", ["--scenario", "experiment", "--slide-speed", "0.05",
+                                                               "--slope", "5", "--exact-baseline"], False),
+    "v_slide": ("sec. V, sliding at 5 cm/s up a 5 deg slope", ["--scenario", "simulation", "--slide-speed", "0.05",
+                                                             "--slope", "5", "--exact-baseline"], False),
+}
+CONTROLLERS = ("fcscc", "fcscc_ndob")
+
+
+def _commit() -> str:
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).parent, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                               text=True, cwd=Path(__file__).parent, timeout=10).stdout.strip()
+        return head + ("+changes" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def run(args) -> int:
+    from fccbf_jax.apps.cli import main as fccbf_main
+
+    from .bench import machine_info
+
+    names = [n for n in CONFIGS if not args.only or n in args.only.split(",")]
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        label, extra, inside = CONFIGS[name]
+        for ctrl in CONTROLLERS:
+            out = Path(args.out) / f"{name}_{ctrl}"
+            argv = ["montecarlo", *COMMON, *extra, "--controller", ctrl, "--n", str(args.n), "--out", str(out),
+                    "--force"]
+            print(f"== {name} {ctrl}: fccbf-jax {' '.join(argv[1:])}", flush=True)
+            t0 = time.perf_counter()
+            rc = fccbf_main(argv)
+            wall = time.perf_counter() - t0
+            if rc != 0:
+                print(f"   exit {rc}", flush=True)
+                return rc
+            doc = json.loads((out / "montecarlo.json").read_text())
+            summary = {"name": name, "label": label, "controller": ctrl, "inside_statement": inside,
+                       "command": "fccbf-jax " + " ".join(argv[1:-3]), "n": doc["n"], "stats": doc["stats"],
+                       "spec": doc["spec"], "statement_breaks": doc["statement_breaks"], "engine": doc["engine"],
+                       "force_max_N": doc["force_max_N"], "exact": doc["exact"], "wall_s": wall,
+                       "machine": machine_info(), "date": datetime.date.today().isoformat(), "commit": _commit()}
+            if not inside:
+                robust = doc["per_run"]["robust"]
+                summary["per_run"] = {"plant_stiffness": robust["plant_stiffness"],
+                                      "peak_force": robust["peak_force"], "flagged": robust["flagged"]}
+            (RESULTS / f"{name}_{ctrl}.json").write_text(json.dumps(summary, indent=1) + "\n")
+            st = doc["stats"]["robust"]
+            print(f"   robust: peak max {st['peak_max_N']:.4f} N of {doc['force_max_N']:g}, divergent "
+                  f"{st['divergent']}, flagged {st.get('flagged')}, {wall:.0f} s", flush=True)
+    return 0
+
+
+def _fmt(v, f):
+    return "-" if v is None else f.format(v)
+
+
+def render(args) -> int:
+    files = sorted(RESULTS.glob("*.json"))
+    if not files:
+        print(f"no results in {RESULTS}; run python -m benchmarks.robust_runs run first", file=sys.stderr)
+        return 2
+    docs = {(d["name"], d["controller"]): d for d in (json.loads(f.read_text()) for f in files)}
+    for ctrl, title in (("fcscc", "Force sensor (FCSCC, sec. VI gains a = 300, b = 35; sec. V the same poles)"),
+                        ("fcscc_ndob", "Sensorless (NDOB-FCSCC, the paper's gains of each section)")):
+        for inside in (True, False):
+            rows = [docs[(n, ctrl)] for n in CONFIGS if (n, ctrl) in docs and CONFIGS[n][2] == inside]
+            if not rows:
+                continue
+            print(f"\n{title}, {'inside' if inside else 'outside'} the statement:\n")
+            print("| conditions | column | divergent | flagged | peak max / F_max | P(peak > 1.02 F_max) (95 % upper) "
+                  "| tracking IAE mean (N s) | 2 % settling median (s) |")
+            print("|---|---|---|---|---|---|---|---|")
+            for d in rows:
+                for i, (col, st) in enumerate(d["stats"].items()):
+                    told = " (**told the true K**)" if d["exact"].get(col) else ""
+                    peak = st.get("peak_max_N")
+                    print(f"| {d['label'] if i == 0 else ''} | {col}{told} | {st['divergent']} | "
+                          f"{_fmt(st.get('flagged'), '{:d}')} | {_fmt(None if peak is None else peak / d['force_max_N'], '{:.4f}')} | "
+                          f"{_fmt(st.get('p_exceed_1.02fmax'), '{:.3f}')} ({_fmt(st.get('upper95_1.02fmax'), '{:.1e}')}) | "
+                          f"{_fmt(st.get('tracking_iae_mean_Ns'), '{:.3f}')} | {_fmt(st.get('settling_median_s'), '{:.3f}')} |")
+    first = next(iter(docs.values()))
+    m = first["machine"]
+    print(f"\n{first['n']} held-out surfaces a row; {m['cpu']}, {m['cores']} cores, jax {m['jax']}, engine "
+          f"{first['engine']['name']}; commits {sorted({d['commit'] for d in docs.values()})}, dates "
+          f"{sorted({d['date'] for d in docs.values()})}; results in benchmarks/results/robust/.")
+    return 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.robust_runs", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run")
+    r.add_argument("--n", type=int, default=1000)
+    r.add_argument("--only", default="")
+    r.add_argument("--out", default="fccbf-out/robust")
+    sub.add_parser("render")
+    args = ap.parse_args(argv)
+    return run(args) if args.cmd == "run" else render(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
