@@ -85,14 +85,15 @@ def contact_update(bp: BarrierParams, belief: EnvironmentBelief, ts: TaskState, 
     """This sample's contact evidence (``docs/robust_barrier.md``, "A force reading overrides the geometry").
 
     ``reading``: the normal force the controller reads (N): the sensor's, at the tool's position now, or
-    with ``late`` the NDOB's reconstruction of the last sample's force, at the last sample's position. Contact is *established* at the first sample
-    whose reading exceeds the threshold ``f_c`` (:func:`contact_threshold`), which bounds one reading's
-    error: the tool's position there is the *anchor*, where the true penetration is ``>= 0``; it stays
-    established while the reading is positive. From then on ``n . (p - p_anchor)`` is a lower bound of
-    the true penetration that does not depend on where the believed plane is. The last position before
-    that, where the reading did not show contact, is the *free point*: the secant from it,
-    ``(reading - f_c - F_ub(free)) / n . (p - p_free)`` while pressing, is a lower bound of the largest
-    local stiffness met (the mean value theorem, the force being 0 out of contact). The belief is
+    with ``late`` the NDOB's reconstruction of the last sample's force, at the last sample's position.
+    Contact is *established* at the first sample whose reading exceeds the threshold ``f_c``
+    (:func:`contact_threshold`), which bounds one reading's error: the tool's position there is the
+    *anchor*, where the true penetration is ``>= 0``; it stays established while the reading is positive
+    or the tool is deeper than the anchor. From then on ``n . (p - p_anchor)`` is a lower bound of the
+    true penetration that does not depend on where the believed plane is. The last position before that,
+    where the reading did not show contact, is the *free point*: the secant from it,
+    ``(reading - f_c - F_ub(free)) / n . (p - p_free)``, is a lower bound of the largest local stiffness
+    met (the mean value theorem, the force being 0 out of contact). The belief is
     *violated* (sticky) when that proven stiffness exceeds ``K_hi``, when contact is established where no
     surface of the statement can be (``s_hat + delta < 0``), or when the reading is below what the
     softest stated surface would give at the smallest stated penetration
@@ -112,7 +113,10 @@ def contact_update(bp: BarrierParams, belief: EnvironmentBelief, ts: TaskState, 
     k_proven, violated, last = contact[8], contact[9], contact[10:13]
     p = last if late else now            # where the reading was
     proven = reading > f_c
-    keep = (valid > 0.5) & (reading > 0)
+    # contact stays while the reading shows force or the tool is deeper than the anchor (a flat, still
+    # surface is there: a zero reading amid contact, as MuJoCo's soft contact gives every other sample,
+    # is not taken for a lift-off)
+    keep = (valid > 0.5) & ((reading > 0) | (dot(n, p - anchor) > 0))
     established = proven | keep
     new_anchor = proven & ~keep
     anchor = jnp.where(new_anchor, p, anchor)
@@ -238,7 +242,10 @@ def robust_constraint(
     if force_late is not None:
         force_ub = jnp.maximum(force_ub, force_late + bp.force_margin + k_high * jnp.maximum(v, 0.0) * dt)
     h = bp.force_max - force_ub
-    k_bar = stiffness_bound(belief, force_ub, jnp.where(established, pen, 0.0), k_high)
+    # the measured secant bounds the stiffness only where the reading shows the force (a reading at or below
+    # one reading's error amid contact says nothing about the slope: the cap then)
+    informative = established & (reading > contact_threshold(bp))
+    k_bar = stiffness_bound(belief, force_ub, jnp.where(informative, pen, 0.0), k_high)
     lam = fast_root(bp.a, bp.b)
     rate = bp.a / lam  # the slow root
     # to the earliest possible surface; none where the force reading says contact, whatever the plane says
