@@ -62,6 +62,18 @@ What the controller does when a bit is set:
     prove, its geometry from the contact point); the interval, offset or
     normal the controller was told should be revisited.
 
+``DELAY_UNTOLERATED``
+    the actuation delay the controller is told (``ControllerConfig.actuation_delay``)
+    makes the impedance law's or the barrier's sampled loop unstable at these
+    gains (the spectral radius of the delayed loop's linearisation is >= 1;
+    ``docs/real_loop.md``): lower the gains or the delay.
+
+The loop's bits (a :class:`~fccbf_jax.sim.loop.RobotLoop` plant reports them,
+from the sample after): ``TORQUE_CLIPPED`` (the robot clipped the command to
+its torque or rate limit), ``COMMAND_DROPPED`` (a command was lost: the last
+torque was held), ``LOOP_STOPPED`` (too many lost in a row: the robot stopped
+and holds the arm; sticky).
+
 The rollout's own bits: ``NONFINITE`` (the simulated state or torque stopped
 being finite; the state is frozen at its last finite value and every later
 sample carries the bit) and ``JOINT_LIMIT`` (a joint outside its range).
@@ -83,6 +95,10 @@ __all__ = [
     "OBSERVER_UNSTABLE",
     "OBSERVER_SLOW",
     "BELIEF_VIOLATED",
+    "TORQUE_CLIPPED",
+    "COMMAND_DROPPED",
+    "LOOP_STOPPED",
+    "DELAY_UNTOLERATED",
     "STATUS_BITS",
     "WARNING_BITS",
     "describe_status",
@@ -99,6 +115,10 @@ BAD_SAMPLE_TIME = 128
 OBSERVER_UNSTABLE = 256
 OBSERVER_SLOW = 512
 BELIEF_VIOLATED = 1024
+TORQUE_CLIPPED = 2048
+COMMAND_DROPPED = 4096
+LOOP_STOPPED = 8192
+DELAY_UNTOLERATED = 16384
 
 STATUS_BITS = {
     "NONFINITE": NONFINITE,
@@ -112,6 +132,10 @@ STATUS_BITS = {
     "OBSERVER_UNSTABLE": OBSERVER_UNSTABLE,
     "OBSERVER_SLOW": OBSERVER_SLOW,
     "BELIEF_VIOLATED": BELIEF_VIOLATED,
+    "TORQUE_CLIPPED": TORQUE_CLIPPED,
+    "COMMAND_DROPPED": COMMAND_DROPPED,
+    "LOOP_STOPPED": LOOP_STOPPED,
+    "DELAY_UNTOLERATED": DELAY_UNTOLERATED,
 }
 
 #: Every bit except ``FILTER_ACTIVE`` (which is normal operation).

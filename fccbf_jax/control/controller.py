@@ -112,6 +112,15 @@ class ControllerConfig(Struct):
     bits each sample (observer only: a 6x6 Cholesky of ``M - dt/2 Lambda``,
     which is positive definite exactly when ``dt max eig(Lambda M^-1) < 2``,
     and one solve ``M^-1 J^T n``). ``False`` skips them.
+
+    What the controller is told about its loop (``docs/real_loop.md``):
+    ``actuation_delay`` (samples): a command acts that many samples after it
+    is computed; the observer then compares the model with the torque that
+    acts (the controller keeps its last commands), and the ``DELAY_UNTOLERATED``
+    bit says when the gains cannot take the delay. ``force_delay`` (samples)
+    and ``force_filter_hz`` / ``force_filter_order`` (the sensor's low-pass):
+    the robust barrier bounds what the force can have grown since the reading
+    it gets.
     """
 
     safety_filter: bool = True
@@ -122,6 +131,10 @@ class ControllerConfig(Struct):
     barrier: Literal["paper", "robust"] = "paper"
     rcond_min: float = 1e-3
     observer_checks: bool = True
+    actuation_delay: int = 0
+    force_delay: int = 0
+    force_filter_hz: float = 0.0
+    force_filter_order: int = 1
 
     def __post_init__(self):
         for f in dataclasses.fields(self):   # a flag is a bool, a number a finite real (not "no", not inf)
@@ -135,6 +148,13 @@ class ControllerConfig(Struct):
             raise ValidationError(
                 f"singular_damping must be >= 0 and singular_rcond > 0, got {self.singular_damping}, {self.singular_rcond}"
             )
+        for name, hi in (("actuation_delay", 50), ("force_delay", 50), ("force_filter_order", 2)):
+            v = getattr(self, name)
+            lo = 1 if name == "force_filter_order" else 0
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not lo <= v <= hi:
+                raise ValidationError(f"{name}: accepted range is an integer {lo} .. {hi}, got {v!r}")
+        if not self.force_filter_hz >= 0:
+            raise ValidationError(f"force_filter_hz: accepted range is >= 0 (0: no filter), got {self.force_filter_hz}")
         if not 0 <= self.rcond_min < 1:
             raise ValidationError(f"rcond_min: accepted range is [0, 1), got {self.rcond_min}")
         if self.force_source not in FORCE_SOURCES:
@@ -181,7 +201,9 @@ class ControllerState(NamedTuple):
     paper's barrier). ``last_tau_ext`` ``(n,)``: the observer's contact-torque
     estimate of the last sample (zeros with a sensor), from which the robust
     barrier reconstructs the last sample's force
-    (:func:`fccbf_jax.control.robust.observer_normal_force`)."""
+    (:func:`fccbf_jax.control.robust.observer_normal_force`). ``commands``
+    ``(actuation_delay, n)``: the commands on their way to the arm, oldest
+    first (the one acting now is the oldest)."""
 
     observer: ObserverState
     lag_bound: jax.Array
@@ -189,6 +211,7 @@ class ControllerState(NamedTuple):
     last_tau: jax.Array
     contact: jax.Array
     last_tau_ext: jax.Array
+    commands: jax.Array
 
 
 class ControlOutput(NamedTuple):
@@ -273,7 +296,9 @@ def controller_init(params: ControllerParams, config: ControllerConfig, ts: Task
                            last_force=jnp.zeros(3, dtype),
                            last_tau=jnp.where(jnp.all(jnp.isfinite(bias)), bias, 0.0),
                            contact=contact_init(dtype),
-                           last_tau_ext=jnp.zeros_like(bias))
+                           last_tau_ext=jnp.zeros_like(bias),
+                           commands=jnp.broadcast_to(jnp.where(jnp.all(jnp.isfinite(bias)), bias, 0.0),
+                                                     (config.actuation_delay,) + bias.shape))
 
 
 def _all_finite(tree) -> jax.Array:
@@ -416,8 +441,13 @@ def controller_step(
         | _params_status(params, belief, config, dt)
     )
 
+    # the torque that acts on the arm this sample: the command of actuation_delay samples ago
+    acting = state.commands[0] if config.actuation_delay > 0 else tau
+    commands = state.commands
+    if config.actuation_delay > 0:
+        commands = jnp.concatenate([state.commands[1:], tau[None]])
     if config.force_source == "observer":
-        new_obs = observer_update(params.observer, state.observer, mass_solve, ts.bias, ts.qd, tau, dt)
+        new_obs = observer_update(params.observer, state.observer, mass_solve, ts.bias, ts.qd, acting, dt)
         if config.observer_checks:
             status = status | _observer_status(params, belief, config, ts, mass_chol, dt)
         # a non-finite sample does not enter the observer or the lag bounds
@@ -445,5 +475,5 @@ def controller_step(
         last_ext = jnp.where(ts_ok & jnp.all(jnp.isfinite(tau_ext)), tau_ext, state.last_tau_ext)
     new_state = ControllerState(observer=new_obs, lag_bound=lag_bound,
                                 last_force=jnp.where(jnp.all(jnp.isfinite(force)), force, state.last_force),
-                                last_tau=tau, contact=contact, last_tau_ext=last_ext)
+                                last_tau=tau, contact=contact, last_tau_ext=last_ext, commands=commands)
     return new_state, out

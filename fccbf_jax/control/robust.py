@@ -95,8 +95,8 @@ def contact_update(bp: BarrierParams, belief: EnvironmentBelief, ts: TaskState, 
     ``(reading - f_c - F_ub(free)) / n . (p - p_free)``, is a lower bound of the largest local stiffness
     met (the mean value theorem, the force being 0 out of contact). The belief is
     *violated* (sticky) when that proven stiffness exceeds ``K_hi``, when contact is established where no
-    surface of the statement can be (``s_hat + delta < 0``), or when the reading is below what the
-    softest stated surface would give at the smallest stated penetration
+    surface of the statement can be (``s_hat + delta < 0``), or, with a linear law (``p_max = 1``), when the
+    reading is below what the softest stated surface would give at the smallest stated penetration
     (``reading + f_c < K_lo (s_hat - delta)``).
 
     ``normal``: the contact normal the penetrations are measured along (default the believed one; the
@@ -131,7 +131,9 @@ def contact_update(bp: BarrierParams, belief: EnvironmentBelief, ts: TaskState, 
     f_free = jnp.where(established, f_free, jnp.maximum(reading, 0.0) + f_c + lag_bound)
     depth = dot(n_b, p - belief.origin)
     early = proven & (depth + belief.surface_offset < 0)
-    missing = ~established & (reading + f_c < belief.stiffness_low * (depth - belief.surface_offset))
+    # (a linear lower bound of the force holds for the linear law only: a Hertz contact starts with zero slope)
+    missing = (~established & (belief.law_exponent <= 1.0)
+               & (reading + f_c < belief.stiffness_low * (depth - belief.surface_offset)))
     stiffer = k_proven > belief.stiffness_high
     violated = jnp.where(early | missing | stiffer, 1.0, violated)
     one = jnp.ones((), p.dtype)

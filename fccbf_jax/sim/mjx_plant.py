@@ -195,6 +195,9 @@ class MjxPlant(Struct):
     def joints(self, state):
         return state.qpos, state.qvel
 
+    def hold(self, state):
+        return state.replace(qvel=state.qvel * 0.0)
+
     def observe(self, state, orientation_frame) -> Observation:
         mujoco, mjx = _mj()
         d = mjx.forward(self.arm.model, state)

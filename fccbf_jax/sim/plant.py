@@ -25,6 +25,12 @@ it):
 ``step(state, observation, tau) -> state``
     the state one sample later with ``tau`` held.
 
+and optionally ``read(observation, state)`` (what the force sensor reads, from
+``observation.reading``, the true force plus the sensor's noise; default:
+that raw reading) and ``hold(state)`` (the state with the joints at rest,
+where a robot stops). :class:`~fccbf_jax.sim.loop.RobotLoop` wraps any plant
+with a real robot's loop (delays, filters, limits, dropped commands).
+
 :class:`AnalyticPlant` is a robot model of this library (DH or kinematic
 tree) with a contact law; :class:`fccbf_jax.sim.mjx_plant.MjxPlant` is
 MuJoCo MJX. A user's own simulator becomes a plant by offering the same six
@@ -54,6 +60,8 @@ class Observation(NamedTuple):
     task: TaskState  # the controller's inputs (pose, velocity, J, Jdot qd, M, C qd + G)
     force: jax.Array  # (3,) true contact force, robot on environment, base frame (N)
     context: Any  # the plant's own, handed back to its step
+    status: Any = 0  # the plant's own status bits (int32; fccbf_jax.status), OR-ed into the record's
+    reading: Any = None  # set by the loop: the force sensor's raw reading (the true force plus its noise)
 
 
 class Plant(Protocol):
@@ -110,6 +118,10 @@ class AnalyticPlant(Struct):
 
     def joints(self, state):
         return state
+
+    def hold(self, state):
+        q, qd = state
+        return (q, qd * 0.0)
 
     def observe(self, state, orientation_frame) -> Observation:
         q, qd = state

@@ -55,7 +55,7 @@ __all__ = ["Trajectory", "rollout", "closed_loop", "LoopCarry", "loop_init", "lo
            "NONFINITE", "SINGULAR_JACOBIAN", "JOINT_LIMIT", "INTEGRATORS"]
 
 #: The arguments of :func:`rollout` that must be static under ``jax.jit``.
-STATIC_ARGNAMES = ("config", "steps", "integrator", "substeps", "remat")
+STATIC_ARGNAMES = ("config", "steps", "integrator", "substeps", "remat", "loop")
 #: The arguments of :func:`closed_loop` that must be static under ``jax.jit``.
 LOOP_STATIC_ARGNAMES = ("config", "steps", "remat")
 
@@ -110,6 +110,8 @@ def rollout(
     remat: bool = False,
     force_noise: jax.Array | None = None,
     schedule: ControllerParams | None = None,
+    loop=None,
+    loop_seed=0,
 ) -> Trajectory:
     """Simulate ``steps`` control samples from ``(q0, qd0)`` on the analytic plant.
 
@@ -129,6 +131,9 @@ def rollout(
     controller's initial state and is what the eager checks see; the
     schedule's samples are checked in ``jit`` by the ``INADMISSIBLE_PARAMS``
     bit).
+    ``loop``: a :class:`~fccbf_jax.sim.loop.LoopSpec` (static): the robot's loop between the controller
+    and the arm (delays, filters, limits, dropped commands; default the ideal loop); ``loop_seed`` draws
+    its dropped commands.
     """
     check_integration(integrator, substeps)
     q0, qd0 = joint_arrays(q0, qd0)
@@ -138,8 +143,19 @@ def rollout(
     dtype = jnp.result_type(q0, qd0, params.barrier.a, float)
     analytic = AnalyticPlant(robot=robot, contact=plant, dt=jnp.asarray(dt, dtype), integrator=integrator,
                              substeps=int(substeps))
-    return closed_loop(analytic, params, belief, reference, jnp.asarray(q0, dtype), jnp.asarray(qd0, dtype),
-                       config=config, steps=steps, remat=remat, force_noise=force_noise, schedule=schedule)
+    return closed_loop(with_loop(analytic, loop, loop_seed, reference), params, belief, reference,
+                       jnp.asarray(q0, dtype), jnp.asarray(qd0, dtype), config=config, steps=steps, remat=remat,
+                       force_noise=force_noise, schedule=schedule)
+
+
+def with_loop(plant, loop, seed, reference):
+    """``plant`` behind the robot's loop ``loop`` (a :class:`~fccbf_jax.sim.loop.LoopSpec`; None or the
+    ideal loop: ``plant`` itself)."""
+    if loop is None or loop.is_ideal:
+        return plant
+    from .loop import RobotLoop
+
+    return RobotLoop(inner=plant, seed=jnp.asarray(seed, jnp.int32), frame=reference.orientation_frame, spec=loop)
 
 
 def joint_arrays(q0, qd0):
@@ -234,7 +250,9 @@ def loop_step(plant: Plant, params: ControllerParams, belief: EnvironmentBelief,
     q, qd = plant.joints(state)
     obs = plant.observe(state, frame)
     ts, force = obs.task, obs.force
-    sensed = force if noise is None else force + noise
+    raw = force if noise is None else force + noise
+    obs = obs._replace(reading=raw)
+    sensed = plant.read(obs, state) if hasattr(plant, "read") else raw
     ctrl_next, out = controller_step(params, belief, config, ctrl, ts, reference, sensed, dt)
     state_next = plant.step(state, obs, out.tau)
     q_next, qd_next = plant.joints(state_next)
@@ -255,6 +273,7 @@ def loop_step(plant: Plant, params: ControllerParams, belief: EnvironmentBelief,
     status = (
         jnp.where(failed_next, NONFINITE, 0)
         | out.status
+        | obs.status
         | jnp.where(jnp.any((q < plant.q_min) | (q > plant.q_max)), JOINT_LIMIT, 0)
     ).astype(jnp.int32)
     record = _record(k, q, qd, ts, force, out, plant.normal, status, dt)

@@ -1,0 +1,319 @@
+"""A robot's loop between the controller and the arm: delays, filters, limits, dropped commands, friction.
+
+Every figure of an ideal loop assumes that the torque computed at a sample acts at once, that the force
+and the joint state are read without lag, and that any torque is available. :class:`RobotLoop` wraps any
+plant of the closed loop (:mod:`fccbf_jax.sim.plant`: the analytic one, MJX, a user's) with what a
+torque-controlled arm's interface does instead, as described by a :class:`LoopSpec`:
+
+* ``actuation_delay`` (samples): the command computed at sample ``k`` acts from sample ``k + d``; until
+  the first command arrives the robot holds the arm (gravity and bias torque at the start);
+* ``measurement_delay`` (samples): the joint state the controller reads is ``d`` samples old (the task
+  quantities of that sample: pose, velocity, Jacobian, mass matrix, bias);
+* ``force_delay`` (samples) and ``force_filter_hz`` (a first-order low-pass, or ``force_filter_order = 2``
+  cascaded sections) on the force reading, after the sensor's noise; ``force_quantum`` (N) rounds it;
+* ``velocity_filter_hz`` (first order) and ``velocity_quantum`` (rad/s) on the joint velocity read
+  (the task velocity is recomputed from it; the bias torque is the plant's, at the true velocity);
+* ``torque_limit`` (N m, one per joint) and ``torque_rate_limit`` (N m/s) clip what the robot executes
+  (``TORQUE_CLIPPED`` when they had to), ``first_command_zero``: the first sample executes the hold torque;
+* ``drop_rate``: each command is lost with this probability (the last executed torque is held;
+  ``COMMAND_DROPPED``); after ``max_drops`` in a row the robot stops (``LOOP_STOPPED``, sticky: the arm is
+  held where it is, as a robot's brakes do);
+* ``viscous_friction`` (N m s/rad) and ``coulomb_friction`` (N m, smoothed over 1 mrad/s) per joint act
+  against the joint velocity, unknown to the controller.
+
+Presets (:data:`LOOP_PRESETS`): ``ideal`` (today's loop) and ``franka`` (Franka Emika's FCI, the numbers of
+its published documents, each with its source in ``docs/real_loop.md``). A spec is static (hashable):
+it defines the compiled program. ``RobotLoop(plant, seed, frame, spec)`` is a plant itself; ``seed`` (an
+int array, one per run in a batch) draws the dropped commands, ``frame`` is the reference's orientation
+frame (the task state's coordinates).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..linalg import mv
+from ..status import COMMAND_DROPPED, LOOP_STOPPED, TORQUE_CLIPPED
+from ..struct import Struct
+from ..validation import ValidationError
+from .plant import Observation
+
+__all__ = ["LoopSpec", "RobotLoop", "LoopState", "LOOP_PRESETS", "loop_preset"]
+
+
+def _vec(x, n, name):
+    """A per-joint value from a number or a tuple of ``n`` numbers."""
+    arr = np.broadcast_to(np.asarray(x, float), (n,)) if np.ndim(x) == 0 else np.asarray(x, float)
+    if arr.shape != (n,):
+        raise ValidationError(f"{name}: expected one value or one per joint ({n}), got {np.shape(x)}")
+    return arr
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopSpec:
+    """What the robot's loop does between the controller and the arm (module docstring). Hashable."""
+
+    actuation_delay: int = 0
+    measurement_delay: int = 0
+    force_delay: int = 0
+    force_filter_hz: float = 0.0
+    force_filter_order: int = 1
+    velocity_filter_hz: float = 0.0
+    torque_limit: Any = None              # N m: None (none), one value, or a tuple per joint
+    torque_rate_limit: float = float("inf")   # N m/s
+    drop_rate: float = 0.0
+    max_drops: int = 20
+    viscous_friction: Any = 0.0           # N m s/rad
+    coulomb_friction: Any = 0.0           # N m
+    force_quantum: float = 0.0            # N
+    velocity_quantum: float = 0.0         # rad/s
+    first_command_zero: bool = False
+    name: str = "custom"
+
+    def __post_init__(self):
+        def integer(flag, v, lo, hi):
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not lo <= v <= hi:
+                raise ValidationError(f"{flag}: accepted range is an integer {lo} .. {hi}, got {v!r}")
+
+        def number(flag, v, lo, hi=np.inf, inf_ok=False):
+            ok = isinstance(v, (int, float, np.number)) and not isinstance(v, bool) and not np.isnan(v)
+            ok = ok and (np.isfinite(v) or (inf_ok and v == np.inf)) and lo <= v <= hi
+            if not ok:
+                raise ValidationError(f"{flag}: accepted range is {lo:g} .. {hi:g}, got {v!r}")
+
+        integer("--actuation-delay (samples)", self.actuation_delay, 0, 50)
+        integer("--measurement-delay (samples)", self.measurement_delay, 0, 50)
+        integer("--force-delay (samples)", self.force_delay, 0, 50)
+        integer("force_filter_order", self.force_filter_order, 1, 2)
+        integer("max_drops", self.max_drops, 1, 10**6)
+        number("--force-filter-hz", self.force_filter_hz, 0.0, 1e5)
+        number("--velocity-filter-hz", self.velocity_filter_hz, 0.0, 1e5)
+        number("--torque-rate-limit (N m/s)", self.torque_rate_limit, 0.0, inf_ok=True)
+        if self.torque_rate_limit <= 0:
+            raise ValidationError(f"--torque-rate-limit (N m/s): accepted range is > 0, got {self.torque_rate_limit}")
+        number("--drop-rate", self.drop_rate, 0.0, 0.999)
+        number("force_quantum (N)", self.force_quantum, 0.0)
+        number("velocity_quantum (rad/s)", self.velocity_quantum, 0.0)
+        for flag, v in (("--torque-limit (N m)", self.torque_limit), ("viscous friction (N m s/rad)",
+                                                                     self.viscous_friction),
+                        ("coulomb friction (N m)", self.coulomb_friction)):
+            if v is None:
+                continue
+            arr = np.asarray(v, float)
+            if arr.ndim > 1 or not np.all(np.isfinite(arr) | (arr == np.inf)) or np.any(arr < 0) or np.any(np.isnan(arr)):
+                raise ValidationError(f"{flag}: expected one number >= 0 or one per joint, got {v!r}")
+        if self.torque_limit is not None and np.any(np.asarray(self.torque_limit, float) <= 0):
+            raise ValidationError(f"--torque-limit (N m): accepted range is > 0, got {self.torque_limit!r}")
+        for name in ("torque_limit", "viscous_friction", "coulomb_friction"):   # tuples: hashable
+            v = getattr(self, name)
+            if v is not None and np.ndim(v) == 1:
+                object.__setattr__(self, name, tuple(float(x) for x in v))
+
+    @property
+    def is_ideal(self) -> bool:
+        return self == LoopSpec(name=self.name)
+
+    def torque_limits(self, n: int) -> np.ndarray:
+        """Per-joint torque limits (N m; ``inf`` where there are none)."""
+        return np.full(n, np.inf) if self.torque_limit is None else _vec(self.torque_limit, n, "--torque-limit")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def replace(self, **changes) -> "LoopSpec":
+        return dataclasses.replace(self, **changes)
+
+
+#: Franka Emika's FCI (torque control at 1 kHz), from its published documents (``docs/real_loop.md``):
+#: one sample of actuation delay; libfranka's default 100 Hz low-pass on the measured signals (force and
+#: joint velocity); torque limits 87 N m (joints 1-4) and 12 N m (5-7); rate limit 1000 N m/s; a lost
+#: packet holds the last torque, 20 in a row stop the robot; the first command is zero.
+FRANKA = LoopSpec(actuation_delay=1, force_filter_hz=100.0, velocity_filter_hz=100.0,
+                  torque_limit=(87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0), torque_rate_limit=1000.0,
+                  drop_rate=1e-3, max_drops=20, first_command_zero=True, name="franka")
+LOOP_PRESETS = {"ideal": LoopSpec(name="ideal"), "franka": FRANKA}
+
+
+def loop_preset(name: str, n_joints: int | None = None) -> LoopSpec:
+    """A preset by name; ``franka``'s per-joint torque limits need 7 joints (on another arm its 87 N m
+    applies to every joint but the last three, 12 N m)."""
+    if name not in LOOP_PRESETS:
+        raise ValidationError(f"--loop: accepted values are {tuple(LOOP_PRESETS)}, got {name!r}")
+    spec = LOOP_PRESETS[name]
+    if name == "franka" and n_joints is not None and n_joints != 7:
+        spec = spec.replace(torque_limit=tuple([87.0] * (n_joints - 3) + [12.0] * 3))
+    return spec
+
+
+class LoopState(NamedTuple):
+    """The wrapped plant's state and the loop's own."""
+
+    inner: Any
+    commands: jax.Array        # (actuation_delay, n): commands on their way, oldest first
+    applied: jax.Array         # (n,): the torque the robot executed in the last sample
+    observations: Any          # the TaskStates of the last measurement_delay samples (stacked), oldest first
+    forces: jax.Array          # (force_delay, 3): readings on their way, oldest first
+    force_filter: jax.Array    # (order, 3): the force low-pass's sections
+    velocity_filter: jax.Array  # (n,)
+    drops: jax.Array           # () int32: commands lost in a row
+    flags: jax.Array           # () int32: the loop's status bits to report at the next observation
+    k: jax.Array               # () int32: the sample
+
+
+def _alpha(hz, dt):
+    """The first-order low-pass's pole for cut-off ``hz`` at sample time ``dt`` (0: no filter)."""
+    return jnp.exp(-2.0 * jnp.pi * hz * dt) if hz > 0 else 0.0
+
+
+def _quantize(x, q):
+    return x if q <= 0 else q * jnp.round(x / q)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class RobotLoop(Struct):
+    """``inner`` (any plant) behind the loop ``spec`` (module docstring); ``seed``: the drops' seed."""
+
+    inner: Any
+    seed: jax.Array
+    frame: jax.Array            # the reference's orientation frame (the task state's coordinates)
+    spec: LoopSpec = dataclasses.field(default=LoopSpec(), metadata=dict(static=True))
+
+    # -- the plant interface -----------------------------------------------------------------------
+    @property
+    def dt(self):
+        return self.inner.dt
+
+    @property
+    def normal(self):
+        return self.inner.normal
+
+    @property
+    def q_min(self):
+        return self.inner.q_min
+
+    @property
+    def q_max(self):
+        return self.inner.q_max
+
+    def joints(self, state: LoopState):
+        return self.inner.joints(state.inner)
+
+    def init(self, q0, qd0) -> LoopState:
+        s = self.spec
+        inner = self.inner.init(q0, qd0)
+        n = jnp.shape(q0)[0]
+        dtype = jnp.result_type(q0, float)
+        obs = self.inner.observe(inner, self.frame)
+        hold = jnp.asarray(obs.task.bias, dtype)       # what the robot applies before the first command
+        stack = lambda x, d: jnp.broadcast_to(x, (d,) + jnp.shape(x))  # noqa: E731
+        queue = None
+        if s.measurement_delay > 0:        # before the first sample: the start, as often as the delay
+            queue = jax.tree_util.tree_map(lambda x: stack(jnp.asarray(x), s.measurement_delay), obs.task)
+        return LoopState(
+            inner=inner,
+            commands=stack(hold, s.actuation_delay),
+            applied=hold,
+            observations=queue,
+            forces=jnp.zeros((s.force_delay, 3), dtype),
+            force_filter=jnp.zeros((s.force_filter_order, 3), dtype),
+            velocity_filter=jnp.asarray(qd0, dtype),
+            drops=jnp.int32(0),
+            flags=jnp.int32(0),
+            k=jnp.int32(0),
+        )
+
+    def observe(self, state: LoopState, orientation_frame) -> Observation:
+        s = self.spec
+        true = self.inner.observe(state.inner, orientation_frame)
+        ts = true.task
+        a = _alpha(s.velocity_filter_hz, self.dt)
+        qd_f = a * state.velocity_filter + (1.0 - a) * ts.qd if s.velocity_filter_hz > 0 else ts.qd
+        qd_read = _quantize(qd_f, s.velocity_quantum)
+        now = ts._replace(qd=qd_read, velocity=mv(ts.jacobian, qd_read)) if (
+            s.velocity_filter_hz > 0 or s.velocity_quantum > 0) else ts
+        queue = state.observations
+        if s.measurement_delay > 0:
+            visible = jax.tree_util.tree_map(lambda x: x[0], queue)
+            queue = jax.tree_util.tree_map(lambda q, x: jnp.concatenate([q[1:], x[None]]), queue, now)
+        else:
+            visible = now
+        context = (true.context, true.task, qd_f, queue)
+        status = state.flags | getattr(true, "status", 0)
+        return Observation(task=visible, force=true.force, context=context, status=status)
+
+    def _read(self, state: LoopState, raw):
+        """The force reading after the delay, the filter and the quantum, and the new pipeline states."""
+        s = self.spec
+        forces, filt = state.forces, state.force_filter
+        if s.force_delay > 0:
+            delayed, forces = forces[0], jnp.concatenate([forces[1:], raw[None]])
+            delayed = jnp.where(state.k < s.force_delay, jnp.zeros_like(raw), delayed)   # nothing read yet
+        else:
+            delayed = raw
+        out = delayed
+        if s.force_filter_hz > 0:
+            a = _alpha(s.force_filter_hz, self.dt)
+            sections = []
+            for i in range(s.force_filter_order):
+                y = a * filt[i] + (1.0 - a) * out
+                sections.append(y)
+                out = y
+            filt = jnp.stack(sections)
+        return _quantize(out, s.force_quantum), forces, filt
+
+    def read(self, observation: Observation, state: LoopState):
+        """What the force sensor reads this sample (``observation.reading``: the true force plus noise)."""
+        return self._read(state, observation.reading)[0]
+
+    def step(self, state: LoopState, observation: Observation, tau) -> LoopState:
+        s = self.spec
+        inner_ctx, true_task, qd_f, queue = observation.context
+        dtype = jnp.result_type(tau)
+        _, forces, filt = self._read(state, observation.reading)
+        # the command on its way, or the one arriving now
+        if s.actuation_delay > 0:
+            arriving, commands = state.commands[0], jnp.concatenate([state.commands[1:], tau[None]])
+        else:
+            arriving, commands = tau, state.commands
+        hold = jnp.asarray(true_task.bias, dtype)
+        if s.first_command_zero:
+            arriving = jnp.where(state.k == 0, hold, arriving)
+        # dropped: the last executed torque is held
+        dropped = jnp.zeros((), bool)
+        if s.drop_rate > 0:
+            u = jax.random.uniform(jax.random.fold_in(jax.random.key(self.seed), state.k), (), dtype)
+            dropped = u < s.drop_rate
+        drops = jnp.where(dropped, state.drops + 1, 0).astype(jnp.int32)
+        stopped = ((state.flags & LOOP_STOPPED) != 0) | (drops >= s.max_drops)
+        executed = jnp.where(dropped, state.applied, arriving)
+        # the robot's limits
+        n = jnp.shape(tau)[0]
+        limit = jnp.asarray(s.torque_limits(n), dtype)
+        clipped = jnp.clip(executed, -limit, limit)
+        if np.isfinite(s.torque_rate_limit):
+            step_max = s.torque_rate_limit * self.dt
+            clipped = jnp.clip(clipped, state.applied - step_max, state.applied + step_max)
+        was_clipped = jnp.any(jnp.abs(clipped - executed) > 1e-9 * (1.0 + jnp.abs(executed)))
+        executed = jnp.where(stopped, hold, clipped)
+        # friction the controller does not know
+        applied = executed
+        visc = _vec(s.viscous_friction, n, "viscous friction")
+        coul = _vec(s.coulomb_friction, n, "coulomb friction")
+        qd = true_task.qd
+        if np.any(visc > 0) or np.any(coul > 0):
+            applied = applied - jnp.asarray(visc, dtype) * qd - jnp.asarray(coul, dtype) * jnp.tanh(qd / 1e-3)
+        inner = self.inner.step(state.inner, Observation(task=true_task, force=observation.force,
+                                                         context=inner_ctx), applied)
+        if hasattr(self.inner, "hold"):
+            inner = jax.tree_util.tree_map(lambda held, moved: jnp.where(stopped, held, moved),
+                                           self.inner.hold(state.inner), inner)
+        flags = (jnp.where(was_clipped, TORQUE_CLIPPED, 0) | jnp.where(dropped, COMMAND_DROPPED, 0)
+                 | jnp.where(stopped, LOOP_STOPPED, 0)).astype(jnp.int32)
+        return LoopState(inner=inner, commands=commands, applied=executed, observations=queue, forces=forces,
+                         force_filter=filt, velocity_filter=qd_f, drops=drops, flags=flags, k=state.k + 1)
