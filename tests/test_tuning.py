@@ -279,14 +279,16 @@ def test_robust_objective_gradient_matches_finite_differences():
     assert np.isfinite(float(loss)) and int(aux["divergent"]) == 0
     costs = np.asarray(aux["run_costs"])
     assert float(loss) == pytest.approx(costs.max(), rel=1e-12) and costs.min() < costs.max()
+    rng = np.random.default_rng(263)    # its own directions: not the module's RNG, whose state depends on order
     for group in ("poles", "margin", "stiffness"):
         v = {k: jnp.zeros_like(x) for k, x in theta.items()}
-        v[group] = jnp.asarray(RNG.normal(size=np.shape(theta[group])))
+        v[group] = jnp.asarray(rng.normal(size=np.shape(theta[group])))
         f = lambda e: float(pb.value({k: theta[k] + e * v[k] for k in theta}, batch)[0])  # noqa: E731
-        # step 1e-4: the stiffness direction moves the loss (0.11) by about 1e-7 per unit, so at 1e-5 the
-        # difference is 2e-12 and float64 rounding is a few 1e-4 of it; at 1e-4 and 1e-3 the central
-        # differences agree with each other (and with the gradient) to 2e-6
-        fd = (f(1e-4) - f(-1e-4)) / 2e-4
+        # Richardson's central difference from steps 2e-4 and 1e-4: the plain difference at 1e-4 leaves a
+        # truncation error of a few 1e-6 in the poles' direction (the barrier's curvature), rounding at
+        # 1e-5 is a few 1e-7 in the stiffness direction; the extrapolation is good to about 1e-7 in all three
+        d = lambda h: (f(h) - f(-h)) / (2 * h)  # noqa: E731
+        fd = (4 * d(1e-4) - d(2e-4)) / 3
         an = _vdot(g, v)
         assert an != 0.0 and abs(an - fd) <= 1e-5 * abs(fd), (group, an, fd)
     # the schedule's knots are separate parameters: moving the last knot only changes the late samples

@@ -8,9 +8,11 @@ time for fixed shapes and dtypes, and calls it with four flat arrays:
 * ``gains`` ``(G,)``: every number of the parameters and the belief (and the
   reference's orientation frame), flattened; new gains without recompiling
   (:meth:`RealtimeController.set_gains`);
-* ``state`` ``(3n + 18,)``: the controller's state (observer ``z``, the lag
-  bounds, the last finite force and torque, the robust barrier's contact
-  evidence, the observer's last estimate), returned by the previous call;
+* ``state`` ``(3n + 18 + d n,)``: the controller's state (observer ``z``, the
+  lag bounds, the last finite force and torque, the robust barrier's contact
+  evidence, the observer's last estimate, and with an actuation delay of ``d``
+  samples the ``d`` commands still on their way to the arm), returned by the
+  previous call;
 * ``setpoint`` ``(24,)``: reference pose, velocity, acceleration and force
   (:meth:`RealtimeController.set_setpoint` for a moving reference);
 * ``meas`` (per call): ``[q, qd, force]`` ``(2n + 3,)`` with the library's
@@ -149,7 +151,7 @@ class RealtimeController:
         self.gains = flat
         self.setpoint = self.pack_setpoint(reference)
         n = self.n
-        self.state_size = 3 * n + 5 + len(CONTACT_FIELDS)
+        self.state_size = 3 * n + 5 + len(CONTACT_FIELDS) + config.actuation_delay * n
         self.meas_size = 2 * n + 3 if self.mode == "joint" else 6 + 6 + 6 * n + 6 + n * n + n + n + 3
         self.out_size = n + 7
         spec = lambda size: jax.ShapeDtypeStruct((size,), self.dtype)  # noqa: E731
@@ -212,13 +214,14 @@ class RealtimeController:
         return params, belief, ref, ts, force
 
     def _pack_state(self, s: ControllerState):
-        return jnp.concatenate([s.observer.z, s.lag_bound, s.last_force, s.last_tau, s.contact, s.last_tau_ext])
+        return jnp.concatenate([s.observer.z, s.lag_bound, s.last_force, s.last_tau, s.contact, s.last_tau_ext,
+                                jnp.ravel(s.commands)])
 
     def _unpack_state(self, v) -> ControllerState:
-        n = self.n
+        n, c = self.n, 2 * self.n + 5 + len(CONTACT_FIELDS)
         return ControllerState(observer=ObserverState(z=v[:n]), lag_bound=v[n:n + 2], last_force=v[n + 2:n + 5],
-                               last_tau=v[n + 5:2 * n + 5], contact=v[2 * n + 5:2 * n + 5 + len(CONTACT_FIELDS)],
-                               last_tau_ext=v[2 * n + 5 + len(CONTACT_FIELDS):])
+                               last_tau=v[n + 5:2 * n + 5], contact=v[2 * n + 5:c], last_tau_ext=v[c:c + n],
+                               commands=v[c + n:].reshape(self.config.actuation_delay, n))
 
     def _flat_init(self, gains, meas):
         params, _, _, ts, _ = self._unpack(gains, jnp.zeros(24, self.dtype), meas)
@@ -367,7 +370,8 @@ class RealtimeController:
             "meas_layout": (["q", "qd", "force"] if self.mode == "joint" else
                             ["pose", "velocity", "jacobian", "jdot_qd", "mass", "bias", "qd", "force"]),
             "setpoint_layout": ["pose", "velocity", "acceleration", "force"],
-            "state_layout": ["observer.z", "lag_bound", "last_force", "last_tau", "contact", "last_tau_ext"],
+            "state_layout": ["observer.z", "lag_bound", "last_force", "last_tau", "contact", "last_tau_ext",
+                             "commands"],
             "contact_layout": list(CONTACT_FIELDS),
             "gains_layout": self.gains_layout,
             "gains": np.asarray(self.gains, np.float64).tolist(),

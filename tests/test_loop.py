@@ -1,0 +1,211 @@
+"""The robot's loop (fccbf_jax.sim.loop): every wrapper on a case with a known answer, and the
+sensorless controller told its actuation delay staying stable (issue 28).
+
+The wrappers are driven around a probe plant that records the torque it is given and reports a
+scripted force and joint velocity, so each answer is exact: a delay shifts the torque record by exactly
+``d`` samples, a first-order low-pass's step response is ``1 - a^(k+1)``, a clipped torque is the limit,
+20 drops in a row stop the run with ``LOOP_STOPPED``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fccbf_jax as fj
+from fccbf_jax.control.task import TaskState
+from fccbf_jax.sim.loop import FRANKA, LoopSpec, RobotLoop, loop_preset
+from fccbf_jax.sim.plant import Observation
+from fccbf_jax.status import COMMAND_DROPPED, LOOP_STOPPED, NONFINITE, TORQUE_CLIPPED
+from fccbf_jax.validation import ValidationError
+
+N = 3
+DT = 1e-3
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Probe:
+    """A plant that keeps the torque it was given and reports the force ``[0, 0, k >= 5]`` and the joint
+    velocity ``[1, 0, 0] (k >= 5)`` at sample ``k``; bias torque ``[0.5, 0.5, 0.5]``."""
+
+    dt: float = DT
+
+    normal = property(lambda self: jnp.array([0.0, 0.0, 1.0]))
+    q_min = property(lambda self: -jnp.ones(N))
+    q_max = property(lambda self: jnp.ones(N))
+
+    def init(self, q0, qd0):
+        return (jnp.int32(0), jnp.zeros(N))
+
+    def joints(self, state):
+        return jnp.zeros(N), jnp.zeros(N)
+
+    def observe(self, state, frame):
+        k, _ = state
+        on = (k >= 5).astype(float)
+        qd = jnp.array([1.0, 0.0, 0.0]) * on
+        task = TaskState(pose=jnp.zeros(6), velocity=jnp.zeros(6), jacobian=jnp.eye(6, N), jdot_qd=jnp.zeros(6),
+                         mass=jnp.eye(N), bias=jnp.full(N, 0.5), qd=qd)
+        return Observation(task=task, force=jnp.array([0.0, 0.0, 1.0]) * on, context=None)
+
+    def step(self, state, obs, tau):
+        return (state[0] + 1, tau)
+
+
+def drive(spec: LoopSpec, commands, seed=0):
+    """Run the loop ``spec`` around the probe with the controller's ``commands`` (K, N); returns the torque
+    the probe received, the velocity and force read, and the status bits, one row per sample."""
+    plant = RobotLoop(Probe(), jnp.int32(seed), jnp.eye(3), spec)
+
+    def body(state, tau):
+        obs = plant.observe(state, jnp.eye(3))
+        obs = obs._replace(reading=obs.force)
+        read = plant.read(obs, state)
+        new = plant.step(state, obs, tau)
+        return new, (new.inner[1], obs.task.qd, read, obs.status)
+
+    _, out = jax.lax.scan(body, plant.init(jnp.zeros(N), jnp.zeros(N)), jnp.asarray(commands, float))
+    return [np.asarray(x) for x in out]
+
+
+COMMANDS = np.arange(1.0, 41.0)[:, None] * np.array([1.0, -2.0, 0.5])   # 40 distinct samples
+
+
+@pytest.mark.parametrize("d", [1, 2, 5])
+def test_an_actuation_delay_shifts_the_torque_record_by_exactly_d_samples(d):
+    applied, *_ = drive(LoopSpec(actuation_delay=d), COMMANDS)
+    np.testing.assert_array_equal(applied[d:], COMMANDS[:-d])
+    np.testing.assert_array_equal(applied[:d], np.full((d, N), 0.5))      # the hold torque until then
+    ideal, *_ = drive(LoopSpec(), COMMANDS)
+    np.testing.assert_array_equal(ideal, COMMANDS)
+
+
+def test_the_first_command_is_the_hold_torque_when_the_robot_asks_for_it():
+    applied, *_ = drive(LoopSpec(first_command_zero=True), COMMANDS)
+    np.testing.assert_array_equal(applied[0], np.full(N, 0.5))
+    np.testing.assert_array_equal(applied[1:], COMMANDS[1:])
+
+
+@pytest.mark.parametrize("hz", [10.0, 100.0])
+def test_the_force_and_velocity_filters_give_the_first_order_step_response(hz):
+    a = np.exp(-2 * np.pi * hz * DT)
+    _, qd, force, _ = drive(LoopSpec(force_filter_hz=hz, velocity_filter_hz=hz), COMMANDS)
+    k = np.arange(40) - 5
+    expect = np.where(k >= 0, 1.0 - a ** (k + 1), 0.0)      # the step arrives at sample 5
+    np.testing.assert_allclose(force[:, 2], expect, atol=1e-12)
+    np.testing.assert_allclose(qd[:, 0], expect, atol=1e-12)
+    # second order: two equal sections, y_k = 1 - a^(k+1) - (k+1)(1-a) a^(k+1)
+    _, _, force2, _ = drive(LoopSpec(force_filter_hz=hz, force_filter_order=2), COMMANDS)
+    expect2 = np.where(k >= 0, 1.0 - a ** (k + 1) - (k + 1) * (1 - a) * a ** (k + 1), 0.0)
+    np.testing.assert_allclose(force2[:, 2], expect2, atol=1e-12)
+
+
+def test_a_force_delay_and_a_quantum():
+    _, _, force, _ = drive(LoopSpec(force_delay=3), COMMANDS)
+    np.testing.assert_array_equal(force[:, 2], (np.arange(40) >= 8).astype(float))
+    spec = LoopSpec(force_filter_hz=100.0, force_quantum=0.25)
+    _, _, fq, _ = drive(spec, COMMANDS)
+    _, _, ff, _ = drive(spec.replace(force_quantum=0.0), COMMANDS)
+    np.testing.assert_array_equal(fq[:, 2], 0.25 * np.round(ff[:, 2] / 0.25))
+
+
+def test_torque_and_rate_limits_clip_what_the_robot_executes_and_say_so():
+    applied, _, _, status = drive(LoopSpec(torque_limit=(10.0, 30.0, 1e3)), COMMANDS)
+    np.testing.assert_array_equal(applied, np.clip(COMMANDS, -np.array([10.0, 30.0, 1e3]),
+                                                   np.array([10.0, 30.0, 1e3])))
+    clipped = np.any(np.abs(COMMANDS) > [10.0, 30.0, 1e3], axis=1)
+    # the bit of sample k's clipping is reported with the next observation
+    np.testing.assert_array_equal((status[1:] & TORQUE_CLIPPED) != 0, clipped[:-1])
+    rate = 1500.0   # N m/s: 1.5 N m a sample, against steps of 1, 2 and 0.5
+    applied, *_ = drive(LoopSpec(torque_rate_limit=rate), COMMANDS)
+    expect, last = [], np.full(N, 0.5)
+    for tau in COMMANDS:
+        last = np.clip(tau, last - rate * DT, last + rate * DT)
+        expect.append(last)
+    np.testing.assert_allclose(applied, np.array(expect), rtol=0, atol=1e-12)
+    assert np.all(np.abs(np.diff(applied, axis=0)) <= rate * DT + 1e-12)
+
+
+def test_dropped_commands_hold_the_last_torque_and_twenty_in_a_row_stop_the_robot():
+    spec = LoopSpec(drop_rate=0.6, max_drops=3)
+    applied, _, _, status = drive(spec, COMMANDS, seed=4)
+    dropped = (status[1:] & COMMAND_DROPPED) != 0
+    assert dropped.any() and not dropped.all()
+    # LOOP_STOPPED from the sample that completes max_drops in a row, sticky, with the hold torque
+    run, first = 0, None
+    for k, dk in enumerate(dropped):
+        run = run + 1 if dk else 0
+        if run >= spec.max_drops and first is None:
+            first = k
+    assert first is not None and dropped[:first].any()
+    for k in np.flatnonzero(dropped[:first]):   # before it, a lost command holds the last executed torque
+        np.testing.assert_array_equal(applied[k], applied[k - 1] if k else np.full(N, 0.5))
+    stopped = (status[1:] & LOOP_STOPPED) != 0
+    assert not stopped[:first].any() and stopped[first:].all()
+    np.testing.assert_array_equal(applied[first:], np.full((len(applied) - first, N), 0.5))
+    # the robot's own number: 20 in a row (the drops' draws are the seed's: reproducible)
+    _, _, _, s2 = drive(LoopSpec(drop_rate=0.99), COMMANDS, seed=1)
+    drops = (s2[1:] & COMMAND_DROPPED) != 0
+    runs = np.convolve(drops.astype(int), np.ones(20, int), "valid")
+    assert (runs == 20).any() and ((s2[1:] & LOOP_STOPPED) != 0)[np.argmax(runs == 20) + 19:].all()
+    assert np.array_equal(s2, drive(LoopSpec(drop_rate=0.99), COMMANDS, seed=1)[3])
+
+
+def test_loop_specs_refuse_what_a_robot_cannot_mean():
+    for bad, match in [(dict(actuation_delay=-1), "--actuation-delay"), (dict(actuation_delay=1.5), "--actuation-delay"),
+                       (dict(force_filter_hz=float("nan")), "--force-filter-hz"),
+                       (dict(torque_rate_limit=0.0), "--torque-rate-limit"), (dict(drop_rate=1.0), "--drop-rate"),
+                       (dict(torque_limit=-1.0), "--torque-limit"), (dict(force_filter_order=3), "force_filter_order")]:
+        with pytest.raises(ValidationError, match=match):
+            LoopSpec(**bad)
+    with pytest.raises(ValidationError, match="--loop"):
+        loop_preset("kuka")
+    assert loop_preset("franka", 7) == FRANKA and loop_preset("franka", 6).torque_limit == (87.0,) * 3 + (12.0,) * 3
+    assert hash(FRANKA) == hash(loop_preset("franka")) and LoopSpec().is_ideal and not FRANKA.is_ideal
+
+
+# -- the controller told its loop ---------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def sim():
+    return fj.paper_scenario("simulation")
+
+
+def _run_delayed(sc, d, told, steps):
+    cfg = fj.CONTROLLERS["fcscc_ndob"].replace(barrier="robust", singular_damping=0.05,
+                                               actuation_delay=d if told else 0)
+    run = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)
+    return run(sc.robot, sc.params["fcscc_ndob"], sc.interval_belief(100.0, 2000.0), sc.plant, sc.reference,
+               sc.q0, sc.qd0, config=cfg, steps=steps, loop=LoopSpec(actuation_delay=d))
+
+
+@pytest.mark.parametrize("d", [1, pytest.param(2, marks=pytest.mark.extended),
+                               pytest.param(3, marks=pytest.mark.extended)])
+def test_the_ndob_told_its_actuation_delay_stays_stable_in_free_space_and_in_contact(sim, d):
+    """NDOB-FCSCC with the torque acting ``d`` samples late, the robust barrier told [100, 2000] N/m (the
+    paper's simulation surface inside), the ideal loop otherwise: told the delay, its observer compares the
+    model with the torque that acts, and the run is finite, holds F_max and settles pressing (the paper's
+    simulation: free space first, contact after). Not told (d = 1), it diverges, as it did before the
+    controller kept its commands. d = 2 and 3 (40 s each here) are in the extended run."""
+    steps = 1200
+    tr = _run_delayed(sim, d, True, steps)
+    f = np.asarray(tr.force_normal)
+    bits = int(np.bitwise_or.reduce(np.asarray(tr.status)))
+    assert not bits & NONFINITE and np.all(np.isfinite(np.asarray(tr.gamma)))
+    t_contact = int(np.argmax(f > 0.1))
+    assert 100 < t_contact < steps - 300, "free space, then contact"
+    F_max = float(sim.params["fcscc_ndob"].barrier.force_max)
+    assert f.max() <= 1.005 * F_max
+    assert np.ptp(f[-100:]) < 0.05 and f[-1] > 0.5 * F_max   # settled, pressing
+
+
+@pytest.mark.extended
+def test_the_ndob_not_told_its_delay_diverges(sim):
+    bad = _run_delayed(sim, 1, False, 1200)
+    assert int(np.bitwise_or.reduce(np.asarray(bad.status))) & NONFINITE or not np.all(
+        np.isfinite(np.asarray(bad.force_normal)))
