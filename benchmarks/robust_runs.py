@@ -1,14 +1,16 @@
 """The robust barrier's Monte Carlo tables, run and rendered from their results files.
 
-    python -m benchmarks.robust_runs run [--n 1000] [--only NAME,...] [--out DIR]    # minutes to an hour
-    python -m benchmarks.robust_runs render                                          # the tables, from JSON
+    python -m benchmarks.robust_runs run [--n 1000] [--n-loop 256] [--only NAME,...] [--out DIR]   # an hour
+    python -m benchmarks.robust_runs render [--group inside|outside|loop]           # the tables, from JSON
 
 ``run`` calls ``fccbf-jax montecarlo`` once per configuration below (sensor and NDOB), into
 ``DIR/<name>_<controller>/`` (default ``fccbf-out/robust``), and keeps a compact summary of each in
 ``benchmarks/results/robust/<name>_<controller>.json`` (the columns' statistics, the spec, how the world
 broke the statement, the engine, the machine, the date and the commit; for the configurations outside the
 stated interval also each run's stiffness, peak and flag). ``render`` prints the markdown tables that
-``docs/robust_barrier.md`` holds, from those files only, so a figure there cannot drift from its run.
+``docs/robust_barrier.md`` (groups ``inside`` and ``outside``) and ``docs/real_loop.md`` (group ``loop``: the
+robot's loop, run with the ``jax.vmap`` engine on ``--n-loop`` surfaces) hold, from those files only, so a
+figure there cannot drift from its run.
 """
 
 from __future__ import annotations
@@ -16,7 +18,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import platform
 import subprocess
 import sys
 import time
@@ -25,7 +26,8 @@ from pathlib import Path
 RESULTS = Path(__file__).parent / "results" / "robust"
 
 COMMON = ["--model-stiffness", "450", "--noise", "0.1", "--barrier", "robust"]
-#: name -> (what the table says, the montecarlo options beyond COMMON, inside the statement?)
+#: name -> (what the table says, the montecarlo options beyond COMMON, group: inside the statement (True),
+#: outside it (False), or "loop" (inside it, behind a robot's loop: docs/real_loop.md))
 CONFIGS = {
     # inside the statement (the issue-9 tables): nothing may get worse
     "vi_k100-2000": ("sec. VI, K 100-2000 N/m", ["--scenario", "experiment"], True),
@@ -62,6 +64,21 @@ CONFIGS = {
                                                                "--slope", "5", "--exact-baseline"], False),
     "v_slide": ("sec. V, sliding at 5 cm/s up a 5 deg slope", ["--scenario", "simulation", "--slide-speed", "0.05",
                                                              "--slope", "5", "--exact-baseline"], False),
+    # the robot's loop (issue 28), inside the statement
+    "vi_force_delay5": ("sec. VI, force read 5 samples late, told", ["--scenario", "experiment", "--force-delay", "5"],
+                        "loop"),
+    "vi_force_delay5_untold": ("sec. VI, force read 5 samples late, NOT told",
+                               ["--scenario", "experiment", "--force-delay", "5", "--untold-delay"], "loop"),
+    "v_force_delay5": ("sec. V, force read 5 samples late, told", ["--scenario", "simulation", "--force-delay", "5"],
+                       "loop"),
+    "vi_franka": ("sec. VI, --loop franka, told", ["--scenario", "experiment", "--loop", "franka"], "loop"),
+    "v_franka": ("sec. V, --loop franka, told", ["--scenario", "simulation", "--loop", "franka"], "loop"),
+    "vi_franka_fd5": ("sec. VI, --loop franka --force-delay 5, told",
+                      ["--scenario", "experiment", "--loop", "franka", "--force-delay", "5"], "loop"),
+    "vi_franka_md2": ("sec. VI, --loop franka --measurement-delay 2 (the joint-state delay not told)",
+                      ["--scenario", "experiment", "--loop", "franka", "--measurement-delay", "2"], "loop"),
+    "v_act_delay1_untold": ("sec. V, actuation delay 1 sample, NOT told",
+                            ["--scenario", "simulation", "--actuation-delay", "1", "--untold-delay"], "loop"),
 }
 CONTROLLERS = ("fcscc", "fcscc_ndob")
 
@@ -86,9 +103,10 @@ def run(args) -> int:
     RESULTS.mkdir(parents=True, exist_ok=True)
     for name in names:
         label, extra, inside = CONFIGS[name]
+        n = args.n_loop if inside == "loop" else args.n
         for ctrl in CONTROLLERS:
             out = Path(args.out) / f"{name}_{ctrl}"
-            argv = ["montecarlo", *COMMON, *extra, "--controller", ctrl, "--n", str(args.n), "--out", str(out),
+            argv = ["montecarlo", *COMMON, *extra, "--controller", ctrl, "--n", str(n), "--out", str(out),
                     "--force"]
             print(f"== {name} {ctrl}: fccbf-jax {' '.join(argv[1:])}", flush=True)
             t0 = time.perf_counter()
@@ -102,8 +120,9 @@ def run(args) -> int:
                        "command": "fccbf-jax " + " ".join(argv[1:-3]), "n": doc["n"], "stats": doc["stats"],
                        "spec": doc["spec"], "statement_breaks": doc["statement_breaks"], "engine": doc["engine"],
                        "force_max_N": doc["force_max_N"], "exact": doc["exact"], "wall_s": wall,
+                       "loop": doc.get("loop"),
                        "machine": machine_info(), "date": datetime.date.today().isoformat(), "commit": _commit()}
-            if not inside:
+            if inside is False:
                 robust = doc["per_run"]["robust"]
                 summary["per_run"] = {"plant_stiffness": robust["plant_stiffness"],
                                       "peak_force": robust["peak_force"], "flagged": robust["flagged"]}
@@ -126,14 +145,19 @@ def render(args) -> int:
     docs = {(d["name"], d["controller"]): d for d in (json.loads(f.read_text()) for f in files)}
     for ctrl, title in (("fcscc", "Force sensor (FCSCC, sec. VI gains a = 300, b = 35; sec. V the same poles)"),
                         ("fcscc_ndob", "Sensorless (NDOB-FCSCC, the paper's gains of each section)")):
-        for inside in (True, False):
+        for inside in (True, False, "loop"):
+            group = {True: "inside", False: "outside", "loop": "loop"}[inside]
+            if args.group and group != args.group:
+                continue
             rows = [docs[(n, ctrl)] for n in CONFIGS if (n, ctrl) in docs and CONFIGS[n][2] == inside]
             if not rows:
                 continue
-            print(f"\n{title}, {'inside' if inside else 'outside'} the statement:\n")
+            where = {True: "inside the statement", False: "outside the statement",
+                     "loop": "behind a robot's loop, inside the statement"}[inside]
+            print(f"\n{title}, {where}:\n")
             print("| conditions | column | divergent | flagged | peak max / F_max | P(peak > 1.02 F_max) (95 % upper) "
-                  "| tracking IAE mean (N s) | 2 % settling median (s) |")
-            print("|---|---|---|---|---|---|---|---|")
+                  "| tracking IAE mean (N s) | 2 % settling median (s) |" + (" clipped | stopped |" if inside == "loop" else ""))
+            print("|---|---|---|---|---|---|---|---|" + ("---|---|" if inside == "loop" else ""))
             for d in rows:
                 for i, (col, st) in enumerate(d["stats"].items()):
                     told = " (**told the true K**)" if d["exact"].get(col) else ""
@@ -141,12 +165,17 @@ def render(args) -> int:
                     print(f"| {d['label'] if i == 0 else ''} | {col}{told} | {st['divergent']} | "
                           f"{_fmt(st.get('flagged'), '{:d}')} | {_fmt(None if peak is None else peak / d['force_max_N'], '{:.4f}')} | "
                           f"{_fmt(st.get('p_exceed_1.02fmax'), '{:.3f}')} ({_fmt(st.get('upper95_1.02fmax'), '{:.1e}')}) | "
-                          f"{_fmt(st.get('tracking_iae_mean_Ns'), '{:.3f}')} | {_fmt(st.get('settling_median_s'), '{:.3f}')} |")
-    first = next(iter(docs.values()))
+                          f"{_fmt(st.get('tracking_iae_mean_Ns'), '{:.3f}')} | {_fmt(st.get('settling_median_s'), '{:.3f}')} |"
+                          + (f" {_fmt(st.get('clipped'), '{:d}')} | {_fmt(st.get('stopped'), '{:d}')} |"
+                             if inside == "loop" else ""))
+    shown = [d for d in docs.values() if not args.group or args.group == {True: "inside", False: "outside",
+                                                                           "loop": "loop"}[CONFIGS[d["name"]][2]]]
+    first = shown[0]
     m = first["machine"]
-    print(f"\n{first['n']} held-out surfaces a row; {m['cpu']}, {m['cores']} cores, jax {m['jax']}, engine "
-          f"{first['engine']['name']}; commits {sorted({d['commit'] for d in docs.values()})}, dates "
-          f"{sorted({d['date'] for d in docs.values()})}; results in benchmarks/results/robust/.")
+    print(f"\n{sorted({d['n'] for d in shown})} held-out surfaces a row; {m['cpu']}, {m['cores']} cores, jax "
+          f"{m['jax']}, engines {sorted({d['engine']['name'] for d in shown})}; commits "
+          f"{sorted({d['commit'] for d in shown})}, dates {sorted({d['date'] for d in shown})}; results in "
+          "benchmarks/results/robust/.")
     return 0
 
 
@@ -156,9 +185,11 @@ def main(argv=None) -> int:
     sub = ap.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run")
     r.add_argument("--n", type=int, default=1000)
+    r.add_argument("--n-loop", type=int, default=256, help="surfaces of the robot-loop rows (the vmap engine)")
     r.add_argument("--only", default="")
     r.add_argument("--out", default="fccbf-out/robust")
-    sub.add_parser("render")
+    rd = sub.add_parser("render")
+    rd.add_argument("--group", choices=("inside", "outside", "loop"), default=None)
     args = ap.parse_args(argv)
     return run(args) if args.cmd == "run" else render(args)
 

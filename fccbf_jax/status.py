@@ -63,10 +63,9 @@ What the controller does when a bit is set:
     normal the controller was told should be revisited.
 
 ``DELAY_UNTOLERATED``
-    the actuation delay the controller is told (``ControllerConfig.actuation_delay``)
-    makes the impedance law's or the barrier's sampled loop unstable at these
-    gains (the spectral radius of the delayed loop's linearisation is >= 1;
-    ``docs/real_loop.md``): lower the gains or the delay.
+    reserved for a check that the gains can take the actuation delay the
+    controller is told (``ControllerConfig.actuation_delay``); not computed
+    yet, never set (``docs/real_loop.md``).
 
 The loop's bits (a :class:`~fccbf_jax.sim.loop.RobotLoop` plant reports them,
 from the sample after): ``TORQUE_CLIPPED`` (the robot clipped the command to

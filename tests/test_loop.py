@@ -105,6 +105,20 @@ def test_the_force_and_velocity_filters_give_the_first_order_step_response(hz):
     np.testing.assert_allclose(force2[:, 2], expect2, atol=1e-12)
 
 
+def test_the_command_filter_is_libfrankas_low_pass_before_the_delay():
+    """libfranka's ``lowpassFilter``: ``y = g x + (1 - g) y_last``, ``g = dt / (dt + 1 / (2 pi f_c))``, from
+    the hold torque; with one sample of delay the robot executes the filtered command one sample later."""
+    g = DT / (DT + 1.0 / (2 * np.pi * 100.0))
+    y, expect = np.full(N, 0.5), []
+    for tau in COMMANDS:
+        y = g * tau + (1 - g) * y
+        expect.append(y)
+    applied, *_ = drive(LoopSpec(command_filter_hz=100.0), COMMANDS)
+    np.testing.assert_allclose(applied, np.array(expect), rtol=0, atol=1e-12)
+    late, *_ = drive(LoopSpec(command_filter_hz=100.0, actuation_delay=1), COMMANDS)
+    np.testing.assert_allclose(late[1:], np.array(expect)[:-1], rtol=0, atol=1e-12)
+
+
 def test_a_force_delay_and_a_quantum():
     _, _, force, _ = drive(LoopSpec(force_delay=3), COMMANDS)
     np.testing.assert_array_equal(force[:, 2], (np.arange(40) >= 8).astype(float))
@@ -209,3 +223,74 @@ def test_the_ndob_not_told_its_delay_diverges(sim):
     bad = _run_delayed(sim, 1, False, 1200)
     assert int(np.bitwise_or.reduce(np.asarray(bad.status))) & NONFINITE or not np.all(
         np.isfinite(np.asarray(bad.force_normal)))
+
+
+# -- the robust barrier told its sensor's delay and filter ------------------------------------------------
+
+@pytest.mark.parametrize("delay,order", [(0, 1), (3, 0), (2, 1), (4, 2)])
+def test_the_sensor_lag_bound_is_never_below_the_true_lag(delay, order):
+    """``sensor_lag_update`` against the delayed, filtered reading of random springs (stiffness up to the
+    bound, anywhere along random tool paths): the bound is at least the force minus the reading at every
+    sample, and not loose by more than the path's largest advance could explain."""
+    from fccbf_jax.control.robust import sensor_lag_init, sensor_lag_update
+
+    rng = np.random.default_rng(10 * delay + order)
+    k_hi, a = 2000.0, float(np.exp(-2 * np.pi * 100.0 * DT))
+    sc = fj.paper_scenario("experiment")
+    belief = sc.interval_belief(100.0, k_hi)
+    n = np.asarray(belief.normal)
+    step = jax.jit(lambda ts, lag: sensor_lag_update(belief, ts, lag, k_hi, delay, a, order))
+    for trial in range(4):
+        depth = np.cumsum(rng.normal(0.0, 2e-4, 400)) + np.linspace(-0.01, 0.02, 400)
+        k, surface = rng.uniform(100.0, k_hi), rng.uniform(-0.005, 0.01)
+        force = k * np.maximum(depth - surface, 0.0)
+        x = np.concatenate([np.zeros(delay), force])[:400]          # the delayed force
+        y = np.zeros((max(order, 1), 400))
+        for i in range(400):
+            inp = x[i]
+            for j in range(order):
+                y[j, i] = a * (y[j, i - 1] if i else 0.0) + (1 - a) * inp
+                inp = y[j, i]
+        reading = y[order - 1] if order else x
+        pos = np.asarray(belief.origin)[None, :] + depth[:, None] * n[None, :]
+        lag = sensor_lag_init(jnp.asarray(pos[0]), delay, order)
+        bounds = []
+        for i in range(400):
+            ts = TaskState(pose=jnp.concatenate([jnp.asarray(pos[i]), jnp.zeros(3)]), velocity=jnp.zeros(6),
+                           jacobian=jnp.eye(6), jdot_qd=jnp.zeros(6), mass=jnp.eye(6), bias=jnp.zeros(6),
+                           qd=jnp.zeros(6))
+            e, lag = step(ts, lag)
+            bounds.append(float(e))
+        bounds = np.array(bounds)
+        gap = force - reading
+        assert np.all(bounds >= gap - 1e-9), (trial, float(np.min(bounds - gap)))
+        assert gap.max() > 0.1 * bounds.max()          # the bound is exercised, not vacuous
+
+
+@pytest.mark.slow
+def test_the_real_time_step_keeps_its_commands_and_sensor_lag_like_the_rollout():
+    """The compiled real-time step, told one sample of actuation delay and a force read 2 samples late
+    through a 100 Hz filter (robust barrier, sensor), fed the rollout's measurements behind that loop,
+    returns the rollout's torques (to rounding: the two programs are fused differently, a few 1e-15 N m in
+    a sample here): its state carries the commands and the lag bound's history."""
+    from fccbf_jax.deploy.realtime import RealtimeController
+
+    sc = fj.paper_scenario("experiment")
+    loop = LoopSpec(actuation_delay=1, force_delay=2, force_filter_hz=100.0)
+    cfg = fj.CONTROLLERS["fcscc"].replace(barrier="robust", singular_damping=0.05, actuation_delay=1,
+                                          force_delay=2, force_filter_hz=100.0)
+    belief = sc.interval_belief(100.0, 2000.0)
+    p = sc.params["fcscc"]
+    steps = 600
+    tr = jax.jit(lambda: fj.rollout(sc.robot, p, belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg,
+                                    steps=steps, loop=loop))()
+    f = np.asarray(tr.force_normal)
+    assert f.max() > 1.0 and f.max() <= float(p.barrier.force_max) + 1e-6
+    ctrl = RealtimeController(p, belief, cfg, sc.reference, robot=sc.robot, dt=sc.dt)
+    assert ctrl.state_size == 3 * 6 + 18 + 6 + (3 * 3 + 1)
+    q, qd, fu = (np.asarray(x) for x in (tr.q, tr.qd, tr.force_used))
+    state, outs = ctrl.init(q[0], qd[0]), []
+    for k in range(steps):
+        out, state = ctrl(state, ctrl.measurement(q[k], qd[k], fu[k]))
+        outs.append(np.asarray(out[:6]))
+    np.testing.assert_allclose(np.array(outs), np.asarray(tr.gamma), rtol=1e-12, atol=1e-10)

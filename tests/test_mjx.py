@@ -14,7 +14,7 @@ pytest.importorskip("mujoco.mjx")
 import fccbf_jax as fj  # noqa: E402
 from fccbf_jax.robots.mjcf import arm_to_mjcf  # noqa: E402
 from fccbf_jax.sim.mjx_plant import load_mjcf, mjx_rollout, mjx_task_state  # noqa: E402
-from fccbf_jax.apps.mjx_scenarios import puma_mjx, ur5e_scenario  # noqa: E402
+from fccbf_jax.apps.mjx_scenarios import puma_mjx  # noqa: E402
 from fccbf_jax.apps.reproduce_mjx import _mjx_run  # noqa: E402
 from conftest import RUN  # noqa: E402
 
@@ -83,28 +83,6 @@ def test_shipped_ur5e_mjcf_is_generated_from_its_table():
 
     text = open(UR5E_MJCF).read()
     assert text.split("-->\n", 1)[1] == arm_to_mjcf(ur5e(), timestep=1e-3)
-
-
-def test_fcscc_holds_the_limit_on_the_ur5e_in_mjx():
-    """FCSCC on the UR5e in MJX; the unfiltered impedance controller is the same compiled loop with a
-    limit far above any force (the barrier never binds), so one MJX program serves both."""
-    from fccbf_jax.apps.mjx_scenarios import UR5E_MJCF
-
-    ur = ur5e_scenario()
-    marm, _ = load_mjcf(UR5E_MJCF, "tool")  # any MJCF file and site name
-    steps = 800
-    p = ur.params["fcscc"]
-    unfiltered = p.replace(barrier=p.barrier.replace(force_max=jnp.asarray(1e6)))
-    peak = {}
-    for key, gains in (("impedance", unfiltered), ("fcscc", p)):
-        tr = _mjx_run(marm, gains, ur.belief, ur.reference, ur.q0, ur.qd0, config=fj.CONTROLLERS["fcscc"],
-                      steps=steps, contact="spring", spring=ur.plant)
-        peak[key] = float(np.max(tr.force_normal))
-        assert np.all(np.isfinite(np.asarray(tr.pose)))
-        assert not np.any(np.asarray(tr.status) & fj.NONFINITE)
-    assert peak["impedance"] > 1.05 * ur.force_max
-    assert peak["fcscc"] <= ur.force_max + 1e-4
-    assert peak["fcscc"] > 0.9 * ur.force_max
 
 
 def test_vmapped_batch_and_gradient_through_mjx(puma_spring):

@@ -46,38 +46,58 @@ out["mc_rel"] = {k: rel(one["measures"]["ndob"][k], two["measures"]["ndob"][k]) 
 out["mc_peak"] = float(np.max(one["measures"]["ndob"]["peak_force"]))
 
 res = {}
-for d in (1, 2):
+for d in ((1, 2) if os.environ.get("FCCBF_SHARD_GRAD") else ()):
     pb = TuningProblem(scenario="simulation", controller="fcscc", horizon=200, batch_size=4, singular_damping=0.0,
                        noise_std=0.1, remat=False, devices=d)
     batch = pb.training_batch()
     (loss, aux), g = pb.value_and_grad(pb.initial_theta(), batch)
     res[d] = (float(loss), {k: np.asarray(v) for k, v in g.items()},
               len(batch.plant.stiffness.sharding.device_set))
-out["loss"] = [res[1][0], res[2][0]]
-out["grad_rel"] = max(float(np.max(np.abs(res[1][1][k] - res[2][1][k])) / max(float(np.max(np.abs(res[1][1][k]))), 1e-300))
-                      for k in res[1][1])
-out["batch_devices"] = [res[1][2], res[2][2]]
+if res:
+    out["loss"] = [res[1][0], res[2][0]]
+    out["grad_rel"] = max(float(np.max(np.abs(res[1][1][k] - res[2][1][k])) / max(float(np.max(np.abs(res[1][1][k]))), 1e-300))
+                          for k in res[1][1])
+    out["batch_devices"] = [res[1][2], res[2][2]]
 print("RESULT " + json.dumps(out))
 """
 
 
-def test_two_devices_give_one_devices_results():
+def _run_two_devices(gradient: bool) -> dict:
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    if gradient:
+        env["FCCBF_SHARD_GRAD"] = "1"
     proc = subprocess.run([sys.executable, "-c", SCRIPT], cwd=ROOT, env=env, capture_output=True, text=True,
                           timeout=1200)
     assert proc.returncode == 0, proc.stderr[-3000:]
     line = next(x for x in proc.stdout.splitlines() if x.startswith("RESULT "))
-    out = json.loads(line[len("RESULT "):])
+    return json.loads(line[len("RESULT "):])
+
+
+def _check_monte_carlo(out):
     assert out["mc_devices"] == [1, 2]
     # every run's measures: bit for bit or to 1e-12 (each device's program is compiled for its share
     # of the rows, and XLA may order a per-run sum differently for another batch size)
     assert max(out["mc_rel"].values()) <= 1e-12, out["mc_rel"]
     print("measures equal bit for bit:", sorted(k for k, v in out["mc_rel"].items() if v == 0.0))
-    print("largest relative differences:", out["mc_rel"], "gradient:", out["grad_rel"], "loss:", out["loss"])
+    print("largest relative differences:", out["mc_rel"])
     assert out["mc_peak"] > 20.0  # the runs pressed on the surface
+
+
+def test_two_devices_give_one_devices_monte_carlo():
+    _check_monte_carlo(_run_two_devices(gradient=False))
+
+
+@pytest.mark.extended
+def test_two_devices_give_one_devices_results():
+    """The Monte Carlo and the tuner's sharded loss and gradient (two more compiled gradients: about two
+    minutes on the 2-core CI machine, hence the extended run)."""
+    out = _run_two_devices(gradient=True)
+    _check_monte_carlo(out)
+    print("gradient:", out["grad_rel"], "loss:", out["loss"])
     assert out["batch_devices"] == [1, 2]
     # the loss is a mean over the batch: the reduction order may differ
     assert out["loss"][1] == pytest.approx(out["loss"][0], rel=1e-12, abs=0)
+
     assert out["grad_rel"] <= 1e-12, out
 
 

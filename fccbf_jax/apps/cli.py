@@ -134,13 +134,15 @@ def _json_safe(x):
     return x
 
 
-def spec_from_args(args):
+def spec_from_args(args, robot=None):
     """The :class:`~fccbf_jax.apps.montecarlo.MonteCarloSpec` of ``fccbf-jax montecarlo``'s options (one
     validation, errors naming the options)."""
     from .montecarlo import MonteCarloSpec
 
     belief = args.belief or ("mismatch" if args.mismatch > 0 else "fixed")
-    return MonteCarloSpec(
+    from .loop_options import loop_from_args
+
+    return MonteCarloSpec(loop=loop_from_args(args, robot),
         n=args.n, seed=args.seed, steps=args.steps, k_low=args.k_low, k_high=args.k_high, k_dist=args.k_dist,
         contact=args.contact, surface_offset_std=args.surface_offset_std, tilt_std=args.tilt_std, slope=args.slope,
         slide_speed=args.slide_speed, noise=args.noise, bias=args.bias, belief=belief,
@@ -166,7 +168,7 @@ def _cmd_montecarlo(args) -> int:
 
     try:
         _check_common(args)
-        spec = spec_from_args(args)
+        spec = spec_from_args(args, None)      # checked once here, again with the arm's joints below
         if args.chunk < 1:
             raise ValidationError(f"--chunk: accepted range is >= 1, got {args.chunk}")
         if args.devices is not None:
@@ -201,6 +203,7 @@ def _cmd_montecarlo(args) -> int:
                                       f"{'it' if len(given) == 1 else 'them'} (this run's barrier is {barrier}; add "
                                       "--barrier robust or drop the option)")
         scenario = paper_scenario(scenario_name, robot=_robot(args))
+        spec = spec_from_args(args, scenario.robot)
         key = "fcscc_ndob" if config.force_source == "observer" else "fcscc"
         paper_params = scenario.params[key]
         if params is None:
@@ -210,6 +213,9 @@ def _cmd_montecarlo(args) -> int:
         # a robust params file keeps its (tuned) margin unless --force-margin overrides it
         file_margin = doc is not None and config.barrier == "robust" and args.force_margin is None
         config = config.replace(barrier=barrier, singular_damping=args.singular_damping)
+        from .loop_options import told_config
+
+        config = told_config(config, spec.loop, args.untold_delay)
         if barrier == "robust" and not file_margin:
             params = params.replace(barrier=params.barrier.replace(force_margin=jnp.asarray(margin, params.barrier.a.dtype)))
         if barrier == "robust" and float(params.barrier.contact_force) == 0:   # a threshold from the stated noise
@@ -248,14 +254,18 @@ def _montecarlo_run(args, out, spec, scenario, config, params, paper_params, bar
         print(f"  the world breaks the statement: {line}")
     from .montecarlo import resolve_engine
 
-    engine, why = resolve_engine(args.engine)
+    engine, why = resolve_engine(args.engine, spec.loop)
+    if spec.loop is not None:
+        told = "not told" if args.untold_delay else "told"
+        print(f"  {spec.loop.describe()} (the controller is {told} its delays and filters)")
     print(f"engine: {engine} ({why})")
     res = monte_carlo(scenario, candidates, spec, chunk=args.chunk, devices=args.devices, engine=engine)
     table = format_table(res)
     print(table)
     keys = ("spec", "statement_breaks", "engine", "n", "seed", "steps", "reference", "reference_depth_m", "belief", "model_stiffness_N_per_m", "mismatch",
             "noise_std_N", "bias_N", "surface_offset_std_m", "belief_interval_N_per_m", "belief_surface_offset_m",
-            "contact_law", "law_exponent", "force_max_N", "distribution", "exact", "barrier", "stats", "devices")
+            "contact_law", "law_exponent", "force_max_N", "distribution", "exact", "barrier", "stats", "devices",
+            "loop")
     doc_out = {k: res[k] for k in keys}
     doc_out.update(params_file=str(args.params) if args.params else None, scenario=scenario.name,
                    robot=scenario.robot.name,
@@ -354,6 +364,9 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--singular-damping", type=float, default=0.05,
                     help="damped least squares near singularities, lambda_max (0 = exact J^-1; default: %(default)s)")
     mc.add_argument("--steps", type=int, default=None, help="horizon (default: the scenario's 3000)")
+    from .loop_options import add_loop_args
+
+    add_loop_args(mc)
     mc.add_argument("--engine", choices=("auto", "fused", "vmap"), default="auto",
                     help="fused: each chunk as one generated C loop (CPU, a C compiler; built once and cached); "
                          "vmap: jax.vmap of the XLA loop; auto (default): fused where it runs, with the reason "

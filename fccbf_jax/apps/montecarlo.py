@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -95,15 +95,18 @@ ENGINES = ("auto", "fused", "vmap")
 _CHUNK_FNS: dict = {}
 
 
-def resolve_engine(engine: str = "auto") -> tuple:
+def resolve_engine(engine: str = "auto", loop=None) -> tuple:
     """``(engine, reason)``: the engine a Monte Carlo runs with here, and why (``auto`` falls back to
-    ``vmap`` with the reason where the fused C loop cannot run)."""
+    ``vmap`` with the reason where the fused C loop cannot run: no compiler, a GPU, or a robot's loop
+    ``loop`` other than the ideal one)."""
     if engine not in ENGINES:
         raise ValidationError(f"--engine: accepted values are {ENGINES}, got {engine!r}")
     if engine == "vmap":
         return "vmap", "asked for (--engine vmap)"
     why = None
-    if jax.default_backend() != "cpu":
+    if loop is not None and not loop.is_ideal:
+        why = f"the fused C loop runs the ideal loop only; this run's robot loop is {loop.name!r}"
+    elif jax.default_backend() != "cpu":
         why = (f"the fused Monte Carlo is generated C for the CPU; JAX's backend here is {jax.default_backend()} "
                "(the CUDA kernel reduces only peak, last force and status: fccbf_jax.sim.fused.monte_carlo_summary)")
     else:
@@ -120,10 +123,10 @@ def resolve_engine(engine: str = "auto") -> tuple:
     return "vmap", f"fused not available: {why}"
 
 
-def _chunk_fn(robot, config, steps, n_traces, noisy, engine, dt):
+def _chunk_fn(robot, config, steps, n_traces, noisy, engine, dt, loop=None):
     """The jitted chunk evaluation of one robot model, controller and horizon (cached: one compile per
     configuration). The robot is closed over, so the fused loop sees it as the constant it is."""
-    key = (id(robot), config, steps, n_traces, noisy, engine, float(dt))
+    key = (id(robot), config, steps, n_traces, noisy, engine, float(dt), loop)
     hit = _CHUNK_FNS.get(key)
     if hit is not None and hit[0] is robot:
         return hit[1]
@@ -131,14 +134,14 @@ def _chunk_fn(robot, config, steps, n_traces, noisy, engine, dt):
 
     fields = tuple(dict.fromkeys(MEASURE_FIELDS + ("force_normal",)))
 
-    def chunk(params, batch, q0, qd0, runs, noise_key, noise_std, bias):
+    def chunk(params, batch, q0, qd0, runs, noise_key, noise_std, bias, loop_seeds):
         noise = None
         if noisy:
             dtype = q0.dtype
             white = jax.vmap(lambda i: jax.random.normal(jax.random.fold_in(noise_key, i), (steps, 3), dtype))(runs)
             noise = noise_std * white + bias[:, None, :]
         traj = batch_rollout(robot, params, batch, q0, qd0, config=config, steps=steps, force_noise=noise, dt=dt,
-                             fused=engine == "fused", fields=fields)
+                             fused=engine == "fused", fields=fields, loop=loop, loop_seeds=loop_seeds)
         meas = batch_measures(traj, batch, params.barrier.force_max, dt)
         return meas, traj.force_normal[:n_traces, ::TRACE_EVERY]
 
@@ -201,6 +204,7 @@ class MonteCarloSpec:
     law_exponent: float | None = None
     reference: str = "per_stiffness"
     reference_depth: float | None = None
+    loop: Any = None       # the robot's loop (fccbf_jax.sim.loop.LoopSpec; None: the ideal loop)
 
     def __post_init__(self):
         def number(flag, x, low=None, high=None, strict=False):
@@ -257,6 +261,14 @@ class MonteCarloSpec:
             raise ValidationError("--reference-depth: give it (m, > 0) exactly with --reference depth")
         if self.reference_depth is not None:
             number("--reference-depth (m)", self.reference_depth, 0.0, 1.0, strict=True)
+        from ..sim.loop import LoopSpec
+
+        if isinstance(self.loop, dict):
+            object.__setattr__(self, "loop", LoopSpec(**self.loop))
+        if self.loop is not None and not isinstance(self.loop, LoopSpec):
+            raise ValidationError(f"loop: expected a LoopSpec (fccbf_jax.sim.loop) or None, got {type(self.loop).__name__}")
+        if self.loop is not None and self.loop.is_ideal:
+            object.__setattr__(self, "loop", None)
 
     # -- resolved defaults --------------------------------------------------------------------------
     @property
@@ -424,7 +436,7 @@ def belief_mode(cond: Conditions) -> str:
 
 
 def evaluate(scenario, params, config, cond: Conditions, *, exact=False, steps=None, chunk=256, n_traces=24,
-             progress=None, mesh=None, engine="vmap"):
+             progress=None, mesh=None, engine="vmap", loop=None, loop_seed=0):
     """Measures of ``params`` on the draws ``cond``, in chunks of ``chunk``.
 
     ``exact``: give this candidate's controller the true stiffness and
@@ -432,7 +444,8 @@ def evaluate(scenario, params, config, cond: Conditions, *, exact=False, steps=N
     :func:`~fccbf_jax.sim.sharding.batch_mesh`; each chunk (rounded up to a
     multiple of its devices) is then split over them, with the same results.
     ``engine``: ``"vmap"`` or ``"fused"`` (:data:`ENGINES`; resolve ``"auto"`` with :func:`resolve_engine`
-    first). Returns ``(measures as dict of NumPy arrays, force traces (n_traces, steps // 10))``.
+    first). ``loop``: the robot's loop around every run (:class:`~fccbf_jax.sim.loop.LoopSpec`; the
+    ``vmap`` engine only), its dropped commands drawn from ``loop_seed`` and the run's index. Returns ``(measures as dict of NumPy arrays, force traces (n_traces, steps // 10))``.
     """
     from ..validation import check_controller_params, check_observer_stability
 
@@ -455,8 +468,9 @@ def evaluate(scenario, params, config, cond: Conditions, *, exact=False, steps=N
         if mesh is not None:
             batch, runs, bias = shard_batch((batch, runs, bias), mesh)
         t0 = time.perf_counter()
-        fn = _chunk_fn(scenario.robot, config, steps, n_traces, noisy, engine, scenario.dt)
-        m, tr = fn(params, batch, scenario.q0, scenario.qd0, runs, cond.noise_key, cond.noise_std, bias)
+        fn = _chunk_fn(scenario.robot, config, steps, n_traces, noisy, engine, scenario.dt, loop)
+        seeds = jnp.asarray(idx, jnp.int32) + jnp.int32(loop_seed % 2**30)   # each run's drops: its own draws
+        m, tr = fn(params, batch, scenario.q0, scenario.qd0, runs, cond.noise_key, cond.noise_std, bias, seeds)
         m = jax.tree_util.tree_map(lambda x: np.asarray(x)[: stop - start], jax.block_until_ready(m))
         out.append(m)
         if traces is None:
@@ -524,8 +538,9 @@ def statistics(meas: dict, force_max: float, alpha: float = 0.95, mask=None) -> 
     peak = meas["peak_force"][ok]
     over = peak - force_max
     res = {"runs": int(div.size), "divergent": int(div.sum())}
-    if "flagged" in meas:
-        res["flagged"] = int(np.asarray(meas["flagged"]).astype(bool).sum())
+    for key in ("flagged", "clipped", "stopped"):
+        if key in meas:
+            res[key] = int(np.asarray(meas[key]).astype(bool).sum())
     if peak.size:
         tail = np.sort(over)[int(np.floor(alpha * over.size)):]
         res.update({
@@ -562,15 +577,15 @@ def monte_carlo(scenario, candidates: dict, spec, *, chunk=256, progress=print, 
     *no* candidate diverged, so the figures compare like with like. ``engine``: :data:`ENGINES` (``auto``
     is resolved here; the result records the engine and why).
     """
-    engine, engine_reason = resolve_engine(engine)
-    if engine == "fused" and devices not in (None, 1) and len(jax.devices()) > 1:
-        raise ValidationError("--engine fused runs each chunk as one C loop on this host; --devices takes 1 with it")
     if not isinstance(spec, MonteCarloSpec):
         if "law_exponent" in draws and draws["law_exponent"] == 1.0 and draws.get("law", "spring") == "spring":
             draws = dict(draws, law_exponent=None)
         spec = spec_from_draws(spec, **draws)
     elif draws:
         raise ValidationError(f"monte_carlo: a MonteCarloSpec takes no other keywords, got {sorted(draws)}")
+    engine, engine_reason = resolve_engine(engine, spec.loop)
+    if engine == "fused" and devices not in (None, 1) and len(jax.devices()) > 1:
+        raise ValidationError("--engine fused runs each chunk as one C loop on this host; --devices takes 1 with it")
     n, seed, distribution = spec.n, spec.seed, spec.distribution
     steps = int(spec.steps or scenario.steps)
     cond = draw_conditions(spec, dtype=scenario.q0.dtype)
@@ -583,7 +598,8 @@ def monte_carlo(scenario, candidates: dict, spec, *, chunk=256, progress=print, 
         if progress:
             progress(f"[{name}] {n} rollouts of {steps} steps")
         per[name], traces[name] = evaluate(scenario, params, config, cond, exact=exact_of[name], steps=steps,
-                                           chunk=chunk, progress=progress, mesh=mesh, engine=engine)
+                                           chunk=chunk, progress=progress, mesh=mesh, engine=engine,
+                                           loop=spec.loop, loop_seed=spec.seed)
     common = np.logical_and.reduce([~m["diverged"].astype(bool) for m in per.values()])
     f_max = float(next(iter(candidates.values()))[0].barrier.force_max)
     stats = {name: statistics(m, f_max, mask=common) for name, m in per.items()}
@@ -600,6 +616,7 @@ def monte_carlo(scenario, candidates: dict, spec, *, chunk=256, progress=print, 
         "contact_law": cond.law, "law_exponent": cond.law_exponent, "force_max_N": f_max,
         "distribution": distribution.to_dict(), "exact": exact_of,
         "barrier": {name: c.barrier for name, c in configs.items()},
+        "loop": None if spec.loop is None else spec.loop.to_dict(),
         "stats": stats, "measures": per, "traces": traces, "dt": float(scenario.dt),
         "devices": 1 if mesh is None else int(mesh.devices.size),
     }
@@ -607,8 +624,11 @@ def monte_carlo(scenario, candidates: dict, spec, *, chunk=256, progress=print, 
 
 def format_table(result: dict) -> str:
     names = list(result["stats"])
-    rows = [("divergent runs", "divergent", "{:d}"), ("runs flagged BELIEF_VIOLATED", "flagged", "{:d}"),
-            ("peak force mean (N)", "peak_mean_N", "{:.4f}"),
+    rows = [("divergent runs", "divergent", "{:d}"), ("runs flagged BELIEF_VIOLATED", "flagged", "{:d}")]
+    if result.get("loop"):
+        rows += [("runs with a command clipped (TORQUE_CLIPPED)", "clipped", "{:d}"),
+                 ("runs the robot stopped (LOOP_STOPPED)", "stopped", "{:d}")]
+    rows += [("peak force mean (N)", "peak_mean_N", "{:.4f}"),
             ("peak force p95 (N)", "peak_p95_N", "{:.4f}"), ("peak force max (N)", "peak_max_N", "{:.4f}"),
             ("runs above F_max", "runs_above_fmax", "{:d}"),
             ("P(peak > F_max), 95 % upper bound", "upper95_fmax", "{:.2e}"),
@@ -650,6 +670,10 @@ def describe_conditions(result: dict) -> str:
             f"bias up to {result.get('bias_N', 0.0):g} N, reference {ref}, F_max {result['force_max_N']:g} N. "
             f"Controllers told: {told}; the robust barrier only the interval [{lo:g}, {hi:g}] N/m and a surface "
             f"offset bound of {1000 * result.get('belief_surface_offset_m', 0.0):g} mm.")
+    if result.get("loop"):
+        from ..sim.loop import LoopSpec
+
+        text += f" The robot's loop: {LoopSpec(**result['loop']).describe()}."
     breaks = result.get("statement_breaks") or []
     if breaks:
         text += (" THE WORLD BROKE THE STATEMENT the robust barrier was given: " + "; ".join(breaks) + ".")

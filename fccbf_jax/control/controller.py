@@ -72,7 +72,16 @@ from .ndob import (
     observer_init,
     observer_update,
 )
-from .robust import CONTACT_VIOLATED, contact_init, observer_normal_force, robust_constraint
+from .robust import (
+    CONTACT_VIOLATED,
+    adapted_stiffness_high,
+    contact_init,
+    observer_normal_force,
+    robust_constraint,
+    sensor_lag_init,
+    sensor_lag_size,
+    sensor_lag_update,
+)
 from .task import TaskState
 
 __all__ = [
@@ -116,11 +125,12 @@ class ControllerConfig(Struct):
     What the controller is told about its loop (``docs/real_loop.md``):
     ``actuation_delay`` (samples): a command acts that many samples after it
     is computed; the observer then compares the model with the torque that
-    acts (the controller keeps its last commands), and the ``DELAY_UNTOLERATED``
-    bit says when the gains cannot take the delay. ``force_delay`` (samples)
+    acts (the controller keeps its last commands). ``force_delay`` (samples)
     and ``force_filter_hz`` / ``force_filter_order`` (the sensor's low-pass):
-    the robust barrier bounds what the force can have grown since the reading
-    it gets.
+    the robust barrier with a sensor bounds what the force can have grown
+    above the late, filtered reading it gets
+    (:func:`fccbf_jax.control.robust.sensor_lag_update`); the paper's barrier
+    and the NDOB do not use them.
     """
 
     safety_filter: bool = True
@@ -188,10 +198,27 @@ class ControllerParams(Struct):
 
 
 
+def sensor_lag_used(config: "ControllerConfig") -> bool:
+    """Whether the robust barrier bounds a stated sensor delay or filter (:func:`lag_size`)."""
+    return (config.barrier == "robust" and config.force_source == "sensor"
+            and (config.force_delay > 0 or config.force_filter_hz > 0))
+
+
+def lag_size(config: "ControllerConfig") -> int:
+    """The length of :attr:`ControllerState.lag_bound`: 2, and with a stated sensor delay or filter
+    (robust barrier) the state of :func:`fccbf_jax.control.robust.sensor_lag_update` after them."""
+    if not sensor_lag_used(config):
+        return 2
+    order = config.force_filter_order if config.force_filter_hz > 0 else 0
+    return 2 + sensor_lag_size(config.force_delay, order)
+
+
 class ControllerState(NamedTuple):
     """``observer``: the NDOB's state; ``lag_bound``: ``(2,)``, the robust
     barrier's bounds on the NDOB's lag, grown with ``K_hi`` and with the
-    stiffness bound (N; 0 with a sensor or the paper's barrier).
+    stiffness bound (N; 0 with a sensor or the paper's barrier); with a sensor
+    whose delay or filter the controller is told (robust barrier), the bound
+    of that lag in the second entry and its state after (:func:`lag_size`).
     ``last_force`` ``(3,)`` and ``last_tau`` ``(n,)``: the last finite
     measured force and returned torque, what a non-finite sample falls back to
     (:mod:`fccbf_jax.status`). ``contact``: ``(13,)``, the robust barrier's
@@ -292,7 +319,10 @@ def controller_init(params: ControllerParams, config: ControllerConfig, ts: Task
     dtype = ts.pose.dtype
     bias = jnp.asarray(ts.bias, dtype)
     return ControllerState(observer=observer_init(params.observer, ts.qd),
-                           lag_bound=jnp.zeros(2, dtype),
+                           lag_bound=(jnp.concatenate([jnp.zeros(2, dtype), sensor_lag_init(
+                               jnp.asarray(ts.pose[:3], dtype), config.force_delay,
+                               config.force_filter_order if config.force_filter_hz > 0 else 0)])
+                               if sensor_lag_used(config) else jnp.zeros(2, dtype)),
                            last_force=jnp.zeros(3, dtype),
                            last_tau=jnp.where(jnp.all(jnp.isfinite(bias)), bias, 0.0),
                            contact=contact_init(dtype),
@@ -412,6 +442,12 @@ def controller_step(
             force_normal, lag_bound, force_late, force_vec = observer_normal_force(
                 params.barrier, belief, ts, tau_ext, force_normal, lag_bound, params.observer.gain, jac_solve,
                 jac_solve_t, mass_solve, dt, contact, state.last_tau_ext)
+        elif sensor_lag_used(config):   # the reading is late and filtered: bound what the force can be above it
+            order = config.force_filter_order if config.force_filter_hz > 0 else 0
+            alpha = jnp.exp(-2.0 * jnp.pi * config.force_filter_hz * dt) if order else 0.0
+            e, rest = sensor_lag_update(belief, ts, lag_bound[2:], adapted_stiffness_high(belief, contact),
+                                        config.force_delay, alpha, order)
+            lag_bound = jnp.concatenate([jnp.stack([e, e]), rest])
         hs, k_bar, contact, contact_n = robust_constraint(params.barrier, belief, ts, force_normal, lag_bound[1],
                                                           tau_ext, mass_solve, contact, dt, force_late, force_vec)
     else:
@@ -455,6 +491,7 @@ def controller_step(
                                                     (new_obs, lag_bound), (state.observer, state.lag_bound))
     else:  # the observer is not used: do not integrate it (its gain may not suit this dt)
         new_obs = state.observer
+        lag_bound = jnp.where(ts_ok, lag_bound, state.lag_bound)
     out = ControlOutput(
         tau=tau,
         tau_nominal=tau_nominal,

@@ -55,6 +55,7 @@ from .fccbf import BarrierParams, HalfSpace, normal_acceleration_halfspace
 from .task import TaskState
 
 __all__ = ["fast_root", "stiffness_bound", "robust_constraint", "lag_bound_update", "lag_bounds_update",
+           "sensor_lag_size", "sensor_lag_init", "sensor_lag_update",
            "observer_normal_force", "default_force_margin", "default_contact_force", "contact_threshold", "contact_init", "contact_update",
            "CONTACT_FIELDS", "contact_normal"]
 
@@ -268,6 +269,61 @@ def robust_constraint(
     beta = beta + far * (jnp.minimum(beta, -brake) - beta)
     g, offset = normal_acceleration_halfspace(n, ts, tau_ext, mass_solve, beta)
     return HalfSpace(normal=g, offset=offset, h=h, h_dot=-k_bar * v), k_bar, contact, n
+
+
+def sensor_lag_size(delay: int, filter_order: int) -> int:
+    """The entries of :func:`sensor_lag_update`'s state: ``3 (delay + 1)`` past tool positions and one
+    error bound per filter section (``filter_order``, 0 without a filter)."""
+    return 3 * (int(delay) + 1) + int(filter_order)
+
+
+def sensor_lag_init(position, delay: int, filter_order: int):
+    """:func:`sensor_lag_update`'s state at the start: the tool at ``position`` ``(3,)`` all along, the filter
+    settled."""
+    hist = jnp.broadcast_to(position, (int(delay) + 1, 3)).reshape(-1)
+    return jnp.concatenate([hist, jnp.zeros(int(filter_order), position.dtype)])
+
+
+def sensor_lag_update(belief: EnvironmentBelief, ts: TaskState, lag, k_high, delay: int, alpha, filter_order: int):
+    """``(E, lag')``: a bound on how far the true normal force can be above the reading the controller gets,
+    when the sensor's reading is ``delay`` samples old and then low-passed (``filter_order`` first-order
+    sections of pole ``alpha``, 0: none), and the new state (positions, oldest first, then the sections'
+    bounds).
+
+    For a spring of stiffness at most ``K`` (``k_high``, the adapted bound), the force can grow between two
+    samples by at most ``K`` times the tool's advance along the normal, ``F_i - F_j <= K (d_i - d_j)+``
+    whatever the surface's position (the law's positive part is 1-Lipschitz and monotone), so
+
+    * the delay: ``F_k - F_{k-D} <= K (d_k - d_{k-D})+``, from the positions of the last ``D + 1`` samples;
+    * one section ``y_k = a y_{k-1} + (1 - a) x_k`` of the delayed force ``x_k = F_{k-D}``: its error
+      ``e = x - y`` obeys ``e_k = a (e_{k-1} + dx_k)``, so ``E1_k = a (E1_{k-1} + K (d_{k-D} - d_{k-D-1})+)``
+      bounds it from above (``E1_0 = e_0 = 0``: the filter settled at the start);
+    * a second section ``y2`` of ``y1``: ``g = y1 - y2`` obeys ``g_k = a (g_{k-1} + dy1_k)`` with
+      ``dy1_k = (1 - a)(e1_{k-1} + dx_k)``, so ``G_k = a (G_{k-1} + (1 - a)(E1_{k-1} + K dd+))``.
+
+    ``E`` is their sum. The stiffness bound is the linear law's: with ``p_max > 1`` it is the secant of the
+    stated range (``K_hi``), as the NDOB's lag bound is. The tool's advance is read along the believed normal.
+    """
+    n = belief.normal
+    d = int(delay)
+    hist = lag[:3 * (d + 1)].reshape(d + 1, 3)       # positions at k-D-1 .. k-1
+    p = ts.pose[:3]
+    window = jnp.concatenate([hist, p[None]])          # k-D-1 .. k
+    depth = window @ n
+    e_delay = k_high * jnp.maximum(depth[-1] - depth[1], 0.0) if d > 0 else jnp.zeros((), p.dtype)
+    dx = k_high * jnp.maximum(depth[1] - depth[0], 0.0)      # the delayed force's last increment bound
+    sections = lag[3 * (d + 1):]
+    new_sections, total = [], e_delay
+    if filter_order >= 1:
+        e1 = alpha * (sections[0] + dx)
+        new_sections.append(e1)
+        total = total + e1
+        if filter_order == 2:
+            g = alpha * (sections[1] + (1.0 - alpha) * (sections[0] + dx))
+            new_sections.append(g)
+            total = total + g
+    new_lag = jnp.concatenate([window[1:].reshape(-1), jnp.stack(new_sections) if new_sections else sections])
+    return total, new_lag
 
 
 def lag_bound_update(lag_bound, bandwidth, k_high, v, contact_possible, dt):

@@ -8,11 +8,12 @@ time for fixed shapes and dtypes, and calls it with four flat arrays:
 * ``gains`` ``(G,)``: every number of the parameters and the belief (and the
   reference's orientation frame), flattened; new gains without recompiling
   (:meth:`RealtimeController.set_gains`);
-* ``state`` ``(3n + 18 + d n,)``: the controller's state (observer ``z``, the
-  lag bounds, the last finite force and torque, the robust barrier's contact
-  evidence, the observer's last estimate, and with an actuation delay of ``d``
-  samples the ``d`` commands still on their way to the arm), returned by the
-  previous call;
+* ``state`` ``(3n + 18 + d n [+ L],)``: the controller's state (observer ``z``,
+  the lag bounds, the last finite force and torque, the robust barrier's
+  contact evidence, the observer's last estimate, and with an actuation delay
+  of ``d`` samples the ``d`` commands still on their way to the arm; a stated
+  sensor delay or filter adds ``L`` entries to the lag bounds:
+  :func:`fccbf_jax.control.controller.lag_size`), returned by the previous call;
 * ``setpoint`` ``(24,)``: reference pose, velocity, acceleration and force
   (:meth:`RealtimeController.set_setpoint` for a moving reference);
 * ``meas`` (per call): ``[q, qd, force]`` ``(2n + 3,)`` with the library's
@@ -61,6 +62,7 @@ from ..control.controller import (
     ControllerState,
     controller_init,
     controller_step,
+    lag_size,
 )
 from ..control.impedance import Reference
 from ..control.ndob import ObserverState
@@ -151,7 +153,8 @@ class RealtimeController:
         self.gains = flat
         self.setpoint = self.pack_setpoint(reference)
         n = self.n
-        self.state_size = 3 * n + 5 + len(CONTACT_FIELDS) + config.actuation_delay * n
+        self._lag = lag_size(config)
+        self.state_size = 3 * n + 3 + self._lag + len(CONTACT_FIELDS) + config.actuation_delay * n
         self.meas_size = 2 * n + 3 if self.mode == "joint" else 6 + 6 + 6 * n + 6 + n * n + n + n + 3
         self.out_size = n + 7
         spec = lambda size: jax.ShapeDtypeStruct((size,), self.dtype)  # noqa: E731
@@ -218,9 +221,10 @@ class RealtimeController:
                                 jnp.ravel(s.commands)])
 
     def _unpack_state(self, v) -> ControllerState:
-        n, c = self.n, 2 * self.n + 5 + len(CONTACT_FIELDS)
-        return ControllerState(observer=ObserverState(z=v[:n]), lag_bound=v[n:n + 2], last_force=v[n + 2:n + 5],
-                               last_tau=v[n + 5:2 * n + 5], contact=v[2 * n + 5:c], last_tau_ext=v[c:c + n],
+        n, m = self.n, self.n + self._lag
+        c = m + 3 + n + len(CONTACT_FIELDS)
+        return ControllerState(observer=ObserverState(z=v[:n]), lag_bound=v[n:m], last_force=v[m:m + 3],
+                               last_tau=v[m + 3:m + 3 + n], contact=v[m + 3 + n:c], last_tau_ext=v[c:c + n],
                                commands=v[c + n:].reshape(self.config.actuation_delay, n))
 
     def _flat_init(self, gains, meas):

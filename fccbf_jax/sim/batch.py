@@ -273,6 +273,8 @@ def batch_rollout(
     fused: bool = False,
     block: int | None = None,
     fields: tuple | None = None,
+    loop=None,
+    loop_seeds=None,
     **kwargs,
 ) -> Trajectory:
     """:func:`~fccbf_jax.sim.rollout.rollout` vmapped over a :class:`ContactBatch`
@@ -292,24 +294,37 @@ def batch_rollout(
     others come back ``None``. The fused loop computes only what they need
     (a C loop's outputs are not pruned by XLA the way an unused ``jax.vmap``
     output is): :data:`~fccbf_jax.sim.metrics.MEASURE_FIELDS` for the measures
-    of tuning and Monte Carlo. With ``jax.jit``, name ``fused``, ``block`` and
-    ``fields`` static (:data:`BATCH_STATIC_ARGNAMES`).
+    of tuning and Monte Carlo. With ``jax.jit``, name ``fused``, ``block``,
+    ``fields`` and ``loop`` static (:data:`BATCH_STATIC_ARGNAMES`).
+
+    ``loop``: the robot's loop (a :class:`~fccbf_jax.sim.loop.LoopSpec`) around every run's plant, and
+    ``loop_seeds`` ``(B,)`` int the seed of each run's dropped commands (default the run's index). The
+    fused C loop runs the ideal loop only.
     """
+    ideal = loop is None or loop.is_ideal
     if fields is not None:
         fields = tuple(fields)
         unknown = sorted(set(fields) - set(Trajectory._fields))
         if unknown or not fields:
             raise ValidationError(f"fields: a non-empty subset of {Trajectory._fields}, got {fields!r}")
+    if fused and not ideal:
+        raise ValidationError(f"batch_rollout(fused=True) runs the ideal loop; the loop {loop.name!r} runs with "
+                              "fused=False (the jax.vmap loop; fccbf-jax montecarlo --engine vmap)")
     if fused:
         return _fused_batch_rollout(robot, params, batch, q0, qd0, config=config, steps=steps,
                                     force_noise=force_noise, block=block, fields=fields, **kwargs)
 
-    def one(plant, belief, ref, noise):
+    if ideal:
+        loop, loop_seeds = None, jnp.zeros(batch.size, jnp.int32)
+    elif loop_seeds is None:
+        loop_seeds = jnp.arange(batch.size, dtype=jnp.int32)
+
+    def one(plant, belief, ref, noise, seed):
         tr = rollout(robot, params, belief, plant, ref, q0, qd0,
-                     config=config, steps=steps, force_noise=noise, **kwargs)
+                     config=config, steps=steps, force_noise=noise, loop=loop, loop_seed=seed, **kwargs)
         return tr if fields is None else _only(tr, fields)
 
-    return jax.vmap(one)(batch.plant, batch.belief, batch.reference, force_noise)
+    return jax.vmap(one)(batch.plant, batch.belief, batch.reference, force_noise, jnp.asarray(loop_seeds, jnp.int32))
 
 
 def _only(traj, fields):
@@ -365,7 +380,7 @@ def _fused_batch_rollout(robot, params, batch, q0, qd0, *, config, steps, force_
 
 
 #: :data:`~fccbf_jax.sim.rollout.STATIC_ARGNAMES` with :func:`batch_rollout`'s own static arguments
-BATCH_STATIC_ARGNAMES = ("config", "steps", "integrator", "substeps", "remat", "fused", "block", "fields")
+BATCH_STATIC_ARGNAMES = ("config", "steps", "integrator", "substeps", "remat", "fused", "block", "fields", "loop")
 
 
 def batch_measures(traj: Trajectory, batch: ContactBatch, force_max, dt):

@@ -5,6 +5,9 @@ and the joint state are read without lag, and that any torque is available. :cla
 plant of the closed loop (:mod:`fccbf_jax.sim.plant`: the analytic one, MJX, a user's) with what a
 torque-controlled arm's interface does instead, as described by a :class:`LoopSpec`:
 
+* ``command_filter_hz``: a first-order low-pass on the command before it is sent (libfranka's
+  ``Robot::control(..., cutoff_frequency)``, on by default there), in libfranka's form
+  ``y = g x + (1 - g) y_last``, ``g = dt / (dt + 1 / (2 pi f_c))``;
 * ``actuation_delay`` (samples): the command computed at sample ``k`` acts from sample ``k + d``; until
   the first command arrives the robot holds the arm (gravity and bias torque at the start);
 * ``measurement_delay`` (samples): the joint state the controller reads is ``d`` samples old (the task
@@ -59,6 +62,7 @@ class LoopSpec:
     """What the robot's loop does between the controller and the arm (module docstring). Hashable."""
 
     actuation_delay: int = 0
+    command_filter_hz: float = 0.0
     measurement_delay: int = 0
     force_delay: int = 0
     force_filter_hz: float = 0.0
@@ -92,6 +96,7 @@ class LoopSpec:
         integer("force_filter_order", self.force_filter_order, 1, 2)
         integer("max_drops", self.max_drops, 1, 10**6)
         number("--force-filter-hz", self.force_filter_hz, 0.0, 1e5)
+        number("--command-filter-hz", self.command_filter_hz, 0.0, 1e5)
         number("--velocity-filter-hz", self.velocity_filter_hz, 0.0, 1e5)
         number("--torque-rate-limit (N m/s)", self.torque_rate_limit, 0.0, inf_ok=True)
         if self.torque_rate_limit <= 0:
@@ -125,15 +130,48 @@ class LoopSpec:
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
+    def describe(self) -> str:
+        """One line: what this loop does (``ideal`` where it does nothing)."""
+        if self.is_ideal:
+            return "the ideal loop (every command acts at once, every signal read without lag, no limits)"
+        parts = []
+        for label, v in (("actuation delay", self.actuation_delay), ("joint-state delay", self.measurement_delay),
+                         ("force delay", self.force_delay)):
+            if v:
+                parts.append(f"{label} {v} sample{'s' * (v > 1)}")
+        if self.command_filter_hz:
+            parts.append(f"command low-pass {self.command_filter_hz:g} Hz")
+        if self.force_filter_hz:
+            parts.append(f"force low-pass {self.force_filter_hz:g} Hz (order {self.force_filter_order})")
+        if self.velocity_filter_hz:
+            parts.append(f"joint-velocity low-pass {self.velocity_filter_hz:g} Hz")
+        if self.torque_limit is not None:
+            lim = np.unique(np.asarray(self.torque_limit, float))
+            parts.append("torque limits " + "/".join(f"{x:g}" for x in lim) + " N m")
+        if np.isfinite(self.torque_rate_limit):
+            parts.append(f"torque-rate limit {self.torque_rate_limit:g} N m/s")
+        if self.drop_rate:
+            parts.append(f"{self.drop_rate:g} of commands lost ({self.max_drops} in a row stop the robot)")
+        if np.any(np.asarray(self.viscous_friction, float) > 0) or np.any(np.asarray(self.coulomb_friction, float) > 0):
+            parts.append(f"friction {np.max(self.viscous_friction):g} N m s/rad viscous, "
+                         f"{np.max(self.coulomb_friction):g} N m Coulomb")
+        if self.force_quantum or self.velocity_quantum:
+            parts.append(f"quantisation {self.force_quantum:g} N, {self.velocity_quantum:g} rad/s")
+        if self.first_command_zero:
+            parts.append("the first command zero")
+        return f"the {self.name} loop: " + ", ".join(parts)
+
     def replace(self, **changes) -> "LoopSpec":
         return dataclasses.replace(self, **changes)
 
 
-#: Franka Emika's FCI (torque control at 1 kHz), from its published documents (``docs/real_loop.md``):
-#: one sample of actuation delay; libfranka's default 100 Hz low-pass on the measured signals (force and
-#: joint velocity); torque limits 87 N m (joints 1-4) and 12 N m (5-7); rate limit 1000 N m/s; a lost
-#: packet holds the last torque, 20 in a row stop the robot; the first command is zero.
-FRANKA = LoopSpec(actuation_delay=1, force_filter_hz=100.0, velocity_filter_hz=100.0,
+#: Franka Emika's FCI (torque control at 1 kHz), from its published documents and libfranka's sources
+#: (``docs/real_loop.md`` gives each source): one sample of actuation delay; libfranka's default 100 Hz
+#: low-pass on the commanded torque (``kDefaultCutoffFrequency``: libfranka filters the command, not the
+#: measured signals); torque limits 87 N m (joints 1-4) and 12 N m (5-7); torque-rate limit 1000 N m/s
+#: (``kMaxTorqueRate``); a lost packet holds the last torque, 20 in a row stop the robot (the issue's
+#: reading of the FCI documents); the first command is zero.
+FRANKA = LoopSpec(actuation_delay=1, command_filter_hz=100.0,
                   torque_limit=(87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0), torque_rate_limit=1000.0,
                   drop_rate=1e-3, max_drops=20, first_command_zero=True, name="franka")
 LOOP_PRESETS = {"ideal": LoopSpec(name="ideal"), "franka": FRANKA}
@@ -155,6 +193,7 @@ class LoopState(NamedTuple):
 
     inner: Any
     commands: jax.Array        # (actuation_delay, n): commands on their way, oldest first
+    command_filter: jax.Array  # (n,): the command low-pass's last output
     applied: jax.Array         # (n,): the torque the robot executed in the last sample
     observations: Any          # the TaskStates of the last measurement_delay samples (stacked), oldest first
     forces: jax.Array          # (force_delay, 3): readings on their way, oldest first
@@ -207,7 +246,6 @@ class RobotLoop(Struct):
     def init(self, q0, qd0) -> LoopState:
         s = self.spec
         inner = self.inner.init(q0, qd0)
-        n = jnp.shape(q0)[0]
         dtype = jnp.result_type(q0, float)
         obs = self.inner.observe(inner, self.frame)
         hold = jnp.asarray(obs.task.bias, dtype)       # what the robot applies before the first command
@@ -218,6 +256,7 @@ class RobotLoop(Struct):
         return LoopState(
             inner=inner,
             commands=stack(hold, s.actuation_delay),
+            command_filter=hold,
             applied=hold,
             observations=queue,
             forces=jnp.zeros((s.force_delay, 3), dtype),
@@ -276,11 +315,15 @@ class RobotLoop(Struct):
         inner_ctx, true_task, qd_f, queue = observation.context
         dtype = jnp.result_type(tau)
         _, forces, filt = self._read(state, observation.reading)
-        # the command on its way, or the one arriving now
+        # the client's low-pass on the command, then the command on its way, or the one arriving now
+        sent = tau
+        if s.command_filter_hz > 0:
+            g = self.dt / (self.dt + 1.0 / (2.0 * np.pi * s.command_filter_hz))
+            sent = g * tau + (1.0 - g) * state.command_filter
         if s.actuation_delay > 0:
-            arriving, commands = state.commands[0], jnp.concatenate([state.commands[1:], tau[None]])
+            arriving, commands = state.commands[0], jnp.concatenate([state.commands[1:], sent[None]])
         else:
-            arriving, commands = tau, state.commands
+            arriving, commands = sent, state.commands
         hold = jnp.asarray(true_task.bias, dtype)
         if s.first_command_zero:
             arriving = jnp.where(state.k == 0, hold, arriving)
@@ -315,5 +358,5 @@ class RobotLoop(Struct):
                                            self.inner.hold(state.inner), inner)
         flags = (jnp.where(was_clipped, TORQUE_CLIPPED, 0) | jnp.where(dropped, COMMAND_DROPPED, 0)
                  | jnp.where(stopped, LOOP_STOPPED, 0)).astype(jnp.int32)
-        return LoopState(inner=inner, commands=commands, applied=executed, observations=queue, forces=forces,
+        return LoopState(inner=inner, commands=commands, command_filter=sent, applied=executed, observations=queue, forces=forces,
                          force_filter=filt, velocity_filter=qd_f, drops=drops, flags=flags, k=state.k + 1)

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..status import BELIEF_VIOLATED
+from ..status import BELIEF_VIOLATED, LOOP_STOPPED, TORQUE_CLIPPED
 from .rollout import JOINT_LIMIT, NONFINITE, SINGULAR_JACOBIAN
 
 __all__ = ["summarize", "settling_time", "Measures", "rollout_measures", "MEASURE_FIELDS"]
@@ -37,7 +37,9 @@ class Measures(NamedTuple):
     2 % band, ``inf`` if outside it at the end. ``contact_time``: first
     contact (s, ``inf`` if none). ``diverged``: the ``NONFINITE`` flag was set.
     ``flagged``: the controller's ``BELIEF_VIOLATED`` bit was set (the
-    measurements contradicted what it was told).
+    measurements contradicted what it was told). ``clipped``: the robot's loop clipped a command to its
+    torque or rate limit (``TORQUE_CLIPPED``; :mod:`fccbf_jax.sim.loop`); ``stopped``: the loop stopped the
+    robot (``LOOP_STOPPED``: too many commands lost in a row).
     """
 
     peak_force: jax.Array
@@ -53,6 +55,8 @@ class Measures(NamedTuple):
     final_force: jax.Array
     diverged: jax.Array
     flagged: jax.Array
+    clipped: jax.Array
+    stopped: jax.Array
 
 
 def rollout_measures(traj, force_desired, force_max, reference_position, normal, dt,
@@ -97,6 +101,8 @@ def rollout_measures(traj, force_desired, force_max, reference_position, normal,
         final_force=f[-1],
         diverged=jnp.any((traj.status & NONFINITE) != 0),
         flagged=jnp.any((traj.status & BELIEF_VIOLATED) != 0),
+        clipped=jnp.any((traj.status & TORQUE_CLIPPED) != 0),
+        stopped=jnp.any((traj.status & LOOP_STOPPED) != 0),
     )
 
 

@@ -1,0 +1,113 @@
+"""The robot-loop options the commands share (``--loop``, ``--actuation-delay``, ...; issue 28).
+
+:func:`add_loop_args` adds them to a command's parser, :func:`loop_from_args` turns them into a
+:class:`~fccbf_jax.sim.loop.LoopSpec` (a preset with the single options on top), checked once with errors
+that name the option. ``--torque-limit urdf`` takes the arm's own limits (a URDF's ``effort``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..sim.loop import LOOP_PRESETS, loop_preset
+from ..validation import ValidationError
+
+__all__ = ["add_loop_args", "loop_from_args", "LOOP_OPTIONS"]
+
+#: option -> LoopSpec field, for the options that map one to one
+LOOP_OPTIONS = {"actuation_delay": "actuation_delay", "measurement_delay": "measurement_delay",
+                "force_delay": "force_delay", "force_filter_hz": "force_filter_hz",
+                "command_filter_hz": "command_filter_hz",
+                "velocity_filter_hz": "velocity_filter_hz", "torque_rate_limit": "torque_rate_limit",
+                "drop_rate": "drop_rate"}
+
+
+def add_loop_args(p) -> None:
+    g = p.add_argument_group("the robot's loop (default: the ideal loop; docs/real_loop.md)")
+    g.add_argument("--loop", choices=tuple(LOOP_PRESETS), default=None,
+                   help="a preset: ideal, or franka (Franka's FCI: 1 sample actuation delay, libfranka's 100 Hz "
+                        "low-pass on the command, its torque and rate limits, 1e-3 of commands lost, the first "
+                        "command zero); the options below change single values")
+    g.add_argument("--actuation-delay", type=int, default=None, metavar="SAMPLES",
+                   help="the command acts this many samples late (the controller is told, unless --untold-delay)")
+    g.add_argument("--untold-delay", action="store_true",
+                   help="tell the controller none of the loop's delays and filters (to see what that does)")
+    g.add_argument("--measurement-delay", type=int, default=None, metavar="SAMPLES",
+                   help="the joint state read is this many samples old")
+    g.add_argument("--force-delay", type=int, default=None, metavar="SAMPLES", help="the force read is this many samples old")
+    g.add_argument("--force-filter-hz", type=float, default=None, metavar="HZ",
+                   help="first-order low-pass on the force reading (0: none)")
+    g.add_argument("--command-filter-hz", type=float, default=None, metavar="HZ",
+                   help="first-order low-pass on the command before it is sent (libfranka's cutoff_frequency)")
+    g.add_argument("--velocity-filter-hz", type=float, default=None, metavar="HZ",
+                   help="first-order low-pass on the joint velocity read (0: none)")
+    g.add_argument("--torque-limit", default=None, metavar="NM[,NM...]|urdf",
+                   help="N m: one value for every joint, one per joint (comma-separated), or urdf (the arm's own)")
+    g.add_argument("--torque-rate-limit", type=float, default=None, metavar="NM_PER_S", help="N m/s, every joint")
+    g.add_argument("--drop-rate", type=float, default=None, metavar="P",
+                   help="probability that a command is lost (the last torque is held; 20 in a row stop the robot)")
+    g.add_argument("--friction", default=None, metavar="VISCOUS[,COULOMB]",
+                   help="joint friction unknown to the controller: N m s/rad viscous and N m Coulomb, every joint")
+
+
+def _numbers(flag, text):
+    try:
+        vals = [float(x) for x in str(text).split(",") if x.strip() != ""]
+    except ValueError:
+        raise ValidationError(f"{flag}: expected numbers separated by commas, got {text!r}") from None
+    if not vals:
+        raise ValidationError(f"{flag}: expected at least one number, got {text!r}")
+    return vals
+
+
+def loop_from_args(args, robot=None):
+    """The :class:`~fccbf_jax.sim.loop.LoopSpec` of a command's options, or ``None`` for the ideal loop.
+    ``robot``: the arm (its joint count for per-joint values, its URDF effort limits for ``urdf``)."""
+    n = None if robot is None or isinstance(robot, str) else int(robot.n_joints)
+    given = {k: getattr(args, k, None) for k in LOOP_OPTIONS}
+    given = {k: v for k, v in given.items() if v is not None}
+    extra = [getattr(args, k, None) for k in ("torque_limit", "friction")]
+    if getattr(args, "loop", None) is None and not given and all(v is None for v in extra):
+        if getattr(args, "untold_delay", False):
+            raise ValidationError("--untold-delay: there is no delay or filter to keep from the controller "
+                                  "(add --actuation-delay, --force-delay or --loop franka)")
+        return None
+    spec = loop_preset(args.loop or "ideal", n)
+    changes = {LOOP_OPTIONS[k]: v for k, v in given.items()}
+    if args.torque_limit is not None:
+        if str(args.torque_limit).strip().lower() == "urdf":
+            effort = None if n is None else np.asarray(getattr(robot, "effort", np.full(n, np.inf)), float)
+            if effort is None or not np.all(np.isfinite(effort)):
+                raise ValidationError("--torque-limit urdf: this arm's model gives no torque limit for every joint "
+                                      "(a URDF's <limit effort=...>); give the limits in N m")
+            changes["torque_limit"] = tuple(float(x) for x in effort)
+        else:
+            vals = _numbers("--torque-limit (N m)", args.torque_limit)
+            if n is not None and len(vals) not in (1, n):
+                raise ValidationError(f"--torque-limit (N m): expected one value or one per joint ({n}), got {len(vals)}")
+            changes["torque_limit"] = vals[0] if len(vals) == 1 else tuple(vals)
+    if args.friction is not None:
+        vals = _numbers("--friction", args.friction)
+        if len(vals) > 2 or min(vals) < 0:
+            raise ValidationError(f"--friction: expected VISCOUS[,COULOMB], each >= 0, got {args.friction!r}")
+        changes["viscous_friction"] = vals[0]
+        changes["coulomb_friction"] = vals[1] if len(vals) > 1 else 0.0
+    name = args.loop or "custom"
+    if changes and args.loop:
+        name = f"{args.loop}+"     # a preset with changes
+    spec = spec.replace(**changes, name=name) if changes else spec
+    if getattr(args, "untold_delay", False) and not (spec.actuation_delay or spec.force_delay or spec.force_filter_hz):
+        raise ValidationError("--untold-delay: this loop has no delay or filter to keep from the controller")
+    return None if spec.is_ideal else spec
+
+
+def told_config(config, loop, untold=False):
+    """``config`` told what ``loop`` does that it can use: the actuation delay, and for the robust barrier
+    with a sensor the force's delay and filter (``untold``: none of them)."""
+    if loop is None or untold:
+        return config
+    config = config.replace(actuation_delay=int(loop.actuation_delay))
+    if config.barrier == "robust" and config.force_source == "sensor":
+        config = config.replace(force_delay=int(loop.force_delay), force_filter_hz=float(loop.force_filter_hz),
+                                force_filter_order=int(loop.force_filter_order))
+    return config
