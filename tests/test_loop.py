@@ -294,3 +294,102 @@ def test_the_real_time_step_keeps_its_commands_and_sensor_lag_like_the_rollout()
         out, state = ctrl(state, ctrl.measurement(q[k], qd[k], fu[k]))
         outs.append(np.asarray(out[:6]))
     np.testing.assert_allclose(np.array(outs), np.asarray(tr.gamma), rtol=1e-12, atol=1e-10)
+
+
+# -- the commands' options ---------------------------------------------------------------------------------
+
+def test_the_loop_options_build_the_spec_and_refuse_bad_values():
+    import argparse
+
+    from fccbf_jax.apps.loop_options import add_loop_args, loop_from_args, told_config
+
+    p = argparse.ArgumentParser()
+    add_loop_args(p)
+    arm = fj.paper_scenario("experiment").robot
+    assert loop_from_args(p.parse_args([]), arm) is None
+    spec = loop_from_args(p.parse_args(["--loop", "franka", "--force-delay", "5"]), arm)
+    assert spec.force_delay == 5 and spec.actuation_delay == 1 and spec.name == "franka+"
+    assert spec.torque_limit == (87.0,) * 3 + (12.0,) * 3       # franka's limits on a 6-joint arm
+    spec = loop_from_args(p.parse_args(["--torque-limit", "50,50,50,10,10,10", "--friction", "0.1,0.2"]), arm)
+    assert spec.torque_limit == (50.0,) * 3 + (10.0,) * 3 and spec.coulomb_friction == 0.2
+    cfg = told_config(fj.CONTROLLERS["fcscc"].replace(barrier="robust"),
+                      loop_from_args(p.parse_args(["--actuation-delay", "2", "--force-delay", "3"]), arm))
+    assert (cfg.actuation_delay, cfg.force_delay) == (2, 3)
+    assert told_config(fj.CONTROLLERS["fcscc"], LoopSpec(force_delay=3)).force_delay == 0   # the paper barrier
+    for argv, match in [(["--torque-limit", "1,2"], "one per joint"), (["--torque-limit", "x"], "--torque-limit"),
+                        (["--torque-limit", "urdf"], "urdf"), (["--friction", "-1"], "--friction"),
+                        (["--actuation-delay", "-2"], "--actuation-delay"), (["--drop-rate", "1.5"], "--drop-rate"),
+                        (["--untold-delay"], "--untold-delay"), (["--torque-rate-limit", "0"], "--torque-rate-limit")]:
+        with pytest.raises(ValidationError, match=match):
+            loop_from_args(p.parse_args(argv), arm)
+
+
+def test_a_monte_carlo_behind_a_loop_counts_clipped_and_stopped_runs():
+    """The Monte Carlo runs every draw behind the loop (the vmap engine, with the reason), one drop seed per
+    run; the table counts the runs whose commands were clipped and the runs the robot stopped."""
+    from fccbf_jax.apps.montecarlo import MonteCarloSpec, format_table, monte_carlo
+
+    sc = fj.paper_scenario("experiment")
+    loop = LoopSpec(torque_limit=20.0, drop_rate=0.5, max_drops=3, name="harsh")
+    spec = MonteCarloSpec(n=4, steps=150, model_stiffness=450.0, loop=loop)
+    assert MonteCarloSpec.from_dict(spec.to_dict()) == spec
+    cfg = fj.CONTROLLERS["fcscc"].replace(barrier="robust", singular_damping=0.05)
+    res = monte_carlo(sc, {"robust": (sc.params["fcscc"], cfg)}, spec, chunk=4, progress=None, engine="auto")
+    assert res["engine"]["name"] == "vmap" and "ideal loop only" in res["engine"]["reason"]
+    st = res["stats"]["robust"]
+    per = res["measures"]["robust"]
+    assert st["clipped"] == 4 and 0 < st["stopped"] <= 4 and st["stopped"] == int(per["stopped"].sum())
+    table = format_table(res)
+    assert "runs the robot stopped (LOOP_STOPPED)" in table and "the harsh loop" in table
+    with pytest.raises(ValidationError, match="ideal loop"):
+        monte_carlo(sc, {"robust": (sc.params["fcscc"], cfg)}, spec, chunk=4, progress=None, engine="fused")
+
+
+def test_the_controllers_command_stage_is_what_the_loop_executes():
+    """``command_stage`` (what the controller is told the interface does to a command) reproduces what the
+    loop executes, filter, rate limit and torque limits together, sample for sample."""
+    from fccbf_jax.control.controller import ControllerConfig, command_stage
+
+    loop = LoopSpec(command_filter_hz=100.0, torque_rate_limit=1500.0, torque_limit=(10.0, 30.0, 1e3))
+    cfg = ControllerConfig(command_filter_hz=100.0, torque_rate_limit=1500.0, torque_limit=(10.0, 30.0, 1e3))
+    applied, *_ = drive(loop, COMMANDS)
+    last, expect = jnp.full(N, 0.5), []
+    for tau in COMMANDS:
+        last = command_stage(cfg, jnp.asarray(tau), last, DT)
+        expect.append(np.asarray(last))
+    np.testing.assert_allclose(applied, np.array(expect), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("told", [True, pytest.param(False, marks=pytest.mark.extended)])
+def test_the_ndob_behind_the_franka_loop(told):
+    """NDOB-FCSCC on the paper's experiment behind ``--loop franka`` (one sample late, libfranka's 100 Hz
+    command low-pass and 1000 N m/s rate limit, torque limits, 1e-3 of commands lost): told the loop (its
+    delay and command stage), finite and below F_max; not told, it diverges (the extended run)."""
+    from fccbf_jax.apps.loop_options import told_config
+
+    sc = fj.paper_scenario("experiment")
+    loop = loop_preset("franka", sc.robot.n_joints)
+    cfg = fj.CONTROLLERS["fcscc_ndob"]
+    cfg = told_config(cfg, loop) if told else cfg
+    run = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)
+    tr = run(sc.robot, sc.params["fcscc_ndob"], sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg,
+             steps=1500, loop=loop, loop_seed=3)
+    f = np.asarray(tr.force_normal)
+    bits = int(np.bitwise_or.reduce(np.asarray(tr.status)))
+    if told:
+        assert not bits & NONFINITE and f.max() <= float(sc.params["fcscc_ndob"].barrier.force_max) + 1e-3
+        assert f[-1] > 5.0     # pressing
+    else:
+        assert bits & NONFINITE
+
+
+def test_the_commands_refuse_bad_loop_options_before_writing(tmp_path, capsys):
+    from fccbf_jax.apps.cli import main
+
+    for argv, match in [(["montecarlo", "--torque-limit", "1,2"], "one per joint"),
+                        (["montecarlo", "--force-delay", "5", "--engine", "fused"], "ideal loop"),
+                        (["reproduce", "--actuation-delay", "-1"], "--actuation-delay"),
+                        (["reproduce", "--untold-delay"], "--untold-delay")]:
+        out = tmp_path / "out"
+        assert main([*argv, "--out", str(out)]) == 2, argv
+        assert match in capsys.readouterr().err and not out.exists()

@@ -69,6 +69,9 @@ def _cmd_reproduce(args) -> int:
         robot = _robot(args)
         if robot != "puma560":
             paper_scenario(scenarios[0], dtype=getattr(jnp, args.dtype), robot=robot)   # the start pose exists
+        from .loop_options import loop_from_args
+
+        loop = loop_from_args(args, paper_scenario(scenarios[0], robot=robot).robot)
         claim = OutputFolder(args.out, args.force)
     except (ValidationError, OSError) as exc:
         return _refuse(exc)
@@ -77,8 +80,12 @@ def _cmd_reproduce(args) -> int:
             sub = out if len(scenarios) == 1 else out / name
             print(f"[{name}] {getattr(robot, 'name', robot)}: rolling out 3 controllers x 2 metrics (3 s at 1 kHz, "
                   f"{args.barrier} barrier), writing {sub}")
+            if loop is not None:
+                print(f"  {loop.describe()} (the controllers are {'not ' if args.untold_delay else ''}told its "
+                      "delays and filters)")
             res = reproduce(name, sub, force=True, metric=args.metric, dtype=getattr(jnp, args.dtype),
-                            barrier=args.barrier, interval=args.k_interval, robot=robot)
+                            barrier=args.barrier, interval=args.k_interval, robot=robot, loop=loop,
+                            untold=args.untold_delay)
             print(format_table(res["all"]))
             print(f"wrote {res['out']}/summary.json, metrics.json and figures")
     return 0
@@ -204,6 +211,9 @@ def _cmd_montecarlo(args) -> int:
                                       "--barrier robust or drop the option)")
         scenario = paper_scenario(scenario_name, robot=_robot(args))
         spec = spec_from_args(args, scenario.robot)
+        from .montecarlo import resolve_engine
+
+        resolve_engine(args.engine, spec.loop)      # refuses --engine fused behind a loop before anything is written
         key = "fcscc_ndob" if config.force_source == "observer" else "fcscc"
         paper_params = scenario.params[key]
         if params is None:
@@ -295,6 +305,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the FCSCC runs' barrier (default: %(default)s, the reproduction)")
     r.add_argument("--k-interval", type=float, nargs=2, metavar=("LOW", "HIGH"), default=None,
                    help="the stiffness interval told to the robust barrier, N/m (default: the true stiffness)")
+    from .loop_options import add_loop_args
+
+    add_loop_args(r)
     r.set_defaults(func=_cmd_reproduce)
     m = sub.add_parser("mjx", help="the controllers on MuJoCo MJX plants (spring, MuJoCo contact, UR5e)")
     m.add_argument("--out", default="fccbf-out/mjx")

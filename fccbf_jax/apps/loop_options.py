@@ -102,11 +102,15 @@ def loop_from_args(args, robot=None):
 
 
 def told_config(config, loop, untold=False):
-    """``config`` told what ``loop`` does that it can use: the actuation delay, and for the robust barrier
-    with a sensor the force's delay and filter (``untold``: none of them)."""
+    """``config`` told what ``loop`` does that it can use: the actuation delay and the command stage (its
+    low-pass, rate and torque limits), and for the robust barrier with a sensor the force's delay and
+    filter (``untold``: none of them)."""
     if loop is None or untold:
         return config
-    config = config.replace(actuation_delay=int(loop.actuation_delay))
+    limit = loop.torque_limit
+    config = config.replace(actuation_delay=int(loop.actuation_delay), command_filter_hz=float(loop.command_filter_hz),
+                            torque_rate_limit=float(loop.torque_rate_limit) if np.isfinite(loop.torque_rate_limit)
+                            else 0.0, torque_limit=limit)
     if config.barrier == "robust" and config.force_source == "sensor":
         config = config.replace(force_delay=int(loop.force_delay), force_filter_hz=float(loop.force_filter_hz),
                                 force_filter_order=int(loop.force_filter_order))

@@ -30,14 +30,18 @@ _run = jax.jit(rollout, static_argnames=STATIC_ARGNAMES)
 
 
 def run_scenario(name: str, metric: str = "task", dtype=None, progress=print, barrier: str = "paper",
-                 interval=None, robot="puma560"):
+                 interval=None, robot="puma560", loop=None, untold=False):
     """Roll out the three controllers (and the other metric) of one scenario.
 
     ``barrier``: the FCSCC runs' barrier (``"paper"``: the reproduction);
     ``interval``: ``(K_lo, K_hi)`` told to the robust barrier (default: the
     true stiffness at both ends). The plant is always the paper's.
-    ``robot``: the arm (:func:`~fccbf_jax.apps.scenarios.paper_scenario`).
+    ``robot``: the arm (:func:`~fccbf_jax.apps.scenarios.paper_scenario`). ``loop``: the robot's loop
+    (:class:`~fccbf_jax.sim.loop.LoopSpec`, default the ideal one), told to every controller unless
+    ``untold`` (:func:`~fccbf_jax.apps.loop_options.told_config`).
     """
+    from .loop_options import told_config
+
     sc = paper_scenario(name, dtype=dtype, robot=robot)
     belief = sc.belief if interval is None else sc.interval_belief(*interval)
     other = "torque" if metric == "task" else "task"
@@ -49,8 +53,9 @@ def run_scenario(name: str, metric: str = "task", dtype=None, progress=print, ba
     for key, cfg in runs.items():
         params = sc.params[key.replace(f"_{other}_metric", "")]
         t0 = time.perf_counter()
+        cfg = told_config(cfg, loop, untold)
         tr = _run(sc.robot, params, belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=sc.steps,
-                  dt=sc.dt)
+                  dt=sc.dt, loop=loop)
         tr = jax.tree_util.tree_map(np.asarray, jax.block_until_ready(tr))
         timing[key] = time.perf_counter() - t0
         trajs[key] = tr
@@ -78,7 +83,7 @@ def format_table(summ: dict, keys=None) -> str:
 
 
 def reproduce(scenario: str, out, force: bool = False, metric: str = "task", dtype=None, progress=print,
-              barrier: str = "paper", interval=None, robot="puma560") -> dict:
+              barrier: str = "paper", interval=None, robot="puma560", loop=None, untold=False) -> dict:
     from .plotting import (
         plot_control,
         plot_forces,
@@ -87,7 +92,7 @@ def reproduce(scenario: str, out, force: bool = False, metric: str = "task", dty
     )
 
     out = prepare_output_dir(out, force)
-    sc, trajs, summ, timing = run_scenario(scenario, metric, dtype, progress, barrier, interval, robot)
+    sc, trajs, summ, timing = run_scenario(scenario, metric, dtype, progress, barrier, interval, robot, loop, untold)
     main = {k: trajs[k] for k in CONTROLLERS}
     f_force, f_pos, f_ctrl = FIGURES[scenario]
     tag = "sec. V simulation" if scenario == "simulation" else "sec. VI experiment (simulated)"
@@ -96,6 +101,8 @@ def reproduce(scenario: str, out, force: bool = False, metric: str = "task", dty
     if barrier != "paper":
         told = "true K" if interval is None else f"K in [{interval[0]:g}, {interval[1]:g}] N/m"
         tag += f", {barrier} barrier told {told}"
+    if loop is not None:
+        tag += f", {loop.name} loop"
     k_env = float(sc.plant.normal_stiffness)
     plot_forces(main, sc.force_max, out / f_force, f"Contact force, {tag}, K_env = {k_env:g} N/m")
     surface_z = float(sc.plant.origin[2])
@@ -114,6 +121,7 @@ def reproduce(scenario: str, out, force: bool = False, metric: str = "task", dty
         "robot": sc.robot.name,
         "barrier": barrier,
         "belief_interval_N_per_m": None if interval is None else list(interval),
+        "loop": None if loop is None else {**loop.to_dict(), "told": not untold, "describe": loop.describe()},
         "machine": _machine(),
         "dtype": str(np.asarray(sc.q0).dtype),
         "runs": {k: {**summ[k], "wall_time_s": timing[k]} for k in summ},

@@ -28,7 +28,7 @@ is static.
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -125,7 +125,13 @@ class ControllerConfig(Struct):
     What the controller is told about its loop (``docs/real_loop.md``):
     ``actuation_delay`` (samples): a command acts that many samples after it
     is computed; the observer then compares the model with the torque that
-    acts (the controller keeps its last commands). ``force_delay`` (samples)
+    acts (the controller keeps its last commands). ``command_filter_hz``,
+    ``torque_rate_limit`` (N m/s, 0: none) and ``torque_limit`` (N m, one per
+    joint, None: none): what the robot's interface does to a command before it
+    acts (libfranka's low-pass ``y = g x + (1 - g) y_last``, then its rate
+    limit against the last command, then the torque limits); the controller
+    still returns its own torque, and the observer compares the model with the
+    command as that stage leaves it (:func:`command_stage`). ``force_delay`` (samples)
     and ``force_filter_hz`` / ``force_filter_order`` (the sensor's low-pass):
     the robust barrier with a sensor bounds what the force can have grown
     above the late, filtered reading it gets
@@ -145,6 +151,9 @@ class ControllerConfig(Struct):
     force_delay: int = 0
     force_filter_hz: float = 0.0
     force_filter_order: int = 1
+    command_filter_hz: float = 0.0
+    torque_rate_limit: float = 0.0
+    torque_limit: Any = None
 
     def __post_init__(self):
         for f in dataclasses.fields(self):   # a flag is a bool, a number a finite real (not "no", not inf)
@@ -165,6 +174,16 @@ class ControllerConfig(Struct):
                 raise ValidationError(f"{name}: accepted range is an integer {lo} .. {hi}, got {v!r}")
         if not self.force_filter_hz >= 0:
             raise ValidationError(f"force_filter_hz: accepted range is >= 0 (0: no filter), got {self.force_filter_hz}")
+        if not self.command_filter_hz >= 0:
+            raise ValidationError(f"command_filter_hz: accepted range is >= 0 (0: no filter), got {self.command_filter_hz}")
+        if not self.torque_rate_limit >= 0:
+            raise ValidationError(f"torque_rate_limit: accepted range is >= 0 N m/s (0: none), got {self.torque_rate_limit}")
+        if self.torque_limit is not None:
+            lim = np.asarray(self.torque_limit, float)
+            if lim.ndim > 1 or not np.all(lim > 0) or np.any(np.isnan(lim)):
+                raise ValidationError(f"torque_limit: expected one number > 0 or one per joint (N m), got "
+                                      f"{self.torque_limit!r}")
+            object.__setattr__(self, "torque_limit", float(lim) if lim.ndim == 0 else tuple(float(x) for x in lim))
         if not 0 <= self.rcond_min < 1:
             raise ValidationError(f"rcond_min: accepted range is [0, 1), got {self.rcond_min}")
         if self.force_source not in FORCE_SOURCES:
@@ -196,6 +215,31 @@ class ControllerParams(Struct):
     observer: ObserverParams
     nullspace: NullSpaceGains | None = None
 
+
+
+def command_buffer(config: "ControllerConfig") -> int:
+    """The commands the controller keeps (:attr:`ControllerState.commands`): those on their way
+    (``actuation_delay``), at least the last one where a command stage is told (:func:`command_stage`)."""
+    staged = config.command_filter_hz > 0 or config.torque_rate_limit > 0 or config.torque_limit is not None
+    return max(int(config.actuation_delay), 1 if staged else 0)
+
+
+def command_stage(config: "ControllerConfig", tau, last, dt):
+    """The command as the robot's interface leaves it (the stage the controller is told): libfranka's
+    low-pass ``g tau + (1 - g) last``, ``g = dt / (dt + 1 / (2 pi f_c))``, then the rate limit against the
+    last command, then the torque limits (``fccbf_jax.sim.loop.RobotLoop`` does the same to what it
+    executes)."""
+    sent = tau
+    if config.command_filter_hz > 0:
+        g = dt / (dt + 1.0 / (2.0 * np.pi * config.command_filter_hz))
+        sent = g * sent + (1.0 - g) * last
+    if config.torque_rate_limit > 0:
+        step = config.torque_rate_limit * dt
+        sent = jnp.clip(sent, last - step, last + step)
+    if config.torque_limit is not None:
+        lim = jnp.broadcast_to(jnp.asarray(config.torque_limit, sent.dtype), sent.shape)
+        sent = jnp.clip(sent, -lim, lim)
+    return sent
 
 
 def sensor_lag_used(config: "ControllerConfig") -> bool:
@@ -328,7 +372,7 @@ def controller_init(params: ControllerParams, config: ControllerConfig, ts: Task
                            contact=contact_init(dtype),
                            last_tau_ext=jnp.zeros_like(bias),
                            commands=jnp.broadcast_to(jnp.where(jnp.all(jnp.isfinite(bias)), bias, 0.0),
-                                                     (config.actuation_delay,) + bias.shape))
+                                                     (command_buffer(config),) + bias.shape))
 
 
 def _all_finite(tree) -> jax.Array:
@@ -477,11 +521,15 @@ def controller_step(
         | _params_status(params, belief, config, dt)
     )
 
-    # the torque that acts on the arm this sample: the command of actuation_delay samples ago
-    acting = state.commands[0] if config.actuation_delay > 0 else tau
+    # the torque that acts on the arm this sample: the command of actuation_delay samples ago, as the
+    # robot's interface leaves it (the command stage the controller is told)
     commands = state.commands
-    if config.actuation_delay > 0:
-        commands = jnp.concatenate([state.commands[1:], tau[None]])
+    sent = tau
+    if commands.shape[0] > 0:
+        sent = command_stage(config, tau, commands[-1], dt)
+    acting = commands[0] if config.actuation_delay > 0 else sent
+    if commands.shape[0] > 0:
+        commands = jnp.concatenate([commands[1:], sent[None]])
     if config.force_source == "observer":
         new_obs = observer_update(params.observer, state.observer, mass_solve, ts.bias, ts.qd, acting, dt)
         if config.observer_checks:

@@ -60,6 +60,7 @@ from ..control.controller import (
     ControllerConfig,
     ControllerParams,
     ControllerState,
+    command_buffer,
     controller_init,
     controller_step,
     lag_size,
@@ -154,7 +155,7 @@ class RealtimeController:
         self.setpoint = self.pack_setpoint(reference)
         n = self.n
         self._lag = lag_size(config)
-        self.state_size = 3 * n + 3 + self._lag + len(CONTACT_FIELDS) + config.actuation_delay * n
+        self.state_size = 3 * n + 3 + self._lag + len(CONTACT_FIELDS) + command_buffer(config) * n
         self.meas_size = 2 * n + 3 if self.mode == "joint" else 6 + 6 + 6 * n + 6 + n * n + n + n + 3
         self.out_size = n + 7
         spec = lambda size: jax.ShapeDtypeStruct((size,), self.dtype)  # noqa: E731
@@ -225,7 +226,7 @@ class RealtimeController:
         c = m + 3 + n + len(CONTACT_FIELDS)
         return ControllerState(observer=ObserverState(z=v[:n]), lag_bound=v[n:m], last_force=v[m:m + 3],
                                last_tau=v[m + 3:m + 3 + n], contact=v[m + 3 + n:c], last_tau_ext=v[c:c + n],
-                               commands=v[c + n:].reshape(self.config.actuation_delay, n))
+                               commands=v[c + n:].reshape(command_buffer(self.config), n))
 
     def _flat_init(self, gains, meas):
         params, _, _, ts, _ = self._unpack(gains, jnp.zeros(24, self.dtype), meas)
