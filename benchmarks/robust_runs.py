@@ -71,12 +71,25 @@ CONFIGS = {
                                ["--scenario", "experiment", "--force-delay", "5", "--untold-delay"], "loop"),
     "v_force_delay5": ("sec. V, force read 5 samples late, told", ["--scenario", "simulation", "--force-delay", "5"],
                        "loop"),
-    "vi_franka": ("sec. VI, --loop franka, told", ["--scenario", "experiment", "--loop", "franka"], "loop"),
-    "v_franka": ("sec. V, --loop franka, told", ["--scenario", "simulation", "--loop", "franka"], "loop"),
-    "vi_franka_fd5": ("sec. VI, --loop franka --force-delay 5, told",
-                      ["--scenario", "experiment", "--loop", "franka", "--force-delay", "5"], "loop"),
-    "vi_franka_md2": ("sec. VI, --loop franka --measurement-delay 2 (the joint-state delay not told)",
-                      ["--scenario", "experiment", "--loop", "franka", "--measurement-delay", "2"], "loop"),
+    # the FCI's timing (one sample late, libfranka's 100 Hz command low-pass, 1e-3 of commands lost) on the
+    # Puma, whose gravity torques (273 N m on joint 2) the Panda's torque limits cannot hold
+    "vi_fci_timing": ("sec. VI, one sample late, 100 Hz command low-pass, 1e-3 lost, told",
+                      ["--scenario", "experiment", "--actuation-delay", "1", "--command-filter-hz", "100",
+                       "--drop-rate", "0.001"], "loop"),
+    "v_fci_timing": ("sec. V, one sample late, 100 Hz command low-pass, 1e-3 lost, told",
+                     ["--scenario", "simulation", "--actuation-delay", "1", "--command-filter-hz", "100",
+                      "--drop-rate", "0.001"], "loop"),
+    "vi_fci_timing_fd5": ("sec. VI, the same and the force read 5 samples late, told",
+                          ["--scenario", "experiment", "--actuation-delay", "1", "--command-filter-hz", "100",
+                           "--drop-rate", "0.001", "--force-delay", "5"], "loop"),
+    "vi_fci_timing_md2": ("sec. VI, the same and the joint state 2 samples old (not told)",
+                          ["--scenario", "experiment", "--actuation-delay", "1", "--command-filter-hz", "100",
+                           "--drop-rate", "0.001", "--measurement-delay", "2"], "loop"),
+    # the Panda behind --loop franka (its torque and rate limits too), the sec.-V-like task
+    "panda_v_ideal": ("Panda, sec.-V-like task, the ideal loop", ["--robot", "panda", "--scenario", "simulation"],
+                      "loop"),
+    "panda_v_franka": ("Panda, sec.-V-like task, --loop franka, told",
+                       ["--robot", "panda", "--scenario", "simulation", "--loop", "franka"], "loop"),
     "v_act_delay1_untold": ("sec. V, actuation delay 1 sample, NOT told",
                             ["--scenario", "simulation", "--actuation-delay", "1", "--untold-delay"], "loop"),
 }
@@ -128,7 +141,7 @@ def run(args) -> int:
                                       "peak_force": robust["peak_force"], "flagged": robust["flagged"]}
             (RESULTS / f"{name}_{ctrl}.json").write_text(json.dumps(summary, indent=1) + "\n")
             st = doc["stats"]["robust"]
-            print(f"   robust: peak max {st['peak_max_N']:.4f} N of {doc['force_max_N']:g}, divergent "
+            print(f"   robust: peak max {_fmt(st.get('peak_max_N'), '{:.4f}')} N of {doc['force_max_N']:g}, divergent "
                   f"{st['divergent']}, flagged {st.get('flagged')}, {wall:.0f} s", flush=True)
     return 0
 

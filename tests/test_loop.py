@@ -307,9 +307,11 @@ def test_the_loop_options_build_the_spec_and_refuse_bad_values():
     add_loop_args(p)
     arm = fj.paper_scenario("experiment").robot
     assert loop_from_args(p.parse_args([]), arm) is None
-    spec = loop_from_args(p.parse_args(["--loop", "franka", "--force-delay", "5"]), arm)
+    with pytest.raises(ValidationError, match="the Panda's"):       # its torque limits on a 6-joint arm
+        loop_from_args(p.parse_args(["--loop", "franka"]), arm)
+    spec = loop_from_args(p.parse_args(["--loop", "franka", "--force-delay", "5", "--torque-limit", "300"]), arm)
     assert spec.force_delay == 5 and spec.actuation_delay == 1 and spec.name == "franka+"
-    assert spec.torque_limit == (87.0,) * 3 + (12.0,) * 3       # franka's limits on a 6-joint arm
+    assert spec.torque_limit == 300.0 and spec.command_filter_hz == 100.0 and spec.torque_rate_limit == 1000.0
     spec = loop_from_args(p.parse_args(["--torque-limit", "50,50,50,10,10,10", "--friction", "0.1,0.2"]), arm)
     assert spec.torque_limit == (50.0,) * 3 + (10.0,) * 3 and spec.coulomb_friction == 0.2
     cfg = told_config(fj.CONTROLLERS["fcscc"].replace(barrier="robust"),
@@ -362,13 +364,14 @@ def test_the_controllers_command_stage_is_what_the_loop_executes():
 
 @pytest.mark.parametrize("told", [True, pytest.param(False, marks=pytest.mark.extended)])
 def test_the_ndob_behind_the_franka_loop(told):
-    """NDOB-FCSCC on the paper's experiment behind ``--loop franka`` (one sample late, libfranka's 100 Hz
-    command low-pass and 1000 N m/s rate limit, torque limits, 1e-3 of commands lost): told the loop (its
-    delay and command stage), finite and below F_max; not told, it diverges (the extended run)."""
+    """NDOB-FCSCC on the paper's experiment (the Puma) behind the ``franka`` loop without the Panda's torque
+    limits (one sample late, libfranka's 100 Hz command low-pass and 1000 N m/s rate limit, 1e-3 of commands
+    lost, the first command zero): told the loop (its delay and command stage), finite and below F_max; not
+    told, it diverges (the extended run)."""
     from fccbf_jax.apps.loop_options import told_config
 
     sc = fj.paper_scenario("experiment")
-    loop = loop_preset("franka", sc.robot.n_joints)
+    loop = loop_preset("franka", sc.robot.n_joints).replace(torque_limit=None, name="fci-timing")
     cfg = fj.CONTROLLERS["fcscc_ndob"]
     cfg = told_config(cfg, loop) if told else cfg
     run = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)
@@ -393,3 +396,16 @@ def test_the_commands_refuse_bad_loop_options_before_writing(tmp_path, capsys):
         out = tmp_path / "out"
         assert main([*argv, "--out", str(out)]) == 2, argv
         assert match in capsys.readouterr().err and not out.exists()
+
+
+def test_the_monte_carlo_figure_is_drawn_when_every_run_diverged(tmp_path):
+    """Found by the loop's runs (NDOB behind a 2-sample joint-state delay it is not told: 256 of 256
+    diverged): the figure's log axis had nothing to show and the command failed after its tables."""
+    from fccbf_jax.apps.montecarlo import plot_monte_carlo
+
+    m = {"diverged": np.ones(3, bool), "peak_force": np.full(3, np.nan), "plant_stiffness": np.array([1e2, 1e3, 2e3]),
+         "tracking_abs": np.full(3, np.nan)}
+    res = {"stats": {"robust": {}}, "measures": {"robust": m}, "traces": {"robust": np.full((2, 5), np.nan)},
+           "dt": 1e-3, "force_max_N": 10.0}
+    plot_monte_carlo(res, tmp_path / "mc.png")
+    assert (tmp_path / "mc.png").stat().st_size > 0

@@ -72,6 +72,10 @@ def loop_from_args(args, robot=None):
             raise ValidationError("--untold-delay: there is no delay or filter to keep from the controller "
                                   "(add --actuation-delay, --force-delay or --loop franka)")
         return None
+    if args.loop == "franka" and n is not None and n != 7 and args.torque_limit is None:
+        raise ValidationError(f"--loop franka: its torque limits are the Panda's (87 N m on joints 1-4, 12 N m on 5-7); "
+                              f"this arm has {n} joints: give its own with --torque-limit (N m, one value or one per "
+                              "joint, or urdf)")
     spec = loop_preset(args.loop or "ideal", n)
     changes = {LOOP_OPTIONS[k]: v for k, v in given.items()}
     if args.torque_limit is not None:

@@ -710,7 +710,9 @@ def plot_monte_carlo(result: dict, path, title=None):
     ax[1].axvline(f_max, color="k", ls="--", lw=0.8, label="F_max")
     ax[1].axvline(1.02 * f_max, color="r", ls=":", lw=0.8, label="1.02 F_max")
     ax[1].set(xlabel="peak force (N)", ylabel="runs", title="peak force")
-    ax[2].set(xscale="log", xlabel="plant stiffness (N/m)", ylabel="tracking IAE (N s)", title="force-tracking error")
+    finite = any((~result["measures"][nm]["diverged"].astype(bool)).any() for nm in result["stats"])
+    ax[2].set(xscale="log" if finite else "linear", xlabel="plant stiffness (N/m)", ylabel="tracking IAE (N s)",
+              title="force-tracking error" + ("" if finite else " (every run diverged)"))
     for a in ax:
         a.legend(fontsize=8)
         a.grid(alpha=0.3)
