@@ -396,6 +396,13 @@ def test_the_commands_refuse_bad_loop_options_before_writing(tmp_path, capsys):
         out = tmp_path / "out"
         assert main([*argv, "--out", str(out)]) == 2, argv
         assert match in capsys.readouterr().err and not out.exists()
+    from tuning.cli import main as tune_main
+
+    for argv, match in [(["--loop", "franka"], "the Panda's"), (["--actuation-delay", "1", "--fused"], "ideal loop"),
+                        (["--untold-delay", "--actuation-delay", "1"], "--untold-delay")]:
+        out = tmp_path / "tune"
+        assert tune_main([*argv, "--out", str(out)]) == 2, argv
+        assert match in capsys.readouterr().err and not out.exists()
 
 
 def test_the_monte_carlo_figure_is_drawn_when_every_run_diverged(tmp_path):
@@ -409,3 +416,25 @@ def test_the_monte_carlo_figure_is_drawn_when_every_run_diverged(tmp_path):
            "dt": 1e-3, "force_max_N": 10.0}
     plot_monte_carlo(res, tmp_path / "mc.png")
     assert (tmp_path / "mc.png").stat().st_size > 0
+
+
+@pytest.mark.extended
+def test_the_tuners_gradient_flows_through_the_loop():
+    """fccbf-tune behind a loop (one sample late, 100 Hz command low-pass; the controller told): the
+    gradient of the loss against Richardson's central difference along a random direction of every group
+    (measured here: 6e-5 relative)."""
+    from tuning import TuningProblem
+
+    pb = TuningProblem(scenario="simulation", controller="fcscc_ndob", horizon=300, batch_size=2,
+                       loop=LoopSpec(actuation_delay=1, command_filter_hz=100.0))
+    assert pb.config.actuation_delay == 1 and pb.to_dict()["loop"]["command_filter_hz"] == 100.0
+    theta, batch = pb.initial_theta(), pb.training_batch()
+    (loss, aux), g = pb.value_and_grad(theta, batch)
+    assert np.isfinite(float(loss)) and int(aux["divergent"]) == 0
+    rng = np.random.default_rng(1)
+    v = {k: jnp.asarray(rng.normal(size=np.shape(x))) for k, x in theta.items()}
+    f = lambda e: float(pb.value({k: theta[k] + e * v[k] for k in theta}, batch)[0])  # noqa: E731
+    d = lambda h: (f(h) - f(-h)) / (2 * h)  # noqa: E731
+    fd = (4 * d(1e-4) - d(2e-4)) / 3
+    an = float(sum(jnp.vdot(g[k], v[k]) for k in g))
+    assert abs(an - fd) <= 2e-4 * abs(fd), (an, fd)

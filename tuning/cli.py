@@ -17,6 +17,28 @@ import sys
 import time
 
 
+def _loop(args):
+    """The robot's loop of the options (``fccbf_jax.apps.loop_options``), checked against the arm's joints."""
+    from fccbf_jax.apps.loop_options import LOOP_OPTIONS, loop_from_args
+
+    given = [getattr(args, k, None) for k in (*LOOP_OPTIONS, "loop", "torque_limit", "friction")]
+    if all(v is None for v in given) and not args.untold_delay:
+        return None
+    if args.untold_delay:
+        from fccbf_jax import ValidationError
+
+        raise ValidationError("--untold-delay: the tuner always tells the controller the loop it is tuned behind")
+    if args.robot == "puma560" and args.tool is None:
+        from fccbf_jax.robots.models import puma560
+
+        robot = puma560()
+    else:
+        from fccbf_jax.robots.registry import load_robot
+
+        robot = load_robot(args.robot, args.tool)
+    return loop_from_args(args, robot)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="fccbf-tune", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -101,6 +123,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="damped least squares near singularities, lambda_max (0 = the paper's exact J^-1; "
                         "default: %(default)s, engaged below LU pivot ratio 0.01)")
     p.add_argument("--checkpoint-every", type=int, default=5)
+    from fccbf_jax.apps.loop_options import add_loop_args
+
+    add_loop_args(p)
     p.add_argument("--fused", action="store_true",
                    help="run each training batch and its gradient as generated C loops (CPU; the first build "
                         "takes minutes, then cached): fccbf_jax.sim.fused.fused_loop")
@@ -162,7 +187,7 @@ def _main(args) -> int:
             tilt_std=args.tilt_std, slope=args.slope, slide_speed=args.slide_speed,
             noise_std=args.noise, bias=args.bias, force_margin=margin, risk=args.risk, cvar_alpha=args.cvar_alpha,
             limit_margin=args.limit_margin, devices=args.devices,
-            fused=args.fused)
+            fused=args.fused, loop=_loop(args))
         heldout_k = (args.heldout_model_stiffness if args.heldout_model_stiffness is not None
                      else args.model_stiffness if args.model_stiffness is not None
                      else float(np.sqrt(args.k_low) * np.sqrt(args.k_high)))

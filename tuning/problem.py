@@ -118,6 +118,7 @@ class TuningProblem:
     knots: int = 0
     devices: int = 1
     fused: bool = False
+    loop: object = None     # the robot's loop around every run (fccbf_jax.sim.loop.LoopSpec; None: ideal), told
 
     def __post_init__(self):
         if self.scenario not in fj.SCENARIOS:
@@ -149,6 +150,17 @@ class TuningProblem:
         if int(self.batch_size) % int(self.devices):
             raise ValidationError(f"batch_size {self.batch_size}: must be a multiple of devices={self.devices} "
                                   "(each device runs an equal share of the batch)")
+        from fccbf_jax.sim.loop import LoopSpec
+
+        if isinstance(self.loop, dict):
+            object.__setattr__(self, "loop", LoopSpec(**self.loop))
+        if self.loop is not None and not isinstance(self.loop, LoopSpec):
+            raise ValidationError(f"loop: expected a LoopSpec (fccbf_jax.sim.loop) or None, got {type(self.loop).__name__}")
+        if self.loop is not None and self.loop.is_ideal:
+            object.__setattr__(self, "loop", None)
+        if self.fused and self.loop is not None:
+            raise ValidationError(f"fused=True (--fused): the fused C loop runs the ideal loop only; the loop "
+                                  f"{self.loop.name!r} runs with the jax.vmap loop (drop --fused)")
         if self.fused and (int(self.devices) != 1 or int(self.knots) != 0):
             raise ValidationError(f"fused=True: runs the batch as one C loop on this host; it takes devices=1 and "
                                   f"knots=0, got devices={self.devices}, knots={self.knots}")
@@ -183,9 +195,12 @@ class TuningProblem:
     @property
     def config(self) -> ControllerConfig:
         # the observer's status bits are not part of any cost: not computed while tuning
-        return fj.CONTROLLERS[self.controller].replace(metric=self.metric, singular_damping=self.singular_damping,
-                                                       singular_rcond=self.singular_rcond, barrier=self.barrier,
-                                                       observer_checks=False)
+        from fccbf_jax.apps.loop_options import told_config
+
+        cfg = fj.CONTROLLERS[self.controller].replace(metric=self.metric, singular_damping=self.singular_damping,
+                                                      singular_rcond=self.singular_rcond, barrier=self.barrier,
+                                                      observer_checks=False)
+        return told_config(cfg, self.loop)    # the controller is told the loop it is tuned behind
 
     @property
     def initial_params(self) -> fj.ControllerParams:
@@ -298,7 +313,7 @@ class TuningProblem:
         noise = self.sensor_error(batch.size) if noise is None else noise
         traj = batch_rollout(s.robot, p, batch, s.q0, s.qd0, config=self.config, steps=self.horizon,
                              dt=s.dt, remat=self.remat, force_noise=noise, schedule=schedule, fused=self.fused,
-                             fields=MEASURE_FIELDS)
+                             fields=MEASURE_FIELDS, loop=self.loop)
         f_lim = p.barrier.force_max - self.limit_margin
         meas = batch_measures(traj, batch, f_lim, s.dt)
 
@@ -354,7 +369,9 @@ class TuningProblem:
         d["weights"] = self.weights.to_dict()
         d["tune"] = list(self.tune)
         d["belief_interval"] = list(self.belief_interval)
-        for name, default in (("tool", None), ("tilt_std", 0.0), ("slope", 0.0), ("slide_speed", 0.0)):
+        d["loop"] = None if self.loop is None else self.loop.to_dict()
+        for name, default in (("tool", None), ("tilt_std", 0.0), ("slope", 0.0), ("slide_speed", 0.0),
+                              ("loop", None)):
             if d[name] == default:   # as before the field existed: older checkpoints still resume
                 del d[name]
         return d
