@@ -63,9 +63,13 @@ What the controller does when a bit is set:
     normal the controller was told should be revisited.
 
 ``DELAY_UNTOLERATED``
-    reserved for a check that the gains can take the actuation delay the
-    controller is told (``ControllerConfig.actuation_delay``); not computed
-    yet, never set (``docs/real_loop.md``).
+    the actuation delay the controller is told (``ControllerConfig.actuation_delay``)
+    makes the impedance law's or the barrier's sampled loop unstable at these
+    gains, or would with the gains 25 % higher (a gain margin;
+    :mod:`fccbf_jax.control.delay`: a linear model of each axis, the surface
+    stiffness the force feedback adds included; ``docs/real_loop.md``
+    compares it with rollouts): lower the gains or the delay. The observer's
+    own loop is outside the model.
 
 The loop's bits (a :class:`~fccbf_jax.sim.loop.RobotLoop` plant reports them,
 from the sample after): ``TORQUE_CLIPPED`` (the robot clipped the command to

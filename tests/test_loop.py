@@ -438,3 +438,43 @@ def test_the_tuners_gradient_flows_through_the_loop():
     fd = (4 * d(1e-4) - d(2e-4)) / 3
     an = float(sum(jnp.vdot(g[k], v[k]) for k in g))
     assert abs(an - fd) <= 2e-4 * abs(fd), (an, fd)
+
+
+# -- which delays the gains can take (DELAY_UNTOLERATED) -------------------------------------------------
+
+def test_the_schur_cohn_test_agrees_with_the_roots():
+    from fccbf_jax.control.delay import delayed_pd_polynomial, schur_stable
+
+    rng = np.random.default_rng(11)
+    for _ in range(500):
+        c = rng.normal(size=int(rng.integers(2, 9)))
+        want = bool(np.all(np.abs(np.roots(c[::-1])) < 1.0))
+        assert bool(schur_stable([jnp.asarray(x) for x in c])) == want, c
+    # the delayed PD loop: largest root 0.995 at 3 samples, 1.043 at 4 (M 1, D 300, K 4e4, 1 kHz)
+    radius = [float(np.abs(np.roots(np.array([float(x) for x in delayed_pd_polynomial(4e4, 300.0, DT, d)])[::-1])).max())
+              for d in (3, 4)]
+    assert radius[0] == pytest.approx(0.99490, abs=1e-5) and radius[1] == pytest.approx(1.04308, abs=1e-5)
+
+
+@pytest.mark.parametrize("gains,tolerated,diverging", [pytest.param((1.0, 120.0, 1e4), 5, 7, marks=pytest.mark.extended),
+                                                      ((1.0, 300.0, 4e4), 2, 3)])
+def test_delay_untolerated_is_set_where_the_rollout_diverges(gains, tolerated, diverging):
+    """The bit's linear model against closed-loop rollouts of the Puma (impedance law, experiment start, the
+    command acting d samples late, told): no bit and a converging run at ``tolerated`` samples, the bit at
+    ``diverging``, where the run diverges (measured for every d from 0 to 8 in docs/real_loop.md). The bit
+    is conservative: it also counts the surface's 1000 N/m on the translational axes, so (1, 120, 1e4)
+    is flagged from 6 samples, one before its free-space run diverges."""
+    from fccbf_jax.status import DELAY_UNTOLERATED
+
+    sc = fj.paper_scenario("experiment")
+    m, d_, k = gains
+    p = sc.params["fcscc"]
+    p = p.replace(impedance=p.impedance.replace(mass=jnp.full(6, m), damping=jnp.full(6, d_), stiffness=jnp.full(6, k)))
+    run = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)
+    for d, expect in ((tolerated, False), (diverging, True)):
+        cfg = fj.CONTROLLERS["impedance"].replace(actuation_delay=d)
+        tr = run(sc.robot, p, sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=400,
+                 loop=LoopSpec(actuation_delay=d))
+        bits = np.asarray(tr.status)
+        assert bool(bits[0] & DELAY_UNTOLERATED) == expect, (gains, d)
+        assert bool(np.bitwise_or.reduce(bits) & NONFINITE) == expect, (gains, d)

@@ -150,14 +150,9 @@ class TuningProblem:
         if int(self.batch_size) % int(self.devices):
             raise ValidationError(f"batch_size {self.batch_size}: must be a multiple of devices={self.devices} "
                                   "(each device runs an equal share of the batch)")
-        from fccbf_jax.sim.loop import LoopSpec
+        from fccbf_jax.sim.loop import as_loop
 
-        if isinstance(self.loop, dict):
-            object.__setattr__(self, "loop", LoopSpec(**self.loop))
-        if self.loop is not None and not isinstance(self.loop, LoopSpec):
-            raise ValidationError(f"loop: expected a LoopSpec (fccbf_jax.sim.loop) or None, got {type(self.loop).__name__}")
-        if self.loop is not None and self.loop.is_ideal:
-            object.__setattr__(self, "loop", None)
+        object.__setattr__(self, "loop", as_loop(self.loop))
         if self.fused and self.loop is not None:
             raise ValidationError(f"fused=True (--fused): the fused C loop runs the ideal loop only; the loop "
                                   f"{self.loop.name!r} runs with the jax.vmap loop (drop --fused)")

@@ -261,14 +261,9 @@ class MonteCarloSpec:
             raise ValidationError("--reference-depth: give it (m, > 0) exactly with --reference depth")
         if self.reference_depth is not None:
             number("--reference-depth (m)", self.reference_depth, 0.0, 1.0, strict=True)
-        from ..sim.loop import LoopSpec
+        from ..sim.loop import as_loop
 
-        if isinstance(self.loop, dict):
-            object.__setattr__(self, "loop", LoopSpec(**self.loop))
-        if self.loop is not None and not isinstance(self.loop, LoopSpec):
-            raise ValidationError(f"loop: expected a LoopSpec (fccbf_jax.sim.loop) or None, got {type(self.loop).__name__}")
-        if self.loop is not None and self.loop.is_ideal:
-            object.__setattr__(self, "loop", None)
+        object.__setattr__(self, "loop", as_loop(self.loop))
 
     # -- resolved defaults --------------------------------------------------------------------------
     @property

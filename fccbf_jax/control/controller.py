@@ -72,6 +72,7 @@ from .ndob import (
     observer_init,
     observer_update,
 )
+from .delay import delay_tolerated
 from .robust import (
     CONTACT_VIOLATED,
     adapted_stiffness_high,
@@ -402,6 +403,22 @@ def _params_status(params: ControllerParams, belief: EnvironmentBelief, config: 
     return jnp.where(ok, 0, st.INADMISSIBLE_PARAMS) | jnp.where(dt_ok, 0, st.BAD_SAMPLE_TIME)
 
 
+def _delay_status(params: ControllerParams, belief: EnvironmentBelief, config: ControllerConfig, dt) -> jax.Array:
+    """``DELAY_UNTOLERATED``: the told actuation delay makes the impedance law's or the barrier's sampled
+    loop unstable at these gains (:mod:`fccbf_jax.control.delay`; 0 without a told delay)."""
+    if config.actuation_delay == 0:
+        return jnp.int32(0)
+    params, belief, dt = jax.lax.stop_gradient((params, belief, dt))
+    imp, bar, d = params.impedance, params.barrier, config.actuation_delay
+    k_env = belief.stiffness_high if config.barrier == "robust" else belief.stiffness
+    beta = imp.damping / imp.mass
+    ok = jnp.all(delay_tolerated(imp.stiffness / imp.mass, beta, dt, d))
+    ok = ok & jnp.all(delay_tolerated((imp.stiffness[:3] + k_env) / imp.mass[:3], beta[:3], dt, d))
+    if config.safety_filter:
+        ok = ok & delay_tolerated(bar.a, bar.b, dt, d)
+    return jnp.where(ok, 0, st.DELAY_UNTOLERATED)
+
+
 def _observer_status(params: ControllerParams, belief: EnvironmentBelief, config: ControllerConfig,
                      ts: TaskState, mass_chol, dt) -> jax.Array:
     """``OBSERVER_UNSTABLE`` and ``OBSERVER_SLOW`` (see :mod:`fccbf_jax.status`); no gradient flows here."""
@@ -519,6 +536,7 @@ def controller_step(
         | jnp.where(active, st.FILTER_ACTIVE, 0)
         | jnp.where(contact[CONTACT_VIOLATED] > 0.5, st.BELIEF_VIOLATED, 0)
         | _params_status(params, belief, config, dt)
+        | _delay_status(params, belief, config, dt)
     )
 
     # the torque that acts on the arm this sample: the command of actuation_delay samples ago, as the

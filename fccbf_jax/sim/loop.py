@@ -46,7 +46,7 @@ from ..struct import Struct
 from ..validation import ValidationError
 from .plant import Observation
 
-__all__ = ["LoopSpec", "RobotLoop", "LoopState", "LOOP_PRESETS", "loop_preset"]
+__all__ = ["LoopSpec", "RobotLoop", "LoopState", "LOOP_PRESETS", "loop_preset", "as_loop"]
 
 
 def _vec(x, n, name):
@@ -175,6 +175,16 @@ FRANKA = LoopSpec(actuation_delay=1, command_filter_hz=100.0,
                   torque_limit=(87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0), torque_rate_limit=1000.0,
                   drop_rate=1e-3, max_drops=20, first_command_zero=True, name="franka")
 LOOP_PRESETS = {"ideal": LoopSpec(name="ideal"), "franka": FRANKA}
+
+
+def as_loop(value, name: str = "loop"):
+    """``value`` as a :class:`LoopSpec` or None (the ideal loop): a spec, its ``to_dict()`` (a saved spec),
+    or None; anything else is refused."""
+    if isinstance(value, dict):
+        value = LoopSpec(**value)
+    if value is not None and not isinstance(value, LoopSpec):
+        raise ValidationError(f"{name}: expected a LoopSpec (fccbf_jax.sim.loop) or None, got {type(value).__name__}")
+    return None if value is None or value.is_ideal else value
 
 
 def loop_preset(name: str, n_joints: int | None = None) -> LoopSpec:
