@@ -238,6 +238,9 @@ def command_stage(config: "ControllerConfig", tau, last, dt):
         step = config.torque_rate_limit * dt
         sent = jnp.clip(sent, last - step, last + step)
     if config.torque_limit is not None:
+        if np.ndim(config.torque_limit) == 1 and len(config.torque_limit) != sent.shape[-1]:
+            raise ValidationError(f"torque_limit: expected one value or one per joint ({sent.shape[-1]}), got "
+                                  f"{len(config.torque_limit)} values")
         lim = jnp.broadcast_to(jnp.asarray(config.torque_limit, sent.dtype), sent.shape)
         sent = jnp.clip(sent, -lim, lim)
     return sent

@@ -10,8 +10,9 @@ time for fixed shapes and dtypes, and calls it with four flat arrays:
   (:meth:`RealtimeController.set_gains`);
 * ``state`` ``(3n + 18 + d n [+ L],)``: the controller's state (observer ``z``,
   the lag bounds, the last finite force and torque, the robust barrier's
-  contact evidence, the observer's last estimate, and with an actuation delay
-  of ``d`` samples the ``d`` commands still on their way to the arm; a stated
+  contact evidence, the observer's last estimate, and the ``d`` commands the
+  controller keeps, ``d = command_buffer(config)``: those still on their way
+  with an actuation delay, at least the last one with a told command stage; a stated
   sensor delay or filter adds ``L`` entries to the lag bounds:
   :func:`fccbf_jax.control.controller.lag_size`), returned by the previous call;
 * ``setpoint`` ``(24,)``: reference pose, velocity, acceleration and force
