@@ -94,6 +94,8 @@ CONFIGS = {
                             ["--scenario", "simulation", "--actuation-delay", "1", "--untold-delay"], "loop"),
 }
 CONTROLLERS = ("fcscc", "fcscc_ndob")
+#: a configuration's group (its CONFIGS entry's third element) by name (``render --group``)
+GROUP_NAMES = {True: "inside", False: "outside", "loop": "loop"}
 
 
 def _commit() -> str:
@@ -159,7 +161,7 @@ def render(args) -> int:
     for ctrl, title in (("fcscc", "Force sensor (FCSCC, sec. VI gains a = 300, b = 35; sec. V the same poles)"),
                         ("fcscc_ndob", "Sensorless (NDOB-FCSCC, the paper's gains of each section)")):
         for inside in (True, False, "loop"):
-            group = {True: "inside", False: "outside", "loop": "loop"}[inside]
+            group = GROUP_NAMES[inside]
             if args.group and group != args.group:
                 continue
             rows = [docs[(n, ctrl)] for n in CONFIGS if (n, ctrl) in docs and CONFIGS[n][2] == inside]
@@ -181,8 +183,7 @@ def render(args) -> int:
                           f"{_fmt(st.get('tracking_iae_mean_Ns'), '{:.3f}')} | {_fmt(st.get('settling_median_s'), '{:.3f}')} |"
                           + (f" {_fmt(st.get('clipped'), '{:d}')} | {_fmt(st.get('stopped'), '{:d}')} |"
                              if inside == "loop" else ""))
-    shown = [d for d in docs.values() if not args.group or args.group == {True: "inside", False: "outside",
-                                                                           "loop": "loop"}[CONFIGS[d["name"]][2]]]
+    shown = [d for d in docs.values() if not args.group or args.group == GROUP_NAMES[CONFIGS[d["name"]][2]]]
     first = shown[0]
     m = first["machine"]
     print(f"\n{sorted({d['n'] for d in shown})} held-out surfaces a row; {m['cpu']}, {m['cores']} cores, jax "

@@ -50,6 +50,27 @@ def _positive(name, x, shape=None, allow_zero=False):
         raise ValidationError(f"{name}: accepted range is {rng} (every entry), got {v}")
 
 
+def check_integer(flag, x, low, high):
+    """An option that is an integer in ``low .. high`` (not a bool, not a float), or a
+    :class:`ValidationError` naming ``flag`` and the range."""
+    if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, np.integer)) or not low <= x <= high:
+        raise ValidationError(f"{flag}: accepted range is an integer {low} .. {high:g}, got {x!r}")
+
+
+def check_number(flag, x, low=None, high=None, strict=False, inf_ok=False):
+    """An option that is a real number (not a bool, not NaN, finite unless ``inf_ok`` allows ``+inf``) with
+    ``x >= low`` (``> low`` if ``strict``) and ``x <= high`` where given, or a :class:`ValidationError`
+    naming ``flag`` and the range."""
+    ok = isinstance(x, (int, float, np.number)) and not isinstance(x, (bool, np.bool_)) and not np.isnan(x)
+    ok = ok and (np.isfinite(x) or (inf_ok and x == np.inf))
+    ok = ok and (low is None or (x > low if strict else x >= low)) and (high is None or x <= high)
+    if not ok:
+        lo = "" if low is None else (f"> {low:g}" if strict else f">= {low:g}")
+        hi = "" if high is None else f"<= {high:g}"
+        raise ValidationError(f"{flag}: accepted range is {' and '.join(r for r in (lo, hi) if r) or 'finite'}, "
+                              f"got {x!r}")
+
+
 def check_cbf_coefficients(a, b):
     """``s^2 + b s + a`` must have real, negative roots: ``a > 0, b > 0, b^2 >= 4a``."""
     av, bv = _concrete(a), _concrete(b)

@@ -19,11 +19,10 @@ import time
 
 def _loop(args):
     """The robot's loop of the options (``fccbf_jax.apps.loop_options``), checked against the arm's joints."""
-    from fccbf_jax.apps.loop_options import LOOP_OPTIONS, loop_from_args
+    from fccbf_jax.apps.loop_options import loop_from_args, loop_options_given
 
-    given = [getattr(args, k, None) for k in (*LOOP_OPTIONS, "loop", "torque_limit", "friction")]
-    if all(v is None for v in given) and not args.untold_delay:
-        return None
+    if not loop_options_given(args) and not args.untold_delay:
+        return None     # no arm to load
     if args.untold_delay:
         from fccbf_jax import ValidationError
 
@@ -150,8 +149,8 @@ def _main(args) -> int:
     from fccbf_jax import CONTROLLERS as fj_controllers
     from fccbf_jax import ValidationError
     from fccbf_jax.control.robust import default_force_margin
-    from fccbf_jax.sim.batch import StiffnessDistribution
     from fccbf_jax.files import OutputFolder, check_output_dir
+    from fccbf_jax.sim.batch import StiffnessDistribution
 
     from .costs import CostWeights
     from .optimize import CHECKPOINT, check_tune_options

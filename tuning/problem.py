@@ -173,10 +173,11 @@ class TuningProblem:
             v = float(getattr(self, name))
             if not (np.isfinite(v) and v >= 0):
                 raise ValidationError(f"{name}: accepted range is >= 0 and finite, got {v}")
+        from fccbf_jax.validation import check_number
+
         for flag, v, lo, hi in (("--tilt-std (deg)", self.tilt_std, 0.0, 30.0), ("--slope (deg)", self.slope, -30.0, 30.0),
                                 ("--slide-speed (m/s)", self.slide_speed, 0.0, 1.0)):
-            if not (np.isfinite(v) and lo <= v <= hi):
-                raise ValidationError(f"{flag}: accepted range is {lo:g} .. {hi:g}, got {v}")
+            check_number(flag, v, lo, hi)      # the Monte Carlo's ranges (MonteCarloSpec)
 
     # -- what the problem is built from -------------------------------------------------
     @functools.cached_property

@@ -67,11 +67,10 @@ def _cmd_reproduce(args) -> int:
             if args.barrier != "robust":
                 raise ValidationError("--k-interval: only the robust barrier uses it (add --barrier robust)")
         robot = _robot(args)
-        if robot != "puma560":
-            paper_scenario(scenarios[0], dtype=getattr(jnp, args.dtype), robot=robot)   # the start pose exists
+        first = paper_scenario(scenarios[0], dtype=getattr(jnp, args.dtype), robot=robot)   # the start pose exists
         from .loop_options import loop_from_args
 
-        loop = loop_from_args(args, paper_scenario(scenarios[0], robot=robot).robot)
+        loop = loop_from_args(args, first.robot)
         claim = OutputFolder(args.out, args.force)
     except (ValidationError, OSError) as exc:
         return _refuse(exc)

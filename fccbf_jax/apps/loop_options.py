@@ -12,7 +12,7 @@ import numpy as np
 from ..sim.loop import LOOP_PRESETS, loop_preset
 from ..validation import ValidationError
 
-__all__ = ["add_loop_args", "loop_from_args", "LOOP_OPTIONS"]
+__all__ = ["add_loop_args", "loop_from_args", "loop_options_given", "told_config", "LOOP_OPTIONS"]
 
 #: option -> LoopSpec field, for the options that map one to one
 LOOP_OPTIONS = {"actuation_delay": "actuation_delay", "measurement_delay": "measurement_delay",
@@ -60,14 +60,18 @@ def _numbers(flag, text):
     return vals
 
 
+def loop_options_given(args) -> bool:
+    """Whether any of the loop's options (``--loop`` or a single value) is on the command line."""
+    names = (*LOOP_OPTIONS, "loop", "torque_limit", "friction")
+    return any(getattr(args, k, None) is not None for k in names)
+
+
 def loop_from_args(args, robot=None):
     """The :class:`~fccbf_jax.sim.loop.LoopSpec` of a command's options, or ``None`` for the ideal loop.
     ``robot``: the arm (its joint count for per-joint values, its URDF effort limits for ``urdf``)."""
     n = None if robot is None or isinstance(robot, str) else int(robot.n_joints)
-    given = {k: getattr(args, k, None) for k in LOOP_OPTIONS}
-    given = {k: v for k, v in given.items() if v is not None}
-    extra = [getattr(args, k, None) for k in ("torque_limit", "friction")]
-    if getattr(args, "loop", None) is None and not given and all(v is None for v in extra):
+    given = {k: getattr(args, k) for k in LOOP_OPTIONS if getattr(args, k, None) is not None}
+    if not loop_options_given(args):
         if getattr(args, "untold_delay", False):
             raise ValidationError("--untold-delay: there is no delay or filter to keep from the controller "
                                   "(add --actuation-delay, --force-delay or --loop franka)")

@@ -46,7 +46,7 @@ from ..sim.batch import (
     mismatched_stiffness,
 )
 from ..sim.sharding import batch_mesh, padded_size, shard_batch
-from ..validation import ValidationError
+from ..validation import ValidationError, check_integer, check_number
 
 __all__ = ["BELIEF_MODES", "MonteCarloSpec", "spec_from_draws", "Conditions", "check_draws", "draw_conditions",
            "evaluate", "statistics", "monte_carlo", "format_table", "plot_monte_carlo", "MAX_RUNS", "ENGINES",
@@ -207,32 +207,19 @@ class MonteCarloSpec:
     loop: Any = None       # the robot's loop (fccbf_jax.sim.loop.LoopSpec; None: the ideal loop)
 
     def __post_init__(self):
-        def number(flag, x, low=None, high=None, strict=False):
-            ok = isinstance(x, (int, float, np.number)) and not isinstance(x, (bool, np.bool_)) and np.isfinite(x)
-            ok = ok and (low is None or (x > low if strict else x >= low)) and (high is None or x <= high)
-            if not ok:
-                lo = "" if low is None else (f"> {low:g}" if strict else f">= {low:g}")
-                hi = "" if high is None else f"<= {high:g}"
-                raise ValidationError(f"{flag}: accepted range is {' and '.join(r for r in (lo, hi) if r) or 'finite'}, "
-                                      f"got {x!r}")
-
-        def integer(flag, x, low, high):
-            if isinstance(x, bool) or not isinstance(x, (int, np.integer)) or not low <= x <= high:
-                raise ValidationError(f"{flag}: accepted range is an integer {low} .. {high:g}, got {x!r}")
-
-        integer("--n (runs)", self.n, 1, MAX_RUNS)
-        integer("--seed", self.seed, 0, 2**32 - 1)
+        check_integer("--n (runs)", self.n, 1, MAX_RUNS)
+        check_integer("--seed", self.seed, 0, 2**32 - 1)
         if self.steps is not None:
-            integer("--steps", self.steps, 1, 10**7)
+            check_integer("--steps", self.steps, 1, 10**7)
         StiffnessDistribution(self.k_low, self.k_high, self.k_dist)     # its own message names --k-low/--k-high
         if self.contact not in CONTACT_LAWS:
             raise ValidationError(f"--contact: accepted values are {tuple(CONTACT_LAWS)}, got {self.contact!r}")
-        number("--surface-offset-std (m)", self.surface_offset_std, 0.0, 1.0)
-        number("--tilt-std (deg)", self.tilt_std, 0.0, 30.0)
-        number("--slope (deg)", self.slope, -30.0, 30.0)
-        number("--slide-speed (m/s)", self.slide_speed, 0.0, 1.0)
-        number("--noise (N)", self.noise, 0.0, 1e6)
-        number("--bias (N)", self.bias, 0.0, 1e6)
+        check_number("--surface-offset-std (m)", self.surface_offset_std, 0.0, 1.0)
+        check_number("--tilt-std (deg)", self.tilt_std, 0.0, 30.0)
+        check_number("--slope (deg)", self.slope, -30.0, 30.0)
+        check_number("--slide-speed (m/s)", self.slide_speed, 0.0, 1.0)
+        check_number("--noise (N)", self.noise, 0.0, 1e6)
+        check_number("--bias (N)", self.bias, 0.0, 1e6)
         if self.belief not in BELIEF_MODES:
             raise ValidationError(f"--belief: accepted values are {BELIEF_MODES}, got {self.belief!r}")
         if self.model_stiffness is not None:
@@ -240,27 +227,27 @@ class MonteCarloSpec:
                 raise ValidationError("--model-stiffness and --mismatch: give one belief mode, not both")
             if self.belief != "fixed":
                 raise ValidationError(f"--model-stiffness: only the fixed belief uses it (this run's is {self.belief})")
-            number("--model-stiffness (N/m)", self.model_stiffness, 0.0, MAX_STIFFNESS, strict=True)
-        number("--mismatch (relative)", self.mismatch, 0.0, 0.999)
+            check_number("--model-stiffness (N/m)", self.model_stiffness, 0.0, MAX_STIFFNESS, strict=True)
+        check_number("--mismatch (relative)", self.mismatch, 0.0, 0.999)
         if (self.belief == "mismatch") != (self.mismatch > 0):
             raise ValidationError("--mismatch: give it (0 < m < 1) exactly with --belief mismatch")
         for flag, x in (("--belief-k-low (N/m)", self.belief_k_low), ("--belief-k-high (N/m)", self.belief_k_high)):
             if x is not None:
-                number(flag, x, 0.0, MAX_STIFFNESS, strict=True)
+                check_number(flag, x, 0.0, MAX_STIFFNESS, strict=True)
         lo, hi = self.belief_interval
         if lo > hi:
             raise ValidationError(f"--belief-k-low/--belief-k-high: accepted is 0 < low <= high, got low={lo:g} > "
                                   f"high={hi:g}")
         if self.belief_surface_offset is not None:
-            number("--belief-surface-offset (m)", self.belief_surface_offset, 0.0, 3.0)
+            check_number("--belief-surface-offset (m)", self.belief_surface_offset, 0.0, 3.0)
         if self.law_exponent is not None:
-            number("--law-exponent (p_max)", self.law_exponent, 1.0, 10.0)
+            check_number("--law-exponent (p_max)", self.law_exponent, 1.0, 10.0)
         if self.reference not in REFERENCE_MODES:
             raise ValidationError(f"--reference: accepted values are {REFERENCE_MODES}, got {self.reference!r}")
         if (self.reference == "depth") != (self.reference_depth is not None):
             raise ValidationError("--reference-depth: give it (m, > 0) exactly with --reference depth")
         if self.reference_depth is not None:
-            number("--reference-depth (m)", self.reference_depth, 0.0, 1.0, strict=True)
+            check_number("--reference-depth (m)", self.reference_depth, 0.0, 1.0, strict=True)
         from ..sim.loop import as_loop
 
         object.__setattr__(self, "loop", as_loop(self.loop))

@@ -49,8 +49,9 @@ from ..linalg import (
     mv,
 )
 from ..struct import Struct
-from ..validation import ValidationError
+from ..validation import ValidationError, check_integer
 from .belief import EnvironmentBelief
+from .delay import delay_tolerated
 from .fccbf import (
     METRICS,
     BarrierParams,
@@ -72,7 +73,6 @@ from .ndob import (
     observer_init,
     observer_update,
 )
-from .delay import delay_tolerated
 from .robust import (
     CONTACT_VIOLATED,
     adapted_stiffness_high,
@@ -168,11 +168,8 @@ class ControllerConfig(Struct):
             raise ValidationError(
                 f"singular_damping must be >= 0 and singular_rcond > 0, got {self.singular_damping}, {self.singular_rcond}"
             )
-        for name, hi in (("actuation_delay", 50), ("force_delay", 50), ("force_filter_order", 2)):
-            v = getattr(self, name)
-            lo = 1 if name == "force_filter_order" else 0
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not lo <= v <= hi:
-                raise ValidationError(f"{name}: accepted range is an integer {lo} .. {hi}, got {v!r}")
+        for name, lo, hi in (("actuation_delay", 0, 50), ("force_delay", 0, 50), ("force_filter_order", 1, 2)):
+            check_integer(name, getattr(self, name), lo, hi)
         if not self.force_filter_hz >= 0:
             raise ValidationError(f"force_filter_hz: accepted range is >= 0 (0: no filter), got {self.force_filter_hz}")
         if not self.command_filter_hz >= 0:
@@ -225,6 +222,17 @@ def command_buffer(config: "ControllerConfig") -> int:
     return max(int(config.actuation_delay), 1 if staged else 0)
 
 
+def lowpass_pole(hz, dt):
+    """The pole ``a = exp(-2 pi f_c dt)`` of a first-order low-pass section ``y = a y_last + (1 - a) x``
+    (the force and velocity filters of :mod:`fccbf_jax.sim.loop`; 0 for ``hz = 0``: no filter)."""
+    return jnp.exp(-2.0 * jnp.pi * hz * dt) if hz > 0 else 0.0
+
+
+def command_filter_gain(hz, dt):
+    """libfranka's low-pass gain ``g = dt / (dt + 1 / (2 pi f_c))`` (``y = g x + (1 - g) y_last``)."""
+    return dt / (dt + 1.0 / (2.0 * np.pi * hz))
+
+
 def command_stage(config: "ControllerConfig", tau, last, dt):
     """The command as the robot's interface leaves it (the stage the controller is told): libfranka's
     low-pass ``g tau + (1 - g) last``, ``g = dt / (dt + 1 / (2 pi f_c))``, then the rate limit against the
@@ -232,7 +240,7 @@ def command_stage(config: "ControllerConfig", tau, last, dt):
     executes)."""
     sent = tau
     if config.command_filter_hz > 0:
-        g = dt / (dt + 1.0 / (2.0 * np.pi * config.command_filter_hz))
+        g = command_filter_gain(config.command_filter_hz, dt)
         sent = g * sent + (1.0 - g) * last
     if config.torque_rate_limit > 0:
         step = config.torque_rate_limit * dt
@@ -252,13 +260,17 @@ def sensor_lag_used(config: "ControllerConfig") -> bool:
             and (config.force_delay > 0 or config.force_filter_hz > 0))
 
 
+def _sensor_filter_sections(config: "ControllerConfig") -> int:
+    """The stated force filter's first-order sections (0: no filter)."""
+    return config.force_filter_order if config.force_filter_hz > 0 else 0
+
+
 def lag_size(config: "ControllerConfig") -> int:
     """The length of :attr:`ControllerState.lag_bound`: 2, and with a stated sensor delay or filter
     (robust barrier) the state of :func:`fccbf_jax.control.robust.sensor_lag_update` after them."""
     if not sensor_lag_used(config):
         return 2
-    order = config.force_filter_order if config.force_filter_hz > 0 else 0
-    return 2 + sensor_lag_size(config.force_delay, order)
+    return 2 + sensor_lag_size(config.force_delay, _sensor_filter_sections(config))
 
 
 class ControllerState(NamedTuple):
@@ -368,8 +380,7 @@ def controller_init(params: ControllerParams, config: ControllerConfig, ts: Task
     bias = jnp.asarray(ts.bias, dtype)
     return ControllerState(observer=observer_init(params.observer, ts.qd),
                            lag_bound=(jnp.concatenate([jnp.zeros(2, dtype), sensor_lag_init(
-                               jnp.asarray(ts.pose[:3], dtype), config.force_delay,
-                               config.force_filter_order if config.force_filter_hz > 0 else 0)])
+                               jnp.asarray(ts.pose[:3], dtype), config.force_delay, _sensor_filter_sections(config))])
                                if sensor_lag_used(config) else jnp.zeros(2, dtype)),
                            last_force=jnp.zeros(3, dtype),
                            last_tau=jnp.where(jnp.all(jnp.isfinite(bias)), bias, 0.0),
@@ -507,8 +518,8 @@ def controller_step(
                 params.barrier, belief, ts, tau_ext, force_normal, lag_bound, params.observer.gain, jac_solve,
                 jac_solve_t, mass_solve, dt, contact, state.last_tau_ext)
         elif sensor_lag_used(config):   # the reading is late and filtered: bound what the force can be above it
-            order = config.force_filter_order if config.force_filter_hz > 0 else 0
-            alpha = jnp.exp(-2.0 * jnp.pi * config.force_filter_hz * dt) if order else 0.0
+            order = _sensor_filter_sections(config)
+            alpha = lowpass_pole(config.force_filter_hz, dt)
             e, rest = sensor_lag_update(belief, ts, lag_bound[2:], adapted_stiffness_high(belief, contact),
                                         config.force_delay, alpha, order)
             lag_bound = jnp.concatenate([jnp.stack([e, e]), rest])

@@ -40,10 +40,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..control.controller import command_filter_gain, lowpass_pole
 from ..linalg import mv
 from ..status import COMMAND_DROPPED, LOOP_STOPPED, TORQUE_CLIPPED
 from ..struct import Struct
-from ..validation import ValidationError
+from ..validation import ValidationError, check_integer, check_number
 from .plant import Observation
 
 __all__ = ["LoopSpec", "RobotLoop", "LoopState", "LOOP_PRESETS", "loop_preset", "as_loop"]
@@ -80,30 +81,18 @@ class LoopSpec:
     name: str = "custom"
 
     def __post_init__(self):
-        def integer(flag, v, lo, hi):
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not lo <= v <= hi:
-                raise ValidationError(f"{flag}: accepted range is an integer {lo} .. {hi}, got {v!r}")
-
-        def number(flag, v, lo, hi=np.inf, inf_ok=False):
-            ok = isinstance(v, (int, float, np.number)) and not isinstance(v, bool) and not np.isnan(v)
-            ok = ok and (np.isfinite(v) or (inf_ok and v == np.inf)) and lo <= v <= hi
-            if not ok:
-                raise ValidationError(f"{flag}: accepted range is {lo:g} .. {hi:g}, got {v!r}")
-
-        integer("--actuation-delay (samples)", self.actuation_delay, 0, 50)
-        integer("--measurement-delay (samples)", self.measurement_delay, 0, 50)
-        integer("--force-delay (samples)", self.force_delay, 0, 50)
-        integer("force_filter_order", self.force_filter_order, 1, 2)
-        integer("max_drops", self.max_drops, 1, 10**6)
-        number("--force-filter-hz", self.force_filter_hz, 0.0, 1e5)
-        number("--command-filter-hz", self.command_filter_hz, 0.0, 1e5)
-        number("--velocity-filter-hz", self.velocity_filter_hz, 0.0, 1e5)
-        number("--torque-rate-limit (N m/s)", self.torque_rate_limit, 0.0, inf_ok=True)
-        if self.torque_rate_limit <= 0:
-            raise ValidationError(f"--torque-rate-limit (N m/s): accepted range is > 0, got {self.torque_rate_limit}")
-        number("--drop-rate", self.drop_rate, 0.0, 0.999)
-        number("force_quantum (N)", self.force_quantum, 0.0)
-        number("velocity_quantum (rad/s)", self.velocity_quantum, 0.0)
+        check_integer("--actuation-delay (samples)", self.actuation_delay, 0, 50)
+        check_integer("--measurement-delay (samples)", self.measurement_delay, 0, 50)
+        check_integer("--force-delay (samples)", self.force_delay, 0, 50)
+        check_integer("force_filter_order", self.force_filter_order, 1, 2)
+        check_integer("max_drops", self.max_drops, 1, 10**6)
+        check_number("--force-filter-hz", self.force_filter_hz, 0.0, 1e5)
+        check_number("--command-filter-hz", self.command_filter_hz, 0.0, 1e5)
+        check_number("--velocity-filter-hz", self.velocity_filter_hz, 0.0, 1e5)
+        check_number("--torque-rate-limit (N m/s)", self.torque_rate_limit, 0.0, strict=True, inf_ok=True)
+        check_number("--drop-rate", self.drop_rate, 0.0, 0.999)
+        check_number("force_quantum (N)", self.force_quantum, 0.0)
+        check_number("velocity_quantum (rad/s)", self.velocity_quantum, 0.0)
         for flag, v in (("--torque-limit (N m)", self.torque_limit), ("viscous friction (N m s/rad)",
                                                                      self.viscous_friction),
                         ("coulomb friction (N m)", self.coulomb_friction)):
@@ -214,11 +203,6 @@ class LoopState(NamedTuple):
     k: jax.Array               # () int32: the sample
 
 
-def _alpha(hz, dt):
-    """The first-order low-pass's pole for cut-off ``hz`` at sample time ``dt`` (0: no filter)."""
-    return jnp.exp(-2.0 * jnp.pi * hz * dt) if hz > 0 else 0.0
-
-
 def _quantize(x, q):
     return x if q <= 0 else q * jnp.round(x / q)
 
@@ -281,7 +265,7 @@ class RobotLoop(Struct):
         s = self.spec
         true = self.inner.observe(state.inner, orientation_frame)
         ts = true.task
-        a = _alpha(s.velocity_filter_hz, self.dt)
+        a = lowpass_pole(s.velocity_filter_hz, self.dt)
         qd_f = a * state.velocity_filter + (1.0 - a) * ts.qd if s.velocity_filter_hz > 0 else ts.qd
         qd_read = _quantize(qd_f, s.velocity_quantum)
         now = ts._replace(qd=qd_read, velocity=mv(ts.jacobian, qd_read)) if (
@@ -307,7 +291,7 @@ class RobotLoop(Struct):
             delayed = raw
         out = delayed
         if s.force_filter_hz > 0:
-            a = _alpha(s.force_filter_hz, self.dt)
+            a = lowpass_pole(s.force_filter_hz, self.dt)
             sections = []
             for i in range(s.force_filter_order):
                 y = a * filt[i] + (1.0 - a) * out
@@ -328,7 +312,7 @@ class RobotLoop(Struct):
         # the client's low-pass on the command, then the command on its way, or the one arriving now
         sent = tau
         if s.command_filter_hz > 0:
-            g = self.dt / (self.dt + 1.0 / (2.0 * np.pi * s.command_filter_hz))
+            g = command_filter_gain(s.command_filter_hz, self.dt)
             sent = g * tau + (1.0 - g) * state.command_filter
         if s.actuation_delay > 0:
             arriving, commands = state.commands[0], jnp.concatenate([state.commands[1:], sent[None]])
