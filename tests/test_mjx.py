@@ -107,3 +107,25 @@ def test_vmapped_batch_and_gradient_through_mjx(puma_spring):
     fd = (f(200.0 + eps) - f(200.0 - eps)) / (2 * eps)
     np.testing.assert_allclose(fwd, fd, rtol=1e-5)
     assert abs(float(fwd)) > 0
+
+
+def test_the_robust_barrier_holds_the_limit_on_mujocos_own_contact(puma_spring):
+    """Issue 27's last row, on the one plant none of us wrote: MuJoCo's soft contact passes a jump of the push
+    to the force within the step (docs/robust_barrier.md, "The push bound"). Told only [100, 1000] N/m,
+    sensor and NDOB: at most 1.02 F_max, and the force still presses. 1100 steps cover the impact (0.3 s)
+    and the NDOB's pull-push-overshoot cycle that reached 51.6 N at 0.99 s without the push bound's rate
+    term (778.7 N with the sensor and 107 N with the NDOB before the push bound)."""
+    sc, arm, _ = puma_spring
+    cfgs = {k: fj.CONTROLLERS[k].replace(barrier="robust") for k in ("fcscc", "fcscc_ndob")}
+    told = sc.interval_belief(100.0, 1000.0)
+    ta = RUN(arm, sc.params["fcscc"], told, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfgs["fcscc"], steps=3000)
+    sc_b, _, xml_b, _ = puma_mjx("simulation", "mujoco", q_cal=np.asarray(ta.q)[-1])
+    marm_b, _ = load_mjcf(xml_b)
+    for key, cfg in cfgs.items():
+        tm = _mjx_run(marm_b, sc_b.params[key], sc_b.interval_belief(100.0, 1000.0), sc_b.reference, sc_b.q0,
+                      sc_b.qd0, config=cfg, steps=1100, contact="mujoco")
+        f, status = np.asarray(tm.force_normal), np.asarray(tm.status)
+        assert not np.any(status & fj.NONFINITE)
+        assert f.max() <= 1.02 * sc_b.force_max, (key, f.max())
+        assert np.bitwise_or.reduce(status) & fj.status.BELIEF_VIOLATED, key
+        assert f[-200:].mean() > 0.5 * sc_b.force_max, (key, f[-200:].mean())

@@ -182,3 +182,68 @@ def test_bad_beliefs_are_refused_and_nan_forces_flagged():
     assert status[2] & fj.status.NONFINITE_INPUT and not np.any(status & fj.NONFINITE)
     assert not np.any(np.delete(status, 2) & fj.status.NONFINITE_INPUT)
     assert np.all(np.isfinite(np.asarray(tr.q))) and np.all(np.isfinite(np.asarray(tr.gamma)))
+
+
+def test_the_push_bound_engages_only_where_the_belief_is_proven_wrong():
+    """The push bound (docs/robust_barrier.md, "The push bound"): once BELIEF_VIOLATED is set and contact is
+    established, no torque the half-space admits pushes harder than ``min(F_max - m, F_ub + PUSH_RATE h+,
+    max(P(tau_last), 0) + (h - m)+)``, ``P(tau) = m_eff a0_n(tau)`` computed here from the arm's own mass
+    matrix, whether the last torque pushed or pulled; while the belief stands the half-space is the one
+    without it (the runs inside the statement are unchanged)."""
+    from fccbf_jax.control.robust import CONTACT_FIELDS, PUSH_RATE, contact_init, robust_constraint
+    from fccbf_jax.control.task import task_state
+
+    sc = fj.paper_scenario("simulation")
+    bp = sc.params["fcscc"].barrier.replace(force_margin=jnp.asarray(0.5))
+    q = jnp.asarray(sc.q0)
+    ts = task_state(sc.robot, q, 0.01 * jnp.ones_like(q), jnp.diag(jnp.asarray([1.0, -1.0, -1.0])))
+    bel = sc.interval_belief(100.0, 2000.0)
+    bel = bel.replace(surface=bel.surface.replace(origin=ts.pose[:3] - 0.005 * bel.normal))  # the tool 5 mm in
+    mass_solve = lambda v: jnp.linalg.solve(ts.mass, v)  # noqa: E731
+    n, jv = bel.normal, ts.jacobian[:3]
+    m_eff = 1.0 / (n @ jv @ jnp.linalg.solve(ts.mass, jv.T @ n))
+
+    def push(tau):
+        return float(m_eff * (n @ (jv @ jnp.linalg.solve(ts.mass, tau - ts.bias)) + n @ ts.jdot_qd[:3]))
+
+    force = 30.0
+    tau_ext = jv.T @ (force * n)
+    # contact established at the tool, with or without the belief proven wrong
+    ev = contact_init(q.dtype).at[0].set(1.0)
+    for i in (1, 4, 10):          # the anchor, the free point and the last position: here
+        ev = ev.at[i:i + 3].set(ts.pose[:3])
+    violated = ev.at[CONTACT_FIELDS.index("belief_violated")].set(1.0)
+
+    def push_torque(p):   # a torque whose push is p (the push is affine in the torque)
+        t = jv.T @ n
+        return ts.bias + t * ((p - push(ts.bias)) / (push(ts.bias + t) - push(ts.bias)))
+
+    def halfspace(evidence, last_tau):
+        hs, *_ = robust_constraint(bp, bel, ts, jnp.asarray(force), jnp.zeros(()), tau_ext, mass_solve, evidence,
+                                   sc.dt, last_tau=last_tau)
+        return hs
+
+    rng = np.random.default_rng(0)
+    for last_push in (15.0, -20.0):   # the last torque pushed (the rate term binds), or it pulled (from zero)
+        last = push_torque(last_push)
+        np.testing.assert_allclose(push(last), last_push, rtol=1e-9)
+        free = halfspace(ev, last)
+        hs = halfspace(violated, last)
+        assert float(hs.offset) < float(free.offset)
+        h, m = float(hs.h), float(bp.force_margin)
+        bound = min(float(bp.force_max) - m, float(bp.force_max) - h + PUSH_RATE * max(h, 0.0),
+                    max(last_push, 0.0) + max(h - m, 0.0))
+        admitted = 0
+        for _ in range(200):
+            tau = last + jnp.asarray(rng.normal(0.0, 30.0, q.shape))
+            if float(hs.normal @ tau) <= float(hs.offset):
+                admitted += 1
+                assert push(tau) <= bound + 1e-9
+        assert admitted > 10
+        # the half-space's boundary is the bound: the torque on it along g pushes exactly that hard
+        g = hs.normal
+        tau_b = last + g * (hs.offset - g @ last) / (g @ g)
+        np.testing.assert_allclose(push(tau_b), bound, rtol=1e-9)
+    # while the belief stands the push bound is not there
+    plain, *_ = robust_constraint(bp, bel, ts, jnp.asarray(force), jnp.zeros(()), tau_ext, mass_solve, ev, sc.dt)
+    np.testing.assert_array_equal(halfspace(ev, push_torque(35.0)).offset, plain.offset)

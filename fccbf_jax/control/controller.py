@@ -524,7 +524,8 @@ def controller_step(
                                         config.force_delay, alpha, order)
             lag_bound = jnp.concatenate([jnp.stack([e, e]), rest])
         hs, k_bar, contact, contact_n = robust_constraint(params.barrier, belief, ts, force_normal, lag_bound[1],
-                                                          tau_ext, mass_solve, contact, dt, force_late, force_vec)
+                                                          tau_ext, mass_solve, contact, dt, force_late, force_vec,
+                                                          state.last_tau)
     else:
         hs = fccbf_constraint(params.barrier, belief.surface, ts, tau_ext, mass_solve)
         k_bar, contact_n = belief.stiffness, belief.normal

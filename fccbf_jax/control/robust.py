@@ -57,7 +57,7 @@ from .task import TaskState
 __all__ = ["fast_root", "stiffness_bound", "robust_constraint", "lag_bound_update", "lag_bounds_update",
            "sensor_lag_size", "sensor_lag_init", "sensor_lag_update",
            "observer_normal_force", "default_force_margin", "default_contact_force", "contact_threshold", "contact_init", "contact_update",
-           "CONTACT_FIELDS", "contact_normal"]
+           "CONTACT_FIELDS", "contact_normal", "push_offset", "PUSH_RATE"]
 
 #: The entries of the controller's contact evidence (``ControllerState.contact``, ``(13,)``): whether contact
 #: is established by the force reading; where it was established (the tool position, 3); the last position
@@ -195,6 +195,45 @@ def contact_normal(bp: BarrierParams, belief: EnvironmentBelief, force_vec, esta
     return jnp.where(established, blended, n)
 
 
+#: The share of the force headroom by which the push bound lets the push exceed the force's upper bound
+#: (:func:`push_offset`): a contact that passes the push to the force at once then closes at most this share
+#: of the gap to the limit a sample; the rest is left for what the motion adds and for a sample of delay.
+PUSH_RATE = 0.5
+
+
+def push_offset(bp: BarrierParams, ts: TaskState, n, force_ub, mass_solve, last_tau=None):
+    """The push bound's offset for ``g^T tau`` (``docs/robust_barrier.md``, "The push bound").
+
+    The push of a torque is ``P(tau) = m_eff a0_n(tau)``, ``a0_n`` the normal acceleration it gives without
+    any contact force and ``m_eff = 1 / (n^T J_v M^-1 J_v^T n)``: the force a rigid contact takes from it at
+    once. A contact with a rigid part (MuJoCo's soft contact is one: its force is ``d`` times the push plus
+    a compliant part) passes a jump of the push to the force within the sample, which no speed limit can
+    stop. With ``h = F_max - F_ub`` and ``m`` the force margin the bound is the smallest of
+
+    * ``F_max - m``: the rigid contact at rest stays below the limit;
+    * ``F_ub + PUSH_RATE max(h, 0)``: the push exceeds what the force can be now by at most half the
+      headroom;
+    * ``max(P(last_tau), 0) + max(h - m, 0)`` (with ``last_tau``, the torque returned last sample): the
+      push grows by at most the headroom below ``F_max - m`` a sample, so a force that takes ``d`` of the
+      push stays below ``F_max - m`` plus what its compliant part adds; from zero where the last torque
+      pulled, so that the bound never holds the arm off the surface.
+
+    On a contact whose force is a function of the penetration it bounds only the normal acceleration.
+    :func:`robust_constraint` applies it where the belief is proven wrong and a surface can be.
+    """
+    g = mass_solve(mtv(ts.jacobian[:3], n))
+    inv_m = dot(mtv(ts.jacobian[:3], n), g)        # 1 / m_eff
+    h = bp.force_max - force_ub
+    push_max = jnp.minimum(bp.force_max - bp.force_margin, force_ub + PUSH_RATE * jnp.maximum(h, 0.0))
+    if last_tau is not None:
+        # inv_m = 0 only where J^T n = 0 (singular along the normal): g = 0 there, nothing for the bound to act on
+        safe_inv_m = jnp.maximum(inv_m, jnp.finfo(inv_m.dtype).tiny)
+        last_push = (dot(g, last_tau - ts.bias) + dot(n, ts.jdot_qd[:3])) / safe_inv_m
+        push_max = jnp.minimum(push_max, jnp.maximum(last_push, 0.0) + jnp.maximum(h - bp.force_margin, 0.0))
+    _, offset = normal_acceleration_halfspace(n, ts, jnp.zeros_like(g), mass_solve, push_max * inv_m)
+    return offset
+
+
 def robust_constraint(
     bp: BarrierParams,
     belief: EnvironmentBelief,
@@ -207,6 +246,7 @@ def robust_constraint(
     dt,
     force_late=None,
     force_vec=None,
+    last_tau=None,
 ) -> tuple[HalfSpace, jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """The robust half-space of admissible torques, ``K_bar`` (N/m) and the new contact evidence.
 
@@ -218,7 +258,9 @@ def robust_constraint(
     ``F_late + margin + K_hi' v+ dt`` (what the force can have grown since, ``K_hi'`` the adapted bound),
     and the larger of the two bounds is used. ``force_vec`` ``(3,)``: the force reading as a vector (the
     sensor's, or the NDOB's reconstruction of the last sample), from which the contact normal is taken
-    once contact is established (:func:`contact_normal`); None keeps the believed normal.
+    once contact is established (:func:`contact_normal`); None keeps the believed normal. Where the
+    belief is proven wrong (``BELIEF_VIOLATED``) the push bound (:func:`push_offset`, with ``last_tau``
+    ``(n,)``, the torque returned last sample, where given) is added.
 
     Where contact is established by the force reading, the barrier's geometry is the measurement's: no
     distance term, and the stiffness bound from the penetration measured since the anchor; before, the
@@ -268,6 +310,10 @@ def robust_constraint(
     far = jnp.clip((v - v_cap) * k_bar / (lam * contact_threshold(bp)) - 1.0, 0.0, 1.0)
     beta = beta + far * (jnp.minimum(beta, -brake) - beta)
     g, offset = normal_acceleration_halfspace(n, ts, tau_ext, mass_solve, beta)
+    # where the measurements proved the belief wrong (from then on the contact may have a rigid part, as
+    # MuJoCo's soft contact has) and a surface can be: contact established, or within the stated band
+    gate = (contact[CONTACT_VIOLATED] > 0.5) & ~approaching
+    offset = jnp.where(gate, jnp.minimum(offset, push_offset(bp, ts, n, force_ub, mass_solve, last_tau)), offset)
     return HalfSpace(normal=g, offset=offset, h=h, h_dot=-k_bar * v), k_bar, contact, n
 
 
