@@ -2,7 +2,8 @@
 
 Task-space state (:mod:`.task`), the impedance law (:mod:`.impedance`), the
 FCCBF barrier and its closed-form projection (:mod:`.fccbf`, the robust
-barrier in :mod:`.robust`), the disturbance observer (:mod:`.ndob`), what
+barrier in :mod:`.robust`; the exact solver of the filter's QP with more
+rows than one, :mod:`.qp`), the disturbance observer (:mod:`.ndob`), what
 the controller believes about the surface (:mod:`.belief`) and the
 controller's init/step (:mod:`.controller`). Everything takes the robot's
 dynamic quantities (:class:`TaskState`) as inputs: no module here imports a
