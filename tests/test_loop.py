@@ -392,7 +392,8 @@ def test_the_commands_refuse_bad_loop_options_before_writing(tmp_path, capsys):
     for argv, match in [(["montecarlo", "--torque-limit", "1,2"], "one per joint"),
                         (["montecarlo", "--force-delay", "5", "--engine", "fused"], "ideal loop"),
                         (["reproduce", "--actuation-delay", "-1"], "--actuation-delay"),
-                        (["reproduce", "--untold-delay"], "--untold-delay")]:
+                        (["reproduce", "--untold-delay"], "--untold-delay"),
+                        (["mjx", "--loop", "franka"], "the Panda's"), (["mjx", "--torque-limit", "1,2"], "one per joint")]:
         out = tmp_path / "out"
         assert main([*argv, "--out", str(out)]) == 2, argv
         assert match in capsys.readouterr().err and not out.exists()

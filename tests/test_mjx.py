@@ -129,3 +129,26 @@ def test_the_robust_barrier_holds_the_limit_on_mujocos_own_contact(puma_spring):
         assert f.max() <= 1.02 * sc_b.force_max, (key, f.max())
         assert np.bitwise_or.reduce(status) & fj.status.BELIEF_VIOLATED, key
         assert f[-200:].mean() > 0.5 * sc_b.force_max, (key, f[-200:].mean())
+
+
+def test_mjx_runs_behind_the_robots_loop_like_the_analytic_plant(puma_spring):
+    """The robot's loop (issue 28) wraps the MJX plant as it wraps the analytic one: one sample of
+    actuation delay (told) and a torque-rate limit, the sensor FCSCC, the same record on both plants to the
+    tolerance of the ideal loop's comparison, the rate limit binding on both (TORQUE_CLIPPED)."""
+    from fccbf_jax.sim.loop import LoopSpec
+
+    sc, arm, marm = puma_spring
+    loop = LoopSpec(name="custom", actuation_delay=1, torque_rate_limit=2000.0)
+    cfg = fj.CONTROLLERS["fcscc"].replace(actuation_delay=1, torque_rate_limit=2000.0)
+    steps = 350
+    tm = _mjx_run(marm, sc.params["fcscc"], sc.belief, sc.reference, sc.q0, sc.qd0, config=cfg, steps=steps,
+                  contact="spring", spring=sc.plant, loop=loop)
+    ta = RUN(arm, sc.params["fcscc"], sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=steps,
+             loop=loop)
+    fm, fa = np.asarray(tm.force_normal), np.asarray(ta.force_normal)
+    assert fa.max() > 10.0                                   # the contact is reached within the horizon
+    np.testing.assert_allclose(fm.max(), fa.max(), rtol=5e-3)
+    np.testing.assert_allclose(fm[-1], fa[-1], rtol=5e-3)
+    sm, sa = np.asarray(tm.status), np.asarray(ta.status)
+    assert np.any(sm & fj.status.TORQUE_CLIPPED) and np.any(sa & fj.status.TORQUE_CLIPPED)
+    assert not np.any(sm & fj.NONFINITE)

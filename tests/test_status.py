@@ -205,8 +205,11 @@ def test_property_finite_torque_or_a_status_bit(key, q, qd, force, a, b, f_max, 
     inputs = np.concatenate([q, qd, force if cfg.force_source == "sensor" else []])
     if not np.all(np.isfinite(inputs)) or not np.all(np.isfinite(np.asarray(out.tau_nominal))):
         assert status & (st.NONFINITE_INPUT | st.HOLD | st.INADMISSIBLE_PARAMS), fj.describe_status(status)
-    params_ok = np.isfinite([a, b, f_max, kd]).all() and a > 0 and b > 0 and b * b >= 4 * a and f_max > 0 and kd > 0
+    # XLA on a CPU flushes subnormal numbers to zero: a gain below the smallest normal float is not > 0 there
+    tiny = np.finfo(np.float64).tiny
+    params_ok = (np.isfinite([a, b, f_max, kd]).all() and a >= tiny and b >= tiny and b * b >= 4 * a
+                 and f_max >= tiny and kd >= tiny)
     if cfg.force_source == "observer":
-        params_ok = params_ok and np.isfinite(lam) and lam > 0
+        params_ok = params_ok and np.isfinite(lam) and lam >= tiny
     assert bool(status & st.INADMISSIBLE_PARAMS) == (not params_ok)
     assert bool(status & st.BAD_SAMPLE_TIME) == (not (np.isfinite(dt) and dt > 0))

@@ -108,7 +108,15 @@ def _cmd_mjx(args) -> int:
         if arm:
             from .reproduce_mjx import check_mjx_arm
 
-            check_mjx_arm(args.robot or "puma560", args.tool)
+            checked = check_mjx_arm(args.robot or "puma560", args.tool)
+        from .loop_options import loop_from_args, loop_options_given
+
+        model = None    # the arm whose joints the loop's per-joint values must fit (the UR5e has the Puma's 6)
+        if loop_options_given(args):
+            from .scenarios import paper_scenario
+
+            model = checked[0] if arm else paper_scenario("simulation").robot
+        loop = loop_from_args(args, model)
         claim = OutputFolder(args.out, args.force)
     except (ValidationError, OSError) as exc:
         return _refuse(exc)
@@ -116,11 +124,15 @@ def _cmd_mjx(args) -> int:
 
     print(f"MJX plants, {args.steps} steps at 1 kHz, {args.barrier} barrier, writing {claim.path} "
           "(MJX on a CPU takes minutes)")
+    if loop is not None:
+        print(f"  {loop.describe()} (the controllers are {'not ' if args.untold_delay else ''}told its "
+              "delays and filters)")
     with claim as out:
         if arm:
-            run_mjx_arm(args.robot or "puma560", out, force=True, steps=args.steps, tool=args.tool, barrier=args.barrier)
+            run_mjx_arm(args.robot or "puma560", out, force=True, steps=args.steps, tool=args.tool, barrier=args.barrier,
+                        loop=loop, untold=args.untold_delay)
         else:
-            run_mjx(out, force=True, steps=args.steps, barrier=args.barrier)
+            run_mjx(out, force=True, steps=args.steps, barrier=args.barrier, loop=loop, untold=args.untold_delay)
     print(f"wrote {out}/mjx_summary.json and mjx_forces.png")
     return 0
 
@@ -315,6 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_robot_args(m)
     m.add_argument("--barrier", choices=("paper", "robust"), default="paper",
                    help="the FCSCC runs' barrier; robust: told K in [100, 1000] N/m (Puma), [200, 2000] (UR5e)")
+    add_loop_args(m)
     m.set_defaults(func=_cmd_mjx)
     mc = sub.add_parser("montecarlo", help="held-out Monte Carlo over surfaces: the paper's barrier vs the robust one "
                         "(or a params file), with what the controller is told set by the belief options")

@@ -28,7 +28,22 @@ from .scenarios import CONTROLLERS
 
 __all__ = ["run_mjx", "run_mjx_arm"]
 
-_mjx_run = jax.jit(mjx_rollout, static_argnames=("config", "steps", "contact", "remat"))
+_mjx_run = jax.jit(mjx_rollout, static_argnames=("config", "steps", "contact", "remat", "loop"))
+
+
+def _loop_record(loop, untold):
+    """What the summary says of the robot's loop."""
+    if loop is None:
+        return {"name": "ideal"}
+    return {"name": loop.name, "describe": loop.describe(), "told": not untold}
+
+
+def _rel_diff(x, ref):
+    """``|x - ref| / |ref|``; 0 where both are 0, None where only the reference is (a run that ends out of
+    contact: no relative figure)."""
+    if ref == 0:
+        return 0.0 if x == 0 else None
+    return abs(x - ref) / abs(ref)
 
 
 def _peaks(tr, n=None):
@@ -37,14 +52,22 @@ def _peaks(tr, n=None):
             "finite": bool(np.all(np.isfinite(np.asarray(tr.pose))))}
 
 
-def run_mjx(out, force=False, steps=3000, progress=print, barrier="paper", interval=(100.0, 1000.0)) -> dict:
+def run_mjx(out, force=False, steps=3000, progress=print, barrier="paper", interval=(100.0, 1000.0), loop=None,
+            untold=False) -> dict:
     """``barrier``: the FCSCC runs' barrier. With ``"robust"`` the controllers
     are told only ``interval`` (N/m) for the Puma's surfaces (case (a)'s
-    analytic comparison uses the same belief)."""
+    analytic comparison uses the same belief). ``loop``: the robot's loop
+    (:class:`~fccbf_jax.sim.loop.LoopSpec`, default the ideal one) that every
+    plant runs behind, MJX and analytic alike, told to every controller unless
+    ``untold`` (:func:`~fccbf_jax.apps.loop_options.told_config`)."""
+    from .loop_options import told_config
+
     out = prepare_output_dir(out, force)
-    res = {"steps": steps, "barrier": barrier, "belief_interval_N_per_m": list(interval) if barrier != "paper" else None}
+    res = {"steps": steps, "barrier": barrier, "belief_interval_N_per_m": list(interval) if barrier != "paper" else None,
+           "loop": _loop_record(loop, untold)}
     trajs = {}
-    controllers = {k: (c if not c.safety_filter else c.replace(barrier=barrier)) for k, c in CONTROLLERS.items()}
+    controllers = {k: told_config(c if not c.safety_filter else c.replace(barrier=barrier), loop, untold)
+                   for k, c in CONTROLLERS.items()}
 
     def belief_of(scenario):
         return scenario.belief if barrier == "paper" else scenario.interval_belief(*interval)
@@ -56,12 +79,13 @@ def run_mjx(out, force=False, steps=3000, progress=print, barrier="paper", inter
     for key, cfg in controllers.items():
         t = time.perf_counter()
         tm = _mjx_run(marm, sc.params[key], belief_of(sc), sc.reference, sc.q0, sc.qd0, config=cfg, steps=steps,
-                      contact="spring", spring=sc.plant)
-        ta = _run(arm, sc.params[key], belief_of(sc), sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=steps)
+                      contact="spring", spring=sc.plant, loop=loop)
+        ta = _run(arm, sc.params[key], belief_of(sc), sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=steps,
+                  loop=loop)
         pm, pa = _peaks(tm), _peaks(ta)
         res["a_spring"][key] = {"mjx": pm, "analytic": pa,
-                                "peak_rel_diff": abs(pm["peak_force_N"] - pa["peak_force_N"]) / pa["peak_force_N"],
-                                "final_rel_diff": abs(pm["final_force_N"] - pa["final_force_N"]) / abs(pa["final_force_N"]),
+                                "peak_rel_diff": _rel_diff(pm["peak_force_N"], pa["peak_force_N"]),
+                                "final_rel_diff": _rel_diff(pm["final_force_N"], pa["final_force_N"]),
                                 "wall_s": time.perf_counter() - t}
         trajs[f"a/{key}"] = tm
         progress(f"  (a) {key:<11s} MJX peak {pm['peak_force_N']:.4f} N final {pm['final_force_N']:.4f} N | "
@@ -75,7 +99,7 @@ def run_mjx(out, force=False, steps=3000, progress=print, barrier="paper", inter
     res["b_mujoco_contact"] = {"calibration": info, "force_max_N": sc_b.force_max}
     for key, cfg in controllers.items():
         tm = _mjx_run(marm_b, sc_b.params[key], belief_of(sc_b), sc_b.reference, sc_b.q0, sc_b.qd0, config=cfg,
-                      steps=steps, contact="mujoco")
+                      steps=steps, contact="mujoco", loop=loop)
         p = _peaks(tm)
         depth = float(sc_b.plant.origin[2]) - float(np.asarray(tm.pose)[-1, 2])
         p["measured_stiffness_N_per_m"] = p["final_force_N"] / depth if depth > 0 else None
@@ -92,12 +116,13 @@ def run_mjx(out, force=False, steps=3000, progress=print, barrier="paper", inter
     for key in ("impedance", "fcscc"):
         ur_belief = ur.belief if barrier == "paper" else ur.interval_belief(200.0, 2000.0)
         tm = _mjx_run(marm_u, ur.params[key], ur_belief, ur.reference, ur.q0, ur.qd0, config=controllers[key],
-                      steps=ur.steps, contact="spring", spring=ur.plant)
+                      steps=ur.steps, contact="spring", spring=ur.plant, loop=loop)
         res["ur5e"][key] = _peaks(tm)
         trajs[f"ur5e/{key}"] = tm
         progress(f"  UR5e {key:<10s} MJX peak {res['ur5e'][key]['peak_force_N']:.4f} N (F_max {ur.force_max:g})")
 
-    if barrier != "paper":  # the batch and gradient checks below are the paper barrier's (issue 4's report)
+    if barrier != "paper" or loop is not None:  # the batch and gradient checks below are the paper barrier's
+        # on the ideal loop (issue 4's report)
         write_text_atomic(out / "mjx_summary.json", json.dumps(res, indent=2) + "\n")
         _plot(trajs, sc.force_max, sc_b.force_max, ur.force_max, out / "mjx_forces.png")
         return res
@@ -190,12 +215,15 @@ def check_mjx_arm(robot: str, tool: str | None = None):
 
 
 def run_mjx_arm(robot: str, out, force=False, steps=3000, progress=print, urdf: str | None = None,
-                tool: str | None = None, barrier: str = "paper", interval=(100.0, 1000.0)) -> dict:
+                tool: str | None = None, barrier: str = "paper", interval=(100.0, 1000.0), loop=None,
+                untold=False) -> dict:
     """A URDF arm (``robot``: a packaged name or a ``.urdf`` file) on MJX compiled from the same URDF,
     against the analytic plant of :mod:`fccbf_jax.robots.tree`, sec. V-like task, the paper's spring
     contact: peak and final force of each controller on both plants. ``barrier``: the FCSCC runs'
-    barrier; the paper's is told the true stiffness, the robust one only ``interval`` (N/m)."""
+    barrier; the paper's is told the true stiffness, the robust one only ``interval`` (N/m). ``loop``,
+    ``untold``: as in :func:`run_mjx`."""
     from ..sim.mjx_plant import mjx_arm
+    from .loop_options import told_config
 
     out = prepare_output_dir(out, force)
     tree, path, model, sc = check_mjx_arm(robot, tool)
@@ -205,18 +233,18 @@ def run_mjx_arm(robot: str, out, force=False, steps=3000, progress=print, urdf: 
            "barrier": barrier,
            "belief": ("the true stiffness (exact)" if barrier == "paper" else
                       f"the robust barrier told K in [{interval[0]:g}, {interval[1]:g}] N/m"),
-           "force_max_N": sc.force_max, "runs": {}}
+           "force_max_N": sc.force_max, "loop": _loop_record(loop, untold), "runs": {}}
     trajs = {}
     for key, cfg in CONTROLLERS.items():
-        cfg = cfg if not cfg.safety_filter else cfg.replace(barrier=barrier)
+        cfg = told_config(cfg if not cfg.safety_filter else cfg.replace(barrier=barrier), loop, untold)
         t = time.perf_counter()
         tm = _mjx_run(marm, sc.params[key], belief, sc.reference, sc.q0, sc.qd0, config=cfg, steps=steps,
-                      contact="spring", spring=sc.plant)
+                      contact="spring", spring=sc.plant, loop=loop)
         ta = _run(sc.robot, sc.params[key], belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg,
-                  steps=steps)
+                  steps=steps, loop=loop)
         pm, pa = _peaks(tm), _peaks(ta)
         res["runs"][key] = {"mjx": pm, "analytic": pa,
-                            "peak_rel_diff": abs(pm["peak_force_N"] - pa["peak_force_N"]) / pa["peak_force_N"],
+                            "peak_rel_diff": _rel_diff(pm["peak_force_N"], pa["peak_force_N"]),
                             "final_abs_diff_N": abs(pm["final_force_N"] - pa["final_force_N"]),
                             "status_bits": int(np.bitwise_or.reduce(np.asarray(ta.status))),
                             "wall_s": time.perf_counter() - t}

@@ -112,7 +112,7 @@ def least_distance(g, h, mask=None, iters=None):
 def _equality_solution(u_d, w, a, b, active):
     """The minimiser of ``1/2 ||u - u_d||_W^2`` with the ``active`` rows held as equalities: the KKT system
     ``[W A^T; A 0] [u; lam] = [W u_d; b]`` with the other rows' multipliers fixed at 0 (differentiable)."""
-    n, m = u_d.shape[0], a.shape[0]
+    n = u_d.shape[0]
     d = active.astype(u_d.dtype)
     ad = a * d[:, None]
     top = jnp.concatenate([w, ad.T], axis=1)

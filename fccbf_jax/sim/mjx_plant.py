@@ -38,7 +38,7 @@ from ..linalg import mtv
 from ..struct import Struct
 from ..validation import ValidationError, check_loop_inputs, check_plane
 from .plant import Observation
-from .rollout import Trajectory, closed_loop, joint_arrays
+from .rollout import Trajectory, closed_loop, joint_arrays, with_loop
 
 __all__ = ["MjxArm", "MjxPlant", "load_mjcf", "mjx_arm", "mjx_task_state", "mjx_rollout", "add_contact_plane",
            "CONTACTS"]
@@ -242,10 +242,14 @@ def mjx_rollout(
     force_noise: jax.Array | None = None,
     schedule: ControllerParams | None = None,
     remat: bool = False,
+    loop=None,
+    loop_seed=0,
 ) -> Trajectory:
     """Closed loop with MJX as the plant (``dt`` = the model's timestep): the
     library's one loop (:func:`~fccbf_jax.sim.rollout.closed_loop`, with its
-    status bits and NaN guard) on an :class:`MjxPlant`.
+    status bits and NaN guard) on an :class:`MjxPlant`, behind the robot's loop
+    ``loop`` (a :class:`~fccbf_jax.sim.loop.LoopSpec`, static; None: the ideal
+    loop) as in :func:`~fccbf_jax.sim.rollout.rollout`.
 
     ``contact="spring"`` needs ``spring`` (the true environment, eq. 8);
     ``contact="mujoco"`` uses the model's own contacts (``normal`` = the
@@ -262,5 +266,5 @@ def mjx_rollout(
         check_plane("spring", spring)
     dtype = jnp.result_type(q0, float)
     plant = MjxPlant(arm=arm, spring=spring, axis=jnp.asarray(normal, dtype), contact=contact)
-    return closed_loop(plant, params, belief, reference, q0, qd0, config=config, steps=steps, remat=remat,
-                       force_noise=force_noise, schedule=schedule)
+    return closed_loop(with_loop(plant, loop, loop_seed, reference), params, belief, reference, q0, qd0,
+                       config=config, steps=steps, remat=remat, force_noise=force_noise, schedule=schedule)
