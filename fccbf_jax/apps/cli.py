@@ -68,7 +68,7 @@ def _cmd_reproduce(args) -> int:
                 raise ValidationError("--k-interval: only the robust barrier uses it (add --barrier robust)")
         robot = _robot(args)
         first = paper_scenario(scenarios[0], dtype=getattr(jnp, args.dtype), robot=robot)   # the start pose exists
-        from .loop_options import loop_from_args
+        from .loop_options import loop_banner, loop_from_args
 
         loop = loop_from_args(args, first.robot)
         claim = OutputFolder(args.out, args.force)
@@ -80,8 +80,7 @@ def _cmd_reproduce(args) -> int:
             print(f"[{name}] {getattr(robot, 'name', robot)}: rolling out 3 controllers x 2 metrics (3 s at 1 kHz, "
                   f"{args.barrier} barrier), writing {sub}")
             if loop is not None:
-                print(f"  {loop.describe()} (the controllers are {'not ' if args.untold_delay else ''}told its "
-                      "delays and filters)")
+                print(loop_banner(loop, args.untold_delay))
             res = reproduce(name, sub, force=True, metric=args.metric, dtype=getattr(jnp, args.dtype),
                             barrier=args.barrier, interval=args.k_interval, robot=robot, loop=loop,
                             untold=args.untold_delay)
@@ -109,7 +108,7 @@ def _cmd_mjx(args) -> int:
             from .reproduce_mjx import check_mjx_arm
 
             checked = check_mjx_arm(args.robot or "puma560", args.tool)
-        from .loop_options import loop_from_args, loop_options_given
+        from .loop_options import loop_banner, loop_from_args, loop_options_given
 
         model = None    # the arm whose joints the loop's per-joint values must fit (the UR5e has the Puma's 6)
         if loop_options_given(args):
@@ -125,8 +124,7 @@ def _cmd_mjx(args) -> int:
     print(f"MJX plants, {args.steps} steps at 1 kHz, {args.barrier} barrier, writing {claim.path} "
           "(MJX on a CPU takes minutes)")
     if loop is not None:
-        print(f"  {loop.describe()} (the controllers are {'not ' if args.untold_delay else ''}told its "
-              "delays and filters)")
+        print(loop_banner(loop, args.untold_delay))
     with claim as out:
         if arm:
             run_mjx_arm(args.robot or "puma560", out, force=True, steps=args.steps, tool=args.tool, barrier=args.barrier,

@@ -12,7 +12,8 @@ import numpy as np
 from ..sim.loop import LOOP_PRESETS, loop_preset
 from ..validation import ValidationError
 
-__all__ = ["add_loop_args", "loop_from_args", "loop_options_given", "told_config", "LOOP_OPTIONS"]
+__all__ = ["add_loop_args", "loop_from_args", "loop_options_given", "told_config", "loop_record", "loop_banner",
+           "LOOP_OPTIONS"]
 
 #: option -> LoopSpec field, for the options that map one to one
 LOOP_OPTIONS = {"actuation_delay": "actuation_delay", "measurement_delay": "measurement_delay",
@@ -107,6 +108,17 @@ def loop_from_args(args, robot=None):
     if getattr(args, "untold_delay", False) and not (spec.actuation_delay or spec.force_delay or spec.force_filter_hz):
         raise ValidationError("--untold-delay: this loop has no delay or filter to keep from the controller")
     return None if spec.is_ideal else spec
+
+
+def loop_record(loop, untold=False):
+    """What a command's results file says of the robot's loop: None for the ideal loop, else the spec's
+    fields, whether the controllers were told it and its one-line description."""
+    return None if loop is None else {**loop.to_dict(), "told": not untold, "describe": loop.describe()}
+
+
+def loop_banner(loop, untold=False) -> str:
+    """The line a command prints about a non-ideal loop, for several controllers."""
+    return f"  {loop.describe()} (the controllers are {'not ' if untold else ''}told its delays and filters)"
 
 
 def told_config(config, loop, untold=False):

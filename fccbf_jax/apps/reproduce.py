@@ -17,6 +17,7 @@ import numpy as np
 from ..files import prepare_output_dir, write_text_atomic
 from ..sim.metrics import summarize
 from ..sim.rollout import STATIC_ARGNAMES, rollout
+from .loop_options import loop_record, told_config
 from .scenarios import CONTROLLERS, paper_scenario
 
 __all__ = ["run_scenario", "reproduce", "format_table", "prepare_output_dir", "write_text_atomic"]
@@ -40,8 +41,6 @@ def run_scenario(name: str, metric: str = "task", dtype=None, progress=print, ba
     (:class:`~fccbf_jax.sim.loop.LoopSpec`, default the ideal one), told to every controller unless
     ``untold`` (:func:`~fccbf_jax.apps.loop_options.told_config`).
     """
-    from .loop_options import told_config
-
     sc = paper_scenario(name, dtype=dtype, robot=robot)
     belief = sc.belief if interval is None else sc.interval_belief(*interval)
     other = "torque" if metric == "task" else "task"
@@ -121,7 +120,7 @@ def reproduce(scenario: str, out, force: bool = False, metric: str = "task", dty
         "robot": sc.robot.name,
         "barrier": barrier,
         "belief_interval_N_per_m": None if interval is None else list(interval),
-        "loop": None if loop is None else {**loop.to_dict(), "told": not untold, "describe": loop.describe()},
+        "loop": loop_record(loop, untold),
         "machine": _machine(),
         "dtype": str(np.asarray(sc.q0).dtype),
         "runs": {k: {**summ[k], "wall_time_s": timing[k]} for k in summ},

@@ -31,13 +31,6 @@ __all__ = ["run_mjx", "run_mjx_arm"]
 _mjx_run = jax.jit(mjx_rollout, static_argnames=("config", "steps", "contact", "remat", "loop"))
 
 
-def _loop_record(loop, untold):
-    """What the summary says of the robot's loop."""
-    if loop is None:
-        return {"name": "ideal"}
-    return {"name": loop.name, "describe": loop.describe(), "told": not untold}
-
-
 def _rel_diff(x, ref):
     """``|x - ref| / |ref|``; 0 where both are 0, None where only the reference is (a run that ends out of
     contact: no relative figure)."""
@@ -60,11 +53,11 @@ def run_mjx(out, force=False, steps=3000, progress=print, barrier="paper", inter
     (:class:`~fccbf_jax.sim.loop.LoopSpec`, default the ideal one) that every
     plant runs behind, MJX and analytic alike, told to every controller unless
     ``untold`` (:func:`~fccbf_jax.apps.loop_options.told_config`)."""
-    from .loop_options import told_config
+    from .loop_options import loop_record, told_config
 
     out = prepare_output_dir(out, force)
     res = {"steps": steps, "barrier": barrier, "belief_interval_N_per_m": list(interval) if barrier != "paper" else None,
-           "loop": _loop_record(loop, untold)}
+           "loop": loop_record(loop, untold)}
     trajs = {}
     controllers = {k: told_config(c if not c.safety_filter else c.replace(barrier=barrier), loop, untold)
                    for k, c in CONTROLLERS.items()}
@@ -223,7 +216,7 @@ def run_mjx_arm(robot: str, out, force=False, steps=3000, progress=print, urdf: 
     barrier; the paper's is told the true stiffness, the robust one only ``interval`` (N/m). ``loop``,
     ``untold``: as in :func:`run_mjx`."""
     from ..sim.mjx_plant import mjx_arm
-    from .loop_options import told_config
+    from .loop_options import loop_record, told_config
 
     out = prepare_output_dir(out, force)
     tree, path, model, sc = check_mjx_arm(robot, tool)
@@ -233,7 +226,7 @@ def run_mjx_arm(robot: str, out, force=False, steps=3000, progress=print, urdf: 
            "barrier": barrier,
            "belief": ("the true stiffness (exact)" if barrier == "paper" else
                       f"the robust barrier told K in [{interval[0]:g}, {interval[1]:g}] N/m"),
-           "force_max_N": sc.force_max, "loop": _loop_record(loop, untold), "runs": {}}
+           "force_max_N": sc.force_max, "loop": loop_record(loop, untold), "runs": {}}
     trajs = {}
     for key, cfg in CONTROLLERS.items():
         cfg = told_config(cfg if not cfg.safety_filter else cfg.replace(barrier=barrier), loop, untold)

@@ -201,7 +201,7 @@ def contact_normal(bp: BarrierParams, belief: EnvironmentBelief, force_vec, esta
 PUSH_RATE = 0.5
 
 
-def push_offset(bp: BarrierParams, ts: TaskState, n, force_ub, mass_solve, last_tau=None):
+def push_offset(bp: BarrierParams, ts: TaskState, n, g, force_ub, last_tau=None):
     """The push bound's offset for ``g^T tau`` (``docs/robust_barrier.md``, "The push bound").
 
     The push of a torque is ``P(tau) = m_eff a0_n(tau)``, ``a0_n`` the normal acceleration it gives without
@@ -219,9 +219,9 @@ def push_offset(bp: BarrierParams, ts: TaskState, n, force_ub, mass_solve, last_
       pulled, so that the bound never holds the arm off the surface.
 
     On a contact whose force is a function of the penetration it bounds only the normal acceleration.
+    ``g`` ``(n,)``: ``M^-1 J_v^T n``, the half-space's normal (:func:`robust_constraint` has it already).
     :func:`robust_constraint` applies it where the belief is proven wrong and a surface can be.
     """
-    g = mass_solve(mtv(ts.jacobian[:3], n))
     inv_m = dot(mtv(ts.jacobian[:3], n), g)        # 1 / m_eff
     h = bp.force_max - force_ub
     push_max = jnp.minimum(bp.force_max - bp.force_margin, force_ub + PUSH_RATE * jnp.maximum(h, 0.0))
@@ -230,8 +230,8 @@ def push_offset(bp: BarrierParams, ts: TaskState, n, force_ub, mass_solve, last_
         safe_inv_m = jnp.maximum(inv_m, jnp.finfo(inv_m.dtype).tiny)
         last_push = (dot(g, last_tau - ts.bias) + dot(n, ts.jdot_qd[:3])) / safe_inv_m
         push_max = jnp.minimum(push_max, jnp.maximum(last_push, 0.0) + jnp.maximum(h - bp.force_margin, 0.0))
-    _, offset = normal_acceleration_halfspace(n, ts, jnp.zeros_like(g), mass_solve, push_max * inv_m)
-    return offset
+    # P(tau) <= push_max  <=>  g^T tau <= push_max / m_eff - n^T Jdot qd + g^T bias
+    return push_max * inv_m - dot(n, ts.jdot_qd[:3]) + dot(g, ts.bias)
 
 
 def robust_constraint(
@@ -313,7 +313,7 @@ def robust_constraint(
     # where the measurements proved the belief wrong (from then on the contact may have a rigid part, as
     # MuJoCo's soft contact has) and a surface can be: contact established, or within the stated band
     gate = (contact[CONTACT_VIOLATED] > 0.5) & ~approaching
-    offset = jnp.where(gate, jnp.minimum(offset, push_offset(bp, ts, n, force_ub, mass_solve, last_tau)), offset)
+    offset = jnp.where(gate, jnp.minimum(offset, push_offset(bp, ts, n, g, force_ub, last_tau)), offset)
     return HalfSpace(normal=g, offset=offset, h=h, h_dot=-k_bar * v), k_bar, contact, n
 
 
