@@ -17,7 +17,7 @@ import time
 
 import jax
 
-from .latency import bench_latency, bench_paced, latency_markdown
+from .latency import bench_latency, bench_latency_limits, bench_paced, latency_markdown
 
 TARGETS = {  # from issue 5; reported against, not asserted
     "single_steps_per_s_cpu": 1e5,
@@ -617,10 +617,10 @@ def to_markdown(r):
                      f"{p['closed_form_us_per_instance']:.3g} us, jaxopt OSQP {p.get('osqp_us_per_instance', float('nan')):.3g} us "
                      f"per instance ({p.get('speedup', float('nan')):.3g}x); largest difference {p.get('max_abs_difference')}.")
     setup = r.get("setup", {})
-    if r.get("latency") or r.get("paced"):
+    if r.get("latency") or r.get("paced") or r.get("latency_limits"):
         lines += ["", f"Call setup: {'pinned to CPU ' + str(setup['pin_cpu']) if setup.get('pin_cpu') is not None else 'not pinned'}, "
                   f"async dispatch {'on' if setup.get('async_dispatch', True) else 'off'}."]
-    lines += latency_markdown(r.get("latency", {}), r.get("paced", {}))
+    lines += latency_markdown(r.get("latency", {}), r.get("paced", {}), r.get("latency_limits"))
     bl = r.get("baseline_mujoco_numpy", {})
     if "steps_per_s" in bl:
         ours = d64.get("single_steps_per_s")
@@ -765,8 +765,8 @@ def main(argv=None):
                     help="largest batch at which the vmap loop runs beside the kernel (default: every batch)")
     ap.add_argument("--fused-grad-batch", type=int, default=128,
                     help="batch of the fused gradient's run (part fused-grad, CPU; default: %(default)s)")
-    ap.add_argument("--skip", default="", help="comma list of: rollout,projection,latency,paced,baseline,mjx,arms,"
-                                               "sharding,fused,fused-grad")
+    ap.add_argument("--skip", default="", help="comma list of: rollout,projection,latency,latency-limits,paced,"
+                                               "baseline,mjx,arms,sharding,fused,fused-grad")
     ap.add_argument("--only", default="", help="comma list of the parts to run (default: all but those in --skip)")
     args = ap.parse_args(argv)
     try:
@@ -775,7 +775,8 @@ def main(argv=None):
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    parts = {"rollout", "projection", "latency", "paced", "baseline", "mjx", "arms", "sharding", "fused", "fused-grad"}
+    parts = {"rollout", "projection", "latency", "latency-limits", "paced", "baseline", "mjx", "arms", "sharding",
+             "fused", "fused-grad"}
     only = set(filter(None, args.only.split(",")))
     skip = set(filter(None, args.skip.split(","))) | ((parts - only) if only else set())
     if (only | skip) - parts:
@@ -834,6 +835,9 @@ def _run(args, out, skip, batch_lists) -> int:
         save()
     if "latency" not in skip:
         r["latency"] = bench_latency(args.latency_calls, log)
+        save()
+    if "latency-limits" not in skip:
+        r["latency_limits"] = bench_latency_limits(args.latency_calls, log)
         save()
     if "paced" not in skip:
         r["paced"] = bench_paced(args.paced_seconds, log, spin=args.paced_spin)

@@ -202,7 +202,75 @@ def bench_paced(seconds: float, log, variants=(("fcscc_ndob", "empty"), ("fcscc_
     return res
 
 
-def latency_markdown(lat: dict, paced: dict) -> list[str]:
+def bench_latency_limits(calls: int, log) -> dict:
+    """The Panda's generated C step (joint mode, FCSCC with the robust barrier told [100, 2000] N/m) on the
+    states of its sec.-V-like run behind the ``franka`` loop: ``ideal`` (a controller told nothing about its
+    loop, the half-space's closed form only) beside ``franka`` (told the loop: its delay, libfranka's
+    low-pass, the 1000 N m/s rate limit and the 87/12 N m torque limits in the filter's QP). Median / p99 /
+    p99.9 / max over ``calls`` calls, and over the calls where the limits shaped the torque
+    (``FILTER_LIMITED``, the QP's branch) alone."""
+    import fccbf_jax as fj
+    from fccbf_jax.apps.loop_options import told_config
+    from fccbf_jax.apps.reproduce import _run
+    from fccbf_jax.deploy.realtime import RealtimeController, latency_stats
+    from fccbf_jax.sim.loop import loop_preset
+    from fccbf_jax.status import FILTER_LIMITED
+
+    sc = fj.paper_scenario("simulation", robot="panda")
+    belief = sc.interval_belief(100.0, 2000.0)
+    loop = loop_preset("franka", sc.robot.n_joints)
+    base = fj.CONTROLLERS["fcscc"].replace(barrier="robust")
+    params = sc.params["fcscc"]
+    told = told_config(base, loop)
+    tr = _run(sc.robot, params, belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=told, steps=sc.steps,
+              dt=sc.dt, loop=loop)
+    q, qd, f = (np.asarray(x) for x in (tr.q, tr.qd, tr.force))
+    m = len(q)
+    res = {"robot": "panda", "scenario": "simulation", "loop": loop.to_dict(), "samples": m}
+    for name, cfg in (("ideal", base), ("franka", told)):
+        ctrl = RealtimeController(params, belief, cfg, sc.reference, robot=sc.robot, dt=sc.dt)
+        c = ctrl.compile_c()
+        meas = [c.measurement(q[i], qd[i], f[i]) for i in range(m)]
+        # the states the step itself makes along the recorded measurements (its last command, its box)
+        states, state = [], c.init(q[0], qd[0])
+        limited = np.zeros(m, bool)
+        for i in range(m):
+            states.append(state)
+            out, state = c(state, meas[i])
+            limited[i] = bool(int(out[ctrl.n]) & FILTER_LIMITED)
+        # the C step against the compiled XLA step on every 10th state: torques and status bits
+        worst, bits_differ = 0.0, 0
+        for i in range(0, m, 10):
+            want, _ = (np.asarray(x) for x in ctrl(states[i], meas[i]))
+            got, _ = c(states[i], meas[i])
+            worst = max(worst, float(np.abs(got[:ctrl.n] - want[:ctrl.n]).max() / (1 + np.abs(want[:ctrl.n]).max())))
+            bits_differ += int(got[ctrl.n] != want[ctrl.n])
+        for i in range(min(2000, calls)):    # warm-up
+            c(states[i % m], meas[i % m])
+        lat, which = np.empty(calls), np.empty(calls, bool)
+        clock = time.perf_counter_ns
+        for i in range(calls):
+            k = i % m
+            t = clock()
+            c(states[k], meas[k])
+            lat[i] = (clock() - t) / 1e3
+            which[i] = limited[k]
+        entry = {"all": latency_stats(lat), "limited_fraction": float(limited.mean()),
+                 "c_vs_xla_max_rel_torque_difference": worst, "c_vs_xla_status_differences": bits_differ,
+                 "c_vs_xla_states_checked": len(range(0, m, 10))}
+        if which.any():
+            entry["limited"] = latency_stats(lat[which])
+        res[name] = entry
+        s = entry["all"]
+        log(f"latency panda C step, {name:<6s}: median {s['median_us']:6.1f} us  p99 {s['p99_us']:6.1f}  "
+            f"p99.9 {s['p999_us']:6.1f}  max {s['max_us']:7.1f}  (limits shaped {100 * limited.mean():.1f} % of the "
+            "samples" + (f"; those alone: median {entry['limited']['median_us']:.1f} p99 "
+                         f"{entry['limited']['p99_us']:.1f} us)" if "limited" in entry else ")")
+            + f"; C vs XLA: torque {worst:.1e} relative, {bits_differ} status differences")
+    return res
+
+
+def latency_markdown(lat: dict, paced: dict, limits: dict | None = None) -> list[str]:
     lines = []
     if lat:
         lines += ["", "Controller step called from NumPy (us; 1 kHz budget 1000 us; target for `flat_*` on the CPU: "
@@ -224,4 +292,21 @@ def latency_markdown(lat: dict, paced: dict) -> list[str]:
             lines.append(f"| {name} | {r['ticks']} | {r['missed']} | {r.get('late_wakeups', '-')} | "
                          f"{r.get('overruns', '-')} | {r['jitter']['p99_us']:.1f} | "
                          f"{r['jitter']['max_us']:.1f} | {r['work']['p99_us']:.1f} | {r['work']['max_us']:.1f} |")
+    if limits:
+        lines += ["", f"The Panda's generated C step (joint mode, FCSCC, robust barrier), called on the {limits['samples']} "
+                  "states of its sec.-V-like run behind the franka loop: told nothing (the half-space's closed form) "
+                  "beside told the loop (its torque and rate limits in the filter's QP, which runs where the closed "
+                  "form's torque is outside the box; 'limits shaped': a bound held with equality) (us):", "",
+                  "| controller told | samples | median | p99 | p99.9 | max | limits shaped | those: median | those: p99 "
+                  "| C vs XLA (torque, rel.) |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
+        for name in ("ideal", "franka"):
+            e = limits.get(name)
+            if not e:
+                continue
+            a, lim = e["all"], e.get("limited")
+            lines.append(f"| {name} | all | {a['median_us']:.1f} | {a['p99_us']:.1f} | {a['p999_us']:.1f} | "
+                         f"{a['max_us']:.1f} | {100 * e['limited_fraction']:.1f} % | "
+                         + (f"{lim['median_us']:.1f} | {lim['p99_us']:.1f} |" if lim else "- | - |")
+                         + f" {e.get('c_vs_xla_max_rel_torque_difference', float('nan')):.1e} |")
     return lines

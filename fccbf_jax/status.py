@@ -71,6 +71,18 @@ What the controller does when a bit is set:
     compares it with rollouts): lower the gains or the delay. The observer's
     own loop is outside the model.
 
+``FILTER_LIMITED``
+    (``ControllerConfig.limits_in_filter`` with a told torque or rate limit) the filter's QP held the
+    told torque or rate limit with equality: the torque is what the robot can do, not what the
+    closed form asked (:func:`fccbf_jax.control.controller.command_box`).
+``LIMIT_UNHELD``
+    the barrier's half-space could not hold inside the told torque and rate limits: the torque holds
+    it as nearly as the limits let it, and the force limit is not guaranteed this sample (lower the
+    gains, or move more slowly).
+``FILTER_INEXACT``
+    the filter's QP search stopped before it proved its answer optimal (its step cap, or rounding on
+    a very ill-conditioned metric): the torque satisfies every row but may not be the closest one.
+
 The loop's bits (a :class:`~fccbf_jax.sim.loop.RobotLoop` plant reports them,
 from the sample after): ``TORQUE_CLIPPED`` (the robot clipped the command to
 its torque or rate limit), ``COMMAND_DROPPED`` (a command was lost: the last
@@ -102,6 +114,9 @@ __all__ = [
     "COMMAND_DROPPED",
     "LOOP_STOPPED",
     "DELAY_UNTOLERATED",
+    "FILTER_LIMITED",
+    "LIMIT_UNHELD",
+    "FILTER_INEXACT",
     "STATUS_BITS",
     "WARNING_BITS",
     "describe_status",
@@ -122,6 +137,9 @@ TORQUE_CLIPPED = 2048
 COMMAND_DROPPED = 4096
 LOOP_STOPPED = 8192
 DELAY_UNTOLERATED = 16384
+FILTER_LIMITED = 32768
+LIMIT_UNHELD = 65536
+FILTER_INEXACT = 131072
 
 STATUS_BITS = {
     "NONFINITE": NONFINITE,
@@ -139,10 +157,13 @@ STATUS_BITS = {
     "COMMAND_DROPPED": COMMAND_DROPPED,
     "LOOP_STOPPED": LOOP_STOPPED,
     "DELAY_UNTOLERATED": DELAY_UNTOLERATED,
+    "FILTER_LIMITED": FILTER_LIMITED,
+    "LIMIT_UNHELD": LIMIT_UNHELD,
+    "FILTER_INEXACT": FILTER_INEXACT,
 }
 
-#: Every bit except ``FILTER_ACTIVE`` (which is normal operation).
-WARNING_BITS = sum(v for k, v in STATUS_BITS.items() if k != "FILTER_ACTIVE")
+#: Every bit except ``FILTER_ACTIVE`` and ``FILTER_LIMITED`` (normal operation).
+WARNING_BITS = sum(v for k, v in STATUS_BITS.items() if k not in ("FILTER_ACTIVE", "FILTER_LIMITED"))
 
 
 def describe_status(status) -> list[str]:

@@ -28,6 +28,7 @@ def _many(x, m, i):
         jnp.stack([jnp.argmax(x), jnp.argmin(x), jnp.sum(jnp.isfinite(x / x[0]))]).astype(x.dtype),
         jnp.all(x > -3.0)[None].astype(x.dtype), jnp.any(x > 0.5)[None].astype(x.dtype),
         (jnp.arange(6) * i).astype(x.dtype),
+        jnp.stack(jax.lax.unstack(m, axis=1)[::-1]),        # unstack (the tree arms' dynamics use it)
     ]
     return jnp.concatenate([jnp.ravel(p) for p in parts])
 
@@ -75,9 +76,16 @@ def test_float32_and_errors(tmp_path):
     np.testing.assert_allclose(y, np.asarray(jax.jit(f)(x)), rtol=1e-5)
     with pytest.raises(CodegenError, match="C-contiguous float32"):
         fn(x.astype(np.float64), y)
+    # a while loop is a C loop (its carry permuted by the body: the results go through temporaries)
+    g = lambda x: jax.lax.while_loop(lambda v: v[0][0, 0] < 3, lambda v: (v[1] + 1, v[0] + 1), (x, 2 * x))[0]  # noqa: E731
+    fn = CFunction(jaxpr_to_c(jax.make_jaxpr(g)(spec), "loop", ("x",), ("y",)), "loop", 1, 1, np.float32,
+                   build_dir=tmp_path)
+    yl = np.empty((3, 4), np.float32)
+    fn(x, yl)
+    np.testing.assert_allclose(yl, np.asarray(jax.jit(g)(x)), rtol=1e-6)
     # an unknown primitive is named, not miscompiled
-    loop = jax.make_jaxpr(lambda x: jax.lax.while_loop(lambda v: v[0, 0] < 3, lambda v: v + 1, x))(spec)
-    with pytest.raises(CodegenError, match="'while'"):
-        jaxpr_to_c(loop, "loop", ("x",), ("y",))
+    srt = jax.make_jaxpr(lambda x: jnp.sort(x, axis=0))(spec)
+    with pytest.raises(CodegenError, match="'sort'"):
+        jaxpr_to_c(srt, "srt", ("x",), ("y",))
     with pytest.raises(CodegenError, match="building generated C failed"):
         CFunction("int broken(", "broken", 0, 0, build_dir=tmp_path)

@@ -386,6 +386,29 @@ def test_the_ndob_behind_the_franka_loop(told):
         assert bits & NONFINITE
 
 
+def test_the_filter_holds_the_told_torque_and_rate_limits():
+    """FCSCC on the paper's experiment behind libfranka's 100 Hz command low-pass and its 1000 N m/s rate
+    limit (told): the filter's QP keeps every command inside what the interface passes unclipped, so the
+    robot never clips one (no ``TORQUE_CLIPPED``; with ``limits_in_filter=False`` it clips in 14.5 % of
+    the samples of this run, docs/real_loop.md), while the rate limit shapes the torque
+    (``FILTER_LIMITED``), and the force stays below F_max."""
+    from fccbf_jax.apps.loop_options import told_config
+    from fccbf_jax.status import FILTER_LIMITED, LIMIT_UNHELD
+
+    sc = fj.paper_scenario("experiment")
+    loop = LoopSpec(command_filter_hz=100.0, torque_rate_limit=1000.0, name="rate-1000")
+    cfg = told_config(fj.CONTROLLERS["fcscc"], loop)
+    assert cfg.limits_in_filter
+    tr = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)(
+        sc.robot, sc.params["fcscc"], sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=1000,
+        loop=loop, loop_seed=0)
+    status, f = np.asarray(tr.status), np.asarray(tr.force_normal)
+    bits = int(np.bitwise_or.reduce(status))
+    assert not bits & (NONFINITE | TORQUE_CLIPPED | LIMIT_UNHELD), fj.describe_status(bits)
+    assert np.sum(status & FILTER_LIMITED > 0) > 50
+    assert f.max() <= float(sc.params["fcscc"].barrier.force_max) * (1 + 1e-6) and f[-1] > 5.0
+
+
 def test_the_commands_refuse_bad_loop_options_before_writing(tmp_path, capsys):
     from fccbf_jax.apps.cli import main
 

@@ -134,7 +134,8 @@ def test_the_robust_barrier_holds_the_limit_on_mujocos_own_contact(puma_spring):
 def test_mjx_runs_behind_the_robots_loop_like_the_analytic_plant(puma_spring):
     """The robot's loop (issue 28) wraps the MJX plant as it wraps the analytic one: one sample of
     actuation delay (told) and a torque-rate limit, the sensor FCSCC, the same record on both plants to the
-    tolerance of the ideal loop's comparison, the rate limit binding on both (TORQUE_CLIPPED)."""
+    tolerance of the ideal loop's comparison, the rate limit binding on both: the controller told it holds
+    it in its filter (FILTER_LIMITED), so the robot clips nothing (no TORQUE_CLIPPED)."""
     from fccbf_jax.sim.loop import LoopSpec
 
     sc, arm, marm = puma_spring
@@ -150,5 +151,6 @@ def test_mjx_runs_behind_the_robots_loop_like_the_analytic_plant(puma_spring):
     np.testing.assert_allclose(fm.max(), fa.max(), rtol=5e-3)
     np.testing.assert_allclose(fm[-1], fa[-1], rtol=5e-3)
     sm, sa = np.asarray(tm.status), np.asarray(ta.status)
-    assert np.any(sm & fj.status.TORQUE_CLIPPED) and np.any(sa & fj.status.TORQUE_CLIPPED)
+    assert np.any(sm & fj.status.FILTER_LIMITED) and np.any(sa & fj.status.FILTER_LIMITED)
+    assert not np.any((sm | sa) & fj.status.TORQUE_CLIPPED)
     assert not np.any(sm & fj.NONFINITE)

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fccbf_jax.control.qp import least_distance, solve_qp
+from fccbf_jax.control.qp import least_distance, project_box_halfspace, solve_qp
 
 quadprog = pytest.importorskip("quadprog")
 
@@ -114,3 +114,111 @@ def test_least_distance_says_when_no_point_exists():
     x, ok, act = ldp(g, jnp.asarray([1.0, -3.0]))       # x1 >= 1 and x1 <= 3
     assert bool(ok) and list(np.asarray(act)) == [True, False]
     np.testing.assert_allclose(x, [1.0, 0.0], atol=1e-14)
+
+
+# -- the filter's QP: the half-space and the torque box (project_box_halfspace) ------------------------------
+
+
+def _box_instance(rng, kind):
+    """A random metric, box and half-space of 7 joints: ``kind`` 0 a row the box can hold, the nominal
+    torque near the box (some rows active, some none), 1 a row the box cannot hold."""
+    a_w = rng.normal(size=(N, N))
+    w = a_w @ a_w.T + 0.1 * np.eye(N)
+    center, half = rng.normal(size=N) * 3.0, rng.uniform(0.05, 2.0, N)
+    lo, hi = center - half, center + half
+    g = rng.normal(size=N)
+    u_d = center + rng.normal(size=N) * rng.choice([0.1, 1.0, 5.0])
+    c = g @ u_d - rng.uniform(-1.0, 5.0)
+    if kind == 1:
+        c = np.sum(np.where(g > 0, g * lo, g * hi)) - 0.5
+    return u_d, w, g, c, lo, hi
+
+
+def _box_reference(u_d, w, g, c, lo, hi):
+    """quadprog on the same rows; where the box cannot hold the half-space, the box's point nearest to
+    the half-space's projection of ``u_d`` (the documented order: the box holds, then the torque the
+    half-space asks for, as nearly as the box lets it come)."""
+    a = np.concatenate([g[None], np.eye(N), -np.eye(N)])
+    if c >= np.sum(np.where(g > 0, g * lo, g * hi)):
+        return _quadprog(u_d, w, a, np.concatenate([[c], hi, -lo]))
+    wg = np.linalg.solve(w, g)
+    target = u_d - wg * max(g @ u_d - c, 0.0) / (g @ wg)
+    return _quadprog(target, w, a[1:], np.concatenate([hi, -lo]))
+
+
+_box = jax.jit(jax.vmap(project_box_halfspace))
+
+
+def test_the_filters_box_qp_equals_a_general_solver():
+    """1000 instances the box can hold (the half-space and 0 to 7 bounds active) and 200 it cannot, in one
+    batch: quadprog's answer to 1e-9, the box always held, the unheld row said."""
+    rng = np.random.default_rng(20)
+    kinds = [0] * 1000 + [1] * 200
+    inst = [_box_instance(rng, k) for k in kinds]
+    sol = _box(*(jnp.asarray(np.stack(x)) for x in zip(*inst)))
+    worst = 0.0
+    for i, x in enumerate(inst):
+        ref = _box_reference(*x)
+        worst = max(worst, float(np.max(np.abs(np.asarray(sol.u[i]) - ref)) / (1.0 + np.max(np.abs(ref)))))
+        u, lo, hi = np.asarray(sol.u[i]), x[4], x[5]
+        assert np.all(u >= lo - 1e-12) and np.all(u <= hi + 1e-12)      # the box always holds
+    assert worst <= 1e-9, worst
+    assert bool(np.all(sol.converged))
+    kinds = np.asarray(kinds)
+    n_box = np.asarray(sol.at_lower | sol.at_upper).sum(axis=1)[kinds == 0]
+    held, half = np.asarray(sol.held), np.asarray(sol.half_active)
+    assert held[kinds == 0].mean() > 0.5 and n_box.min() == 0 and n_box.max() >= 6   # inactive and many active
+    assert not np.all(half[kinds == 0]) and np.any(half[kinds == 0])
+    assert not np.any(held[kinds == 1])                                 # said: the row could not hold
+
+
+def test_the_filters_box_qp_derivative_against_finite_differences():
+    rng = np.random.default_rng(7)
+    for _ in range(20):                      # an instance with the half-space and some bounds active
+        u_d, w, g, c, lo, hi = _box_instance(rng, 0)
+        s = project_box_halfspace(*(jnp.asarray(x) for x in (u_d, w, g, c, lo, hi)))
+        n_b = int(np.sum(np.asarray(s.at_lower | s.at_upper)))
+        if bool(s.half_active) and 1 <= n_b <= 5:
+            break
+    v = jnp.asarray(rng.normal(size=N))
+    args = [jnp.asarray(x) for x in (u_d, w, g, c, lo, hi)]
+
+    def loss(*a):
+        return jnp.dot(v, project_box_halfspace(*a).u)
+
+    grads = jax.jit(jax.grad(loss, argnums=(0, 2, 3, 4, 5)))(*args)
+    lossj, eps = jax.jit(loss), 1e-6
+    for gi, k in zip(grads, (0, 2, 3, 4, 5)):       # a random direction in each input
+        e = rng.normal(size=np.shape(args[k]))
+        up = [a + eps * e if j == k else a for j, a in enumerate(args)]
+        dn = [a - eps * e if j == k else a for j, a in enumerate(args)]
+        fd = (lossj(*up) - lossj(*dn)) / (2 * eps)
+        np.testing.assert_allclose(np.sum(np.asarray(gi) * e), fd, rtol=1e-6, atol=1e-8)
+
+
+def test_the_filters_box_qp_as_generated_c(tmp_path):
+    """The search is a lax.while_loop: the C generator makes it a C loop, with XLA's answers."""
+    import shutil
+
+    if shutil.which("cc") is None and shutil.which("gcc") is None:
+        pytest.skip("no C compiler")
+    from fccbf_jax.deploy.codegen import CFunction, jaxpr_to_c
+
+    def f(u_d, w, g, c, lo, hi):
+        s = project_box_halfspace(u_d, w, g, c, lo, hi)
+        flags = jnp.stack([s.held, s.converged, s.half_active]).astype(u_d.dtype)
+        return jnp.concatenate([s.u, flags, s.at_lower.astype(u_d.dtype), s.at_upper.astype(u_d.dtype)])
+
+    spec = [jax.ShapeDtypeStruct(s, jnp.float64) for s in ((N,), (N, N), (N,), (), (N,), (N,))]
+    src = jaxpr_to_c(jax.make_jaxpr(f)(*spec), "boxqp", ("u_d", "w", "g", "c", "lo", "hi"), ("out",))
+    assert "for (;;)" in src
+    fn = CFunction(src, "boxqp", 6, 1, build_dir=tmp_path)
+    ref = jax.jit(f)
+    rng = np.random.default_rng(9)
+    for trial in range(40):
+        x = [np.ascontiguousarray(np.asarray(v, float)).reshape(np.shape(v)) for v in _box_instance(rng, trial % 5 == 4)]
+        x[3] = np.asarray([x[3]])
+        out = np.empty(3 * N + 3)
+        fn(*x, out)
+        want = np.asarray(ref(*(jnp.asarray(v if k != 3 else v[0]) for k, v in enumerate(x))))
+        np.testing.assert_allclose(out, want, rtol=1e-10, atol=1e-10)

@@ -457,3 +457,34 @@ def test_realtime_mujoco_example_headless(tmp_path):
             assert s["peak_over_fmax"] <= 1.02, s
             assert s["final_force_N"] > 0.9 * 50.0, s  # and it does press on the surface
     assert mod.main(["--seconds", "0", "--out", str(tmp_path / "bad")]) == 2
+
+
+@needs_cc
+@pytest.mark.extended
+def test_the_generated_c_step_with_the_limits_in_its_filter(tmp_path):
+    """The controller told a rate limit and a command low-pass (the filter's QP, a while loop and a cond in
+    the step) as generated C: the compiled step's torques to 1e-12 and the same status bits on 600 states
+    of a rollout behind that loop, in many of which the limit shaped the torque."""
+    from fccbf_jax.apps.loop_options import told_config
+    from fccbf_jax.sim.loop import LoopSpec
+    from fccbf_jax.status import FILTER_LIMITED
+
+    sc = fj.paper_scenario("experiment")
+    loop = LoopSpec(command_filter_hz=100.0, torque_rate_limit=1000.0, name="rate-1000")
+    cfg = told_config(fj.CONTROLLERS["fcscc"], loop)
+    run = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)
+    tr = run(sc.robot, sc.params["fcscc"], sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg,
+             steps=600, loop=loop, loop_seed=0)
+    ctrl = RealtimeController(sc.params["fcscc"], sc.belief, cfg, sc.reference, robot=sc.robot, dt=sc.dt)
+    c = ctrl.compile_c(build_dir=tmp_path)
+    q, qd, f = (np.asarray(x) for x in (tr.q, tr.qd, tr.force))
+    state, worst, limited = np.asarray(ctrl.init(q[0], qd[0])), 0.0, 0
+    for k in range(len(q)):
+        out, nxt = (np.asarray(x) for x in ctrl(state, ctrl.measurement(q[k], qd[k], f[k])))
+        c_out, _ = c(state, c.measurement(q[k], qd[k], f[k]))
+        c_out = np.asarray(c_out)
+        worst = max(worst, float(np.abs(c_out[:6] - out[:6]).max() / (1 + np.abs(out[:6]).max())))
+        assert c_out[6] == out[6], k
+        limited += bool(int(out[6]) & FILTER_LIMITED)
+        state = nxt
+    assert worst < 1e-12 and limited > 50, (worst, limited)

@@ -56,6 +56,7 @@ from .fccbf import (
     METRICS,
     BarrierParams,
     fccbf_constraint,
+    filter_metric,
     project_halfspace,
     projection_direction,
 )
@@ -66,6 +67,7 @@ from .impedance import (
     impedance_torque,
     nullspace_torque,
 )
+from .qp import project_box_halfspace
 from .ndob import (
     ObserverParams,
     ObserverState,
@@ -138,6 +140,15 @@ class ControllerConfig(Struct):
     above the late, filtered reading it gets
     (:func:`fccbf_jax.control.robust.sensor_lag_update`); the paper's barrier
     and the NDOB do not use them.
+
+    ``limits_in_filter`` (default on; used where a torque or rate limit is told and the filter is on):
+    the safety filter's QP holds the barrier's half-space and the torques the told command stage passes
+    unclipped (:func:`command_box`) at once, exactly
+    (:func:`fccbf_jax.control.qp.project_box_halfspace`), so that what acts is what the barrier chose;
+    the box is hard (it is what the robot can do) and the half-space is held as nearly as the box lets
+    it (``LIMIT_UNHELD``). Where the closed form's torque is inside the box it is the answer (the fast
+    path; then ``smoothing`` applies, and not in the box's QP). ``False``: the closed form alone, the
+    robot's interface clips.
     """
 
     safety_filter: bool = True
@@ -155,6 +166,7 @@ class ControllerConfig(Struct):
     command_filter_hz: float = 0.0
     torque_rate_limit: float = 0.0
     torque_limit: Any = None
+    limits_in_filter: bool = True
 
     def __post_init__(self):
         for f in dataclasses.fields(self):   # a flag is a bool, a number a finite real (not "no", not inf)
@@ -252,6 +264,34 @@ def command_stage(config: "ControllerConfig", tau, last, dt):
         lim = jnp.broadcast_to(jnp.asarray(config.torque_limit, sent.dtype), sent.shape)
         sent = jnp.clip(sent, -lim, lim)
     return sent
+
+
+def limits_in_filter(config: "ControllerConfig") -> bool:
+    """Whether the safety filter holds the told torque and rate limits (:func:`command_box`) beside the
+    barrier's half-space."""
+    return bool(config.safety_filter and config.limits_in_filter
+                and (config.torque_limit is not None or config.torque_rate_limit > 0))
+
+
+def command_box(config: "ControllerConfig", last, dt, n: int, dtype):
+    """The torques the told command stage (:func:`command_stage`) passes unclipped, ``(lo, hi)`` on the
+    controller's torque: the rate limit's box around the last command ``last`` met with the torque limits,
+    and through libfranka's low-pass ``g tau + (1 - g) last`` the box of ``tau`` that it maps into it.
+    Where the last command is itself beyond a torque limit by more than a rate step (the first samples of
+    an arm whose hold torque exceeds it), the box is the limit, as the stage's clip makes it."""
+    lo = jnp.full(n, -jnp.inf, dtype)
+    hi = jnp.full(n, jnp.inf, dtype)
+    if config.torque_rate_limit > 0:
+        step = config.torque_rate_limit * dt
+        lo, hi = last - step, last + step
+    if config.torque_limit is not None:
+        lim = jnp.broadcast_to(jnp.asarray(config.torque_limit, dtype), (n,))
+        lo, hi = jnp.maximum(lo, -lim), jnp.minimum(hi, lim)
+        lo = jnp.minimum(lo, hi)
+    if config.command_filter_hz > 0:
+        g = command_filter_gain(config.command_filter_hz, dt)
+        lo, hi = (lo - (1 - g) * last) / g, (hi - (1 - g) * last) / g
+    return lo, hi
 
 
 def sensor_lag_used(config: "ControllerConfig") -> bool:
@@ -453,6 +493,28 @@ def _observer_status(params: ControllerParams, belief: EnvironmentBelief, config
             | jnp.where(omega2 > rho * jnp.abs(rho), st.OBSERVER_SLOW, 0))
 
 
+def _limited_filter(config: ControllerConfig, ts: TaskState, mass_solve, hs, tau_closed, tau_nominal, last, dt):
+    """The filter with the told torque and rate limits (:attr:`ControllerConfig.limits_in_filter`):
+    the closed form's torque where it is inside :func:`command_box`, else the QP of the half-space and the
+    box in the filter's metric; ``(tau, status bits)``."""
+    n = tau_nominal.shape[0]
+    dtype = tau_nominal.dtype
+    lo, hi = command_box(config, last, dt, n, dtype)
+    inside = jnp.all((tau_closed >= lo) & (tau_closed <= hi))
+
+    def fast(_):
+        return tau_closed, jnp.int32(0)
+
+    def qp(_):
+        sol = project_box_halfspace(tau_nominal, filter_metric(config.metric, ts, mass_solve), hs.normal,
+                                    hs.offset, lo, hi)
+        bits = (jnp.where(jnp.any(sol.at_lower | sol.at_upper), st.FILTER_LIMITED, 0)
+                | jnp.where(sol.held, 0, st.LIMIT_UNHELD) | jnp.where(sol.converged, 0, st.FILTER_INEXACT))
+        return sol.u, bits.astype(jnp.int32)
+
+    return jax.lax.cond(inside, fast, qp, None)
+
+
 def controller_step(
     params: ControllerParams,
     belief: EnvironmentBelief,
@@ -529,11 +591,15 @@ def controller_step(
     else:
         hs = fccbf_constraint(params.barrier, belief.surface, ts, tau_ext, mass_solve)
         k_bar, contact_n = belief.stiffness, belief.normal
+    limit_bits = jnp.int32(0)
     if config.safety_filter:
         direction = projection_direction(config.metric, ts, contact_n, hs.normal, jac_solve)
         tau, violation = project_halfspace(
             tau_nominal, hs.normal, hs.offset, direction, params.barrier.smoothing
         )
+        if limits_in_filter(config):
+            tau, limit_bits = _limited_filter(config, ts, mass_solve, hs, tau, tau_nominal,
+                                              state.commands[-1], dt)
     else:
         tau = tau_nominal
         violation = dot(hs.normal, tau_nominal) - hs.offset
@@ -552,6 +618,7 @@ def controller_step(
         | jnp.where(contact[CONTACT_VIOLATED] > 0.5, st.BELIEF_VIOLATED, 0)
         | _params_status(params, belief, config, dt)
         | _delay_status(params, belief, config, dt)
+        | limit_bits
     )
 
     # the torque that acts on the arm this sample: the command of actuation_delay samples ago, as the

@@ -58,6 +58,7 @@ __all__ = [
     "METRICS",
     "fccbf_constraint",
     "projection_direction",
+    "filter_metric",
     "project_halfspace",
     "cbf_coefficients_from_poles",
     "cbf_poles",
@@ -154,6 +155,28 @@ def projection_direction(metric: str, ts: TaskState, model, g: jax.Array, jacobi
         dir_task = jnp.concatenate([normal, jnp.zeros(3, g.dtype)])
         return mv(ts.mass, jacobian_solve(dir_task))
     raise ValidationError(f"metric must be one of {METRICS}, got {metric!r}")
+
+
+def filter_metric(metric: str, ts: TaskState, mass_solve) -> jax.Array:
+    """The QP's metric ``W`` ``(n, n)`` as a matrix, for the filter with more rows than the half-space
+    (:func:`fccbf_jax.control.qp.project_box_halfspace`): ``I`` (``"torque"``), or (``"task"``)
+    ``M^-1 J^T J M^-1 + eps M^-1`` with ``eps = sqrt(machine eps) tr(M^-1 J^T J M^-1) / tr(M^-1)``: the
+    change in task acceleration, made positive definite by a small dynamically consistent term (a
+    redundant arm's null space, or a singular ``J``). Its projection on the half-space alone tends to
+    :func:`projection_direction`'s as ``eps -> 0``, so the QP continues the closed form."""
+    n = ts.jacobian.shape[-1]
+    dtype = ts.jacobian.dtype
+    eye = jnp.eye(n, dtype=dtype)
+    if metric == "torque":
+        return eye
+    if metric != "task":
+        raise ValidationError(f"metric must be one of {METRICS}, got {metric!r}")
+    minv_jt = jax.vmap(mass_solve, in_axes=1, out_axes=1)(ts.jacobian.T)     # (n, 6)
+    minv = jax.vmap(mass_solve, in_axes=1, out_axes=1)(eye)
+    minv = 0.5 * (minv + minv.T)
+    w = jnp.sum(minv_jt[:, None, :] * minv_jt[None, :, :], axis=-1)
+    eps = jnp.sqrt(jnp.finfo(dtype).eps) * jnp.trace(w) / jnp.trace(minv)
+    return w + eps * minv
 
 
 def project_halfspace(u_d, normal, offset, direction, smoothing=0.0):

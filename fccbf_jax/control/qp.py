@@ -20,8 +20,13 @@ barriers on the joint acceleration. This module projects onto all of them at onc
 
 Where the rows cannot all hold (``QPSolution.feasible`` is false), :func:`solve_qp` keeps the rows in the
 order of their priority, ``priority`` ascending (0 first): the longest prefix of priority classes that can
-hold together is kept, and the rest are dropped (their rows reported in ``QPSolution.dropped``). The
-filter puts joint limits and the force limit first and the torque box last.
+hold together is kept, and the rest are dropped (their rows reported in ``QPSolution.dropped``).
+
+The controller's filter uses :func:`project_box_halfspace` instead: the barrier's half-space and the torque
+box only (the torque and rate limits), whose steps are ``n x n`` (not ``m x m``) systems on
+:mod:`fccbf_jax.linalg`'s unrolled code, so it compiles in seconds and the C generator translates it
+(``docs/real_loop.md``, "The torque and rate limits inside the filter"). :func:`solve_qp` (general rows,
+priorities; ``jnp.linalg``) is not on the real-time path.
 """
 
 from __future__ import annotations
@@ -31,7 +36,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-__all__ = ["QPSolution", "least_distance", "solve_qp"]
+from ..linalg import cholesky_factor
+
+__all__ = ["QPSolution", "least_distance", "solve_qp", "BoxProjection", "project_box_halfspace"]
 
 
 class QPSolution(NamedTuple):
@@ -155,3 +162,153 @@ def solve_qp(u_d, w, a, b, priority=None, iters=None) -> QPSolution:
     u = jnp.where(any_ok, u, u_d)
     return QPSolution(u=u, active=active & any_ok, feasible=feasible, dropped=~keep & any_ok,
                       multipliers=jnp.where(active & any_ok, lam, 0.0))
+
+
+# -- the filter's QP: one half-space and a box (the torque and rate limits), n-sized steps -------------------
+
+
+class BoxProjection(NamedTuple):
+    """The answer of :func:`project_box_halfspace`. ``u`` ``(n,)``; ``at_lower`` / ``at_upper`` ``(n,)``
+    bool: the box bounds it holds with equality; ``half_active``: the half-space held with equality;
+    ``held``: whether the half-space could hold inside the box at all (else ``u`` is the box's point
+    nearest to the half-space's projection of ``u_d``); ``converged``: whether the
+    search ended on a point that satisfies the optimality conditions (false: the ``iters`` cap was
+    reached, or rounding made the search cycle on a very ill-conditioned ``W``; ``u`` is then the
+    search's last point, which satisfies every row but is not the closest)."""
+
+    u: jax.Array
+    at_lower: jax.Array
+    at_upper: jax.Array
+    half_active: jax.Array
+    held: jax.Array
+    converged: jax.Array
+
+
+def _masked_system(w, free):
+    """``D W D + (I - D)`` for the free mask ``D``, factored: the Hessian of the free coordinates."""
+    d = free.astype(w.dtype)
+    return cholesky_factor(w * d[:, None] * d[None, :] + jnp.diag(1.0 - d))
+
+
+def _eqp_step(w, q, g, free, with_half):
+    """The step ``p`` of ``min 1/2 p^T W p + q^T p`` with ``p = 0`` off ``free`` and, if ``with_half``,
+    ``g^T p = 0``, and the half-space's multiplier ``nu``: ``W_F p = -(q + nu g)`` on the free set."""
+    from ..linalg import cholesky_solve_factored
+
+    d = free.astype(w.dtype)
+    fac = _masked_system(w, free)
+    p0 = -cholesky_solve_factored(fac, q * d)
+    wg = cholesky_solve_factored(fac, g * d)
+    den = jnp.sum(g * wg)
+    ok = with_half & (den > 1e3 * jnp.finfo(w.dtype).eps * jnp.maximum(jnp.sum(g * g * d), 1e-300))
+    nu = jnp.where(ok, jnp.sum(g * p0) / jnp.where(ok, den, 1.0), 0.0)
+    return p0 - nu * wg, nu
+
+
+def project_box_halfspace(u_d, w, g, c, lo, hi, iters=None) -> BoxProjection:
+    """``min 1/2 ||u - u_d||_W^2  s.t.  g^T u <= c,  lo <= u <= hi``, exactly: the safety filter's
+    half-space with the arm's torque box (its torque limits and its rate limit around the last command).
+
+    The box is what the robot can do, so it always holds; where the half-space cannot hold inside it
+    (``c < min over the box of g^T u``; ``held`` false) the answer is the box's point nearest (in ``W``)
+    to the half-space's projection of ``u_d``: the torque the half-space asked for, as nearly as the box
+    lets it come (not the box's vertex of least ``g^T u``, a bang-bang torque that a rate-limited loop
+    rings with). ``lo <= hi`` is the caller's (an empty box is
+    read as ``hi``). Solved by the primal active-set method (Nocedal and Wright, *Numerical
+    Optimization*, 2nd ed., algorithm 16.3) over the ``2 n + 1`` rows, from a feasible point (the box's
+    projection of ``u_d``, moved toward the box's vertex of least ``g^T u`` until the half-space holds);
+    each step solves one masked ``n x n`` system, so the search is a ``lax.while_loop`` of ``iters``
+    steps at most (default ``4 (n + 1)``) that the C generator translates. The answer is then recomputed
+    from the final active set by one equality-constrained solve, so that its derivative is exact wherever
+    the active set is locally constant (the search is not differentiated). ``w`` symmetric positive
+    definite."""
+    from ..linalg import cholesky_solve_factored
+
+    n = u_d.shape[0]
+    dtype = u_d.dtype
+    iters = 4 * (n + 1) if iters is None else int(iters)
+    lo = jnp.minimum(lo, hi)
+    sg = jax.lax.stop_gradient
+    gmin = jnp.sum(jnp.where(g > 0, g * lo, g * hi))
+    held = sg(c) >= sg(gmin)
+    # the half-space cannot hold inside the box: the box point nearest (in W) to the half-space's own
+    # projection of u_d, with the row left out (it cannot be met, and the box's vertex of least g^T u, the
+    # point that comes closest to it, is a bang-bang torque that a rate-limited loop rings with)
+    wg_full = cholesky_solve_factored(cholesky_factor(w), g)
+    u_half = u_d - wg_full * jnp.maximum(jnp.sum(g * u_d) - c, 0.0) / jnp.sum(g * wg_full)
+    u_d = jnp.where(held, u_d, u_half)
+    g = jnp.where(held, g, 0.0)
+    c_eff = jnp.where(held, c, 1.0)
+    ws, gs, lo_s, hi_s, ud_s, cs = sg((w, g, lo, hi, u_d, c_eff))
+    eps = 1e3 * jnp.finfo(dtype).eps
+    scale_u = 1.0 + jnp.max(jnp.abs(hi_s - lo_s))
+
+    # a feasible start: the box's projection, moved toward the vertex of least g^T u if the half-space cuts
+    u_box = jnp.clip(ud_s, lo_s, hi_s)
+    vertex = jnp.where(gs > 0, lo_s, jnp.where(gs < 0, hi_s, u_box))
+    over = jnp.sum(gs * u_box) - cs
+    t = jnp.where(over > 0, jnp.clip(over / jnp.maximum(jnp.sum(gs * (u_box - vertex)), jnp.finfo(dtype).tiny),
+                                      0.0, 1.0), 0.0)
+    u0 = u_box + t * (vertex - u_box)
+    at_lo0 = (u0 <= lo_s) & (ud_s < lo_s)
+    at_hi0 = (u0 >= hi_s) & (ud_s > hi_s) & ~at_lo0
+
+    def body(carry):
+        u, at_lo, at_hi, half, _, it = carry
+        free = ~(at_lo | at_hi)
+        q = _mv(ws, u - ud_s)
+        p, nu = _eqp_step(ws, q, gs, free, half)
+        small = jnp.max(jnp.abs(p)) <= eps * scale_u
+        # p = 0: the multipliers; the most negative one leaves the working set (none: optimal)
+        grad = q + jnp.where(half, nu, 0.0) * gs
+        mult = jnp.where(at_hi, -grad, jnp.where(at_lo, grad, jnp.inf))
+        mult_h = jnp.where(half, nu, jnp.inf)
+        worst_b = jnp.argmin(mult)
+        tol_m = eps * (1.0 + jnp.max(jnp.abs(grad)))
+        drop_h = half & (mult_h < -tol_m) & (mult_h <= jnp.min(mult))
+        drop_b = ~drop_h & (jnp.min(mult) < -tol_m)
+        optimal = small & ~drop_h & ~drop_b
+        onehot_b = jnp.arange(n) == worst_b
+        # p != 0: step to the first blocking row
+        gp = jnp.sum(gs * p)
+        r_hi = jnp.where(free & (p > 0), (hi_s - u) / jnp.where(p > 0, p, 1.0), jnp.inf)
+        r_lo = jnp.where(free & (p < 0), (lo_s - u) / jnp.where(p < 0, p, 1.0), jnp.inf)
+        r_h = jnp.where(~half & (gp > 0), (cs - jnp.sum(gs * u)) / jnp.where(gp > 0, gp, 1.0), jnp.inf)
+        r_b = jnp.minimum(r_hi, r_lo)
+        j = jnp.argmin(r_b)
+        alpha = jnp.clip(jnp.minimum(jnp.min(r_b), r_h), 0.0, 1.0)
+        block_h = r_h <= jnp.min(r_b)
+        blocked = alpha < 1.0
+        onehot_j = jnp.arange(n) == j
+        u_new = jnp.where(small, u, u + alpha * p)
+        # the blocking bound is set exactly (no drift past it)
+        hit_hi = ~small & blocked & ~block_h & onehot_j & (p > 0)
+        hit_lo = ~small & blocked & ~block_h & onehot_j & (p < 0)
+        u_new = jnp.where(hit_hi, hi_s, jnp.where(hit_lo, lo_s, u_new))
+        at_hi_n = jnp.where(small, at_hi & ~(drop_b & onehot_b), at_hi | hit_hi)
+        at_lo_n = jnp.where(small, at_lo & ~(drop_b & onehot_b), at_lo | hit_lo)
+        half_n = jnp.where(small, half & ~drop_h, half | (blocked & block_h))
+        return u_new, at_lo_n, at_hi_n, half_n, optimal, it + 1
+
+    carry0 = (u0, at_lo0, at_hi0, jnp.asarray(False), jnp.asarray(False), jnp.asarray(0, jnp.int32))
+    u_search, at_lo, at_hi, half, optimal, _ = jax.lax.while_loop(lambda c_: ~c_[4] & (c_[5] < iters), body, carry0)
+
+    # the answer from the final active set, differentiably
+    fixed = at_lo | at_hi
+    z = jnp.where(at_lo, lo, jnp.where(at_hi, hi, u_d))
+    d = (~fixed).astype(dtype)
+    fac = _masked_system(w, ~fixed)
+    p0 = -cholesky_solve_factored(fac, _mv(w, z - u_d) * d)
+    wg = cholesky_solve_factored(fac, g * d)
+    den = jnp.sum(g * wg)
+    ok = half & (sg(den) > 0)
+    nu = jnp.where(ok, (jnp.sum(g * (z + p0)) - c_eff) / jnp.where(ok, den, 1.0), 0.0)
+    # not converged (the cap reached, or rounding cycling on a very ill-conditioned W): the search's last
+    # point, which satisfies every row (the method keeps its iterates feasible), without a derivative
+    u = jnp.where(optimal, z + p0 - nu * wg, u_search)
+    return BoxProjection(u=u, at_lower=at_lo, at_upper=at_hi, half_active=half, held=held, converged=optimal)
+
+
+def _mv(a, x):
+    """``a @ x`` for the small systems here (the products of :mod:`fccbf_jax.linalg`)."""
+    return jnp.sum(a * x[None, :], axis=-1)

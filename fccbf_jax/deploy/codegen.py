@@ -136,7 +136,7 @@ _OTHER = {"broadcast_in_dim", "transpose", "slice", "concatenate", "stack", "spl
           "select_n", "convert_element_type", "integer_pow", "clamp", "reduce_sum", "reduce_max", "reduce_min",
           "reduce_prod", "reduce_and", "reduce_or", "argmax", "argmin", "cumsum", "cumprod", "cummax", "cummin",
           "gather", "scatter", "scatter-add", "scatter_add", "cond", "platform_index", "eigh", "not", "rem",
-          "shift_right_logical", "dot_general", "abs"}
+          "shift_right_logical", "dot_general", "abs", "while", "unstack"}
 #: every primitive the generator translates
 C_PRIMITIVES = frozenset(_UNARY) | frozenset(_BINARY) | frozenset(_BITWISE) | _ALIAS | frozenset(_INLINE) | _OTHER
 
@@ -394,9 +394,10 @@ class _Emitter:
         acc = [self._operand_access(c, aval.shape, idx) for c in cases]
 
         def pick(k):
-            return acc[k] if k == len(acc) - 1 else f"(c == {k} ? {acc[k]} : {pick(k + 1)})"
+            return acc[k] if k == len(acc) - 1 else f"(fccbf_sel == {k} ? {acc[k]} : {pick(k + 1)})"
 
-        self.line(f"{{ int c = (int){self._operand_access(pred, aval.shape, idx)}; "
+        # a name no argument takes (an argument called c once shadowed the case index here)
+        self.line(f"{{ int fccbf_sel = (int){self._operand_access(pred, aval.shape, idx)}; "
                   f"{out.name}[{_flat(idx, aval.shape)}] = {pick(0)}; }}")
         self.close(len(aval.shape))
         return out
@@ -484,6 +485,11 @@ class _Emitter:
             outs.append(self._copy(ins[0], aval.shape, aval.dtype, source))
             offset += size
         return outs
+
+    def p_unstack(self, ins, avals, axis, **_):
+        x = ins[0]
+        return [self._copy(x, av.shape, av.dtype, lambda idx, k=k: [*idx[:axis], str(k), *idx[axis:]])
+                for k, av in enumerate(avals)]
 
     def p_pad(self, ins, avals, padding_config):
         x, value = ins
@@ -699,10 +705,10 @@ class _Emitter:
             br = branches[int(min(max(int(index.value), 0), len(branches) - 1))]
             return self.inline(br.jaxpr, br.consts, ops)
         outs = [self.new(av.shape, av.dtype) for av in avals]
-        self.line(f"{{ int c = (int){index.at('0')}; if (c < 0) c = 0; if (c > {len(branches) - 1}) "
-                  f"c = {len(branches) - 1};")
+        self.line(f"{{ int fccbf_sel = (int){index.at('0')}; if (fccbf_sel < 0) fccbf_sel = 0; "
+                  f"if (fccbf_sel > {len(branches) - 1}) fccbf_sel = {len(branches) - 1};")
         for k, br in enumerate(branches):
-            self.line(f"if (c == {k}) {{")
+            self.line(f"if (fccbf_sel == {k}) {{")
             self.depth += 1
             res = self.inline(br.jaxpr, br.consts, ops)
             for o, r in zip(outs, res):
@@ -711,6 +717,29 @@ class _Emitter:
             self.line("}")
         self.line("}")
         return outs
+
+    def p_while(self, ins, avals, cond_jaxpr, body_jaxpr, cond_nconsts, body_nconsts, **_):
+        """``lax.while_loop`` as a C loop: the carry in arrays of its own, the condition and the body
+        inlined inside it (the body's results go through temporaries, so a body that permutes its carry is
+        translated right). The loop runs as long as the jaxpr says: bound it there (a counter in the carry)."""
+        cond_consts, body_consts = ins[:cond_nconsts], ins[cond_nconsts:cond_nconsts + body_nconsts]
+        init = ins[cond_nconsts + body_nconsts:]
+        carry = [self.new(av.shape, av.dtype) for av in avals]
+        for c, x in zip(carry, init):
+            self.line(f"for (int i = 0; i < {max(c.size, 1)}; i++) {c.name}[i] = {x.at('i')};")
+        self.line("for (;;) {")
+        self.depth += 1
+        (go,) = self.inline(cond_jaxpr.jaxpr, cond_jaxpr.consts, [*cond_consts, *carry])
+        self.line(f"if (!({go.at('0')})) break;")
+        res = self.inline(body_jaxpr.jaxpr, body_jaxpr.consts, [*body_consts, *carry])
+        tmps = [self.new(av.shape, av.dtype) for av in avals]
+        for t, r in zip(tmps, res):
+            self.line(f"for (int i = 0; i < {max(t.size, 1)}; i++) {t.name}[i] = {r.at('i')};")
+        for c, t in zip(carry, tmps):
+            self.line(f"for (int i = 0; i < {max(c.size, 1)}; i++) {c.name}[i] = {t.name}[i];")
+        self.depth -= 1
+        self.line("}")
+        return carry
 
     def p_eigh(self, ins, avals, lower=True, sort_eigenvalues=True, subset_by_index=None, **_):
         x = ins[0]

@@ -86,6 +86,11 @@ def numpy_controller_step(p: dict, config, state: dict, ts, measured_force, dt) 
     if config.barrier != "paper":
         raise ValidationError(f"numpy_controller_step: barrier must be 'paper' (the robust barrier is not ported), "
                               f"got {config.barrier!r}")
+    from ..control.controller import command_buffer, limits_in_filter
+
+    if limits_in_filter(config) or command_buffer(config) > 0:
+        raise ValidationError("numpy_controller_step: a told loop (actuation delay, command stage, limits in the "
+                              "filter) is not ported; use ControllerConfig without them, or the JAX step")
     pose, vel, jac, jdq, mass, bias, qd = (np.asarray(x, np.float64) for x in ts[:7])
     dt = float(dt)
     ts_ok = all(np.all(np.isfinite(x)) for x in (pose, vel, jac, jdq, mass, bias, qd))
