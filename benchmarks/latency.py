@@ -204,7 +204,8 @@ def bench_paced(seconds: float, log, variants=(("fcscc_ndob", "empty"), ("fcscc_
 
 def bench_latency_limits(calls: int, log) -> dict:
     """The Panda's generated C step (joint mode, FCSCC with the robust barrier told [100, 2000] N/m) on the
-    states of its sec.-V-like run behind the ``franka`` loop: ``ideal`` (a controller told nothing about its
+    states of its sec.-V-like run behind the ``franka`` loop (recorded with the robot clipping, which stays
+    finite): ``ideal`` (a controller told nothing about its
     loop, the half-space's closed form only) beside ``franka`` (told the loop: its delay, libfranka's
     low-pass, the 1000 N m/s rate limit and the 87/12 N m torque limits in the filter's QP). Median / p99 /
     p99.9 / max over ``calls`` calls, and over the calls where the limits shaped the torque
@@ -214,7 +215,7 @@ def bench_latency_limits(calls: int, log) -> dict:
     from fccbf_jax.apps.reproduce import _run
     from fccbf_jax.deploy.realtime import RealtimeController, latency_stats
     from fccbf_jax.sim.loop import loop_preset
-    from fccbf_jax.status import FILTER_LIMITED
+    from fccbf_jax.status import FILTER_LIMITED, HOLD
 
     sc = fj.paper_scenario("simulation", robot="panda")
     belief = sc.interval_belief(100.0, 2000.0)
@@ -222,9 +223,14 @@ def bench_latency_limits(calls: int, log) -> dict:
     base = fj.CONTROLLERS["fcscc"].replace(barrier="robust")
     params = sc.params["fcscc"]
     told = told_config(base, loop)
-    tr = _run(sc.robot, params, belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=told, steps=sc.steps,
-              dt=sc.dt, loop=loop)
+    # the recorded states: the run behind the loop with the robot clipping (limits_in_filter=False), which
+    # stays finite on this surface; with the limits in the filter this sensor run diverges (docs/real_loop.md),
+    # and a step timed on non-finite states times NaN arithmetic
+    tr = _run(sc.robot, params, belief, sc.plant, sc.reference, sc.q0, sc.qd0,
+              config=told.replace(limits_in_filter=False), steps=sc.steps, dt=sc.dt, loop=loop)
     q, qd, f = (np.asarray(x) for x in (tr.q, tr.qd, tr.force))
+    if not all(np.all(np.isfinite(x)) for x in (q, qd, f)):
+        raise RuntimeError("latency-limits: the recorded run is not finite; its states cannot be timed")
     m = len(q)
     res = {"robot": "panda", "scenario": "simulation", "loop": loop.to_dict(), "samples": m}
     for name, cfg in (("ideal", base), ("franka", told)):
@@ -233,11 +239,12 @@ def bench_latency_limits(calls: int, log) -> dict:
         meas = [c.measurement(q[i], qd[i], f[i]) for i in range(m)]
         # the states the step itself makes along the recorded measurements (its last command, its box)
         states, state = [], c.init(q[0], qd[0])
-        limited = np.zeros(m, bool)
+        limited, nonfinite = np.zeros(m, bool), np.zeros(m, bool)
         for i in range(m):
             states.append(state)
             out, state = c(state, meas[i])
             limited[i] = bool(int(out[ctrl.n]) & FILTER_LIMITED)
+            nonfinite[i] = not np.all(np.isfinite(out[:ctrl.n])) or bool(int(out[ctrl.n]) & HOLD)
         # the C step against the compiled XLA step on every 10th state: torques and status bits
         worst, bits_differ = 0.0, 0
         for i in range(0, m, 10):
@@ -256,6 +263,7 @@ def bench_latency_limits(calls: int, log) -> dict:
             lat[i] = (clock() - t) / 1e3
             which[i] = limited[k]
         entry = {"all": latency_stats(lat), "limited_fraction": float(limited.mean()),
+                 "held_or_nonfinite_samples": int(nonfinite.sum()),
                  "c_vs_xla_max_rel_torque_difference": worst, "c_vs_xla_status_differences": bits_differ,
                  "c_vs_xla_states_checked": len(range(0, m, 10))}
         if which.any():
@@ -294,7 +302,8 @@ def latency_markdown(lat: dict, paced: dict, limits: dict | None = None) -> list
                          f"{r['jitter']['max_us']:.1f} | {r['work']['p99_us']:.1f} | {r['work']['max_us']:.1f} |")
     if limits:
         lines += ["", f"The Panda's generated C step (joint mode, FCSCC, robust barrier), called on the {limits['samples']} "
-                  "states of its sec.-V-like run behind the franka loop: told nothing (the half-space's closed form) "
+                  "states of its sec.-V-like run behind the franka loop (recorded with the robot clipping, a finite "
+                  "run): told nothing (the half-space's closed form) "
                   "beside told the loop (its torque and rate limits in the filter's QP, which runs where the closed "
                   "form's torque is outside the box; 'limits shaped': a bound held with equality) (us):", "",
                   "| controller told | samples | median | p99 | p99.9 | max | limits shaped | those: median | those: p99 "
