@@ -90,6 +90,11 @@ CONFIGS = {
                       "loop"),
     "panda_v_franka": ("Panda, sec.-V-like task, --loop franka, told",
                        ["--robot", "panda", "--scenario", "simulation", "--loop", "franka"], "loop"),
+    # the sec.-VI-like task on the Panda (gains a Franka can follow), the same loop
+    "panda_vi_ideal": ("Panda, sec.-VI-like task, the ideal loop", ["--robot", "panda", "--scenario", "experiment"],
+                       "loop"),
+    "panda_vi_franka": ("Panda, sec.-VI-like task, --loop franka, told",
+                        ["--robot", "panda", "--scenario", "experiment", "--loop", "franka"], "loop"),
     "v_act_delay1_untold": ("sec. V, actuation delay 1 sample, NOT told",
                             ["--scenario", "simulation", "--actuation-delay", "1", "--untold-delay"], "loop"),
 }
