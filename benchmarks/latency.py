@@ -130,6 +130,19 @@ def _callers(key, export_dir):
     return calls
 
 
+def _timed(call, calls: int) -> np.ndarray:
+    """``call(i)`` for ``i < calls`` after a warm-up of up to 2000 calls: each call's time (us)."""
+    for i in range(min(2000, calls)):
+        call(i)
+    lat = np.empty(calls)
+    clock = time.perf_counter_ns
+    for i in range(calls):
+        t = clock()
+        call(i)
+        lat[i] = (clock() - t) / 1e3
+    return lat
+
+
 def bench_latency(calls: int, log, keys=("fcscc", "fcscc_ndob")) -> dict:
     """Median / p99 / p99.9 / max over ``calls`` calls of every variant, FCSCC and NDOB-FCSCC."""
     from fccbf_jax.deploy.realtime import latency_stats
@@ -142,16 +155,7 @@ def bench_latency(calls: int, log, keys=("fcscc", "fcscc_ndob")) -> dict:
             fns = _callers(key, Path(tmp))
             res[key] = {}
             for name in VARIANTS:
-                fn = fns[name]
-                for i in range(min(2000, calls)):  # warm-up
-                    fn(i)
-                lat = np.empty(calls)
-                clock = time.perf_counter_ns
-                for i in range(calls):
-                    t = clock()
-                    fn(i)
-                    lat[i] = (clock() - t) / 1e3
-                res[key][name] = latency_stats(lat)
+                res[key][name] = latency_stats(_timed(fns[name], calls))
                 s = res[key][name]
                 log(f"latency {key:<10s} {name:<10s}: median {s['median_us']:7.1f} us  p99 {s['p99_us']:7.1f}  "
                     f"p99.9 {s['p999_us']:7.1f}  max {s['max_us']:8.1f}")
@@ -252,16 +256,8 @@ def bench_latency_limits(calls: int, log) -> dict:
             got, _ = c(states[i], meas[i])
             worst = max(worst, float(np.abs(got[:ctrl.n] - want[:ctrl.n]).max() / (1 + np.abs(want[:ctrl.n]).max())))
             bits_differ += int(got[ctrl.n] != want[ctrl.n])
-        for i in range(min(2000, calls)):    # warm-up
-            c(states[i % m], meas[i % m])
-        lat, which = np.empty(calls), np.empty(calls, bool)
-        clock = time.perf_counter_ns
-        for i in range(calls):
-            k = i % m
-            t = clock()
-            c(states[k], meas[k])
-            lat[i] = (clock() - t) / 1e3
-            which[i] = limited[k]
+        lat = _timed(lambda i: c(states[i % m], meas[i % m]), calls)
+        which = limited[np.arange(calls) % m]
         entry = {"all": latency_stats(lat), "limited_fraction": float(limited.mean()),
                  "held_or_nonfinite_samples": int(nonfinite.sum()),
                  "c_vs_xla_max_rel_torque_difference": worst, "c_vs_xla_status_differences": bits_differ,

@@ -258,12 +258,17 @@ def command_stage(config: "ControllerConfig", tau, last, dt):
         step = config.torque_rate_limit * dt
         sent = jnp.clip(sent, last - step, last + step)
     if config.torque_limit is not None:
-        if np.ndim(config.torque_limit) == 1 and len(config.torque_limit) != sent.shape[-1]:
-            raise ValidationError(f"torque_limit: expected one value or one per joint ({sent.shape[-1]}), got "
-                                  f"{len(config.torque_limit)} values")
-        lim = jnp.broadcast_to(jnp.asarray(config.torque_limit, sent.dtype), sent.shape)
+        lim = _torque_limits(config, sent.shape[-1], sent.dtype)
         sent = jnp.clip(sent, -lim, lim)
     return sent
+
+
+def _torque_limits(config: "ControllerConfig", n: int, dtype) -> jax.Array:
+    """The told torque limits ``(n,)`` (N m), from one value or one per joint."""
+    if np.ndim(config.torque_limit) == 1 and len(config.torque_limit) != n:
+        raise ValidationError(f"torque_limit: expected one value or one per joint ({n}), got "
+                              f"{len(config.torque_limit)} values")
+    return jnp.broadcast_to(jnp.asarray(config.torque_limit, dtype), (n,))
 
 
 def limits_in_filter(config: "ControllerConfig") -> bool:
@@ -285,7 +290,7 @@ def command_box(config: "ControllerConfig", last, dt, n: int, dtype):
         step = config.torque_rate_limit * dt
         lo, hi = last - step, last + step
     if config.torque_limit is not None:
-        lim = jnp.broadcast_to(jnp.asarray(config.torque_limit, dtype), (n,))
+        lim = _torque_limits(config, n, dtype)
         lo, hi = jnp.maximum(lo, -lim), jnp.minimum(hi, lim)
         lo = jnp.minimum(lo, hi)
     if config.command_filter_hz > 0:

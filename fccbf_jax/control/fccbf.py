@@ -47,7 +47,7 @@ import jax
 import jax.numpy as jnp
 
 from ..environment import PlaneContact, soft_relu
-from ..linalg import dot, mtv, mv
+from ..linalg import dot, mm, mtv, mv
 from ..struct import Struct
 from ..validation import ValidationError
 from .task import TaskState
@@ -174,7 +174,7 @@ def filter_metric(metric: str, ts: TaskState, mass_solve) -> jax.Array:
     minv_jt = jax.vmap(mass_solve, in_axes=1, out_axes=1)(ts.jacobian.T)     # (n, 6)
     minv = jax.vmap(mass_solve, in_axes=1, out_axes=1)(eye)
     minv = 0.5 * (minv + minv.T)
-    w = jnp.sum(minv_jt[:, None, :] * minv_jt[None, :, :], axis=-1)
+    w = mm(minv_jt, minv_jt.T)
     eps = jnp.sqrt(jnp.finfo(dtype).eps) * jnp.trace(w) / jnp.trace(minv)
     return w + eps * minv
 

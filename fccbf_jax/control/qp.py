@@ -36,7 +36,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ..linalg import cholesky_factor
+from ..linalg import cholesky_factor, cholesky_solve_factored, mv
 
 __all__ = ["QPSolution", "least_distance", "solve_qp", "BoxProjection", "project_box_halfspace"]
 
@@ -193,8 +193,6 @@ def _masked_system(w, free):
 def _eqp_step(w, q, g, free, with_half):
     """The step ``p`` of ``min 1/2 p^T W p + q^T p`` with ``p = 0`` off ``free`` and, if ``with_half``,
     ``g^T p = 0``, and the half-space's multiplier ``nu``: ``W_F p = -(q + nu g)`` on the free set."""
-    from ..linalg import cholesky_solve_factored
-
     d = free.astype(w.dtype)
     fac = _masked_system(w, free)
     p0 = -cholesky_solve_factored(fac, q * d)
@@ -222,8 +220,6 @@ def project_box_halfspace(u_d, w, g, c, lo, hi, iters=None) -> BoxProjection:
     from the final active set by one equality-constrained solve, so that its derivative is exact wherever
     the active set is locally constant (the search is not differentiated). ``w`` symmetric positive
     definite."""
-    from ..linalg import cholesky_solve_factored
-
     n = u_d.shape[0]
     dtype = u_d.dtype
     iters = 4 * (n + 1) if iters is None else int(iters)
@@ -256,7 +252,7 @@ def project_box_halfspace(u_d, w, g, c, lo, hi, iters=None) -> BoxProjection:
     def body(carry):
         u, at_lo, at_hi, half, _, it = carry
         free = ~(at_lo | at_hi)
-        q = _mv(ws, u - ud_s)
+        q = mv(ws, u - ud_s)
         p, nu = _eqp_step(ws, q, gs, free, half)
         small = jnp.max(jnp.abs(p)) <= eps * scale_u
         # p = 0: the multipliers; the most negative one leaves the working set (none: optimal)
@@ -298,7 +294,7 @@ def project_box_halfspace(u_d, w, g, c, lo, hi, iters=None) -> BoxProjection:
     z = jnp.where(at_lo, lo, jnp.where(at_hi, hi, u_d))
     d = (~fixed).astype(dtype)
     fac = _masked_system(w, ~fixed)
-    p0 = -cholesky_solve_factored(fac, _mv(w, z - u_d) * d)
+    p0 = -cholesky_solve_factored(fac, mv(w, z - u_d) * d)
     wg = cholesky_solve_factored(fac, g * d)
     den = jnp.sum(g * wg)
     ok = half & (sg(den) > 0)
@@ -307,8 +303,3 @@ def project_box_halfspace(u_d, w, g, c, lo, hi, iters=None) -> BoxProjection:
     # point, which satisfies every row (the method keeps its iterates feasible), without a derivative
     u = jnp.where(optimal, z + p0 - nu * wg, u_search)
     return BoxProjection(u=u, at_lower=at_lo, at_upper=at_hi, half_active=half, held=held, converged=optimal)
-
-
-def _mv(a, x):
-    """``a @ x`` for the small systems here (the products of :mod:`fccbf_jax.linalg`)."""
-    return jnp.sum(a * x[None, :], axis=-1)

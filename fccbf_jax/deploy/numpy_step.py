@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import status as st
+from ..control.controller import command_buffer, limits_in_filter
 from ..validation import ValidationError
 
 __all__ = ["numpy_params", "numpy_controller_init", "numpy_controller_step"]
@@ -86,8 +87,6 @@ def numpy_controller_step(p: dict, config, state: dict, ts, measured_force, dt) 
     if config.barrier != "paper":
         raise ValidationError(f"numpy_controller_step: barrier must be 'paper' (the robust barrier is not ported), "
                               f"got {config.barrier!r}")
-    from ..control.controller import command_buffer, limits_in_filter
-
     if limits_in_filter(config) or command_buffer(config) > 0:
         raise ValidationError("numpy_controller_step: a told loop (actuation delay, command stage, limits in the "
                               "filter) is not ported; use ControllerConfig without them, or the JAX step")
