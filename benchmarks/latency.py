@@ -210,8 +210,10 @@ def bench_latency_limits(calls: int, log) -> dict:
     """The Panda's generated C step (joint mode, FCSCC with the robust barrier told [100, 2000] N/m) on the
     states of its sec.-V-like run behind the ``franka`` loop (recorded with the robot clipping, which stays
     finite): ``ideal`` (a controller told nothing about its
-    loop, the half-space's closed form only) beside ``franka`` (told the loop: its delay, libfranka's
-    low-pass, the 1000 N m/s rate limit and the 87/12 N m torque limits in the filter's QP). Median / p99 /
+    loop, the half-space's closed form only) beside ``torque_rate`` (told the loop's delay, libfranka's
+    low-pass, the 1000 N m/s rate limit and the 87/12 N m torque limits: the box QP,
+    :func:`~fccbf_jax.control.qp.project_box_halfspace`) and ``franka`` (told all of the loop, its joint
+    position and velocity limits too: :func:`~fccbf_jax.control.qp.project_limits`). Median / p99 /
     p99.9 / max over ``calls`` calls, and over the calls where the limits shaped the torque
     (``FILTER_LIMITED``, the QP's branch) alone."""
     import fccbf_jax as fj
@@ -226,7 +228,7 @@ def bench_latency_limits(calls: int, log) -> dict:
     loop = loop_preset("franka", sc.robot.n_joints)
     base = fj.CONTROLLERS["fcscc"].replace(barrier="robust")
     params = sc.params["fcscc"]
-    told = told_config(base, loop)
+    told = told_config(base, loop, robot=sc.robot)
     # the recorded states: the run behind the loop with the robot clipping (limits_in_filter=False), which
     # stays finite on this surface; with the limits in the filter this sensor run diverges (docs/real_loop.md),
     # and a step timed on non-finite states times NaN arithmetic
@@ -237,7 +239,8 @@ def bench_latency_limits(calls: int, log) -> dict:
         raise RuntimeError("latency-limits: the recorded run is not finite; its states cannot be timed")
     m = len(q)
     res = {"robot": "panda", "scenario": "simulation", "loop": loop.to_dict(), "samples": m}
-    for name, cfg in (("ideal", base), ("franka", told)):
+    no_joints = told.replace(joint_position_limits=None, joint_velocity_limit=None)
+    for name, cfg in (("ideal", base), ("torque_rate", no_joints), ("franka", told)):
         ctrl = RealtimeController(params, belief, cfg, sc.reference, robot=sc.robot, dt=sc.dt)
         c = ctrl.compile_c()
         meas = [c.measurement(q[i], qd[i], f[i]) for i in range(m)]
@@ -266,7 +269,7 @@ def bench_latency_limits(calls: int, log) -> dict:
             entry["limited"] = latency_stats(lat[which])
         res[name] = entry
         s = entry["all"]
-        log(f"latency panda C step, {name:<6s}: median {s['median_us']:6.1f} us  p99 {s['p99_us']:6.1f}  "
+        log(f"latency panda C step, {name:<11s}: median {s['median_us']:6.1f} us  p99 {s['p99_us']:6.1f}  "
             f"p99.9 {s['p999_us']:6.1f}  max {s['max_us']:7.1f}  (limits shaped {100 * limited.mean():.1f} % of the "
             "samples" + (f"; those alone: median {entry['limited']['median_us']:.1f} p99 "
                          f"{entry['limited']['p99_us']:.1f} us)" if "limited" in entry else ")")
@@ -299,13 +302,14 @@ def latency_markdown(lat: dict, paced: dict, limits: dict | None = None) -> list
     if limits:
         lines += ["", f"The Panda's generated C step (joint mode, FCSCC, robust barrier), called on the {limits['samples']} "
                   "states of its sec.-V-like run behind the franka loop (recorded with the robot clipping, a finite "
-                  "run): told nothing (the half-space's closed form) "
-                  "beside told the loop (its torque and rate limits in the filter's QP, which runs where the closed "
-                  "form's torque is outside the box; 'limits shaped': a bound held with equality) (us):", "",
+                  "run): told nothing (ideal: the half-space's closed form), told the torque and rate limits "
+                  "(torque_rate: the box QP) and told all of the franka loop (its joint position and velocity limits "
+                  "too: the QP with joint rows); the QP runs where the closed form's torque breaks a told limit; "
+                  "'limits shaped': a bound held with equality (us):", "",
                   "| controller told | samples | median | p99 | p99.9 | max | limits shaped | those: median | those: p99 "
                   "| C vs XLA (torque, rel.) |",
                   "|---|---|---|---|---|---|---|---|---|---|"]
-        for name in ("ideal", "franka"):
+        for name in ("ideal", "torque_rate", "franka"):
             e = limits.get(name)
             if not e:
                 continue

@@ -72,13 +72,18 @@ What the controller does when a bit is set:
     own loop is outside the model.
 
 ``FILTER_LIMITED``
-    (``ControllerConfig.limits_in_filter`` with a told torque or rate limit) the filter's QP held the
-    told torque or rate limit with equality: the torque is what the robot can do, not what the
-    closed form asked (:func:`fccbf_jax.control.controller.command_box`).
+    (``ControllerConfig.limits_in_filter`` with a told torque, rate or joint limit) the filter's QP held
+    a told torque or rate limit, or a joint limit's barrier, with equality: the torque is what the robot
+    can do, not what the closed form asked (:func:`fccbf_jax.control.controller.command_box`,
+    :func:`fccbf_jax.control.controller.joint_rows`).
 ``LIMIT_UNHELD``
     the barrier's half-space could not hold inside the told torque and rate limits: the torque holds
     it as nearly as the limits let it, and the force limit is not guaranteed this sample (lower the
     gains, or move more slowly).
+``JOINT_LIMIT_UNHELD``
+    a told joint position or velocity limit's barrier could not hold inside the told torque and rate
+    limits (the joint moves too fast toward its limit to be stopped in time): it gave way, the torque
+    and rate limits held. The force barrier gives way before a joint limit does (``LIMIT_UNHELD``).
 ``FILTER_INEXACT``
     the filter's QP search stopped before it proved its answer optimal (its step cap, or rounding on
     a very ill-conditioned metric): the torque satisfies every row but may not be the closest one.
@@ -117,6 +122,7 @@ __all__ = [
     "FILTER_LIMITED",
     "LIMIT_UNHELD",
     "FILTER_INEXACT",
+    "JOINT_LIMIT_UNHELD",
     "STATUS_BITS",
     "WARNING_BITS",
     "describe_status",
@@ -140,6 +146,7 @@ DELAY_UNTOLERATED = 16384
 FILTER_LIMITED = 32768
 LIMIT_UNHELD = 65536
 FILTER_INEXACT = 131072
+JOINT_LIMIT_UNHELD = 262144
 
 STATUS_BITS = {
     "NONFINITE": NONFINITE,
@@ -160,6 +167,7 @@ STATUS_BITS = {
     "FILTER_LIMITED": FILTER_LIMITED,
     "LIMIT_UNHELD": LIMIT_UNHELD,
     "FILTER_INEXACT": FILTER_INEXACT,
+    "JOINT_LIMIT_UNHELD": JOINT_LIMIT_UNHELD,
 }
 
 #: Every bit except ``FILTER_ACTIVE`` and ``FILTER_LIMITED`` (normal operation).

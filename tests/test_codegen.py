@@ -83,6 +83,20 @@ def test_float32_and_errors(tmp_path):
     yl = np.empty((3, 4), np.float32)
     fn(x, yl)
     np.testing.assert_allclose(yl, np.asarray(jax.jit(g)(x)), rtol=1e-6)
+    # a value made before the loop and read in its body keeps its buffer for the whole loop (a value the
+    # body makes after that read once took it, and the second pass read the body's value instead)
+    def h(x):
+        k = jnp.sin(x) * 2.0
+
+        def body(c):
+            v, i = c
+            t = v + k
+            return jnp.cos(t) * 3.0 - t, i + 1
+        return jax.lax.while_loop(lambda c: c[1] < 4, body, (x, 0))[0]
+    fn = CFunction(jaxpr_to_c(jax.make_jaxpr(h)(spec), "reuse", ("x",), ("y",)), "reuse", 1, 1, np.float32,
+                   build_dir=tmp_path)
+    fn(x, yl)
+    np.testing.assert_allclose(yl, np.asarray(jax.jit(h)(x)), rtol=1e-5, atol=1e-5)
     # an unknown primitive is named, not miscompiled
     srt = jax.make_jaxpr(lambda x: jnp.sort(x, axis=0))(spec)
     with pytest.raises(CodegenError, match="'sort'"):

@@ -371,7 +371,8 @@ def test_the_ndob_behind_the_franka_loop(told):
     from fccbf_jax.apps.loop_options import told_config
 
     sc = fj.paper_scenario("experiment")
-    loop = loop_preset("franka", sc.robot.n_joints).replace(torque_limit=None, name="fci-timing")
+    loop = loop_preset("franka", sc.robot.n_joints).replace(torque_limit=None, joint_limits=False,
+                                                            joint_velocity_limit=None, name="fci-timing")
     cfg = fj.CONTROLLERS["fcscc_ndob"]
     cfg = told_config(cfg, loop) if told else cfg
     run = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)
@@ -407,6 +408,42 @@ def test_the_filter_holds_the_told_torque_and_rate_limits():
     assert not bits & (NONFINITE | TORQUE_CLIPPED | LIMIT_UNHELD), fj.describe_status(bits)
     assert np.sum(status & FILTER_LIMITED > 0) > 50
     assert f.max() <= float(sc.params["fcscc"].barrier.force_max) * (1 + 1e-6) and f[-1] > 5.0
+
+
+@pytest.mark.parametrize("joint_rows", [True, pytest.param(False, marks=pytest.mark.extended)])
+def test_the_panda_behind_the_franka_loop_with_its_joint_limits_in_the_filter(joint_rows):
+    """The Panda's sec.-VI-like task on a 300 N/m surface (F_d 10 N, the robust barrier told [100, 2000] N/m,
+    a sensor) behind ``--loop franka``, told the loop and the joint limits it names (the arm's position
+    range, 2.175 / 2.61 rad/s): finite, below F_max, pressing, nothing clipped by the robot. Without the
+    joint rows (the extended run) the same run diverges (``LIMIT_UNHELD``, then ``NONFINITE``): the joint
+    barriers also bound the joint acceleration the QP may ask for, and that is what holds this run
+    (docs/real_loop.md)."""
+    from fccbf_jax.apps.loop_options import told_config
+    from fccbf_jax.apps.scenarios import downward_reference
+    from fccbf_jax.status import JOINT_LIMIT, JOINT_LIMIT_UNHELD, LIMIT_UNHELD
+
+    sc = fj.paper_scenario("experiment", robot="panda")
+    loop = loop_preset("franka", 7)
+    cfg = told_config(fj.CONTROLLERS["fcscc"].replace(barrier="robust"), loop, robot=sc.robot)
+    assert cfg.joint_position_limits is not None and cfg.joint_velocity_limit is not None
+    if not joint_rows:
+        cfg = cfg.replace(joint_position_limits=None, joint_velocity_limit=None)
+    k = 300.0
+    plant = dataclasses.replace(sc.plant, stiffness=jnp.asarray([0.0, 0.0, k]))
+    o = np.asarray(sc.plant.origin)
+    ref = downward_reference((o[0], o[1], o[2] - 10.0 / k), 10.0)
+    tr = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)(
+        sc.robot, sc.params["fcscc"], sc.interval_belief(100.0, 2000.0), plant, ref, sc.q0, sc.qd0, config=cfg,
+        steps=2000, dt=sc.dt, loop=loop, loop_seed=0)
+    bits = int(np.bitwise_or.reduce(np.asarray(tr.status)))
+    f = np.asarray(tr.force_normal)
+    if joint_rows:
+        bad = NONFINITE | TORQUE_CLIPPED | LIMIT_UNHELD | JOINT_LIMIT | JOINT_LIMIT_UNHELD
+        assert not bits & bad, fj.describe_status(bits)
+        assert f.max() <= 10.0 * (1 + 1e-5) and f[-1] > 9.0
+        assert np.max(np.abs(np.asarray(tr.qd)) / np.asarray(cfg.joint_velocity_limit)) < 1.0
+    else:
+        assert bits & NONFINITE and bits & LIMIT_UNHELD
 
 
 def test_the_commands_refuse_bad_loop_options_before_writing(tmp_path, capsys):

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fccbf_jax.control.qp import least_distance, project_box_halfspace, solve_qp
+from fccbf_jax.control.qp import least_distance, project_box_halfspace, project_limits, solve_qp
 
 quadprog = pytest.importorskip("quadprog")
 
@@ -186,10 +186,18 @@ def test_the_filters_box_qp_derivative_against_finite_differences():
     def loss(*a):
         return jnp.dot(v, project_box_halfspace(*a).u)
 
-    grads = jax.jit(jax.grad(loss, argnums=(0, 2, 3, 4, 5)))(*args)
+    _directional_derivatives(loss, args, (0, 2, 3, 4, 5), rng)
+
+
+def _directional_derivatives(loss, args, arg_k, rng, symmetric=()):
+    """``jax.grad`` of ``loss`` in each input of ``arg_k`` along a random direction (a symmetric one for
+    those in ``symmetric``) against central differences."""
+    grads = jax.jit(jax.grad(loss, argnums=arg_k))(*args)
     lossj, eps = jax.jit(loss), 1e-6
-    for gi, k in zip(grads, (0, 2, 3, 4, 5)):       # a random direction in each input
+    for gi, k in zip(grads, arg_k):
         e = rng.normal(size=np.shape(args[k]))
+        if k in symmetric:
+            e = e + e.T
         up = [a + eps * e if j == k else a for j, a in enumerate(args)]
         dn = [a - eps * e if j == k else a for j, a in enumerate(args)]
         fd = (lossj(*up) - lossj(*dn)) / (2 * eps)
@@ -219,6 +227,140 @@ def test_the_filters_box_qp_as_generated_c(tmp_path):
         x = [np.ascontiguousarray(np.asarray(v, float)).reshape(np.shape(v)) for v in _box_instance(rng, trial % 5 == 4)]
         x[3] = np.asarray([x[3]])
         out = np.empty(3 * N + 3)
+        fn(*x, out)
+        want = np.asarray(ref(*(jnp.asarray(v if k != 3 else v[0]) for k, v in enumerate(x))))
+        np.testing.assert_allclose(out, want, rtol=1e-10, atol=1e-10)
+
+
+# -- the filter's QP with joint rows (project_limits) ---------------------------------------------------------
+
+
+def _limits_instance(rng, kind):
+    """A random metric, torque box, 7 two-sided rows shaped like joint-acceleration barriers (``M^-1`` of
+    a random SPD ``M``, some sides unlimited) and a half-space, all holding at a point ``u0`` inside the
+    box: ``kind`` 0 everything can hold, 1 the half-space cannot, 2 one row cannot hold inside the box."""
+    a_w = rng.normal(size=(N, N))
+    w = a_w @ a_w.T + 0.1 * np.eye(N)
+    u0 = rng.normal(size=N) * 3.0
+    lo, hi = u0 - rng.uniform(0.05, 2.0, N), u0 + rng.uniform(0.05, 2.0, N)
+    b_m = rng.normal(size=(N, N))
+    a = np.linalg.inv(b_m @ b_m.T + np.eye(N))
+    a_lo, a_hi = a @ u0 - rng.uniform(0.01, 1.0, N), a @ u0 + rng.uniform(0.01, 1.0, N)
+    a_lo[rng.random(N) < 0.2] = -np.inf
+    g = rng.normal(size=N)
+    c = g @ u0 + rng.uniform(0.0, 1.0)
+    u_d = u0 + rng.normal(size=N) * rng.choice([0.1, 1.0, 5.0])
+    if kind == 1:
+        c = g @ u0 - 50.0
+    if kind == 2:
+        i = rng.integers(N)
+        a_lo[i] = np.sum(np.where(a[i] > 0, a[i] * hi, a[i] * lo)) + 0.5      # above the box's largest a_i u
+        a_hi[i] = a_lo[i] + 1.0
+    return u_d, w, g, c, lo, hi, a, a_lo, a_hi
+
+
+def _limits_reference(u_d, w, g, c, lo, hi, a, a_lo, a_hi, rows_held, held):
+    """quadprog with the box, the rows that held and the half-space if it held (else aimed at its
+    projection of u_d): what the documented order leaves."""
+    eye = np.eye(N)
+    keep = np.asarray(rows_held)
+    rows = np.concatenate([eye, -eye, a[keep], -a[keep]])
+    bounds = np.concatenate([hi, -lo, a_hi[keep], -a_lo[keep]])
+    target = u_d
+    if held:
+        rows, bounds = np.concatenate([rows, g[None]]), np.concatenate([bounds, [c]])
+    else:
+        wg = np.linalg.solve(w, g)
+        target = u_d - wg * max(g @ u_d - c, 0.0) / (g @ wg)
+    fin = np.isfinite(bounds)
+    return _quadprog(target, w, rows[fin], bounds[fin])
+
+
+_limits = jax.jit(jax.vmap(project_limits))
+
+
+def test_the_filters_qp_with_joint_rows_equals_a_general_solver():
+    """1000 instances where everything can hold, 200 where the half-space cannot and 200 where one joint
+    row cannot hold inside the box: quadprog's answer on the rows the documented order keeps, to 1e-9;
+    the box always holds, a row that cannot hold gives way and is said, nothing gives way needlessly."""
+    rng = np.random.default_rng(30)
+    kinds = np.asarray([0] * 1000 + [1] * 200 + [2] * 200)
+    inst = [_limits_instance(rng, k) for k in kinds]
+    sol = _limits(*(jnp.asarray(np.stack(x)) for x in zip(*inst)))
+    assert bool(np.all(sol.converged))
+    held, rows_held = np.asarray(sol.held), np.asarray(sol.rows_held)
+    worst = 0.0
+    for i, x in enumerate(inst):
+        ref = _limits_reference(*x, rows_held[i], held[i])
+        u = np.asarray(sol.u[i])
+        worst = max(worst, float(np.max(np.abs(u - ref)) / (1.0 + np.max(np.abs(ref)))))
+        assert np.all(u >= x[4] - 1e-12) and np.all(u <= x[5] + 1e-12)
+    assert worst <= 1e-9, worst
+    assert np.all(held[kinds == 0]) and np.all(rows_held[kinds == 0])      # nothing gives way needlessly
+    assert not np.any(held[kinds == 1]) and np.all(rows_held[kinds == 1])
+    assert np.all(np.sum(~rows_held[kinds == 2], axis=1) >= 1)
+    n_rows = np.asarray(sol.rows_lower | sol.rows_upper).sum(axis=1)[kinds == 0]
+    n_box = np.asarray(sol.at_lower | sol.at_upper).sum(axis=1)[kinds == 0]
+    assert n_rows.min() == 0 and n_rows.max() >= 3 and n_box.max() >= 6     # inactive and many active
+    assert np.any(np.asarray(sol.half_active)[kinds == 0])
+
+
+def test_the_filters_qp_with_joint_rows_without_them_is_the_box_qp():
+    """With the rows unlimited, project_limits is project_box_halfspace (two methods, one answer)."""
+    rng = np.random.default_rng(31)
+    inst = [_box_instance(rng, int(k)) for k in [0] * 150 + [1] * 50]
+    args = [jnp.asarray(np.stack(x)) for x in zip(*inst)]
+    inf = jnp.full((len(inst), N), jnp.inf)
+    lim = _limits(*args, jnp.broadcast_to(jnp.eye(N), (len(inst), N, N)), -inf, inf)
+    box = _box(*args)
+    np.testing.assert_allclose(np.asarray(lim.u), np.asarray(box.u), rtol=1e-9, atol=1e-9)
+    np.testing.assert_array_equal(np.asarray(lim.held), np.asarray(box.held))
+
+
+def test_the_filters_qp_with_joint_rows_derivative_against_finite_differences():
+    rng = np.random.default_rng(32)
+    inst = [_limits_instance(rng, 0) for _ in range(200)]
+    s = _limits(*(jnp.asarray(np.stack(x)) for x in zip(*inst)))
+    n_b = np.asarray(s.at_lower | s.at_upper).sum(axis=1)
+    n_r = np.asarray(s.rows_lower | s.rows_upper).sum(axis=1)
+    ok = np.asarray(s.half_active) & (n_b >= 1) & (n_r >= 1) & (n_b + n_r <= 5)
+    assert np.any(ok), "no instance with every kind of row active"   # the half-space, bounds and rows
+    x = inst[int(np.argmax(ok))]
+    args = [jnp.asarray(np.where(np.isinf(v), -1e3, v)) for v in x]     # finite bounds for the differences
+    v = jnp.asarray(rng.normal(size=N))
+
+    def loss(*a):
+        return jnp.dot(v, project_limits(*a).u)
+
+    _directional_derivatives(loss, args, tuple(range(9)), rng, symmetric=(1,))    # the metric stays symmetric
+
+
+def test_the_filters_qp_with_joint_rows_as_generated_c(tmp_path):
+    """project_limits as C: the dual active-set search a C loop, XLA's answers on instances of every kind."""
+    import shutil
+
+    if shutil.which("cc") is None and shutil.which("gcc") is None:
+        pytest.skip("no C compiler")
+    from fccbf_jax.deploy.codegen import CFunction, jaxpr_to_c
+
+    def f(u_d, w, g, c, lo, hi, a, a_lo, a_hi):
+        s = project_limits(u_d, w, g, c, lo, hi, a, a_lo, a_hi)
+        flags = jnp.stack([s.held, s.converged, s.half_active]).astype(u_d.dtype)
+        return jnp.concatenate([s.u, flags, s.rows_held.astype(u_d.dtype), s.at_lower.astype(u_d.dtype),
+                                s.rows_upper.astype(u_d.dtype)])
+
+    shapes = ((N,), (N, N), (N,), (), (N,), (N,), (N, N), (N,), (N,))
+    spec = [jax.ShapeDtypeStruct(s, jnp.float64) for s in shapes]
+    names = ("u_d", "w", "g", "c", "lo", "hi", "a", "a_lo", "a_hi")
+    src = jaxpr_to_c(jax.make_jaxpr(f)(*spec), "limqp", names, ("out",))
+    assert "for (;;)" in src
+    fn = CFunction(src, "limqp", len(names), 1, build_dir=tmp_path)
+    ref = jax.jit(f)
+    rng = np.random.default_rng(33)
+    for trial in range(45):
+        x = [np.ascontiguousarray(np.asarray(v, float)) for v in _limits_instance(rng, trial % 3)]
+        x[3] = np.asarray([x[3]])
+        out = np.empty(4 * N + 3)
         fn(*x, out)
         want = np.asarray(ref(*(jnp.asarray(v if k != 3 else v[0]) for k, v in enumerate(x))))
         np.testing.assert_allclose(out, want, rtol=1e-10, atol=1e-10)

@@ -488,3 +488,57 @@ def test_the_generated_c_step_with_the_limits_in_its_filter(tmp_path):
         limited += bool(int(out[6]) & FILTER_LIMITED)
         state = nxt
     assert worst < 1e-12 and limited > 50, (worst, limited)
+
+
+@needs_cc
+@pytest.mark.extended
+@pytest.mark.skipif(shutil.which("c++") is None, reason="no C++ compiler")
+def test_the_franka_torque_callback_host(tmp_path):
+    """examples/cpp_host/franka_callback.cpp (the exported Panda controller told the franka loop, in a
+    Franka torque callback's shape) on a recorded run behind that loop: the first command zero, then the
+    compiled XLA step's torque less the model's gravity through libfranka's low-pass, rate and torque
+    limits, to 1e-10 N m; the same status bits, the same clipped samples. The C build takes about 50 s."""
+    import pathlib
+
+    from fccbf_jax.apps.loop_options import told_config
+    from fccbf_jax.sim.loop import loop_preset
+
+    sc = fj.paper_scenario("experiment", robot="panda")
+    belief = sc.interval_belief(100.0, 2000.0)
+    loop = loop_preset("franka", 7)
+    cfg = told_config(fj.CONTROLLERS["fcscc"].replace(barrier="robust"), loop, robot=sc.robot)
+    tr = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)(
+        sc.robot, sc.params["fcscc"], belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=400,
+        dt=sc.dt, loop=loop, loop_seed=0)
+    meas = np.concatenate([np.asarray(x) for x in (tr.q, tr.qd, tr.force)], axis=1)
+    ctrl = RealtimeController(sc.params["fcscc"], belief, cfg, sc.reference, robot=sc.robot, dt=sc.dt)
+    folder = ctrl.export(tmp_path / "export")
+    assert "fccbf_gravity(q, g)" in (folder / "controller.json").read_text()
+    host = pathlib.Path(__file__).parents[1] / "examples" / "cpp_host" / "franka_callback.cpp"
+    obj, exe = tmp_path / "fccbf_controller.o", tmp_path / "franka_replay"
+    subprocess.run(["cc", "-O2", "-std=c99", "-c", str(folder / "fccbf_controller.c"), "-o", str(obj)], check=True)
+    subprocess.run(["c++", "-O2", "-std=c++17", "-I", str(folder), str(host), str(obj), "-o", str(exe), "-lm"],
+                   check=True)
+    meas.astype(np.float64).tofile(tmp_path / "meas.bin")
+    res = subprocess.run([str(exe), str(tmp_path / "meas.bin"), str(tmp_path / "out.bin")], capture_output=True,
+                         text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    print(res.stdout.strip())
+    out = np.fromfile(tmp_path / "out.bin").reshape(-1, 9)
+    assert len(out) == len(meas) and np.all(out[0] == 0.0)          # ran to the end; the first command zero
+    # the callback's arithmetic on the compiled XLA step
+    gravity = jax.jit(ctrl.gravity)
+    g = 1e-3 / (1e-3 + 1.0 / (2 * np.pi * 100.0))
+    tau_max = np.asarray([87.0] * 4 + [12.0] * 3)
+    state, last, want = ctrl.init(meas[0][:7], meas[0][7:14]), np.zeros(7), [np.zeros(9)]
+    for k in range(1, len(meas)):
+        o, state = ctrl(state, meas[k])
+        o = np.asarray(o)
+        tau = g * (o[:7] - np.asarray(gravity(meas[k][:7]))) + (1 - g) * last
+        sent = np.clip(np.clip(tau, last - 1.0, last + 1.0), -tau_max, tau_max)
+        want.append(np.r_[sent, o[7], float(np.any(np.abs(sent - tau) > 1e-9))])
+        last = sent
+    want = np.asarray(want)
+    np.testing.assert_allclose(out[:, :7], want[:, :7], rtol=0, atol=1e-10)
+    np.testing.assert_array_equal(out[:, 7:], want[:, 7:])
+    assert np.max(np.abs(np.diff(out[:, :7], axis=0))) <= 1.0 + 1e-12     # 1000 N m/s at 1 kHz

@@ -77,6 +77,15 @@ def test_static_options_are_checked():
         fj.ControllerConfig(metric="l1")
     with pytest.raises(ValueError, match="scenario"):
         fj.paper_scenario("lab")
+    for bad, match in [(dict(joint_position_limits=(1.0, 2.0)), "joint_position_limits"),
+                       (dict(joint_position_limits=((0.0, 1.0), (0.0, 2.0))), "q_min < q_max"),
+                       (dict(joint_position_limits="urdf"), "joint_position_limits"),
+                       (dict(joint_velocity_limit=(1.0, -2.0)), "joint_velocity_limit"),
+                       (dict(joint_barrier_rate=0.0), "joint_barrier_rate")]:
+        with pytest.raises(ValueError, match=match):
+            fj.ControllerConfig(**bad)
+    ok = fj.ControllerConfig(joint_position_limits=([-1.0, -np.inf], [1.0, np.inf]), joint_velocity_limit=[2.0, 3.0])
+    assert ok.joint_position_limits == ((-1.0, -np.inf), (1.0, np.inf)) and hash(ok)   # tuples: static, hashable
 
 
 @pytest.mark.parametrize("fused", [False, True])

@@ -196,7 +196,7 @@ class TuningProblem:
         cfg = fj.CONTROLLERS[self.controller].replace(metric=self.metric, singular_damping=self.singular_damping,
                                                       singular_rcond=self.singular_rcond, barrier=self.barrier,
                                                       observer_checks=False)
-        return told_config(cfg, self.loop)    # the controller is told the loop it is tuned behind
+        return told_config(cfg, self.loop, robot=self.scene.robot)    # told the loop it is tuned behind
 
     @property
     def initial_params(self) -> fj.ControllerParams:

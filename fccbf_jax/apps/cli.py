@@ -234,7 +234,7 @@ def _cmd_montecarlo(args) -> int:
         config = config.replace(barrier=barrier, singular_damping=args.singular_damping)
         from .loop_options import told_config
 
-        config = told_config(config, spec.loop, args.untold_delay)
+        config = told_config(config, spec.loop, args.untold_delay, robot=scenario.robot)
         if barrier == "robust" and not file_margin:
             params = params.replace(barrier=params.barrier.replace(force_margin=jnp.asarray(margin, params.barrier.a.dtype)))
         if barrier == "robust" and float(params.barrier.contact_force) == 0:   # a threshold from the stated noise

@@ -12,8 +12,8 @@ import numpy as np
 from ..sim.loop import LOOP_PRESETS, loop_preset
 from ..validation import ValidationError
 
-__all__ = ["add_loop_args", "loop_from_args", "loop_options_given", "told_config", "loop_record", "loop_banner",
-           "LOOP_OPTIONS"]
+__all__ = ["add_loop_args", "loop_from_args", "loop_options_given", "told_config", "joint_limit_fields",
+           "loop_record", "loop_banner", "LOOP_OPTIONS"]
 
 #: option -> LoopSpec field, for the options that map one to one
 LOOP_OPTIONS = {"actuation_delay": "actuation_delay", "measurement_delay": "measurement_delay",
@@ -47,6 +47,12 @@ def add_loop_args(p) -> None:
     g.add_argument("--torque-rate-limit", type=float, default=None, metavar="NM_PER_S", help="N m/s, every joint")
     g.add_argument("--drop-rate", type=float, default=None, metavar="P",
                    help="probability that a command is lost (the last torque is held; 20 in a row stop the robot)")
+    g.add_argument("--joint-limits", choices=("on", "off"), default=None,
+                   help="tell the filter the arm's joint position range (its model's; default: the preset's, on "
+                        "with --loop franka)")
+    g.add_argument("--joint-velocity-limit", default=None, metavar="RAD_S[,RAD_S...]|off",
+                   help="rad/s, one value or one per joint, told to the filter (--loop franka: 2.175 on joints "
+                        "1-4, 2.61 on 5-7); off: none")
     g.add_argument("--friction", default=None, metavar="VISCOUS[,COULOMB]",
                    help="joint friction unknown to the controller: N m s/rad viscous and N m Coulomb, every joint")
 
@@ -63,7 +69,7 @@ def _numbers(flag, text):
 
 def loop_options_given(args) -> bool:
     """Whether any of the loop's options (``--loop`` or a single value) is on the command line."""
-    names = (*LOOP_OPTIONS, "loop", "torque_limit", "friction")
+    names = (*LOOP_OPTIONS, "loop", "torque_limit", "friction", "joint_limits", "joint_velocity_limit")
     return any(getattr(args, k, None) is not None for k in names)
 
 
@@ -95,6 +101,17 @@ def loop_from_args(args, robot=None):
             if n is not None and len(vals) not in (1, n):
                 raise ValidationError(f"--torque-limit (N m): expected one value or one per joint ({n}), got {len(vals)}")
             changes["torque_limit"] = vals[0] if len(vals) == 1 else tuple(vals)
+    if getattr(args, "joint_limits", None) is not None:
+        changes["joint_limits"] = args.joint_limits == "on"
+    if getattr(args, "joint_velocity_limit", None) is not None:
+        if str(args.joint_velocity_limit).strip().lower() == "off":
+            changes["joint_velocity_limit"] = None
+        else:
+            vals = _numbers("--joint-velocity-limit (rad/s)", args.joint_velocity_limit)
+            if n is not None and len(vals) not in (1, n):
+                raise ValidationError(f"--joint-velocity-limit (rad/s): expected one value or one per joint ({n}), "
+                                      f"got {len(vals)}")
+            changes["joint_velocity_limit"] = vals[0] if len(vals) == 1 else tuple(vals)
     if args.friction is not None:
         vals = _numbers("--friction", args.friction)
         if len(vals) > 2 or min(vals) < 0:
@@ -110,6 +127,24 @@ def loop_from_args(args, robot=None):
     return None if spec.is_ideal else spec
 
 
+def joint_limit_fields(loop, robot) -> dict:
+    """The :class:`~fccbf_jax.control.controller.ControllerConfig` fields of the joint limits ``loop``
+    names (``robot``: the arm, for its position range)."""
+    fields = {}
+    if loop.joint_limits:
+        if robot is None or isinstance(robot, str):
+            raise ValidationError("--joint-limits on: the joint position range comes from the arm's model; "
+                                  "no arm was given (told_config(..., robot=...))")
+        q_min, q_max = np.asarray(robot.q_min, float), np.asarray(robot.q_max, float)
+        if np.all(np.isinf(q_min)) and np.all(np.isinf(q_max)):
+            fields["joint_position_limits"] = None      # an arm without position limits: nothing to tell
+        else:
+            fields["joint_position_limits"] = (tuple(q_min), tuple(q_max))
+    if loop.joint_velocity_limit is not None:
+        fields["joint_velocity_limit"] = loop.joint_velocity_limit
+    return fields
+
+
 def loop_record(loop, untold=False):
     """What a command's results file says of the robot's loop: None for the ideal loop, else the spec's
     fields, whether the controllers were told it and its one-line description."""
@@ -121,12 +156,15 @@ def loop_banner(loop, untold=False) -> str:
     return f"  {loop.describe()} (the controllers are {'not ' if untold else ''}told its delays and filters)"
 
 
-def told_config(config, loop, untold=False):
+def told_config(config, loop, untold=False, robot=None):
     """``config`` told what ``loop`` does that it can use: the actuation delay and the command stage (its
-    low-pass, rate and torque limits), and for the robust barrier with a sensor the force's delay and
-    filter (``untold``: none of them)."""
+    low-pass, rate and torque limits), for the robust barrier with a sensor the force's delay and filter,
+    and the joint limits the loop names (``LoopSpec.joint_limits``: ``robot``'s position range, which it
+    then needs; ``LoopSpec.joint_velocity_limit``). ``untold``: none of them."""
     if loop is None or untold:
         return config
+    if loop.joint_limits or loop.joint_velocity_limit is not None:
+        config = config.replace(**joint_limit_fields(loop, robot))
     limit = loop.torque_limit
     config = config.replace(actuation_delay=int(loop.actuation_delay), command_filter_hz=float(loop.command_filter_hz),
                             torque_rate_limit=float(loop.torque_rate_limit) if np.isfinite(loop.torque_rate_limit)

@@ -52,7 +52,7 @@ def run_scenario(name: str, metric: str = "task", dtype=None, progress=print, ba
     for key, cfg in runs.items():
         params = sc.params[key.replace(f"_{other}_metric", "")]
         t0 = time.perf_counter()
-        cfg = told_config(cfg, loop, untold)
+        cfg = told_config(cfg, loop, untold, robot=sc.robot)
         tr = _run(sc.robot, params, belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=sc.steps,
                   dt=sc.dt, loop=loop)
         tr = jax.tree_util.tree_map(np.asarray, jax.block_until_ready(tr))

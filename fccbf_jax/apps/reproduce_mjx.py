@@ -59,8 +59,9 @@ def run_mjx(out, force=False, steps=3000, progress=print, barrier="paper", inter
     res = {"steps": steps, "barrier": barrier, "belief_interval_N_per_m": list(interval) if barrier != "paper" else None,
            "loop": loop_record(loop, untold)}
     trajs = {}
-    controllers = {k: told_config(c if not c.safety_filter else c.replace(barrier=barrier), loop, untold)
-                   for k, c in CONTROLLERS.items()}
+    def controllers_for(robot):   # told the loop, the joint limits it names from this arm's model
+        return {k: told_config(c if not c.safety_filter else c.replace(barrier=barrier), loop, untold, robot=robot)
+                for k, c in CONTROLLERS.items()}
 
     def belief_of(scenario):
         return scenario.belief if barrier == "paper" else scenario.interval_belief(*interval)
@@ -68,6 +69,7 @@ def run_mjx(out, force=False, steps=3000, progress=print, barrier="paper", inter
     # (a) spring as an external force
     sc, arm, xml, _ = puma_mjx("simulation", "spring")
     marm, _ = load_mjcf(xml)
+    controllers = controllers_for(arm)
     res["a_spring"] = {}
     for key, cfg in controllers.items():
         t = time.perf_counter()
@@ -108,7 +110,7 @@ def run_mjx(out, force=False, steps=3000, progress=print, barrier="paper", inter
     res["ur5e"] = {"force_max_N": ur.force_max}
     for key in ("impedance", "fcscc"):
         ur_belief = ur.belief if barrier == "paper" else ur.interval_belief(200.0, 2000.0)
-        tm = _mjx_run(marm_u, ur.params[key], ur_belief, ur.reference, ur.q0, ur.qd0, config=controllers[key],
+        tm = _mjx_run(marm_u, ur.params[key], ur_belief, ur.reference, ur.q0, ur.qd0, config=controllers_for(ur.robot)[key],
                       steps=ur.steps, contact="spring", spring=ur.plant, loop=loop)
         res["ur5e"][key] = _peaks(tm)
         trajs[f"ur5e/{key}"] = tm
@@ -229,7 +231,8 @@ def run_mjx_arm(robot: str, out, force=False, steps=3000, progress=print, urdf: 
            "force_max_N": sc.force_max, "loop": loop_record(loop, untold), "runs": {}}
     trajs = {}
     for key, cfg in CONTROLLERS.items():
-        cfg = told_config(cfg if not cfg.safety_filter else cfg.replace(barrier=barrier), loop, untold)
+        cfg = told_config(cfg if not cfg.safety_filter else cfg.replace(barrier=barrier), loop, untold,
+                          robot=sc.robot)
         t = time.perf_counter()
         tm = _mjx_run(marm, sc.params[key], belief, sc.reference, sc.q0, sc.qd0, config=cfg, steps=steps,
                       contact="spring", spring=sc.plant, loop=loop)

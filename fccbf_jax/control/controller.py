@@ -67,7 +67,7 @@ from .impedance import (
     impedance_torque,
     nullspace_torque,
 )
-from .qp import project_box_halfspace
+from .qp import project_box_halfspace, project_limits
 from .ndob import (
     ObserverParams,
     ObserverState,
@@ -167,6 +167,9 @@ class ControllerConfig(Struct):
     torque_rate_limit: float = 0.0
     torque_limit: Any = None
     limits_in_filter: bool = True
+    joint_position_limits: Any = None
+    joint_velocity_limit: Any = None
+    joint_barrier_rate: float = 10.0
 
     def __post_init__(self):
         for f in dataclasses.fields(self):   # a flag is a bool, a number a finite real (not "no", not inf)
@@ -194,6 +197,24 @@ class ControllerConfig(Struct):
                 raise ValidationError(f"torque_limit: expected one number > 0 or one per joint (N m), got "
                                       f"{self.torque_limit!r}")
             object.__setattr__(self, "torque_limit", float(lim) if lim.ndim == 0 else tuple(float(x) for x in lim))
+        if self.joint_position_limits is not None:
+            try:
+                q_lim = np.asarray(self.joint_position_limits, float)
+            except (TypeError, ValueError):
+                q_lim = np.zeros((0,))
+            if q_lim.ndim != 2 or q_lim.shape[0] != 2 or np.any(np.isnan(q_lim)) or np.any(q_lim[0] >= q_lim[1]):
+                raise ValidationError("joint_position_limits: expected (q_min, q_max), one value per joint each "
+                                      f"(rad, q_min < q_max, inf where a joint has none), got {self.joint_position_limits!r}")
+            object.__setattr__(self, "joint_position_limits", tuple(tuple(float(x) for x in r) for r in q_lim))
+        if self.joint_velocity_limit is not None:
+            v_lim = np.asarray(self.joint_velocity_limit, float)
+            if v_lim.ndim > 1 or not np.all(v_lim > 0) or np.any(np.isnan(v_lim)):
+                raise ValidationError("joint_velocity_limit: expected one number > 0 or one per joint (rad/s), got "
+                                      f"{self.joint_velocity_limit!r}")
+            object.__setattr__(self, "joint_velocity_limit",
+                               float(v_lim) if v_lim.ndim == 0 else tuple(float(x) for x in v_lim))
+        if not self.joint_barrier_rate > 0:
+            raise ValidationError(f"joint_barrier_rate: accepted range is > 0 (1/s), got {self.joint_barrier_rate}")
         if not 0 <= self.rcond_min < 1:
             raise ValidationError(f"rcond_min: accepted range is [0, 1), got {self.rcond_min}")
         if self.force_source not in FORCE_SOURCES:
@@ -275,7 +296,42 @@ def limits_in_filter(config: "ControllerConfig") -> bool:
     """Whether the safety filter holds the told torque and rate limits (:func:`command_box`) beside the
     barrier's half-space."""
     return bool(config.safety_filter and config.limits_in_filter
-                and (config.torque_limit is not None or config.torque_rate_limit > 0))
+                and (config.torque_limit is not None or config.torque_rate_limit > 0 or joint_limits_told(config)))
+
+
+def joint_limits_told(config: "ControllerConfig") -> bool:
+    """Whether the controller is told joint position or velocity limits (:class:`ControllerConfig`)."""
+    return config.joint_position_limits is not None or config.joint_velocity_limit is not None
+
+
+def joint_rows(config: "ControllerConfig", ts: TaskState, mass_solve, tau_ext):
+    """The told joint limits as rows on the torque, ``(a, a_lo, a_hi)`` with ``a_lo <= a tau <= a_hi``:
+    ``a = M^-1`` and the bounds the joint-acceleration barriers of :class:`ControllerConfig` give, moved by
+    ``M^-1 (C qd + G + tau_ext)``."""
+    n = ts.qd.shape[0]
+    dtype = ts.qd.dtype
+    if ts.q is None:
+        raise ValidationError("ts.q: the told joint position limits need the joint position in the task state")
+    w = config.joint_barrier_rate
+    acc_hi = jnp.full(n, jnp.inf, dtype)
+    acc_lo = jnp.full(n, -jnp.inf, dtype)
+    if config.joint_position_limits is not None:
+        q_lim = np.asarray(config.joint_position_limits, float)
+        if q_lim.shape[1] != n:
+            raise ValidationError(f"joint_position_limits: expected one value per joint ({n}), got {q_lim.shape[1]}")
+        q_min, q_max = jnp.asarray(q_lim[0], dtype), jnp.asarray(q_lim[1], dtype)
+        acc_hi = w * w * (q_max - ts.q) - 2.0 * w * ts.qd
+        acc_lo = w * w * (q_min - ts.q) - 2.0 * w * ts.qd
+    if config.joint_velocity_limit is not None:
+        if np.ndim(config.joint_velocity_limit) == 1 and len(config.joint_velocity_limit) != n:
+            raise ValidationError(f"joint_velocity_limit: expected one value or one per joint ({n}), got "
+                                  f"{len(config.joint_velocity_limit)} values")
+        v_max = jnp.broadcast_to(jnp.asarray(config.joint_velocity_limit, dtype), (n,))
+        acc_hi = jnp.minimum(acc_hi, w * (v_max - ts.qd))
+        acc_lo = jnp.maximum(acc_lo, w * (-v_max - ts.qd))
+    a = jax.vmap(mass_solve)(jnp.eye(n, dtype=dtype))          # M^-1 (symmetric)
+    drift = mass_solve(ts.bias + tau_ext)
+    return a, acc_lo + drift, acc_hi + drift
 
 
 def command_box(config: "ControllerConfig", last, dt, n: int, dtype):
@@ -498,17 +554,35 @@ def _observer_status(params: ControllerParams, belief: EnvironmentBelief, config
             | jnp.where(omega2 > rho * jnp.abs(rho), st.OBSERVER_SLOW, 0))
 
 
-def _limited_filter(config: ControllerConfig, ts: TaskState, mass_solve, hs, tau_closed, tau_nominal, last, dt):
-    """The filter with the told torque and rate limits (:attr:`ControllerConfig.limits_in_filter`):
-    the closed form's torque where it is inside :func:`command_box`, else the QP of the half-space and the
-    box in the filter's metric; ``(tau, status bits)``."""
+def _limited_filter(config: ControllerConfig, ts: TaskState, mass_solve, hs, tau_closed, tau_nominal, last, dt,
+                    tau_ext):
+    """The filter with the told torque, rate and joint limits (:attr:`ControllerConfig.limits_in_filter`):
+    the closed form's torque where it is inside :func:`command_box` (and the joint rows, :func:`joint_rows`),
+    else the QP of the half-space, the box (and the joint rows) in the filter's metric; ``(tau, status
+    bits)``."""
     n = tau_nominal.shape[0]
     dtype = tau_nominal.dtype
     lo, hi = command_box(config, last, dt, n, dtype)
     inside = jnp.all((tau_closed >= lo) & (tau_closed <= hi))
+    if joint_limits_told(config):
+        a, a_lo, a_hi = joint_rows(config, ts, mass_solve, tau_ext)
+        acc = mv(a, tau_closed)
+        inside = inside & jnp.all((acc >= a_lo) & (acc <= a_hi))
 
     def fast(_):
         return tau_closed, jnp.int32(0)
+
+    def qp_rows(_):
+        sol = project_limits(tau_nominal, filter_metric(config.metric, ts, mass_solve), hs.normal, hs.offset,
+                             lo, hi, a, a_lo, a_hi)
+        limited = jnp.any(sol.at_lower | sol.at_upper | sol.rows_lower | sol.rows_upper)
+        bits = (jnp.where(limited, st.FILTER_LIMITED, 0) | jnp.where(sol.held, 0, st.LIMIT_UNHELD)
+                | jnp.where(jnp.all(sol.rows_held), 0, st.JOINT_LIMIT_UNHELD)
+                | jnp.where(sol.converged, 0, st.FILTER_INEXACT))
+        return sol.u, bits.astype(jnp.int32)
+
+    if joint_limits_told(config):
+        return jax.lax.cond(inside, fast, qp_rows, None)
 
     def qp(_):
         sol = project_box_halfspace(tau_nominal, filter_metric(config.metric, ts, mass_solve), hs.normal,
@@ -604,7 +678,8 @@ def controller_step(
         )
         if limits_in_filter(config):
             tau, limit_bits = _limited_filter(config, ts, mass_solve, hs, tau, tau_nominal,
-                                              state.commands[-1], dt)
+                                              state.commands[-1] if state.commands.shape[0] else tau_nominal,
+                                              dt, tau_ext)
     else:
         tau = tau_nominal
         violation = dot(hs.normal, tau_nominal) - hs.offset

@@ -22,11 +22,12 @@ Where the rows cannot all hold (``QPSolution.feasible`` is false), :func:`solve_
 order of their priority, ``priority`` ascending (0 first): the longest prefix of priority classes that can
 hold together is kept, and the rest are dropped (their rows reported in ``QPSolution.dropped``).
 
-The controller's filter uses :func:`project_box_halfspace` instead: the barrier's half-space and the torque
-box only (the torque and rate limits), whose steps are ``n x n`` (not ``m x m``) systems on
-:mod:`fccbf_jax.linalg`'s unrolled code, so it compiles in seconds and the C generator translates it
-(``docs/real_loop.md``, "The torque and rate limits inside the filter"). :func:`solve_qp` (general rows,
-priorities; ``jnp.linalg``) is not on the real-time path.
+The controller's filter uses two solvers whose steps are ``n x n`` (not ``m x m``) systems on
+:mod:`fccbf_jax.linalg`'s unrolled code, so they compile in seconds and the C generator translates them:
+:func:`project_box_halfspace` (the barrier's half-space and the torque box: the torque and rate limits;
+``docs/real_loop.md``, "The torque and rate limits inside the filter") and :func:`project_limits` (the
+same with two-sided rows: the joint position and velocity barriers; "Joint limits inside the filter").
+:func:`solve_qp` (general rows, priorities; ``jnp.linalg``) is not on the real-time path.
 """
 
 from __future__ import annotations
@@ -35,10 +36,12 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from ..linalg import cholesky_factor, cholesky_solve_factored, mv
+from ..linalg import cholesky_factor, cholesky_solve_factored, mm, mtv, mv
 
-__all__ = ["QPSolution", "least_distance", "solve_qp", "BoxProjection", "project_box_halfspace"]
+__all__ = ["QPSolution", "least_distance", "solve_qp", "BoxProjection", "project_box_halfspace", "LimitProjection",
+           "project_limits"]
 
 
 class QPSolution(NamedTuple):
@@ -303,3 +306,205 @@ def project_box_halfspace(u_d, w, g, c, lo, hi, iters=None) -> BoxProjection:
     # point, which satisfies every row (the method keeps its iterates feasible), without a derivative
     u = jnp.where(optimal, z + p0 - nu * wg, u_search)
     return BoxProjection(u=u, at_lower=at_lo, at_upper=at_hi, half_active=half, held=held, converged=optimal)
+
+
+# -- the filter's QP with joint limits: the box, two-sided rows and the half-space, in priority order -----------
+
+
+class LimitProjection(NamedTuple):
+    """The answer of :func:`project_limits`. ``u`` ``(n,)``; ``at_lower`` / ``at_upper`` ``(n,)``: the box
+    bounds held with equality; ``rows_lower`` / ``rows_upper`` ``(k,)``: the two-sided rows held at a
+    bound; ``half_active``: the half-space held with equality; ``rows_held`` ``(k,)``: the rows that hold
+    (false: the row gave way, it could not hold inside the box); ``held``: the half-space holds (false: it
+    gave way, and ``u`` comes as near to its projection of ``u_d`` as the box and the rows let it);
+    ``converged``: the search ended on the optimum within its ``iters`` steps (false: ``u`` is the
+    search's last point, clipped to the box, and may break a row); ``steps``: the search's steps."""
+
+    u: jax.Array
+    at_lower: jax.Array
+    at_upper: jax.Array
+    rows_lower: jax.Array
+    rows_upper: jax.Array
+    half_active: jax.Array
+    rows_held: jax.Array
+    held: jax.Array
+    converged: jax.Array
+    steps: jax.Array
+
+
+def _forward_solve(l, b):
+    """``L^-1 b`` for a lower-triangular ``l`` ``(n, n)`` and ``b`` ``(n,)`` or ``(n, m)`` (unrolled)."""
+    n = l.shape[-1]
+    y = []
+    for i in range(n):
+        y.append((b[i] - sum((l[i, k] * y[k] for k in range(i)), jnp.zeros_like(b[i]))) / l[i, i])
+    return jnp.stack(y)
+
+
+def _backward_solve_t(l, b):
+    """``L^-T b`` for a lower-triangular ``l`` and a vector ``b`` (unrolled)."""
+    n = l.shape[-1]
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (b[i] - sum((l[k, i] * x[k] for k in range(i + 1, n)), jnp.zeros_like(b[i]))) / l[i, i]
+    return jnp.stack(x)
+
+
+def _pick(onehot, values):
+    """``values[i]`` for the one-hot mask ``onehot`` of ``i`` (no gather: the C generator's subset)."""
+    if values.ndim == 1:
+        return jnp.sum(jnp.where(onehot, values, jnp.zeros_like(values)))
+    return jnp.sum(jnp.where(onehot[:, None], values, jnp.zeros_like(values)), axis=0)
+
+
+def project_limits(u_d, w, g, c, lo, hi, a, a_lo, a_hi, iters=None) -> LimitProjection:
+    """``min 1/2 ||u - u_d||_W^2`` under three kinds of rows, in the order in which they give way:
+
+    1. the box ``lo <= u <= hi`` (what the robot can do: the torque and rate limits), which always holds;
+    2. ``k`` two-sided rows ``a_lo <= a u <= a_hi`` (the joint position and velocity barriers);
+    3. the half-space ``g^T u <= c`` (the force barrier).
+
+    Where they cannot all hold, a row gives way only as the least important member of a set of rows that
+    cannot hold together (kind 3 before kind 2; a row of kind 2 before the box), and the ones that gave way
+    are said (``rows_held``, ``held``). Where the half-space gives way, the answer is the point nearest to
+    the half-space's projection of ``u_d`` that the box and the rows allow (as in
+    :func:`project_box_halfspace`), not the bare ``u_d``. Infinite bounds (an unlimited joint) are allowed;
+    ``lo <= hi`` and ``a_lo <= a_hi`` are the caller's (an empty interval is read as its upper end).
+
+    Solved by the dual active-set method of Goldfarb and Idnani (*Math. Programming* 27, 1983, the method
+    of quadprog), in the coordinates ``x = L^T (u - u_d)`` (``W = L L^T``) in which the metric is the
+    identity: from the unconstrained minimum, the most violated row of the most important kind is added
+    at each step, the rows whose multipliers reach zero leave; the working set stays linearly independent,
+    so it has ``n`` rows at most, and each step is one ``n x n`` Cholesky factorisation of the working
+    rows' Gram matrix (unrolled: the C generator translates it; the search is a ``lax.while_loop`` of
+    ``iters`` steps at most, default ``4 (2 n + 2 k + 1)``). Where a row cannot be added (its normal is a
+    non-positive combination of the working rows', the certificate that this set of rows has no common
+    point), the least important row of that set gives way and the search restarts without it. The search
+    starts with the box bounds ``u_d`` breaks already in its working set where that point is dual feasible
+    (a crash start: the steps that would add them one by one are skipped). The answer
+    is then recomputed from the final working set by one equality-constrained solve, so that its derivative
+    is exact wherever the working set is locally constant. ``w`` symmetric positive definite."""
+    n, k = u_d.shape[0], a.shape[0]
+    m = 2 * n + 2 * k + 1
+    dtype = u_d.dtype
+    iters = 4 * m if iters is None else int(iters)
+    sg = jax.lax.stop_gradient
+    big = jnp.sqrt(jnp.finfo(dtype).max)
+    fin = lambda v: jnp.clip(v, -big, big)  # noqa: E731   an infinite bound: a row that never binds
+    lo, a_lo = jnp.minimum(lo, hi), jnp.minimum(a_lo, a_hi)
+    eye = jnp.eye(n, dtype=dtype)
+    normals = jnp.concatenate([eye, -eye, a, -a, g[None, :]], axis=0)                       # (m, n)
+    bounds = jnp.concatenate([fin(hi), -fin(lo), fin(a_hi), -fin(a_lo), jnp.reshape(c, (1,))])
+    kind = jnp.asarray(np.concatenate([np.zeros(2 * n), np.ones(2 * k), [2]]).astype(np.int32))
+    rows = jnp.arange(m)
+    slots = jnp.arange(n)
+
+    # the search, without a derivative, in x = L^T (u - u_d): rows G x <= h
+    fw = cholesky_factor(w)           # one factorisation: the search reads its factor, the answer its solves
+    ud_s, n_s, b_s = sg((u_d, normals, bounds))
+    ls = sg(fw.l)
+    half = _forward_solve(ls, jnp.concatenate([eye, sg(a), sg(g)[None, :]], axis=0).T).T       # L^-1 of each
+    gx = jnp.concatenate([half[:n], -half[:n], half[n:n + k], -half[n:n + k], half[n + k:]], axis=0)  # (m, n)
+    hx = b_s - mv(n_s, ud_s)
+    gnorm = jnp.maximum(jnp.sqrt(jnp.sum(gx * gx, axis=1)), jnp.finfo(dtype).tiny)
+    g_h, h_h = gx[m - 1], hx[m - 1]
+    x_half = g_h * jnp.minimum(h_h, 0.0) / (gnorm[m - 1] ** 2)   # the half-space's projection of x = 0
+    eps = 1e3 * jnp.finfo(dtype).eps
+
+    def restart(xt, relaxed, it):
+        return (xt, jnp.zeros((n, n), dtype), jnp.full((n,), -1, jnp.int32), jnp.zeros(n, dtype),
+                jnp.asarray(-1, jnp.int32), jnp.zeros((), dtype), relaxed, xt, jnp.asarray(False), it)
+
+    def body(carry):
+        x, cm, slot, lam, p, lam_p, relaxed, xt, _, it = carry
+        in_work = jnp.any(slot[:, None] == rows[None, :], axis=0)
+        viol = mv(gx, x) - hx
+        tol = eps * (1.0 + jnp.abs(hx) + gnorm * jnp.sqrt(jnp.sum(x * x)))
+        elig = ~relaxed & ~in_work & (viol > tol)
+        kmin = jnp.min(jnp.where(elig, kind, 3))
+        pick = jnp.argmax(jnp.where(elig & (kind == kmin), viol / gnorm, -jnp.inf)).astype(jnp.int32)
+        have_p = p >= 0
+        optimal = ~have_p & ~jnp.any(elig)
+        pp = jnp.where(have_p, p, pick)
+        oh_p = rows == pp
+        np_ = _pick(oh_p, gx)
+        empty = slot < 0
+        # the step: z, the part of the new row's normal off the working rows; r, its working-row part
+        fac = cholesky_factor(mm(cm, cm.T) + jnp.diag(empty.astype(dtype)))
+        r = jnp.where(empty, 0.0, cholesky_solve_factored(fac, mv(cm, np_)))
+        z = np_ - mtv(cm, r)
+        zn = jnp.sum(z * z)
+        z_zero = zn <= eps * jnp.sum(np_ * np_)
+        viol_p = jnp.sum(np_ * x) - _pick(oh_p, hx)
+        t_full = jnp.where(z_zero, jnp.inf, viol_p / jnp.where(z_zero, 1.0, zn))
+        tol_r = eps * (1.0 + jnp.max(jnp.abs(r)))
+        ratio = jnp.where(~empty & (r > tol_r), lam / jnp.where(r > tol_r, r, 1.0), jnp.inf)
+        k1 = jnp.argmin(ratio)
+        t_part = jnp.min(ratio)
+        t = jnp.minimum(t_full, t_part)
+        infeasible = ~optimal & jnp.isinf(t)
+        full = ~optimal & ~infeasible & (t_full <= t_part)
+        partial = ~optimal & ~infeasible & ~full
+        t = jnp.where(infeasible | optimal, 0.0, t)
+        # a set of rows with no common point: the new row and the working rows it combines; its least
+        # important row gives way (the new row where it ties), the search restarts without it
+        cert = ~empty & (r < -tol_r)
+        slot_kind = jnp.sum(jnp.where(slot[:, None] == rows[None, :], kind[None, :], 0), axis=1)
+        k_slot = jnp.max(jnp.where(cert, slot_kind, -1))
+        j_slot = jnp.argmax(jnp.where(cert, slot_kind, -1))
+        gives = jnp.where(k_slot > _pick(oh_p, kind), _pick(slots == j_slot, slot), pp)
+        relaxed_n = relaxed | (infeasible & (rows == gives))
+        xt_n = jnp.where(infeasible & (gives == m - 1), x_half, xt)
+        # a step: full adds the row to the first free slot, partial drops the working row whose multiplier
+        # reached zero first
+        x_n = x - t * z
+        lam_n = lam - t * r
+        lam_p_n = lam_p + t
+        oh_e = slots == jnp.argmax(empty)
+        oh_k = slots == k1
+        slot_n = jnp.where(full & oh_e, pp, jnp.where(partial & oh_k, -1, slot))
+        cm_n = jnp.where((full & oh_e)[:, None], np_[None, :], jnp.where((partial & oh_k)[:, None], 0.0, cm))
+        lam_n = jnp.where(full & oh_e, lam_p_n, jnp.where(partial & oh_k, 0.0, lam_n))
+        stepped = (x_n, cm_n, slot_n, lam_n, jnp.where(full, -1, pp).astype(jnp.int32),
+                   jnp.where(full, 0.0, lam_p_n), relaxed_n, xt_n, optimal, it + 1)
+        again = restart(xt_n, relaxed_n, it + 1)
+        return jax.tree_util.tree_map(lambda s_, r_: jnp.where(infeasible, r_, s_), stepped, again)
+
+    # a crash start: the box bounds u_d breaks, held as equalities, where that point is dual feasible (every
+    # multiplier >= 0: then it is the search's state after adding them, without the steps); else empty
+    x0 = jnp.zeros(n, dtype)
+    up, dn = -hx[:n] > eps * (1.0 + jnp.abs(hx[:n])), -hx[n:2 * n] > eps * (1.0 + jnp.abs(hx[n:2 * n]))
+    dn = dn & ~up
+    on0 = up | dn
+    cm0 = jnp.where(up[:, None], gx[:n], jnp.where(dn[:, None], gx[n:2 * n], 0.0))
+    h0 = jnp.where(up, hx[:n], jnp.where(dn, hx[n:2 * n], 0.0))
+    mu0 = cholesky_solve_factored(cholesky_factor(mm(cm0, cm0.T) + jnp.diag((~on0).astype(dtype))), -h0)
+    crash = jnp.any(on0) & jnp.all(jnp.where(on0, mu0, 0.0) >= 0.0)
+    carry0 = restart(x0, jnp.zeros(m, bool), jnp.asarray(0, jnp.int32))
+    slot0 = jnp.where(up, slots, jnp.where(dn, slots + n, -1)).astype(jnp.int32)
+    carry0 = (jnp.where(crash, -mtv(cm0, mu0), x0), jnp.where(crash, cm0, carry0[1]),
+              jnp.where(crash, slot0, carry0[2]), jnp.where(crash, jnp.where(on0, mu0, 0.0), carry0[3]),
+              *carry0[4:])
+    x, _, slot, _, _, _, relaxed, _, optimal, steps = jax.lax.while_loop(
+        lambda c_: ~c_[8] & (c_[9] < iters), body, carry0)
+
+    # the answer from the final working set, differentiably: u = u_t - W^-1 A^T lam, (A W^-1 A^T) lam = A u_t - b
+    wg = cholesky_solve_factored(fw, g)
+    u_half = u_d - wg * jnp.maximum(jnp.sum(g * u_d) - c, 0.0) / jnp.sum(g * wg)
+    u_t = jnp.where(relaxed[m - 1], u_half, u_d)
+    on = slot[:, None] == rows[None, :]                                                    # (n, m)
+    empty = slot < 0
+    a_w = jnp.sum(jnp.where(on[:, :, None], normals[None, :, :], 0.0), axis=1)            # (n, n)
+    b_w = jnp.sum(jnp.where(on, bounds[None, :], 0.0), axis=1)
+    wia = jax.vmap(lambda v: cholesky_solve_factored(fw, v))(a_w)                          # rows W^-1 a_i
+    gram = mm(a_w, wia.T) + jnp.diag(empty.astype(dtype))
+    lam = cholesky_solve_factored(cholesky_factor(gram), jnp.where(empty, 0.0, mv(a_w, u_t) - b_w))
+    u_exact = u_t - mtv(wia, lam)
+    converged = optimal & ~jnp.any(relaxed[:2 * n])
+    u_search = jnp.clip(ud_s + _backward_solve_t(ls, x), lo, hi)
+    u = jnp.where(converged, u_exact, u_search)
+    act = jnp.any(on, axis=0)
+    return LimitProjection(u=u, at_upper=act[:n], at_lower=act[n:2 * n], rows_upper=act[2 * n:2 * n + k],
+                           rows_lower=act[2 * n + k:2 * n + 2 * k], half_active=act[m - 1],
+                           rows_held=~(relaxed[2 * n:2 * n + k] | relaxed[2 * n + k:2 * n + 2 * k]),
+                           held=~relaxed[m - 1], converged=converged, steps=steps)

@@ -529,11 +529,11 @@ class _Emitter:
         return self._reduce(ins[0], avals[0], axes, "1", "acc = acc * v;")
 
     def p_reduce_max(self, ins, avals, axes, **_):
-        init = "(-INFINITY)" if _is_float(avals[0].dtype) else str(np.iinfo(avals[0].dtype).min)
+        init = "(-INFINITY)" if _is_float(avals[0].dtype) else _int_bound(avals[0].dtype, "min")
         return self._reduce(ins[0], avals[0], axes, init, "if (v != v || v > acc) acc = (acc != acc) ? acc : v;")
 
     def p_reduce_min(self, ins, avals, axes, **_):
-        init = "INFINITY" if _is_float(avals[0].dtype) else str(np.iinfo(avals[0].dtype).max)
+        init = "INFINITY" if _is_float(avals[0].dtype) else _int_bound(avals[0].dtype, "max")
         return self._reduce(ins[0], avals[0], axes, init, "if (v != v || v < acc) acc = (acc != acc) ? acc : v;")
 
     def p_reduce_and(self, ins, avals, axes, **_):
@@ -759,6 +759,28 @@ class _Emitter:
 _VALUE = re.compile(r"\bv\d+\b")
 
 
+def _int_bound(dtype, which: str) -> str:
+    """The least or greatest value of an integer type as a C constant expression (``-9223372036854775808``
+    is the negation of a constant too large for ``long long``: the compiler warns and reads it unsigned)."""
+    info = np.iinfo(dtype)
+    suffix = "LL" if info.bits > 32 else ""
+    if which == "max":
+        return f"{info.max}{suffix}"
+    return f"({info.min + 1}{suffix} - 1)" if info.min < 0 else "0"
+
+
+def _loop_blocks(code: list[str]) -> list[tuple[int, int]]:
+    """``(first, last)`` lines of every ``for (;;)`` block of ``code`` (a while loop's), by brace depth."""
+    blocks, opened, depth = [], [], 0
+    for ln, text in enumerate(code):
+        if text.strip().startswith("for (;;) {"):
+            opened.append((ln, depth))
+        depth += text.count("{") - text.count("}")
+        while opened and depth <= opened[-1][1]:
+            blocks.append((opened.pop()[0], ln))
+    return blocks
+
+
 def _share_buffers(decls: dict, code: list[str]) -> tuple[list[str], list[str], int]:
     """Local arrays shared by values whose lives do not overlap: the declarations, the renamed code and
     the bytes of stack.
@@ -770,6 +792,9 @@ def _share_buffers(decls: dict, code: list[str]) -> tuple[list[str], list[str], 
     line and serves the next value of the same type and size that starts
     later; a scalar keeps its own variable (the compiler holds it in a
     register).
+    A ``while`` loop (:meth:`_Emitter.p_while`, a ``for (;;)`` block) runs its lines again: a value made
+    before the loop and read inside it lives to the loop's end (else a value made later in the body
+    could take its buffer, and the next pass would read that instead).
     Without this, every value of a step of a few thousand equations has its
     own array (120 kB for the NDOB joint step), and a call touches all of it.
     """
@@ -778,6 +803,11 @@ def _share_buffers(decls: dict, code: list[str]) -> tuple[list[str], list[str], 
         for m in _VALUE.finditer(text):
             first.setdefault(m.group(0), ln)
             last[m.group(0)] = ln
+    for start, end in _loop_blocks(code):
+        for ln in range(start, end + 1):
+            for m in _VALUE.finditer(code[ln]):
+                if first[m.group(0)] < start:
+                    last[m.group(0)] = max(last[m.group(0)], end)
     free: dict[tuple, list[int]] = {}          # (C type, elements): free buffer ids
     live: list[tuple[int, int]] = []           # (last line, buffer id), a heap
     buffers: list[tuple] = []                  # (C type, elements, bytes each)

@@ -298,8 +298,21 @@ class RealtimeController:
         s = self._specs
         step = jax.make_jaxpr(self._flat_step)(s["gains"], s["state"], s["setpoint"], s["meas"])
         init = jax.make_jaxpr(self._flat_init)(s["gains"], s["meas"])
-        return [(step, f"{prefix}_step", ("gains", "state", "setpoint", "meas"), ("out", "state_out")),
-                (init, f"{prefix}_init", ("gains", "meas"), ("state_out",))]
+        fns = [(step, f"{prefix}_step", ("gains", "state", "setpoint", "meas"), ("out", "state_out")),
+               (init, f"{prefix}_init", ("gains", "meas"), ("state_out",))]
+        if self.mode == "joint":   # the model's gravity torque, for an interface that adds its own (Franka's)
+            grav = jax.make_jaxpr(self.gravity)(jax.ShapeDtypeStruct((self.n,), self.dtype))
+            fns.append((grav, f"{prefix}_gravity", ("q",), ("g",)))
+        return fns
+
+    def gravity(self, q) -> jax.Array:
+        """The arm model's gravity torque ``G(q)`` ``(n,)`` (joint mode): the controller's torque includes
+        it; a torque interface that compensates gravity itself (Franka's FCI: the command is the torque
+        *without* gravity) is sent ``tau - G(q)``. In the C export as ``fccbf_gravity(q, g)``."""
+        if self.mode != "joint":
+            raise ValidationError("gravity: only a joint-mode controller (robot=...) has the arm's model")
+        q = jnp.asarray(q, self.dtype)
+        return self.robot.bias_forces(q, jnp.zeros_like(q))
 
     def c_source(self, prefix: str = "fccbf", functions=None) -> str:
         """The step and the init as C99 source, generated from their jaxprs (:mod:`fccbf_jax.deploy.codegen`).
@@ -328,6 +341,8 @@ class RealtimeController:
             f"#define {up}_N_JOINTS {self.n}", f"#define {up}_GAINS_SIZE {self.gains.size}",
             f"#define {up}_STATE_SIZE {self.state_size}", f"#define {up}_SETPOINT_SIZE 24",
             f"#define {up}_MEAS_SIZE {self.meas_size}", f"#define {up}_OUT_SIZE {self.out_size}",
+            f"#define {up}_DT {self.dt!r}",
+            *[f"#define {up}_STATUS_{name} {bit}" for name, bit in STATUS_BITS.items()],
             arr("GAINS", self.gains), arr("SETPOINT", self.setpoint)])
         return c_header(functions or self._c_functions(prefix), guard=f"{up}_CONTROLLER_H", extra=extra)
 
@@ -390,7 +405,8 @@ class RealtimeController:
             write_text_atomic(out / "fccbf_controller.h", self.c_header(functions=functions))
             meta["c"] = {"source": "fccbf_controller.c", "header": "fccbf_controller.h",
                          "functions": ["fccbf_step(gains, state, setpoint, meas, out, state_out)",
-                                       "fccbf_init(gains, meas, state_out)"]}
+                                       "fccbf_init(gains, meas, state_out)"]
+                         + (["fccbf_gravity(q, g)"] if self.mode == "joint" else [])}
         except CodegenError as exc:   # a primitive without a C translation: the JAX artifacts still stand
             meta["c"] = {"error": str(exc)}
         write_text_atomic(out / "controller.json", json.dumps(meta, indent=1))

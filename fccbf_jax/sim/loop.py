@@ -22,7 +22,11 @@ torque-controlled arm's interface does instead, as described by a :class:`LoopSp
   ``COMMAND_DROPPED``); after ``max_drops`` in a row the robot stops (``LOOP_STOPPED``, sticky: the arm is
   held where it is, as a robot's brakes do);
 * ``viscous_friction`` (N m s/rad) and ``coulomb_friction`` (N m, smoothed over 1 mrad/s) per joint act
-  against the joint velocity, unknown to the controller.
+  against the joint velocity, unknown to the controller;
+* ``joint_limits`` and ``joint_velocity_limit`` (rad/s, one value or one per joint): the joint limits the
+  robot has (its model's position range, these velocities), which the controller is told and its filter
+  keeps (:attr:`fccbf_jax.control.controller.ControllerConfig.joint_position_limits`; the loop itself
+  does not act on them: a joint outside its position range is the rollout's ``JOINT_LIMIT``).
 
 Presets (:data:`LOOP_PRESETS`): ``ideal`` (today's loop) and ``franka`` (Franka Emika's FCI, the numbers of
 its published documents, each with its source in ``docs/real_loop.md``). A spec is static (hashable):
@@ -78,6 +82,8 @@ class LoopSpec:
     force_quantum: float = 0.0            # N
     velocity_quantum: float = 0.0         # rad/s
     first_command_zero: bool = False
+    joint_limits: bool = False            # the controller is told the arm's joint position range
+    joint_velocity_limit: Any = None      # rad/s: None (none), one value, or a tuple per joint
     name: str = "custom"
 
     def __post_init__(self):
@@ -103,7 +109,13 @@ class LoopSpec:
                 raise ValidationError(f"{flag}: expected one number >= 0 or one per joint, got {v!r}")
         if self.torque_limit is not None and np.any(np.asarray(self.torque_limit, float) <= 0):
             raise ValidationError(f"--torque-limit (N m): accepted range is > 0, got {self.torque_limit!r}")
-        for name in ("torque_limit", "viscous_friction", "coulomb_friction"):   # tuples: hashable
+        if self.joint_velocity_limit is not None and (np.ndim(self.joint_velocity_limit) > 1 or np.any(np.isnan(
+                np.asarray(self.joint_velocity_limit, float))) or np.any(np.asarray(self.joint_velocity_limit, float) <= 0)):
+            raise ValidationError(f"--joint-velocity-limit (rad/s): expected one number > 0 or one per joint, got "
+                                  f"{self.joint_velocity_limit!r}")
+        if not isinstance(self.joint_limits, (bool, np.bool_)):
+            raise ValidationError(f"joint_limits: expected true or false, got {self.joint_limits!r}")
+        for name in ("torque_limit", "viscous_friction", "coulomb_friction", "joint_velocity_limit"):   # hashable
             v = getattr(self, name)
             if v is not None and np.ndim(v) == 1:
                 object.__setattr__(self, name, tuple(float(x) for x in v))
@@ -148,6 +160,12 @@ class LoopSpec:
             parts.append(f"quantisation {self.force_quantum:g} N, {self.velocity_quantum:g} rad/s")
         if self.first_command_zero:
             parts.append("the first command zero")
+        if self.joint_limits or self.joint_velocity_limit is not None:
+            what = ["joint position limits"] if self.joint_limits else []
+            if self.joint_velocity_limit is not None:
+                lim = np.unique(np.asarray(self.joint_velocity_limit, float))
+                what.append("joint velocity limits " + "/".join(f"{x:g}" for x in lim) + " rad/s")
+            parts.append(" and ".join(what) + " (told to the filter)")
         return f"the {self.name} loop: " + ", ".join(parts)
 
     def replace(self, **changes) -> "LoopSpec":
@@ -159,10 +177,13 @@ class LoopSpec:
 #: low-pass on the commanded torque (``kDefaultCutoffFrequency``: libfranka filters the command, not the
 #: measured signals); torque limits 87 N m (joints 1-4) and 12 N m (5-7); torque-rate limit 1000 N m/s
 #: (``kMaxTorqueRate``); a lost packet holds the last torque, 20 in a row stop the robot (the issue's
-#: reading of the FCI documents); the first command is zero.
+#: reading of the FCI documents); the first command is zero; the joint position limits of the arm's model
+#: and joint velocity limits 2.175 rad/s (joints 1-4) and 2.61 rad/s (5-7), both told to the filter (the
+#: FCI stops the motion where they are broken).
 FRANKA = LoopSpec(actuation_delay=1, command_filter_hz=100.0,
                   torque_limit=(87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0), torque_rate_limit=1000.0,
-                  drop_rate=1e-3, max_drops=20, first_command_zero=True, name="franka")
+                  drop_rate=1e-3, max_drops=20, first_command_zero=True, joint_limits=True,
+                  joint_velocity_limit=(2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61), name="franka")
 LOOP_PRESETS = {"ideal": LoopSpec(name="ideal"), "franka": FRANKA}
 
 
@@ -183,7 +204,8 @@ def loop_preset(name: str, n_joints: int | None = None) -> LoopSpec:
         raise ValidationError(f"--loop: accepted values are {tuple(LOOP_PRESETS)}, got {name!r}")
     spec = LOOP_PRESETS[name]
     if name == "franka" and n_joints is not None and n_joints != 7:
-        spec = spec.replace(torque_limit=tuple([87.0] * (n_joints - 3) + [12.0] * 3))
+        spec = spec.replace(torque_limit=tuple([87.0] * (n_joints - 3) + [12.0] * 3),
+                            joint_velocity_limit=tuple([2.175] * (n_joints - 3) + [2.61] * 3))
     return spec
 
 
