@@ -230,8 +230,8 @@ def bench_latency_limits(calls: int, log) -> dict:
     params = sc.params["fcscc"]
     told = told_config(base, loop, robot=sc.robot)
     # the recorded states: the run behind the loop with the robot clipping (limits_in_filter=False), which
-    # stays finite on this surface; with the limits in the filter this sensor run diverges (docs/real_loop.md),
-    # and a step timed on non-finite states times NaN arithmetic
+    # stays finite on this surface (told only the torque and rate limits, this sensor run diverges; a step
+    # timed on non-finite states times NaN arithmetic), the same states for every row
     tr = _run(sc.robot, params, belief, sc.plant, sc.reference, sc.q0, sc.qd0,
               config=told.replace(limits_in_filter=False), steps=sc.steps, dt=sc.dt, loop=loop)
     q, qd, f = (np.asarray(x) for x in (tr.q, tr.qd, tr.force))

@@ -82,9 +82,12 @@ CONFIGS = {
     "vi_fci_timing_fd5": ("sec. VI, the same and the force read 5 samples late, told",
                           ["--scenario", "experiment", "--actuation-delay", "1", "--command-filter-hz", "100",
                            "--drop-rate", "0.001", "--force-delay", "5"], "loop"),
-    "vi_fci_timing_md2": ("sec. VI, the same and the joint state 2 samples old (not told)",
+    "vi_fci_timing_md2": ("sec. VI, the same and the joint state 2 samples old, told",
                           ["--scenario", "experiment", "--actuation-delay", "1", "--command-filter-hz", "100",
                            "--drop-rate", "0.001", "--measurement-delay", "2"], "loop"),
+    "v_fci_timing_md2": ("sec. V, the same and the joint state 2 samples old, told",
+                         ["--scenario", "simulation", "--actuation-delay", "1", "--command-filter-hz", "100",
+                          "--drop-rate", "0.001", "--measurement-delay", "2"], "loop"),
     # the Panda behind --loop franka (its torque and rate limits too), the sec.-V-like task
     "panda_v_ideal": ("Panda, sec.-V-like task, the ideal loop", ["--robot", "panda", "--scenario", "simulation"],
                       "loop"),

@@ -218,6 +218,55 @@ def test_the_ndob_told_its_actuation_delay_stays_stable_in_free_space_and_in_con
     assert np.ptp(f[-100:]) < 0.05 and f[-1] > 0.5 * F_max   # settled, pressing
 
 
+def test_the_predictor_of_a_told_measurement_delay_is_the_plants_step():
+    """predict_task_state on the Puma's dynamics: one sample predicted from the plant's state under the
+    torque that acted is the plant's own next state where the dynamics are held (free space, the same
+    semi-implicit Euler: to rounding in qd; in the pose and task velocity, to the first-order term of the
+    Jacobian's change over the sample)."""
+    from fccbf_jax.control.controller import predict_task_state
+    from fccbf_jax.linalg import cholesky_solve
+
+    from fccbf_jax.sim.plant import AnalyticPlant
+
+    sc = fj.paper_scenario("simulation")
+    plant = AnalyticPlant(robot=sc.robot, contact=sc.plant, dt=jnp.asarray(sc.dt))
+    rng = np.random.default_rng(4)
+    q, qd = jnp.asarray(sc.q0), jnp.asarray(rng.normal(0.0, 0.3, 6))
+    frame = sc.reference.orientation_frame
+    ts0 = plant.observe((q, qd), frame).task
+    taus = [ts0.bias + jnp.asarray(rng.normal(0.0, 5.0, 6))]
+    dt = 1e-3
+    zero = jnp.zeros(6)
+    pred = predict_task_state(ts0, taus[:1], zero, lambda v: cholesky_solve(ts0.mass, v), dt)
+    qd1 = qd + dt * cholesky_solve(ts0.mass, taus[0] - ts0.bias)       # the plant's step, by hand
+    np.testing.assert_allclose(np.asarray(pred.qd), np.asarray(qd1), rtol=1e-12, atol=1e-14)
+    ts1 = plant.observe((q + dt * qd1, qd1), frame).task
+    np.testing.assert_allclose(np.asarray(pred.pose), np.asarray(ts1.pose), atol=1e-6)   # O(dt^2 qd^2)
+    np.testing.assert_allclose(np.asarray(pred.velocity), np.asarray(ts1.velocity), atol=1e-3)
+    same = predict_task_state(ts0, [], zero, None, dt)                  # no delay: the state itself
+    assert all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(same, ts0))
+
+
+@pytest.mark.parametrize("d", [2])
+def test_the_ndob_told_a_joint_state_delay_stays_stable(d):
+    """NDOB-FCSCC on the paper's experiment behind the FCI's timing (one sample late, libfranka's 100 Hz
+    command low-pass, 1e-3 lost) with the joint state ``d`` samples old: told it (the controller predicts
+    the state to now, its observer pairs the old state with the torque that acted then), finite, at or
+    below F_max and pressing; not told, the same run diverged (the robust rows of docs/real_loop.md)."""
+    from fccbf_jax.apps.loop_options import told_config
+
+    sc = fj.paper_scenario("experiment")
+    loop = LoopSpec(actuation_delay=1, command_filter_hz=100.0, drop_rate=1e-3, measurement_delay=d, name="md")
+    cfg = told_config(fj.CONTROLLERS["fcscc_ndob"], loop)
+    assert cfg.measurement_delay == d
+    tr = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)(
+        sc.robot, sc.params["fcscc_ndob"], sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg,
+        steps=1500, loop=loop, loop_seed=1)
+    f = np.asarray(tr.force_normal)
+    assert not int(np.bitwise_or.reduce(np.asarray(tr.status))) & NONFINITE
+    assert f.max() <= 10.0 * (1 + 1e-3) and f[-1] > 5.0
+
+
 @pytest.mark.extended
 def test_the_ndob_not_told_its_delay_diverges(sim):
     bad = _run_delayed(sim, 1, False, 1200)

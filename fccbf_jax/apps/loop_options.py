@@ -34,7 +34,8 @@ def add_loop_args(p) -> None:
     g.add_argument("--untold-delay", action="store_true",
                    help="tell the controller none of the loop's delays and filters (to see what that does)")
     g.add_argument("--measurement-delay", type=int, default=None, metavar="SAMPLES",
-                   help="the joint state read is this many samples old")
+                   help="the joint state read is this many samples old (the controller is told and predicts it "
+                        "to now, unless --untold-delay)")
     g.add_argument("--force-delay", type=int, default=None, metavar="SAMPLES", help="the force read is this many samples old")
     g.add_argument("--force-filter-hz", type=float, default=None, metavar="HZ",
                    help="first-order low-pass on the force reading (0: none)")
@@ -157,7 +158,8 @@ def loop_banner(loop, untold=False) -> str:
 
 
 def told_config(config, loop, untold=False, robot=None):
-    """``config`` told what ``loop`` does that it can use: the actuation delay and the command stage (its
+    """``config`` told what ``loop`` does that it can use: the actuation delay, the joint state's delay (the
+    controller predicts the state to now) and the command stage (its
     low-pass, rate and torque limits), for the robust barrier with a sensor the force's delay and filter,
     and the joint limits the loop names (``LoopSpec.joint_limits``: ``robot``'s position range, which it
     then needs; ``LoopSpec.joint_velocity_limit``). ``untold``: none of them."""
@@ -166,7 +168,8 @@ def told_config(config, loop, untold=False, robot=None):
     if loop.joint_limits or loop.joint_velocity_limit is not None:
         config = config.replace(**joint_limit_fields(loop, robot))
     limit = loop.torque_limit
-    config = config.replace(actuation_delay=int(loop.actuation_delay), command_filter_hz=float(loop.command_filter_hz),
+    config = config.replace(actuation_delay=int(loop.actuation_delay), measurement_delay=int(loop.measurement_delay),
+                            command_filter_hz=float(loop.command_filter_hz),
                             torque_rate_limit=float(loop.torque_rate_limit) if np.isfinite(loop.torque_rate_limit)
                             else 0.0, torque_limit=limit)
     if config.barrier == "robust" and config.force_source == "sensor":

@@ -128,7 +128,11 @@ class ControllerConfig(Struct):
     What the controller is told about its loop (``docs/real_loop.md``):
     ``actuation_delay`` (samples): a command acts that many samples after it
     is computed; the observer then compares the model with the torque that
-    acts (the controller keeps its last commands). ``command_filter_hz``,
+    acts (the controller keeps its last commands). ``measurement_delay``
+    (samples): the task state the controller is given is that many samples old;
+    the impedance law, the barrier and the filter use it predicted to now
+    (:func:`predict_task_state`: the model at the old state under the torques
+    that acted since), the observer the old state with the torque that acted then. ``command_filter_hz``,
     ``torque_rate_limit`` (N m/s, 0: none) and ``torque_limit`` (N m, one per
     joint, None: none): what the robot's interface does to a command before it
     acts (libfranka's low-pass ``y = g x + (1 - g) y_last``, then its rate
@@ -160,6 +164,7 @@ class ControllerConfig(Struct):
     rcond_min: float = 1e-3
     observer_checks: bool = True
     actuation_delay: int = 0
+    measurement_delay: int = 0
     force_delay: int = 0
     force_filter_hz: float = 0.0
     force_filter_order: int = 1
@@ -183,7 +188,8 @@ class ControllerConfig(Struct):
             raise ValidationError(
                 f"singular_damping must be >= 0 and singular_rcond > 0, got {self.singular_damping}, {self.singular_rcond}"
             )
-        for name, lo, hi in (("actuation_delay", 0, 50), ("force_delay", 0, 50), ("force_filter_order", 1, 2)):
+        for name, lo, hi in (("actuation_delay", 0, 50), ("measurement_delay", 0, 50), ("force_delay", 0, 50),
+                             ("force_filter_order", 1, 2)):
             check_integer(name, getattr(self, name), lo, hi)
         if not self.force_filter_hz >= 0:
             raise ValidationError(f"force_filter_hz: accepted range is >= 0 (0: no filter), got {self.force_filter_hz}")
@@ -250,9 +256,23 @@ class ControllerParams(Struct):
 
 def command_buffer(config: "ControllerConfig") -> int:
     """The commands the controller keeps (:attr:`ControllerState.commands`): those on their way
-    (``actuation_delay``), at least the last one where a command stage is told (:func:`command_stage`)."""
+    (``actuation_delay``) and those that acted since the measured sample (``measurement_delay``), at least
+    the last one where a command stage is told (:func:`command_stage`)."""
     staged = config.command_filter_hz > 0 or config.torque_rate_limit > 0 or config.torque_limit is not None
-    return max(int(config.actuation_delay), 1 if staged else 0)
+    return max(int(config.actuation_delay) + int(config.measurement_delay), 1 if staged else 0)
+
+
+def predict_task_state(ts: TaskState, torques, tau_ext, mass_solve, dt) -> TaskState:
+    """The task state ``len(torques)`` samples after ``ts`` under ``torques`` (oldest first, each held one
+    sample), by the plant's semi-implicit Euler with the dynamics of ``ts`` held over the window
+    (``qdd = M^-1 (tau - C qd - G - tau_ext)``, ``zeta_dot = J qd``; the Jacobian, mass matrix, bias and
+    contact torque stay those of the old sample): a told measurement delay's predictor."""
+    qd, q, pose = ts.qd, ts.q, ts.pose
+    for tau in torques:
+        qd = qd + dt * mass_solve(tau - ts.bias - tau_ext)
+        pose = pose + dt * mv(ts.jacobian, qd)
+        q = None if q is None else q + dt * qd
+    return ts._replace(pose=pose, velocity=mv(ts.jacobian, qd), qd=qd, q=q)
 
 
 def lowpass_pole(hz, dt):
@@ -390,8 +410,9 @@ class ControllerState(NamedTuple):
     estimate of the last sample (zeros with a sensor), from which the robust
     barrier reconstructs the last sample's force
     (:func:`fccbf_jax.control.robust.observer_normal_force`). ``commands``
-    ``(actuation_delay, n)``: the commands on their way to the arm, oldest
-    first (the one acting now is the oldest)."""
+    ``(command_buffer(config), n)``: the last commands, oldest first: with a
+    told measurement delay ``d`` the first ``d`` acted since the measured
+    sample, the rest are on their way (the next one to act first)."""
 
     observer: ObserverState
     lag_bound: jax.Array
@@ -646,6 +667,10 @@ def controller_step(
         f_ext = jac_solve_t(tau_ext)
         force = f_ext[:3]
 
+    ts_meas = ts     # the state as measured: the observer's (with the torque that acted then)
+    d_meas = int(config.measurement_delay)
+    if d_meas > 0:   # the rest of the step works on the state predicted to now
+        ts = predict_task_state(ts, [state.commands[j] for j in range(d_meas)], tau_ext, mass_solve, dt)
     tau_nominal = impedance_torque(params.impedance, ref, ts, f_ext, tau_ext, jac_solve)
     if n_q > 6:  # no effect on the task acceleration, hence none on the barrier's constraint
         tau_nominal = tau_nominal + nullspace_torque(params.nullspace, ts, jac_solve_t)
@@ -707,13 +732,14 @@ def controller_step(
     sent = tau
     if commands.shape[0] > 0:
         sent = command_stage(config, tau, commands[-1], dt)
-    acting = commands[0] if config.actuation_delay > 0 else sent
+    # (with a told measurement delay d the observer's sample is d old: the torque that acted then, commands[0])
+    acting = commands[0] if d_meas > 0 else (commands[d_meas] if config.actuation_delay > 0 else sent)
     if commands.shape[0] > 0:
         commands = jnp.concatenate([commands[1:], sent[None]])
     if config.force_source == "observer":
-        new_obs = observer_update(params.observer, state.observer, mass_solve, ts.bias, ts.qd, acting, dt)
+        new_obs = observer_update(params.observer, state.observer, mass_solve, ts_meas.bias, ts_meas.qd, acting, dt)
         if config.observer_checks:
-            status = status | _observer_status(params, belief, config, ts, mass_chol, dt)
+            status = status | _observer_status(params, belief, config, ts_meas, mass_chol, dt)
         # a non-finite sample does not enter the observer or the lag bounds
         new_obs, lag_bound = jax.tree_util.tree_map(lambda new, old: jnp.where(ts_ok, new, old),
                                                     (new_obs, lag_bound), (state.observer, state.lag_bound))
