@@ -339,6 +339,9 @@ def test_batch_rollout_fields_keep_the_measures_and_bad_options_are_refused():
     _close([getattr(some, f) for f in MEASURE_FIELDS], [getattr(full, f) for f in MEASURE_FIELDS], tol=0)
     _close(m_some, m_full, tol=0)
     run = lambda **kw: fj.batch_rollout(sc.robot, params, batch, sc.q0, sc.qd0, config=cfg, steps=40, **kw)  # noqa: E731
+    with pytest.raises(ValidationError, match="runs no filter QP"):       # told joint limits: the vmap loop's
+        fj.batch_rollout(sc.robot, params, batch, sc.q0, sc.qd0, steps=10, fused=True,
+                         config=cfg.replace(joint_velocity_limit=2.0))
     with pytest.raises(ValidationError, match="fields: a non-empty subset"):
         run(fields=("force_normal", "torque"))
     with pytest.raises(ValidationError, match="takes no schedule"):

@@ -732,8 +732,9 @@ def controller_step(
     sent = tau
     if commands.shape[0] > 0:
         sent = command_stage(config, tau, commands[-1], dt)
-    # (with a told measurement delay d the observer's sample is d old: the torque that acted then, commands[0])
-    acting = commands[0] if d_meas > 0 else (commands[d_meas] if config.actuation_delay > 0 else sent)
+    # (with a told measurement delay d the observer's sample is d old: commands[0] is the torque that acted then;
+    # with an actuation delay alone commands[0] is the one acting now)
+    acting = commands[0] if (d_meas > 0 or config.actuation_delay > 0) else sent
     if commands.shape[0] > 0:
         commands = jnp.concatenate([commands[1:], sent[None]])
     if config.force_source == "observer":

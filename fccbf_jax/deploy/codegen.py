@@ -763,7 +763,7 @@ def _int_bound(dtype, which: str) -> str:
     """The least or greatest value of an integer type as a C constant expression (``-9223372036854775808``
     is the negation of a constant too large for ``long long``: the compiler warns and reads it unsigned)."""
     info = np.iinfo(dtype)
-    suffix = "LL" if info.bits > 32 else ""
+    suffix = ("ULL" if info.min == 0 else "LL") if info.bits > 32 else ("U" if info.min == 0 else "")
     if which == "max":
         return f"{info.max}{suffix}"
     return f"({info.min + 1}{suffix} - 1)" if info.min < 0 else "0"

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..control.belief import EnvironmentBelief, interval_belief
-from ..control.controller import ControllerConfig, ControllerParams
+from ..control.controller import ControllerConfig, ControllerParams, limits_in_filter
 from ..control.impedance import Reference, desired_normal_force
 from ..environment import PlaneContact, contact_law
 from ..struct import Struct
@@ -310,6 +310,10 @@ def batch_rollout(
     if fused and not ideal:
         raise ValidationError(f"batch_rollout(fused=True) runs the ideal loop; the loop {loop.name!r} runs with "
                               "fused=False (the jax.vmap loop; fccbf-jax montecarlo --engine vmap)")
+    if fused and limits_in_filter(config):
+        raise ValidationError("config: batch_rollout(fused=True) runs no filter QP (told torque, rate or joint "
+                              "limits with limits_in_filter: a while loop the fused lanes do not evaluate); use "
+                              "fused=False (the jax.vmap loop) or limits_in_filter=False")
     if fused:
         return _fused_batch_rollout(robot, params, batch, q0, qd0, config=config, steps=steps,
                                     force_noise=force_noise, block=block, fields=fields, **kwargs)
