@@ -15,7 +15,8 @@ import jax
 import jax.numpy as jnp
 
 __all__ = ["mv", "mtv", "mm", "dot", "cross", "LU", "lu_factor", "lu_solve", "lu_solve_transpose", "lu_rcond", "solve",
-           "Cholesky", "cholesky_factor", "cholesky_solve_factored", "cholesky_solve", "is_positive_definite"]
+           "Cholesky", "cholesky_factor", "cholesky_solve_factored", "cholesky_solve", "is_positive_definite",
+           "forward_substitution", "back_substitution_t"]
 
 
 # Products are broadcast multiplies and sums, not einsum: a dot_general is its
@@ -227,13 +228,25 @@ def _chol_solve_jvp(primals, tangents):
 
 
 def _chol_solve_raw(l, b):
+    return back_substitution_t(l, forward_substitution(l, b))
+
+
+def forward_substitution(l: jax.Array, b: jax.Array) -> jax.Array:
+    """``L^-1 b`` for a lower-triangular ``l`` ``(n, n)`` and ``b`` ``(n,)`` or ``(n, m)`` (unrolled; no
+    derivative rule of its own)."""
     n = l.shape[-1]
     y = [None] * n
     for i in range(n):
         y[i] = (b[i] - sum((l[i, k] * y[k] for k in range(i)), jnp.zeros_like(b[i]))) / l[i, i]
+    return jnp.stack(y)
+
+
+def back_substitution_t(l: jax.Array, y: jax.Array) -> jax.Array:
+    """``L^-T y`` for a lower-triangular ``l`` ``(n, n)`` and ``y`` ``(n,)`` or ``(n, m)`` (unrolled)."""
+    n = l.shape[-1]
     x = [None] * n
     for i in reversed(range(n)):
-        x[i] = (y[i] - sum((l[k, i] * x[k] for k in range(i + 1, n)), jnp.zeros_like(b[i]))) / l[i, i]
+        x[i] = (y[i] - sum((l[k, i] * x[k] for k in range(i + 1, n)), jnp.zeros_like(y[i]))) / l[i, i]
     return jnp.stack(x)
 
 

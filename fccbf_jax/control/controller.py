@@ -325,9 +325,9 @@ def joint_limits_told(config: "ControllerConfig") -> bool:
 
 
 def joint_rows(config: "ControllerConfig", ts: TaskState, mass_solve, tau_ext):
-    """The told joint limits as rows on the torque, ``(a, a_lo, a_hi)`` with ``a_lo <= a tau <= a_hi``:
-    ``a = M^-1`` and the bounds the joint-acceleration barriers of :class:`ControllerConfig` give, moved by
-    ``M^-1 (C qd + G + tau_ext)``."""
+    """The told joint limits as rows on the torque, ``(a_lo, a_hi)`` with ``a_lo <= M^-1 tau <= a_hi``: the
+    bounds the joint-acceleration barriers of :class:`ControllerConfig` give, moved by
+    ``M^-1 (C qd + G + tau_ext)`` (the rows' matrix ``M^-1`` is the QP's to form, where it runs)."""
     n = ts.qd.shape[0]
     dtype = ts.qd.dtype
     if ts.q is None:
@@ -349,9 +349,8 @@ def joint_rows(config: "ControllerConfig", ts: TaskState, mass_solve, tau_ext):
         v_max = jnp.broadcast_to(jnp.asarray(config.joint_velocity_limit, dtype), (n,))
         acc_hi = jnp.minimum(acc_hi, w * (v_max - ts.qd))
         acc_lo = jnp.maximum(acc_lo, w * (-v_max - ts.qd))
-    a = jax.vmap(mass_solve)(jnp.eye(n, dtype=dtype))          # M^-1 (symmetric)
     drift = mass_solve(ts.bias + tau_ext)
-    return a, acc_lo + drift, acc_hi + drift
+    return acc_lo + drift, acc_hi + drift
 
 
 def command_box(config: "ControllerConfig", last, dt, n: int, dtype):
@@ -586,16 +585,17 @@ def _limited_filter(config: ControllerConfig, ts: TaskState, mass_solve, hs, tau
     lo, hi = command_box(config, last, dt, n, dtype)
     inside = jnp.all((tau_closed >= lo) & (tau_closed <= hi))
     if joint_limits_told(config):
-        a, a_lo, a_hi = joint_rows(config, ts, mass_solve, tau_ext)
-        acc = mv(a, tau_closed)
+        a_lo, a_hi = joint_rows(config, ts, mass_solve, tau_ext)
+        acc = mass_solve(tau_closed)
         inside = inside & jnp.all((acc >= a_lo) & (acc <= a_hi))
 
     def fast(_):
         return tau_closed, jnp.int32(0)
 
-    def qp_rows(_):
+    def qp_rows(_):   # M^-1 (symmetric) formed here: the fast path needs one solve, not n
+        minv = jax.vmap(mass_solve)(jnp.eye(n, dtype=dtype))
         sol = project_limits(tau_nominal, filter_metric(config.metric, ts, mass_solve), hs.normal, hs.offset,
-                             lo, hi, a, a_lo, a_hi)
+                             lo, hi, minv, a_lo, a_hi)
         limited = jnp.any(sol.at_lower | sol.at_upper | sol.rows_lower | sol.rows_upper)
         bits = (jnp.where(limited, st.FILTER_LIMITED, 0) | jnp.where(sol.held, 0, st.LIMIT_UNHELD)
                 | jnp.where(jnp.all(sol.rows_held), 0, st.JOINT_LIMIT_UNHELD)

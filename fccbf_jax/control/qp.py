@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..linalg import cholesky_factor, cholesky_solve_factored, mm, mtv, mv
+from ..linalg import back_substitution_t, cholesky_factor, cholesky_solve_factored, forward_substitution, mm, mtv, mv
 
 __all__ = ["QPSolution", "least_distance", "solve_qp", "BoxProjection", "project_box_halfspace", "LimitProjection",
            "project_limits"]
@@ -187,6 +187,13 @@ class BoxProjection(NamedTuple):
     converged: jax.Array
 
 
+def _halfspace_projection(u_d, fw, g, c):
+    """The ``W``-projection of ``u_d`` on ``g^T u <= c`` (``fw``: the factor of ``W``): where that row gives
+    way inside a box, the target the box's nearest point is taken to."""
+    wg = cholesky_solve_factored(fw, g)
+    return u_d - wg * jnp.maximum(jnp.sum(g * u_d) - c, 0.0) / jnp.sum(g * wg)
+
+
 def _masked_system(w, free):
     """``D W D + (I - D)`` for the free mask ``D``, factored: the Hessian of the free coordinates."""
     d = free.astype(w.dtype)
@@ -233,8 +240,7 @@ def project_box_halfspace(u_d, w, g, c, lo, hi, iters=None) -> BoxProjection:
     # the half-space cannot hold inside the box: the box point nearest (in W) to the half-space's own
     # projection of u_d, with the row left out (it cannot be met, and the box's vertex of least g^T u, the
     # point that comes closest to it, is a bang-bang torque that a rate-limited loop rings with)
-    wg_full = cholesky_solve_factored(cholesky_factor(w), g)
-    u_half = u_d - wg_full * jnp.maximum(jnp.sum(g * u_d) - c, 0.0) / jnp.sum(g * wg_full)
+    u_half = _halfspace_projection(u_d, cholesky_factor(w), g, c)
     u_d = jnp.where(held, u_d, u_half)
     g = jnp.where(held, g, 0.0)
     c_eff = jnp.where(held, c, 1.0)
@@ -332,24 +338,6 @@ class LimitProjection(NamedTuple):
     steps: jax.Array
 
 
-def _forward_solve(l, b):
-    """``L^-1 b`` for a lower-triangular ``l`` ``(n, n)`` and ``b`` ``(n,)`` or ``(n, m)`` (unrolled)."""
-    n = l.shape[-1]
-    y = []
-    for i in range(n):
-        y.append((b[i] - sum((l[i, k] * y[k] for k in range(i)), jnp.zeros_like(b[i]))) / l[i, i])
-    return jnp.stack(y)
-
-
-def _backward_solve_t(l, b):
-    """``L^-T b`` for a lower-triangular ``l`` and a vector ``b`` (unrolled)."""
-    n = l.shape[-1]
-    x = [None] * n
-    for i in reversed(range(n)):
-        x[i] = (b[i] - sum((l[k, i] * x[k] for k in range(i + 1, n)), jnp.zeros_like(b[i]))) / l[i, i]
-    return jnp.stack(x)
-
-
 def _pick(onehot, values):
     """``values[i]`` for the one-hot mask ``onehot`` of ``i`` (no gather: the C generator's subset)."""
     if values.ndim == 1:
@@ -403,7 +391,7 @@ def project_limits(u_d, w, g, c, lo, hi, a, a_lo, a_hi, iters=None) -> LimitProj
     fw = cholesky_factor(w)           # one factorisation: the search reads its factor, the answer its solves
     ud_s, n_s, b_s = sg((u_d, normals, bounds))
     ls = sg(fw.l)
-    half = _forward_solve(ls, jnp.concatenate([eye, sg(a), sg(g)[None, :]], axis=0).T).T       # L^-1 of each
+    half = forward_substitution(ls, jnp.concatenate([eye, sg(a), sg(g)[None, :]], axis=0).T).T       # L^-1 of each
     gx = jnp.concatenate([half[:n], -half[:n], half[n:n + k], -half[n:n + k], half[n + k:]], axis=0)  # (m, n)
     hx = b_s - mv(n_s, ud_s)
     gnorm = jnp.maximum(jnp.sqrt(jnp.sum(gx * gx, axis=1)), jnp.finfo(dtype).tiny)
@@ -489,9 +477,7 @@ def project_limits(u_d, w, g, c, lo, hi, a, a_lo, a_hi, iters=None) -> LimitProj
         lambda c_: ~c_[8] & (c_[9] < iters), body, carry0)
 
     # the answer from the final working set, differentiably: u = u_t - W^-1 A^T lam, (A W^-1 A^T) lam = A u_t - b
-    wg = cholesky_solve_factored(fw, g)
-    u_half = u_d - wg * jnp.maximum(jnp.sum(g * u_d) - c, 0.0) / jnp.sum(g * wg)
-    u_t = jnp.where(relaxed[m - 1], u_half, u_d)
+    u_t = jnp.where(relaxed[m - 1], _halfspace_projection(u_d, fw, g, c), u_d)
     on = slot[:, None] == rows[None, :]                                                    # (n, m)
     empty = slot < 0
     a_w = jnp.sum(jnp.where(on[:, :, None], normals[None, :, :], 0.0), axis=1)            # (n, n)
@@ -501,7 +487,7 @@ def project_limits(u_d, w, g, c, lo, hi, a, a_lo, a_hi, iters=None) -> LimitProj
     lam = cholesky_solve_factored(cholesky_factor(gram), jnp.where(empty, 0.0, mv(a_w, u_t) - b_w))
     u_exact = u_t - mtv(wia, lam)
     converged = optimal & ~jnp.any(relaxed[:2 * n])
-    u_search = jnp.clip(ud_s + _backward_solve_t(ls, x), lo, hi)
+    u_search = jnp.clip(ud_s + back_substitution_t(ls, x), lo, hi)
     u = jnp.where(converged, u_exact, u_search)
     act = jnp.any(on, axis=0)
     return LimitProjection(u=u, at_upper=act[:n], at_lower=act[n:2 * n], rows_upper=act[2 * n:2 * n + k],
