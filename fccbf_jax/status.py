@@ -92,7 +92,9 @@ The loop's bits (a :class:`~fccbf_jax.sim.loop.RobotLoop` plant reports them,
 from the sample after): ``TORQUE_CLIPPED`` (the robot clipped the command to
 its torque or rate limit), ``COMMAND_DROPPED`` (a command was lost: the last
 torque was held), ``LOOP_STOPPED`` (too many lost in a row: the robot stopped
-and holds the arm; sticky).
+and holds the arm; sticky), ``JOINT_REFLEX`` (a joint left its position range or
+exceeded its velocity limit, where the loop has them: the robot's reflex stopped it, as Franka's
+``joint_position_limits_violation`` and ``joint_velocity_violation`` do; ``LOOP_STOPPED`` from then on).
 
 The rollout's own bits: ``NONFINITE`` (the simulated state or torque stopped
 being finite; the state is frozen at its last finite value and every later
@@ -123,6 +125,7 @@ __all__ = [
     "LIMIT_UNHELD",
     "FILTER_INEXACT",
     "JOINT_LIMIT_UNHELD",
+    "JOINT_REFLEX",
     "STATUS_BITS",
     "WARNING_BITS",
     "describe_status",
@@ -147,6 +150,7 @@ FILTER_LIMITED = 32768
 LIMIT_UNHELD = 65536
 FILTER_INEXACT = 131072
 JOINT_LIMIT_UNHELD = 262144
+JOINT_REFLEX = 524288
 
 STATUS_BITS = {
     "NONFINITE": NONFINITE,
@@ -168,6 +172,7 @@ STATUS_BITS = {
     "LIMIT_UNHELD": LIMIT_UNHELD,
     "FILTER_INEXACT": FILTER_INEXACT,
     "JOINT_LIMIT_UNHELD": JOINT_LIMIT_UNHELD,
+    "JOINT_REFLEX": JOINT_REFLEX,
 }
 
 #: Every bit except ``FILTER_ACTIVE`` and ``FILTER_LIMITED`` (normal operation).

@@ -42,8 +42,9 @@ class Probe:
     def init(self, q0, qd0):
         return (jnp.int32(0), jnp.zeros(N))
 
-    def joints(self, state):
-        return jnp.zeros(N), jnp.zeros(N)
+    def joints(self, state):    # the first joint at 0.1 k rad (its velocity, 1 rad/s from k = 5, is the scripted one)
+        k, _ = state
+        return jnp.array([0.1, 0.0, 0.0]) * k, jnp.array([1.0, 0.0, 0.0]) * (k >= 5)
 
     def observe(self, state, frame):
         k, _ = state
@@ -168,6 +169,23 @@ def test_dropped_commands_hold_the_last_torque_and_twenty_in_a_row_stop_the_robo
     runs = np.convolve(drops.astype(int), np.ones(20, int), "valid")
     assert (runs == 20).any() and ((s2[1:] & LOOP_STOPPED) != 0)[np.argmax(runs == 20) + 19:].all()
     assert np.array_equal(s2, drive(LoopSpec(drop_rate=0.99), COMMANDS, seed=1)[3])
+
+
+@pytest.mark.parametrize("limits, first", [(dict(joint_limits=True), 11), (dict(joint_velocity_limit=0.5), 5)])
+def test_the_robots_reflex_stops_it_beyond_its_joint_limits(limits, first):
+    """Beyond its joint position range (the probe's first joint passes 1 rad at sample 11) or its velocity
+    limit (1 rad/s from sample 5, against 0.5): ``JOINT_REFLEX`` at that sample, then ``LOOP_STOPPED``,
+    sticky, with the hold torque; before it, the commands act."""
+    from fccbf_jax.status import JOINT_REFLEX
+
+    applied, _, _, status = drive(LoopSpec(**limits), COMMANDS)
+    reflex = (status[1:] & JOINT_REFLEX) != 0
+    stopped = (status[1:] & LOOP_STOPPED) != 0
+    assert np.flatnonzero(reflex)[0] == first and not stopped[:first].any() and stopped[first:].all()
+    np.testing.assert_array_equal(applied[:first], COMMANDS[:first])
+    np.testing.assert_array_equal(applied[first:], np.full((len(applied) - first, N), 0.5))
+    _, _, _, free = drive(LoopSpec(), COMMANDS)     # without limits: no reflex
+    assert not np.any(free & (JOINT_REFLEX | LOOP_STOPPED))
 
 
 def test_loop_specs_refuse_what_a_robot_cannot_mean():
@@ -436,26 +454,39 @@ def test_the_ndob_behind_the_franka_loop(told):
         assert bits & NONFINITE
 
 
-def test_the_filter_holds_the_told_torque_and_rate_limits():
+@pytest.mark.parametrize("drops_told", [True, pytest.param(False, marks=pytest.mark.extended)])
+def test_the_filter_holds_the_told_torque_and_rate_limits(drops_told):
     """FCSCC on the paper's experiment behind libfranka's 100 Hz command low-pass and its 1000 N m/s rate
-    limit (told): the filter's QP keeps every command inside what the interface passes unclipped, so the
-    robot never clips one (no ``TORQUE_CLIPPED``; with ``limits_in_filter=False`` it clips in 14.5 % of
-    the samples of this run, docs/real_loop.md), while the rate limit shapes the torque
-    (``FILTER_LIMITED``), and the force stays below F_max."""
+    limit, 2 % of commands lost (told): the filter's QP keeps every command inside what the interface
+    passes unclipped, so the robot never clips one (no ``TORQUE_CLIPPED``; with ``limits_in_filter=False``
+    it clips in 14.5 % of the samples of this run without drops, docs/real_loop.md), while the rate limit
+    shapes the torque (``FILTER_LIMITED``), and the force stays below F_max. A lost command leaves the
+    robot holding the one before: with ``command_drops`` (opt-in) the rate box holds around both; without
+    it (the extended run, and ``told_config``'s default) the robot's interface clips after some drops. The box
+    around both halves the slew rate the filter can ask for while the torque moves at the rate limit: on
+    the approach the barrier's half-space then gives way (``LIMIT_UNHELD``, 62 samples of this run, the
+    force still below F_max), as the filter's order says (the box is what the robot can do)."""
     from fccbf_jax.apps.loop_options import told_config
     from fccbf_jax.status import FILTER_LIMITED, LIMIT_UNHELD
 
     sc = fj.paper_scenario("experiment")
-    loop = LoopSpec(command_filter_hz=100.0, torque_rate_limit=1000.0, name="rate-1000")
+    loop = LoopSpec(command_filter_hz=100.0, torque_rate_limit=1000.0, drop_rate=0.02, name="rate-1000")
     cfg = told_config(fj.CONTROLLERS["fcscc"], loop)
-    assert cfg.limits_in_filter
+    assert cfg.limits_in_filter and not cfg.command_drops     # opt-in: it costs slew rate (docstring)
+    cfg = cfg.replace(command_drops=drops_told)
     tr = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)(
         sc.robot, sc.params["fcscc"], sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=1000,
         loop=loop, loop_seed=0)
     status, f = np.asarray(tr.status), np.asarray(tr.force_normal)
     bits = int(np.bitwise_or.reduce(status))
-    assert not bits & (NONFINITE | TORQUE_CLIPPED | LIMIT_UNHELD), fj.describe_status(bits)
+    assert np.sum(status & COMMAND_DROPPED > 0) >= 10
+    if not drops_told:
+        assert bits & TORQUE_CLIPPED
+        return
+    assert not bits & (NONFINITE | TORQUE_CLIPPED), fj.describe_status(bits)
     assert np.sum(status & FILTER_LIMITED > 0) > 50
+    first_contact = int(np.argmax(f > 0))
+    assert not np.any(status[first_contact:] & LIMIT_UNHELD)   # in contact the half-space holds
     assert f.max() <= float(sc.params["fcscc"].barrier.force_max) * (1 + 1e-6) and f[-1] > 5.0
 
 

@@ -247,3 +247,34 @@ def test_the_push_bound_engages_only_where_the_belief_is_proven_wrong():
     # while the belief stands the push bound is not there
     plain, *_ = robust_constraint(bp, bel, ts, jnp.asarray(force), jnp.zeros(()), tau_ext, mass_solve, ev, sc.dt)
     np.testing.assert_array_equal(halfspace(ev, push_torque(35.0)).offset, plain.offset)
+
+
+def test_the_observers_first_late_reading_is_taken_where_the_tool_starts():
+    """The NDOB's reconstructed reading of the last sample is read at the last sample's tool position; at the
+    first sample that is where the tool starts (``controller_init``), not the base frame's origin: an arm
+    whose base is beyond the believed plane (the Panda's set-up) was flagged ``BELIEF_VIOLATED`` at its
+    first sample, the evidence saying "no force at a stated penetration" (the bug behind every NDOB run on
+    the Panda being flagged, docs/real_loop.md)."""
+    from fccbf_jax.control.controller import controller_init
+    from fccbf_jax.control.robust import CONTACT_VIOLATED, contact_init, contact_update
+    from fccbf_jax.control.task import task_state
+
+    sc = fj.paper_scenario("simulation")
+    q = jnp.asarray(sc.q0)
+    ts = task_state(sc.robot, q, jnp.zeros_like(q), jnp.diag(jnp.asarray([1.0, -1.0, -1.0])))
+    bel = sc.interval_belief(100.0, 2000.0)
+    # a plane facing down 5 cm above the tool (the Puma's tool is below its base): the base origin, above
+    # the plane, lies beyond it
+    up = jnp.asarray([0.0, 0.0, 1.0])
+    bel = bel.replace(surface=bel.surface.replace(rotation=jnp.eye(3), origin=ts.pose[:3] + 0.05 * up))
+    n = bel.normal
+    assert float(n @ (jnp.zeros(3) - bel.origin)) > 0.0 > float(n @ (ts.pose[:3] - bel.origin))
+    bp = sc.params["fcscc_ndob"].barrier
+    cfg = fj.CONTROLLERS["fcscc_ndob"].replace(barrier="robust")
+    start = controller_init(sc.params["fcscc_ndob"], cfg, ts).contact
+    np.testing.assert_array_equal(np.asarray(start[10:13]), np.asarray(ts.pose[:3]))
+    zero = jnp.zeros(())
+    new, _ = contact_update(bp, bel, ts, zero, zero, start, late=True)
+    assert float(new[CONTACT_VIOLATED]) == 0.0
+    wrong, _ = contact_update(bp, bel, ts, zero, zero, contact_init(q.dtype), late=True)   # the old start
+    assert float(wrong[CONTACT_VIOLATED]) == 1.0

@@ -138,7 +138,10 @@ class ControllerConfig(Struct):
     acts (libfranka's low-pass ``y = g x + (1 - g) y_last``, then its rate
     limit against the last command, then the torque limits); the controller
     still returns its own torque, and the observer compares the model with the
-    command as that stage leaves it (:func:`command_stage`). ``force_delay`` (samples)
+    command as that stage leaves it (:func:`command_stage`). ``command_drops``: the robot may lose a
+    command and hold the torque it executed last (Franka's interface, ``LoopSpec.drop_rate``); the filter's
+    rate box then also holds around the command before the last (:func:`command_box`), so that one lost
+    command does not make the next break the rate limit. ``force_delay`` (samples)
     and ``force_filter_hz`` / ``force_filter_order`` (the sensor's low-pass):
     the robust barrier with a sensor bounds what the force can have grown
     above the late, filtered reading it gets
@@ -172,6 +175,7 @@ class ControllerConfig(Struct):
     torque_rate_limit: float = 0.0
     torque_limit: Any = None
     limits_in_filter: bool = True
+    command_drops: bool = False
     joint_position_limits: Any = None
     joint_velocity_limit: Any = None
     joint_barrier_rate: float = 10.0
@@ -259,7 +263,10 @@ def command_buffer(config: "ControllerConfig") -> int:
     (``actuation_delay``) and those that acted since the measured sample (``measurement_delay``), at least
     the last one where a command stage is told (:func:`command_stage`)."""
     staged = config.command_filter_hz > 0 or config.torque_rate_limit > 0 or config.torque_limit is not None
-    return max(int(config.actuation_delay) + int(config.measurement_delay), 1 if staged else 0)
+    kept = 1 if staged else 0
+    if config.command_drops and config.torque_rate_limit > 0:
+        kept = 2    # the command before the last: where a lost command leaves the robot (command_box)
+    return max(int(config.actuation_delay) + int(config.measurement_delay), kept)
 
 
 def predict_task_state(ts: TaskState, torques, tau_ext, mass_solve, dt) -> TaskState:
@@ -353,17 +360,25 @@ def joint_rows(config: "ControllerConfig", ts: TaskState, mass_solve, tau_ext):
     return acc_lo + drift, acc_hi + drift
 
 
-def command_box(config: "ControllerConfig", last, dt, n: int, dtype):
+def command_box(config: "ControllerConfig", last, dt, n: int, dtype, before=None):
     """The torques the told command stage (:func:`command_stage`) passes unclipped, ``(lo, hi)`` on the
     controller's torque: the rate limit's box around the last command ``last`` met with the torque limits,
     and through libfranka's low-pass ``g tau + (1 - g) last`` the box of ``tau`` that it maps into it.
     Where the last command is itself beyond a torque limit by more than a rate step (the first samples of
-    an arm whose hold torque exceeds it), the box is the limit, as the stage's clip makes it."""
+    an arm whose hold torque exceeds it), the box is the limit, as the stage's clip makes it.
+
+    ``before``: the command before the last, where the robot may lose a command
+    (:attr:`ControllerConfig.command_drops`): if the last is lost, the robot holds ``before`` when this one
+    arrives, and its rate limit is taken against that; the rate box is then the one around both (one lost
+    command in a row covered; it narrows the box only while the torque moves at the rate limit)."""
     lo = jnp.full(n, -jnp.inf, dtype)
     hi = jnp.full(n, jnp.inf, dtype)
     if config.torque_rate_limit > 0:
         step = config.torque_rate_limit * dt
         lo, hi = last - step, last + step
+        if before is not None:
+            lo, hi = jnp.maximum(lo, before - step), jnp.minimum(hi, before + step)
+            lo = jnp.minimum(lo, hi)
     if config.torque_limit is not None:
         lim = _torque_limits(config, n, dtype)
         lo, hi = jnp.maximum(lo, -lim), jnp.minimum(hi, lim)
@@ -505,7 +520,7 @@ def controller_init(params: ControllerParams, config: ControllerConfig, ts: Task
                                if sensor_lag_used(config) else jnp.zeros(2, dtype)),
                            last_force=jnp.zeros(3, dtype),
                            last_tau=jnp.where(jnp.all(jnp.isfinite(bias)), bias, 0.0),
-                           contact=contact_init(dtype),
+                           contact=contact_init(dtype, ts.pose[:3]),
                            last_tau_ext=jnp.zeros_like(bias),
                            commands=jnp.broadcast_to(jnp.where(jnp.all(jnp.isfinite(bias)), bias, 0.0),
                                                      (command_buffer(config),) + bias.shape))
@@ -575,14 +590,14 @@ def _observer_status(params: ControllerParams, belief: EnvironmentBelief, config
 
 
 def _limited_filter(config: ControllerConfig, ts: TaskState, mass_solve, hs, tau_closed, tau_nominal, last, dt,
-                    tau_ext):
+                    tau_ext, before=None):
     """The filter with the told torque, rate and joint limits (:attr:`ControllerConfig.limits_in_filter`):
     the closed form's torque where it is inside :func:`command_box` (and the joint rows, :func:`joint_rows`),
     else the QP of the half-space, the box (and the joint rows) in the filter's metric; ``(tau, status
     bits)``."""
     n = tau_nominal.shape[0]
     dtype = tau_nominal.dtype
-    lo, hi = command_box(config, last, dt, n, dtype)
+    lo, hi = command_box(config, last, dt, n, dtype, before)
     inside = jnp.all((tau_closed >= lo) & (tau_closed <= hi))
     if joint_limits_told(config):
         a_lo, a_hi = joint_rows(config, ts, mass_solve, tau_ext)
@@ -669,8 +684,10 @@ def controller_step(
 
     ts_meas = ts     # the state as measured: the observer's (with the torque that acted then)
     d_meas = int(config.measurement_delay)
+    # commands[old] acted at the measured sample (the buffer may keep one more for command_drops)
+    old = state.commands.shape[0] - (d_meas + int(config.actuation_delay))
     if d_meas > 0:   # the rest of the step works on the state predicted to now
-        ts = predict_task_state(ts, [state.commands[j] for j in range(d_meas)], tau_ext, mass_solve, dt)
+        ts = predict_task_state(ts, [state.commands[old + j] for j in range(d_meas)], tau_ext, mass_solve, dt)
     tau_nominal = impedance_torque(params.impedance, ref, ts, f_ext, tau_ext, jac_solve)
     if n_q > 6:  # no effect on the task acceleration, hence none on the barrier's constraint
         tau_nominal = tau_nominal + nullspace_torque(params.nullspace, ts, jac_solve_t)
@@ -702,9 +719,10 @@ def controller_step(
             tau_nominal, hs.normal, hs.offset, direction, params.barrier.smoothing
         )
         if limits_in_filter(config):
+            kept = state.commands.shape[0]
             tau, limit_bits = _limited_filter(config, ts, mass_solve, hs, tau, tau_nominal,
-                                              state.commands[-1] if state.commands.shape[0] else tau_nominal,
-                                              dt, tau_ext)
+                                              state.commands[-1] if kept else tau_nominal, dt, tau_ext,
+                                              state.commands[-2] if config.command_drops and kept > 1 else None)
     else:
         tau = tau_nominal
         violation = dot(hs.normal, tau_nominal) - hs.offset
@@ -732,9 +750,9 @@ def controller_step(
     sent = tau
     if commands.shape[0] > 0:
         sent = command_stage(config, tau, commands[-1], dt)
-    # (with a told measurement delay d the observer's sample is d old: commands[0] is the torque that acted then;
-    # with an actuation delay alone commands[0] is the one acting now)
-    acting = commands[0] if (d_meas > 0 or config.actuation_delay > 0) else sent
+    # (with a told measurement delay d the observer's sample is d old: commands[old] is the torque that acted
+    # then; with an actuation delay alone commands[old] is the one acting now)
+    acting = commands[old] if (d_meas > 0 or config.actuation_delay > 0) else sent
     if commands.shape[0] > 0:
         commands = jnp.concatenate([commands[1:], sent[None]])
     if config.force_source == "observer":

@@ -76,9 +76,14 @@ def contact_threshold(bp: BarrierParams):
     return jax.lax.stop_gradient(jnp.where(bp.contact_force > 0, bp.contact_force, auto))
 
 
-def contact_init(dtype):
-    """No contact established, nothing proven."""
-    return jnp.zeros(len(CONTACT_FIELDS), dtype)
+def contact_init(dtype, position=None):
+    """No contact established, nothing proven; the last sample's tool position is ``position`` ``(3,)``
+    (the initial one: the NDOB's first reconstructed reading is read there; default the origin, for the
+    helpers that do not use it)."""
+    c = jnp.zeros(len(CONTACT_FIELDS), dtype)
+    if position is None:
+        return c
+    return c.at[CONTACT_FIELDS.index("last_x"):].set(jnp.asarray(position, dtype))
 
 
 def contact_update(bp: BarrierParams, belief: EnvironmentBelief, ts: TaskState, reading, lag_bound, contact,

@@ -25,8 +25,9 @@ torque-controlled arm's interface does instead, as described by a :class:`LoopSp
   against the joint velocity, unknown to the controller;
 * ``joint_limits`` and ``joint_velocity_limit`` (rad/s, one value or one per joint): the joint limits the
   robot has (its model's position range, these velocities), which the controller is told and its filter
-  keeps (:attr:`fccbf_jax.control.controller.ControllerConfig.joint_position_limits`; the loop itself
-  does not act on them: a joint outside its position range is the rollout's ``JOINT_LIMIT``).
+  keeps (:attr:`fccbf_jax.control.controller.ControllerConfig.joint_position_limits`); the robot's reflex
+  stops it where a joint is outside them at a sample (``JOINT_REFLEX``, then ``LOOP_STOPPED``, sticky:
+  Franka's ``joint_position_limits_violation`` and ``joint_velocity_violation``).
 
 Presets (:data:`LOOP_PRESETS`): ``ideal`` (today's loop) and ``franka`` (Franka Emika's FCI, the numbers of
 its published documents, each with its source in ``docs/real_loop.md``). A spec is static (hashable):
@@ -46,7 +47,7 @@ import numpy as np
 
 from ..control.controller import command_filter_gain, lowpass_pole
 from ..linalg import mv
-from ..status import COMMAND_DROPPED, LOOP_STOPPED, TORQUE_CLIPPED
+from ..status import COMMAND_DROPPED, JOINT_REFLEX, LOOP_STOPPED, TORQUE_CLIPPED
 from ..struct import Struct
 from ..validation import ValidationError, check_integer, check_number
 from .plant import Observation
@@ -82,7 +83,7 @@ class LoopSpec:
     force_quantum: float = 0.0            # N
     velocity_quantum: float = 0.0         # rad/s
     first_command_zero: bool = False
-    joint_limits: bool = False            # the controller is told the arm's joint position range
+    joint_limits: bool = False            # the arm's joint position range: told to the controller, the reflex
     joint_velocity_limit: Any = None      # rad/s: None (none), one value, or a tuple per joint
     name: str = "custom"
 
@@ -165,7 +166,7 @@ class LoopSpec:
             if self.joint_velocity_limit is not None:
                 lim = np.unique(np.asarray(self.joint_velocity_limit, float))
                 what.append("joint velocity limits " + "/".join(f"{x:g}" for x in lim) + " rad/s")
-            parts.append(" and ".join(what) + " (told to the filter)")
+            parts.append(" and ".join(what) + " (told to the filter; beyond them the robot's reflex stops it)")
         return f"the {self.name} loop: " + ", ".join(parts)
 
     def replace(self, **changes) -> "LoopSpec":
@@ -326,6 +327,21 @@ class RobotLoop(Struct):
         """What the force sensor reads this sample (``observation.reading``: the true force plus noise)."""
         return self._read(state, observation.reading)[0]
 
+    def _reflex(self, state: LoopState):
+        """Whether a joint is outside the loop's joint limits now (the true joint state): the position
+        range of the arm (``joint_limits``) or ``joint_velocity_limit``."""
+        s = self.spec
+        out = jnp.zeros((), bool)
+        if not s.joint_limits and s.joint_velocity_limit is None:
+            return out
+        q, qd = self.inner.joints(state.inner)
+        if s.joint_limits:
+            out = out | jnp.any(q < self.inner.q_min) | jnp.any(q > self.inner.q_max)
+        if s.joint_velocity_limit is not None:
+            v = jnp.asarray(_vec(s.joint_velocity_limit, jnp.shape(qd)[0], "--joint-velocity-limit"), qd.dtype)
+            out = out | jnp.any(jnp.abs(qd) > v)
+        return out
+
     def step(self, state: LoopState, observation: Observation, tau) -> LoopState:
         s = self.spec
         inner_ctx, true_task, qd_f, queue = observation.context
@@ -349,7 +365,8 @@ class RobotLoop(Struct):
             u = jax.random.uniform(jax.random.fold_in(jax.random.key(self.seed), state.k), (), dtype)
             dropped = u < s.drop_rate
         drops = jnp.where(dropped, state.drops + 1, 0).astype(jnp.int32)
-        stopped = ((state.flags & LOOP_STOPPED) != 0) | (drops >= s.max_drops)
+        reflex = self._reflex(state)
+        stopped = ((state.flags & LOOP_STOPPED) != 0) | (drops >= s.max_drops) | reflex
         executed = jnp.where(dropped, state.applied, arriving)
         # the robot's limits
         n = jnp.shape(tau)[0]
@@ -373,6 +390,6 @@ class RobotLoop(Struct):
             inner = jax.tree_util.tree_map(lambda held, moved: jnp.where(stopped, held, moved),
                                            self.inner.hold(state.inner), inner)
         flags = (jnp.where(was_clipped, TORQUE_CLIPPED, 0) | jnp.where(dropped, COMMAND_DROPPED, 0)
-                 | jnp.where(stopped, LOOP_STOPPED, 0)).astype(jnp.int32)
+                 | jnp.where(stopped, LOOP_STOPPED, 0) | jnp.where(reflex, JOINT_REFLEX, 0)).astype(jnp.int32)
         return LoopState(inner=inner, commands=commands, command_filter=sent, applied=executed, observations=queue, forces=forces,
                          force_filter=filt, velocity_filter=qd_f, drops=drops, flags=flags, k=state.k + 1)
