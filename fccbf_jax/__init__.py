@@ -1,7 +1,7 @@
 """fccbf-jax: differentiable force-constrained safe compliance control in JAX.
 
 Pure, jittable building blocks and one ``lax.scan`` rollout, in four layers
-(see README.md, "Layout"):
+(see docs/architecture.md):
 
 * :mod:`fccbf_jax.control`: the controller side (task-space state, impedance
   law, FCCBF barrier and projection, disturbance observer, the controller's

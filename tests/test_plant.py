@@ -87,11 +87,11 @@ def test_a_users_plant_runs_in_the_one_loop_with_its_guard():
     assert np.all(np.isfinite(q)) and np.all(q[fail:] == q[fail])
 
 
-def test_readme_plant_example_runs(capsys):
-    """The README's own-plant block: friction slows the approach, the limit holds."""
-    text = (pathlib.Path(__file__).parents[1] / "README.md").read_text()
+def test_the_docs_plant_example_runs(capsys):
+    """The own-plant block of docs/library.md: friction slows the approach, the limit holds."""
+    text = (pathlib.Path(__file__).parents[1] / "docs" / "library.md").read_text()
     block = next(b for b in re.findall(r"```python\n(.*?)```", text, re.S) if "class WithFriction" in b)
-    exec(compile(block, "README.md", "exec"), {})
+    exec(compile(block, "docs/library.md", "exec"), {})
     out = capsys.readouterr().out.split("\n")
     peak = float(out[0])
     assert 45.0 < peak <= 50.0 + 1e-4

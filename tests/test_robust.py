@@ -12,7 +12,7 @@ from conftest import RUN
 from fccbf_jax.sim.batch import contact_batch
 
 # at 1 kHz the sampled robust barrier overshoots F_max by a few 1e-3 relative
-# on the stiffest surfaces (README: held-out Monte Carlo); asserted with margin
+# on the stiffest surfaces (docs/robust_overview.md: held-out Monte Carlo); asserted with margin
 SAMPLING_TOL = 2e-3
 HORIZON = 600  # the sec. V approach touches at ~0.18 s; the peak comes within 0.3 s
 

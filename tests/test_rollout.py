@@ -9,7 +9,7 @@ import fccbf_jax as fj
 from conftest import RUN
 
 # At 1 kHz the sampled barrier overshoots F_max by at most 4e-8 N in these
-# scenarios (measured; see README). Asserted with margin:
+# scenarios (measured; see docs/reproduce.md). Asserted with margin:
 DISCRETISATION_TOL_N = 1e-4
 
 
@@ -51,7 +51,7 @@ def test_ndob_estimate_converges_to_true_force(sim, experiment):
 
 
 def test_literal_torque_metric_fails_on_the_puma(sim):
-    """The paper's Euclidean torque metric drives the arm away and loses it (README: QP metric)."""
+    """The paper's Euclidean torque metric drives the arm away and loses it (docs/reproduce.md: QP metric)."""
     _, _, summ = sim
     s = summ["fcscc_torque_metric"]
     assert s["diverged"] and s["max_tangential_drift_m"] > 0.1, s

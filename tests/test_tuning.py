@@ -251,7 +251,7 @@ def test_lbfgs_lowers_the_loss(tmp_path):
 @pytest.mark.extended  # 190 s on 2 cores
 def test_gradient_at_3000_steps_matches_central_differences():
     """The tuning horizon itself (sec. VI scenario, 3 s): reverse mode vs
-    central differences per group. Measured (README): 4e-8 to 9e-8 for four
+    central differences per group. Measured (docs/tuning_montecarlo.md): 4e-8 to 9e-8 for four
     groups, 2.8e-5 for the observer gain; asserted 1e-4."""
     from tuning.gradcheck import gradient_check
 

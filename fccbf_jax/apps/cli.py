@@ -136,7 +136,7 @@ def _cmd_mjx(args) -> int:
 
 
 def _json_safe(x):
-    """``NaN`` and ``+-inf`` become ``null`` (valid JSON for every reader; documented in the README)."""
+    """``NaN`` and ``+-inf`` become ``null`` (valid JSON for every reader; documented in docs/robust_overview.md)."""
     if isinstance(x, dict):
         return {k: _json_safe(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):

@@ -4,7 +4,7 @@ The fused CPU loop (:mod:`fccbf_jax.sim.fused`) runs a body that the lane-wise
 evaluation (:mod:`fccbf_jax.lanes`) has reduced to a few thousand element-wise
 operations on one scalar per example. :mod:`fccbf_jax.deploy.codegen` writes
 that body as scalar C, one example per call; gcc does not vectorise a loop of
-such calls over a block's examples (README, "Fused batched rollouts"). Here
+such calls over a block's examples (docs/performance.md, "Fused batched rollouts"). Here
 every value of the body is instead one vector of ``lanes`` examples
 (``double __attribute__((vector_size(8 * lanes)))`` for float64), so each
 operation is one vector instruction (AVX2: four float64 lanes) and the
