@@ -80,10 +80,9 @@ def contact_init(dtype, position=None):
     """No contact established, nothing proven; the last sample's tool position is ``position`` ``(3,)``
     (the initial one: the NDOB's first reconstructed reading is read there; default the origin, for the
     helpers that do not use it)."""
-    c = jnp.zeros(len(CONTACT_FIELDS), dtype)
-    if position is None:
-        return c
-    return c.at[CONTACT_FIELDS.index("last_x"):].set(jnp.asarray(position, dtype))
+    first = CONTACT_FIELDS.index("last_x")
+    last = jnp.zeros(3, dtype) if position is None else jnp.asarray(position, dtype)
+    return jnp.concatenate([jnp.zeros(first, dtype), last])     # (no scatter: the C generator's subset)
 
 
 def contact_update(bp: BarrierParams, belief: EnvironmentBelief, ts: TaskState, reading, lag_bound, contact,
