@@ -231,9 +231,12 @@ def bench_latency_limits(calls: int, log) -> dict:
     told = told_config(base, loop, robot=sc.robot)
     # the recorded states: the run behind the loop with the robot clipping (limits_in_filter=False), which
     # stays finite on this surface (told only the torque and rate limits, this sensor run diverges; a step
-    # timed on non-finite states times NaN arithmetic), the same states for every row
+    # timed on non-finite states times NaN arithmetic), the same states for every row; the loop's joint reflex
+    # off while recording (without the limits in the filter joint 6 passes its velocity limit at sample 20 and
+    # the reflex would stop the arm: 2980 frozen states)
     tr = _run(sc.robot, params, belief, sc.plant, sc.reference, sc.q0, sc.qd0,
-              config=told.replace(limits_in_filter=False), steps=sc.steps, dt=sc.dt, loop=loop)
+              config=told.replace(limits_in_filter=False), steps=sc.steps, dt=sc.dt,
+              loop=loop.replace(joint_limits=False, joint_velocity_limit=None))
     q, qd, f = (np.asarray(x) for x in (tr.q, tr.qd, tr.force))
     if not all(np.all(np.isfinite(x)) for x in (q, qd, f)):
         raise RuntimeError("latency-limits: the recorded run is not finite; its states cannot be timed")

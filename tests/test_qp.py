@@ -303,31 +303,6 @@ def test_the_filters_qp_with_joint_rows_equals_a_general_solver():
     n_box = np.asarray(sol.at_lower | sol.at_upper).sum(axis=1)[kinds == 0]
     assert n_rows.min() == 0 and n_rows.max() >= 3 and n_box.max() >= 6     # inactive and many active
     assert np.any(np.asarray(sol.half_active)[kinds == 0])
-    # warm starts (the controller's: the last sample's working set): from each instance's own final set the
-    # search ends within a step or two (the half-space is left out of a warm start and added after it); from
-    # another instance's set (dual feasible here or not) it ends on
-    # the same answer. Where a joint row cannot hold (kind 2) the rows that give way may differ from the
-    # cold start's (the cold search can let a second row go needlessly: instance 1352 lets rows 0 and 3
-    # go, its own warm start only row 0): then the answer is checked against quadprog on the rows it kept
-    args = [jnp.asarray(np.stack(x)) for x in zip(*inst)]
-    own = _limits_warm(*args, sol.working)
-    other = _limits_warm(*args, jnp.roll(sol.working, 1, axis=0))
-    for warm in (own, other):
-        assert bool(np.all(warm.converged))
-        w_held, w_rows = np.asarray(warm.held), np.asarray(warm.rows_held)
-        same = kinds < 2
-        np.testing.assert_allclose(np.asarray(warm.u)[same], np.asarray(sol.u)[same], rtol=1e-9, atol=1e-9)
-        np.testing.assert_array_equal(w_held[same], held[same])
-        np.testing.assert_array_equal(w_rows[same], rows_held[same])
-        for i in np.flatnonzero(kinds == 2):
-            ref = _limits_reference(*inst[i], w_rows[i], w_held[i])
-            np.testing.assert_allclose(np.asarray(warm.u[i]), ref, rtol=1e-9, atol=1e-9 * (1 + np.max(np.abs(ref))))
-        assert np.all(np.sum(~w_rows[kinds == 2], axis=1) >= 1)
-    steps, own_steps = np.asarray(sol.steps)[kinds == 0], np.asarray(own.steps)[kinds == 0]
-    assert np.median(own_steps) <= 2 and own_steps.mean() < 0.5 * steps.mean(), (own_steps.mean(), steps.mean())
-
-
-_limits_warm = jax.jit(jax.vmap(lambda *a: project_limits(*a[:9], start=a[9])))
 
 
 def test_the_filters_qp_with_joint_rows_without_them_is_the_box_qp():
@@ -368,27 +343,24 @@ def test_the_filters_qp_with_joint_rows_as_generated_c(tmp_path):
         pytest.skip("no C compiler")
     from fccbf_jax.deploy.codegen import CFunction, jaxpr_to_c
 
-    def f(u_d, w, g, c, lo, hi, a, a_lo, a_hi, start):
-        s = project_limits(u_d, w, g, c, lo, hi, a, a_lo, a_hi, start=jnp.floor(start + 0.5).astype(jnp.int32))
+    def f(u_d, w, g, c, lo, hi, a, a_lo, a_hi):
+        s = project_limits(u_d, w, g, c, lo, hi, a, a_lo, a_hi)
         flags = jnp.stack([s.held, s.converged, s.half_active]).astype(u_d.dtype)
         return jnp.concatenate([s.u, flags, s.rows_held.astype(u_d.dtype), s.at_lower.astype(u_d.dtype),
                                 s.rows_upper.astype(u_d.dtype)])
 
-    shapes = ((N,), (N, N), (N,), (), (N,), (N,), (N, N), (N,), (N,), (N,))
+    shapes = ((N,), (N, N), (N,), (), (N,), (N,), (N, N), (N,), (N,))
     spec = [jax.ShapeDtypeStruct(s, jnp.float64) for s in shapes]
-    names = ("u_d", "w", "g", "c", "lo", "hi", "a", "a_lo", "a_hi", "start")
+    names = ("u_d", "w", "g", "c", "lo", "hi", "a", "a_lo", "a_hi")
     src = jaxpr_to_c(jax.make_jaxpr(f)(*spec), "limqp", names, ("out",))
     assert "for (;;)" in src
     fn = CFunction(src, "limqp", len(names), 1, build_dir=tmp_path)
     ref = jax.jit(f)
     rng = np.random.default_rng(33)
-    last = np.full(N, -1.0)
-    for trial in range(45):      # each warm-started from the last one's working set
-        x = [np.ascontiguousarray(np.asarray(v, float)) for v in _limits_instance(rng, trial % 3)] + [last]
+    for trial in range(45):
+        x = [np.ascontiguousarray(np.asarray(v, float)) for v in _limits_instance(rng, trial % 3)]
         x[3] = np.asarray([x[3]])
         out = np.empty(4 * N + 3)
         fn(*x, out)
         want = np.asarray(ref(*(jnp.asarray(v if k != 3 else v[0]) for k, v in enumerate(x))))
         np.testing.assert_allclose(out, want, rtol=1e-10, atol=1e-10)
-        last = np.asarray(project_limits(*(jnp.asarray(v if k != 3 else v[0]) for k, v in enumerate(x[:9]))).working,
-                          float)

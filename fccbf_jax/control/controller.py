@@ -326,12 +326,6 @@ def limits_in_filter(config: "ControllerConfig") -> bool:
                 and (config.torque_limit is not None or config.torque_rate_limit > 0 or joint_limits_told(config)))
 
 
-def qp_working_size(config: "ControllerConfig", n: int) -> int:
-    """The length of :attr:`ControllerState.qp_working`: ``n`` where the filter's QP has joint rows
-    (:func:`fccbf_jax.control.qp.project_limits`, warm-started from the last sample's working set), else 0."""
-    return n if limits_in_filter(config) and joint_limits_told(config) else 0
-
-
 def joint_limits_told(config: "ControllerConfig") -> bool:
     """Whether the controller is told joint position or velocity limits (:class:`ControllerConfig`)."""
     return config.joint_position_limits is not None or config.joint_velocity_limit is not None
@@ -432,10 +426,7 @@ class ControllerState(NamedTuple):
     (:func:`fccbf_jax.control.robust.observer_normal_force`). ``commands``
     ``(command_buffer(config), n)``: the last commands, oldest first: with a
     told measurement delay ``d`` the first ``d`` acted since the measured
-    sample, the rest are on their way (the next one to act first). ``qp_working``
-    ``(qp_working_size(config, n),)``: the last working set of the filter's QP with joint rows
-    (:attr:`fccbf_jax.control.qp.LimitProjection.working`, as floats; -1 where a slot is empty), from
-    which the next search starts where it is still dual feasible (empty where that QP is not used)."""
+    sample, the rest are on their way (the next one to act first)."""
 
     observer: ObserverState
     lag_bound: jax.Array
@@ -444,7 +435,6 @@ class ControllerState(NamedTuple):
     contact: jax.Array
     last_tau_ext: jax.Array
     commands: jax.Array
-    qp_working: jax.Array
 
 
 class ControlOutput(NamedTuple):
@@ -533,8 +523,7 @@ def controller_init(params: ControllerParams, config: ControllerConfig, ts: Task
                            contact=contact_init(dtype, ts.pose[:3]),
                            last_tau_ext=jnp.zeros_like(bias),
                            commands=jnp.broadcast_to(jnp.where(jnp.all(jnp.isfinite(bias)), bias, 0.0),
-                                                     (command_buffer(config),) + bias.shape),
-                           qp_working=jnp.full((qp_working_size(config, bias.shape[0]),), -1.0, dtype))
+                                                     (command_buffer(config),) + bias.shape))
 
 
 def _all_finite(tree) -> jax.Array:
@@ -601,12 +590,11 @@ def _observer_status(params: ControllerParams, belief: EnvironmentBelief, config
 
 
 def _limited_filter(config: ControllerConfig, ts: TaskState, mass_solve, hs, tau_closed, tau_nominal, last, dt,
-                    tau_ext, before=None, working=None):
+                    tau_ext, before=None):
     """The filter with the told torque, rate and joint limits (:attr:`ControllerConfig.limits_in_filter`):
     the closed form's torque where it is inside :func:`command_box` (and the joint rows, :func:`joint_rows`),
     else the QP of the half-space, the box (and the joint rows) in the filter's metric; ``(tau, status
-    bits, working set)``: the QP with joint rows starts from ``working``, the last sample's working set, and
-    returns its own (the fast path returns ``working`` unchanged)."""
+    bits)``."""
     n = tau_nominal.shape[0]
     dtype = tau_nominal.dtype
     lo, hi = command_box(config, last, dt, n, dtype, before)
@@ -619,21 +607,18 @@ def _limited_filter(config: ControllerConfig, ts: TaskState, mass_solve, hs, tau
     def fast(_):
         return tau_closed, jnp.int32(0)
 
-    if joint_limits_told(config):
-        start = jnp.floor(jax.lax.stop_gradient(working) + 0.5).astype(jnp.int32)   # exact integers, as floats
-
     def qp_rows(_):   # M^-1 (symmetric) formed here: the fast path needs one solve, not n
         minv = jax.vmap(mass_solve)(jnp.eye(n, dtype=dtype))
         sol = project_limits(tau_nominal, filter_metric(config.metric, ts, mass_solve), hs.normal, hs.offset,
-                             lo, hi, minv, a_lo, a_hi, start=start)
+                             lo, hi, minv, a_lo, a_hi)
         limited = jnp.any(sol.at_lower | sol.at_upper | sol.rows_lower | sol.rows_upper)
         bits = (jnp.where(limited, st.FILTER_LIMITED, 0) | jnp.where(sol.held, 0, st.LIMIT_UNHELD)
                 | jnp.where(jnp.all(sol.rows_held), 0, st.JOINT_LIMIT_UNHELD)
                 | jnp.where(sol.converged, 0, st.FILTER_INEXACT))
-        return sol.u, bits.astype(jnp.int32), sol.working.astype(working.dtype)
+        return sol.u, bits.astype(jnp.int32)
 
     if joint_limits_told(config):
-        return jax.lax.cond(inside, lambda _: (*fast(_), working), qp_rows, None)
+        return jax.lax.cond(inside, fast, qp_rows, None)
 
     def qp(_):
         sol = project_box_halfspace(tau_nominal, filter_metric(config.metric, ts, mass_solve), hs.normal,
@@ -642,7 +627,7 @@ def _limited_filter(config: ControllerConfig, ts: TaskState, mass_solve, hs, tau
                 | jnp.where(sol.held, 0, st.LIMIT_UNHELD) | jnp.where(sol.converged, 0, st.FILTER_INEXACT))
         return sol.u, bits.astype(jnp.int32)
 
-    return (*jax.lax.cond(inside, fast, qp, None), working)
+    return jax.lax.cond(inside, fast, qp, None)
 
 
 def controller_step(
@@ -728,7 +713,6 @@ def controller_step(
         hs = fccbf_constraint(params.barrier, belief.surface, ts, tau_ext, mass_solve)
         k_bar, contact_n = belief.stiffness, belief.normal
     limit_bits = jnp.int32(0)
-    qp_working = state.qp_working
     if config.safety_filter:
         direction = projection_direction(config.metric, ts, contact_n, hs.normal, jac_solve)
         tau, violation = project_halfspace(
@@ -736,9 +720,9 @@ def controller_step(
         )
         if limits_in_filter(config):
             kept = state.commands.shape[0]
-            tau, limit_bits, qp_working = _limited_filter(
-                config, ts, mass_solve, hs, tau, tau_nominal, state.commands[-1] if kept else tau_nominal, dt,
-                tau_ext, state.commands[-2] if config.command_drops and kept > 1 else None, state.qp_working)
+            tau, limit_bits = _limited_filter(config, ts, mass_solve, hs, tau, tau_nominal,
+                                              state.commands[-1] if kept else tau_nominal, dt, tau_ext,
+                                              state.commands[-2] if config.command_drops and kept > 1 else None)
     else:
         tau = tau_nominal
         violation = dot(hs.normal, tau_nominal) - hs.offset
@@ -801,6 +785,5 @@ def controller_step(
         last_ext = jnp.where(ts_ok & jnp.all(jnp.isfinite(tau_ext)), tau_ext, state.last_tau_ext)
     new_state = ControllerState(observer=new_obs, lag_bound=lag_bound,
                                 last_force=jnp.where(jnp.all(jnp.isfinite(force)), force, state.last_force),
-                                last_tau=tau, contact=contact, last_tau_ext=last_ext, commands=commands,
-                                qp_working=jnp.where(ts_ok, qp_working, state.qp_working))
+                                last_tau=tau, contact=contact, last_tau_ext=last_ext, commands=commands)
     return new_state, out

@@ -317,33 +317,6 @@ def project_box_halfspace(u_d, w, g, c, lo, hi, iters=None) -> BoxProjection:
 # -- the filter's QP with joint limits: the box, two-sided rows and the half-space, in priority order -----------
 
 
-def _warm_set(slot, target, gx, hx, rows, eps, rounds=3):
-    """A working set to start the dual search from: the rows in ``slot`` (the row of each slot, -1 where
-    empty), less those whose multipliers come out negative (``rounds`` times), held as equalities nearest
-    to ``target``: ``x = t - C^T mu``, ``(C C^T) mu = C t - h``. Returns ``(ok, x, C, slots, mu)``; ``ok``
-    where the rows are independent and every multiplier is ``>= 0`` (then this is the search's state after
-    adding them, from the unconstrained minimum ``target``)."""
-    n, dtype = slot.shape[0], gx.dtype
-    ok = jnp.asarray(False)
-    out = (target, jnp.zeros((n, n), dtype), jnp.full((n,), -1, jnp.int32), jnp.zeros(n, dtype))
-    for _ in range(rounds):
-        sel = slot[:, None] == rows[None, :]                                          # (n, m): slot <- row
-        filled = jnp.any(sel, axis=1)
-        cm = mm(sel.astype(dtype), gx)
-        h = mv(sel.astype(dtype), hx)
-        fac = cholesky_factor(mm(cm, cm.T) + jnp.diag((~filled).astype(dtype)))
-        piv = jnp.diagonal(fac.l)
-        mu = jnp.where(filled, cholesky_solve_factored(fac, mv(cm, target) - h), 0.0)
-        sound = jnp.all(piv > jnp.sqrt(eps) * (1.0 + jnp.max(jnp.abs(piv)))) & jnp.all(jnp.isfinite(mu))
-        good = ~ok & sound & jnp.any(filled) & jnp.all(mu >= 0.0)
-        slot_c = jnp.where(filled, slot, -1).astype(jnp.int32)
-        out = jax.tree_util.tree_map(lambda new, old: jnp.where(good, new, old),
-                                     (target - mtv(cm, mu), cm, slot_c, mu), out)
-        ok = ok | good
-        slot = jnp.where(sound & (mu < 0.0), -1, slot_c)
-    return (ok, *out)
-
-
 class LimitProjection(NamedTuple):
     """The answer of :func:`project_limits`. ``u`` ``(n,)``; ``at_lower`` / ``at_upper`` ``(n,)``: the box
     bounds held with equality; ``rows_lower`` / ``rows_upper`` ``(k,)``: the two-sided rows held at a
@@ -351,10 +324,7 @@ class LimitProjection(NamedTuple):
     (false: the row gave way, it could not hold inside the box); ``held``: the half-space holds (false: it
     gave way, and ``u`` comes as near to its projection of ``u_d`` as the box and the rows let it);
     ``converged``: the search ended on the optimum within its ``iters`` steps (false: ``u`` is the
-    search's last point, clipped to the box, and may break a row); ``steps``: the search's steps;
-    ``working`` ``(n,)`` int32: the final working set (the row of each slot, -1 where empty; rows
-    ``0..n-1`` the upper box bounds, ``n..2n-1`` the lower ones, then the ``k`` rows' upper and lower
-    bounds, the half-space last), from which the next sample's search may start (``start``)."""
+    search's last point, clipped to the box, and may break a row); ``steps``: the search's steps."""
 
     u: jax.Array
     at_lower: jax.Array
@@ -366,7 +336,6 @@ class LimitProjection(NamedTuple):
     held: jax.Array
     converged: jax.Array
     steps: jax.Array
-    working: jax.Array
 
 
 def _pick(onehot, values):
@@ -376,7 +345,7 @@ def _pick(onehot, values):
     return jnp.sum(jnp.where(onehot[:, None], values, jnp.zeros_like(values)), axis=0)
 
 
-def project_limits(u_d, w, g, c, lo, hi, a, a_lo, a_hi, iters=None, start=None) -> LimitProjection:
+def project_limits(u_d, w, g, c, lo, hi, a, a_lo, a_hi, iters=None) -> LimitProjection:
     """``min 1/2 ||u - u_d||_W^2`` under three kinds of rows, in the order in which they give way:
 
     1. the box ``lo <= u <= hi`` (what the robot can do: the torque and rate limits), which always holds;
@@ -432,11 +401,10 @@ def project_limits(u_d, w, g, c, lo, hi, a, a_lo, a_hi, iters=None, start=None) 
 
     def restart(xt, relaxed, it):
         return (xt, jnp.zeros((n, n), dtype), jnp.full((n,), -1, jnp.int32), jnp.zeros(n, dtype),
-                jnp.asarray(-1, jnp.int32), jnp.zeros((), dtype), relaxed, xt, jnp.asarray(False), it,
-                jnp.asarray(False))
+                jnp.asarray(-1, jnp.int32), jnp.zeros((), dtype), relaxed, xt, jnp.asarray(False), it)
 
     def body(carry):
-        x, cm, slot, lam, p, lam_p, relaxed, xt, _, it, warm_on = carry
+        x, cm, slot, lam, p, lam_p, relaxed, xt, _, it = carry
         in_work = jnp.any(slot[:, None] == rows[None, :], axis=0)
         viol = mv(gx, x) - hx
         tol = eps * (1.0 + jnp.abs(hx) + gnorm * jnp.sqrt(jnp.sum(x * x)))
@@ -473,11 +441,7 @@ def project_limits(u_d, w, g, c, lo, hi, a, a_lo, a_hi, iters=None, start=None) 
         k_slot = jnp.max(jnp.where(cert, slot_kind, -1))
         j_slot = jnp.argmax(jnp.where(cert, slot_kind, -1))
         gives = jnp.where(k_slot > _pick(oh_p, kind), _pick(slots == j_slot, slot), pp)
-        # from a warm start the working set did not grow in the order of importance, so a joint row found in
-        # a conflict need not be the one a cold search would let go: restart cold instead, nothing relaxed
-        # (the half-space, added last from either start, gives way where it would from a cold one)
-        recold = infeasible & warm_on & (gives != m - 1)
-        relaxed_n = relaxed | (infeasible & ~recold & (rows == gives))
+        relaxed_n = relaxed | (infeasible & (rows == gives))
         xt_n = jnp.where(infeasible & (gives == m - 1), x_half, xt)
         # a step: full adds the row to the first free slot, partial drops the working row whose multiplier
         # reached zero first
@@ -490,13 +454,8 @@ def project_limits(u_d, w, g, c, lo, hi, a, a_lo, a_hi, iters=None, start=None) 
         cm_n = jnp.where((full & oh_e)[:, None], np_[None, :], jnp.where((partial & oh_k)[:, None], 0.0, cm))
         lam_n = jnp.where(full & oh_e, lam_p_n, jnp.where(partial & oh_k, 0.0, lam_n))
         stepped = (x_n, cm_n, slot_n, lam_n, jnp.where(full, -1, pp).astype(jnp.int32),
-                   jnp.where(full, 0.0, lam_p_n), relaxed_n, xt_n, optimal, it + 1, warm_on)
+                   jnp.where(full, 0.0, lam_p_n), relaxed_n, xt_n, optimal, it + 1)
         again = restart(xt_n, relaxed_n, it + 1)
-        if start is not None:   # the half-space gave way, alone: from the given set without it, if it fits
-            use = warm_r[0] & ~recold & (gives == m - 1) & ~jnp.any(relaxed_n[:m - 1])
-            again = (jnp.where(use, warm_r[1], again[0]), jnp.where(use, warm_r[2], again[1]),
-                     jnp.where(use, warm_r[3], again[2]), jnp.where(use, warm_r[4], again[3]), *again[4:10],
-                     use)
         return jax.tree_util.tree_map(lambda s_, r_: jnp.where(infeasible, r_, s_), stepped, again)
 
     # a crash start: the box bounds u_d breaks, held as equalities, where that point is dual feasible (every
@@ -514,18 +473,7 @@ def project_limits(u_d, w, g, c, lo, hi, a, a_lo, a_hi, iters=None, start=None) 
     carry0 = (jnp.where(crash, -mtv(cm0, mu0), x0), jnp.where(crash, cm0, carry0[1]),
               jnp.where(crash, slot0, carry0[2]), jnp.where(crash, jnp.where(on0, mu0, 0.0), carry0[3]),
               *carry0[4:])
-    if start is not None:
-        # a warm start from the working set given (the last sample's), where it is dual feasible here; and
-        # for a restart after the half-space gives way, the same set without it, nearest to its projection
-        # (the half-space is left out of both: added last, as from a cold start, it gives way only where
-        # the box and the rows that hold leave it no point)
-        given = jnp.where(sg(start) == m - 1, -1, jnp.clip(sg(start), -1, m - 1)).astype(jnp.int32)
-        warm = _warm_set(given, x0, gx, hx, rows, eps)
-        warm_r = _warm_set(given, x_half, gx, hx, rows, eps)
-        carry0 = (jnp.where(warm[0], warm[1], carry0[0]), jnp.where(warm[0], warm[2], carry0[1]),
-                  jnp.where(warm[0], warm[3], carry0[2]), jnp.where(warm[0], warm[4], carry0[3]), *carry0[4:10],
-                  warm[0])
-    x, _, slot, _, _, _, relaxed, _, optimal, steps, _ = jax.lax.while_loop(
+    x, _, slot, _, _, _, relaxed, _, optimal, steps = jax.lax.while_loop(
         lambda c_: ~c_[8] & (c_[9] < iters), body, carry0)
 
     # the answer from the final working set, differentiably: u = u_t - W^-1 A^T lam, (A W^-1 A^T) lam = A u_t - b
@@ -545,4 +493,4 @@ def project_limits(u_d, w, g, c, lo, hi, a, a_lo, a_hi, iters=None, start=None) 
     return LimitProjection(u=u, at_upper=act[:n], at_lower=act[n:2 * n], rows_upper=act[2 * n:2 * n + k],
                            rows_lower=act[2 * n + k:2 * n + 2 * k], half_active=act[m - 1],
                            rows_held=~(relaxed[2 * n:2 * n + k] | relaxed[2 * n + k:2 * n + 2 * k]),
-                           held=~relaxed[m - 1], converged=converged, steps=steps, working=slot)
+                           held=~relaxed[m - 1], converged=converged, steps=steps)

@@ -65,7 +65,6 @@ from ..control.controller import (
     controller_init,
     controller_step,
     lag_size,
-    qp_working_size,
 )
 from ..control.impedance import Reference
 from ..control.ndob import ObserverState
@@ -157,8 +156,7 @@ class RealtimeController:
         self.setpoint = self.pack_setpoint(reference)
         n = self.n
         self._lag = lag_size(config)
-        self._qp = qp_working_size(config, n)
-        self.state_size = 3 * n + 3 + self._lag + len(CONTACT_FIELDS) + command_buffer(config) * n + self._qp
+        self.state_size = 3 * n + 3 + self._lag + len(CONTACT_FIELDS) + command_buffer(config) * n
         self.meas_size = 2 * n + 3 if self.mode == "joint" else 6 + 6 + 6 * n + 6 + n * n + n + n + 3
         self.out_size = n + 7
         spec = lambda size: jax.ShapeDtypeStruct((size,), self.dtype)  # noqa: E731
@@ -222,16 +220,14 @@ class RealtimeController:
 
     def _pack_state(self, s: ControllerState):
         return jnp.concatenate([s.observer.z, s.lag_bound, s.last_force, s.last_tau, s.contact, s.last_tau_ext,
-                                jnp.ravel(s.commands), s.qp_working])
+                                jnp.ravel(s.commands)])
 
     def _unpack_state(self, v) -> ControllerState:
         n, m = self.n, self.n + self._lag
         c = m + 3 + n + len(CONTACT_FIELDS)
         return ControllerState(observer=ObserverState(z=v[:n]), lag_bound=v[n:m], last_force=v[m:m + 3],
                                last_tau=v[m + 3:m + 3 + n], contact=v[m + 3 + n:c], last_tau_ext=v[c:c + n],
-                               commands=v[c + n:c + n + command_buffer(self.config) * n].reshape(
-                                   command_buffer(self.config), n),
-                               qp_working=v[c + n + command_buffer(self.config) * n:])
+                               commands=v[c + n:].reshape(command_buffer(self.config), n))
 
     def _flat_init(self, gains, meas):
         params, _, _, ts, _ = self._unpack(gains, jnp.zeros(24, self.dtype), meas)
@@ -396,7 +392,7 @@ class RealtimeController:
                             ["pose", "velocity", "jacobian", "jdot_qd", "mass", "bias", "qd", "force"]),
             "setpoint_layout": ["pose", "velocity", "acceleration", "force"],
             "state_layout": ["observer.z", "lag_bound", "last_force", "last_tau", "contact", "last_tau_ext",
-                             "commands", "qp_working"],
+                             "commands"],
             "contact_layout": list(CONTACT_FIELDS),
             "gains_layout": self.gains_layout,
             "gains": np.asarray(self.gains, np.float64).tolist(),
