@@ -194,7 +194,8 @@ def render(args) -> int:
                 for i, (col, st) in enumerate(d["stats"].items()):
                     told = " (**told the true K**)" if d["exact"].get(col) else ""
                     peak = st.get("peak_max_N")
-                    print(f"| {d['label'] if i == 0 else ''} | {col}{told} | {st['divergent']} | "
+                    label = (d['label'] + (f" ({d['n']} runs, {d['commit']})" if inside == "loop" else "")) if i == 0 else ""
+                    print(f"| {label} | {col}{told} | {st['divergent']} | "
                           f"{_fmt(st.get('flagged'), '{:d}')} | {_fmt(None if peak is None else peak / d['force_max_N'], '{:.4f}')} | "
                           f"{_fmt(st.get('p_exceed_1.02fmax'), '{:.3f}')} ({_fmt(st.get('upper95_1.02fmax'), '{:.1e}')}) | "
                           f"{_fmt(st.get('tracking_iae_mean_Ns'), '{:.3f}')} | {_fmt(st.get('settling_median_s'), '{:.3f}')} |"
