@@ -9,6 +9,7 @@ example of ``docs/library.md`` is ``tests/test_plant.py``'s.
 
 from __future__ import annotations
 
+import os
 import pathlib
 import re
 import subprocess
@@ -67,13 +68,13 @@ def test_the_documentation_site_builds(tmp_path):
     the docstrings."""
     run = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "-q", "-d", str(tmp_path / "site")],
                          cwd=ROOT, capture_output=True, text=True, timeout=600,
-                         env={**__import__("os").environ, "NO_MKDOCS_2_WARNING": "1"})
+                         env={**os.environ, "NO_MKDOCS_2_WARNING": "1"})
     assert run.returncode == 0, run.stdout + run.stderr
     assert (tmp_path / "site" / "api" / "index.html").read_text().count("ControllerConfig") > 3
 
 
-def _run_page(page: str, which: str, capsys):
-    ns = _namespace()
+def _run_page(page: str, which: str, capsys, ns=None):
+    ns = {} if ns is None else ns
     for i, block in enumerate(_blocks(page)):
         if BLOCKS[(page, i)] == which:
             exec(compile(block, f"docs/{page} (block {i})", "exec"), ns)
@@ -91,7 +92,7 @@ def test_the_loop_page_example_runs(capsys):
 def test_the_real_time_page_example_runs(capsys, tmp_path, monkeypatch):
     """docs/realtime.md: the compiled step and the generated C step, three samples each."""
     monkeypatch.chdir(tmp_path)
-    ns, _ = _run_page("realtime.md", "extended", capsys)
+    ns, _ = _run_page("realtime.md", "extended", capsys, _namespace())
     assert np.all(np.isfinite(np.asarray(ns["out"])))
 
 
