@@ -204,32 +204,63 @@ def _directional_derivatives(loss, args, arg_k, rng, symmetric=()):
         np.testing.assert_allclose(np.sum(np.asarray(gi) * e), fd, rtol=1e-6, atol=1e-8)
 
 
-def test_the_filters_box_qp_as_generated_c(tmp_path):
-    """The search is a lax.while_loop: the C generator makes it a C loop, with XLA's answers."""
+def _kernel_against_xla_and_translation(f, shapes, names, inst, kernel, tmp_path, monkeypatch):
+    """``f`` (a QP's answer ``(N,)``, then its flags) as generated C
+    on ``inst``: its search is the hand-written ``kernel`` of fccbf_jax.deploy.kernels; float64 gives XLA's
+    answers to 1e-10 (and its flags but where rounding picks another path, in at most 1 %), float32 to 2e-3
+    in 95 % of the instances; and in float64 the kernel is the generator's own translation of the JAX search,
+    step for step (every flag equal, the answers to 1e-12)."""
     import shutil
 
     if shutil.which("cc") is None and shutil.which("gcc") is None:
         pytest.skip("no C compiler")
+    import fccbf_jax.deploy.codegen as codegen
     from fccbf_jax.deploy.codegen import CFunction, jaxpr_to_c
+
+    def build(dtype, src):
+        return CFunction(src, "qp", len(names), 1, dtype, build_dir=tmp_path)
+
+    def run(fn, dtype, out_like):
+        got = np.empty_like(out_like)
+        for i, x in enumerate(inst):
+            fn(*[np.ascontiguousarray(np.asarray(v, dtype).reshape(-1)) for v in x], got[i])
+        return got
+
+    for dtype, tol in ((np.float64, 1e-10), (np.float32, 2e-3)):
+        spec = [jax.ShapeDtypeStruct(s, dtype) for s in shapes]
+        src = jaxpr_to_c(jax.make_jaxpr(f)(*spec), "qp", names, ("out",))
+        assert f"{kernel}_{'f64' if dtype == np.float64 else 'f32'}({N}," in src and "for (;;)" not in src
+        want = np.asarray(jax.jit(jax.vmap(f))(*(jnp.asarray(np.stack(v), dtype) for v in zip(*inst))))
+        got = run(build(dtype, src), dtype, want)
+        scale = 1.0 + np.max(np.abs(want[:, :N]), axis=1, keepdims=True)
+        close = np.max(np.abs(got[:, :N] - want[:, :N]) / scale, axis=1) <= tol
+        assert np.all(close) if dtype == np.float64 else np.mean(close) >= 0.95
+        # the flags and the step count: equal but where rounding picks another path (an instance whose
+        # rows cannot all hold can drive the multipliers to 1e22 before the certificate shows)
+        assert np.mean(np.all(got[:, N:] == want[:, N:], axis=1)) >= (0.99 if dtype == np.float64 else 0.9)
+        if dtype == np.float64:
+            monkeypatch.setattr(codegen, "KERNELS", {})
+            loop_src = jaxpr_to_c(jax.make_jaxpr(f)(*spec), "qp", names, ("out",))
+            monkeypatch.undo()
+            assert "for (;;)" in loop_src
+            translated = run(build(dtype, loop_src), dtype, want)
+            np.testing.assert_array_equal(got[:, N:], translated[:, N:])
+            np.testing.assert_allclose(got[:, :N], translated[:, :N], rtol=1e-12, atol=1e-12)
+
+
+def test_the_filters_box_qp_as_generated_c(tmp_path, monkeypatch):
+    """project_box_halfspace as C (its search the kernel fccbf_box_search), 300 instances, 1 in 5 where the
+    half-space cannot hold inside the box."""
 
     def f(u_d, w, g, c, lo, hi):
         s = project_box_halfspace(u_d, w, g, c, lo, hi)
         flags = jnp.stack([s.held, s.converged, s.half_active]).astype(u_d.dtype)
         return jnp.concatenate([s.u, flags, s.at_lower.astype(u_d.dtype), s.at_upper.astype(u_d.dtype)])
 
-    spec = [jax.ShapeDtypeStruct(s, jnp.float64) for s in ((N,), (N, N), (N,), (), (N,), (N,))]
-    src = jaxpr_to_c(jax.make_jaxpr(f)(*spec), "boxqp", ("u_d", "w", "g", "c", "lo", "hi"), ("out",))
-    assert "for (;;)" in src
-    fn = CFunction(src, "boxqp", 6, 1, build_dir=tmp_path)
-    ref = jax.jit(f)
     rng = np.random.default_rng(9)
-    for trial in range(40):
-        x = [np.ascontiguousarray(np.asarray(v, float)).reshape(np.shape(v)) for v in _box_instance(rng, trial % 5 == 4)]
-        x[3] = np.asarray([x[3]])
-        out = np.empty(3 * N + 3)
-        fn(*x, out)
-        want = np.asarray(ref(*(jnp.asarray(v if k != 3 else v[0]) for k, v in enumerate(x))))
-        np.testing.assert_allclose(out, want, rtol=1e-10, atol=1e-10)
+    inst = [_box_instance(rng, trial % 5 == 4) for trial in range(300)]
+    _kernel_against_xla_and_translation(f, ((N,), (N, N), (N,), (), (N,), (N,)), ("u_d", "w", "g", "c", "lo", "hi"),
+                                        inst, "fccbf_box_search", tmp_path, monkeypatch)
 
 
 # -- the filter's QP with joint rows (project_limits) ---------------------------------------------------------
@@ -335,32 +366,18 @@ def test_the_filters_qp_with_joint_rows_derivative_against_finite_differences():
     _directional_derivatives(loss, args, tuple(range(9)), rng, symmetric=(1,))    # the metric stays symmetric
 
 
-def test_the_filters_qp_with_joint_rows_as_generated_c(tmp_path):
-    """project_limits as C: the dual active-set search a C loop, XLA's answers on instances of every kind."""
-    import shutil
-
-    if shutil.which("cc") is None and shutil.which("gcc") is None:
-        pytest.skip("no C compiler")
-    from fccbf_jax.deploy.codegen import CFunction, jaxpr_to_c
+def test_the_filters_qp_with_joint_rows_as_generated_c(tmp_path, monkeypatch):
+    """project_limits as C (its search the kernel fccbf_limits_search, the step count compared too), 300
+    instances of every kind."""
 
     def f(u_d, w, g, c, lo, hi, a, a_lo, a_hi):
         s = project_limits(u_d, w, g, c, lo, hi, a, a_lo, a_hi)
-        flags = jnp.stack([s.held, s.converged, s.half_active]).astype(u_d.dtype)
+        flags = jnp.stack([s.steps, s.held, s.converged, s.half_active]).astype(u_d.dtype)
         return jnp.concatenate([s.u, flags, s.rows_held.astype(u_d.dtype), s.at_lower.astype(u_d.dtype),
                                 s.rows_upper.astype(u_d.dtype)])
 
-    shapes = ((N,), (N, N), (N,), (), (N,), (N,), (N, N), (N,), (N,))
-    spec = [jax.ShapeDtypeStruct(s, jnp.float64) for s in shapes]
-    names = ("u_d", "w", "g", "c", "lo", "hi", "a", "a_lo", "a_hi")
-    src = jaxpr_to_c(jax.make_jaxpr(f)(*spec), "limqp", names, ("out",))
-    assert "for (;;)" in src
-    fn = CFunction(src, "limqp", len(names), 1, build_dir=tmp_path)
-    ref = jax.jit(f)
     rng = np.random.default_rng(33)
-    for trial in range(45):
-        x = [np.ascontiguousarray(np.asarray(v, float)) for v in _limits_instance(rng, trial % 3)]
-        x[3] = np.asarray([x[3]])
-        out = np.empty(4 * N + 3)
-        fn(*x, out)
-        want = np.asarray(ref(*(jnp.asarray(v if k != 3 else v[0]) for k, v in enumerate(x))))
-        np.testing.assert_allclose(out, want, rtol=1e-10, atol=1e-10)
+    inst = [_limits_instance(rng, trial % 3) for trial in range(300)]
+    _kernel_against_xla_and_translation(f, ((N,), (N, N), (N,), (), (N,), (N,), (N, N), (N,), (N,)),
+                                        ("u_d", "w", "g", "c", "lo", "hi", "a", "a_lo", "a_hi"), inst,
+                                        "fccbf_limits_search", tmp_path, monkeypatch)

@@ -23,7 +23,8 @@ order of their priority, ``priority`` ascending (0 first): the longest prefix of
 hold together is kept, and the rest are dropped (their rows reported in ``QPSolution.dropped``).
 
 The controller's filter uses two solvers whose steps are ``n x n`` (not ``m x m``) systems on
-:mod:`fccbf_jax.linalg`'s unrolled code, so they compile in seconds and the C generator translates them:
+:mod:`fccbf_jax.linalg`'s unrolled code, so they compile in seconds, and whose searches the C generator
+writes as hand-written C (:mod:`fccbf_jax.deploy.kernels`; the rest of each it translates):
 :func:`project_box_halfspace` (the barrier's half-space and the torque box: the torque and rate limits;
 ``docs/real_loop.md``, "The torque and rate limits inside the filter") and :func:`project_limits` (the
 same with two-sided rows: the joint position and velocity barriers; "Joint limits inside the filter").
@@ -41,7 +42,7 @@ import numpy as np
 from ..linalg import back_substitution_t, cholesky_factor, cholesky_solve_factored, forward_substitution, mm, mtv, mv
 
 __all__ = ["QPSolution", "least_distance", "solve_qp", "BoxProjection", "project_box_halfspace", "LimitProjection",
-           "project_limits"]
+           "project_limits", "BOX_SEARCH", "LIMITS_SEARCH"]
 
 
 class QPSolution(NamedTuple):
@@ -213,50 +214,16 @@ def _eqp_step(w, q, g, free, with_half):
     return p0 - nu * wg, nu
 
 
-def project_box_halfspace(u_d, w, g, c, lo, hi, iters=None) -> BoxProjection:
-    """``min 1/2 ||u - u_d||_W^2  s.t.  g^T u <= c,  lo <= u <= hi``, exactly: the safety filter's
-    half-space with the arm's torque box (its torque limits and its rate limit around the last command).
+#: The name of :func:`project_box_halfspace`'s search in a jaxpr (as :data:`LIMITS_SEARCH`): the C generator
+#: writes it as the hand-written ``fccbf_box_search_f64`` / ``_f32`` of :mod:`fccbf_jax.deploy.kernels`.
+BOX_SEARCH = "fccbf_box_search"
 
-    The box is what the robot can do, so it always holds; where the half-space cannot hold inside it
-    (``c < min over the box of g^T u``; ``held`` false) the answer is the box's point nearest (in ``W``)
-    to the half-space's projection of ``u_d``: the torque the half-space asked for, as nearly as the box
-    lets it come (not the box's vertex of least ``g^T u``, a bang-bang torque that a rate-limited loop
-    rings with). ``lo <= hi`` is the caller's (an empty box is
-    read as ``hi``). Solved by the primal active-set method (Nocedal and Wright, *Numerical
-    Optimization*, 2nd ed., algorithm 16.3) over the ``2 n + 1`` rows, from a feasible point (the box's
-    projection of ``u_d``, moved toward the box's vertex of least ``g^T u`` until the half-space holds);
-    each step solves one masked ``n x n`` system, so the search is a ``lax.while_loop`` of ``iters``
-    steps at most (default ``4 (n + 1)``) that the C generator translates. The answer is then recomputed
-    from the final active set by one equality-constrained solve, so that its derivative is exact wherever
-    the active set is locally constant (the search is not differentiated). ``w`` symmetric positive
-    definite."""
-    n = u_d.shape[0]
-    dtype = u_d.dtype
-    iters = 4 * (n + 1) if iters is None else int(iters)
-    lo = jnp.minimum(lo, hi)
-    sg = jax.lax.stop_gradient
-    gmin = jnp.sum(jnp.where(g > 0, g * lo, g * hi))
-    held = sg(c) >= sg(gmin)
-    # the half-space cannot hold inside the box: the box point nearest (in W) to the half-space's own
-    # projection of u_d, with the row left out (it cannot be met, and the box's vertex of least g^T u, the
-    # point that comes closest to it, is a bang-bang torque that a rate-limited loop rings with)
-    u_half = _halfspace_projection(u_d, cholesky_factor(w), g, c)
-    u_d = jnp.where(held, u_d, u_half)
-    g = jnp.where(held, g, 0.0)
-    c_eff = jnp.where(held, c, 1.0)
-    ws, gs, lo_s, hi_s, ud_s, cs = sg((w, g, lo, hi, u_d, c_eff))
-    eps = 1e3 * jnp.finfo(dtype).eps
-    scale_u = 1.0 + jnp.max(jnp.abs(hi_s - lo_s))
 
-    # a feasible start: the box's projection, moved toward the vertex of least g^T u if the half-space cuts
-    u_box = jnp.clip(ud_s, lo_s, hi_s)
-    vertex = jnp.where(gs > 0, lo_s, jnp.where(gs < 0, hi_s, u_box))
-    over = jnp.sum(gs * u_box) - cs
-    t = jnp.where(over > 0, jnp.clip(over / jnp.maximum(jnp.sum(gs * (u_box - vertex)), jnp.finfo(dtype).tiny),
-                                      0.0, 1.0), 0.0)
-    u0 = u_box + t * (vertex - u_box)
-    at_lo0 = (u0 <= lo_s) & (ud_s < lo_s)
-    at_hi0 = (u0 >= hi_s) & (ud_s > hi_s) & ~at_lo0
+def _box_search_impl(ws, gs, lo_s, hi_s, ud_s, cs, u0, at_lo0, at_hi0, iters, eps, scale_u):
+    """The primal active-set search of :func:`project_box_halfspace` (its arguments the caller's
+    ``stop_gradient``): from the feasible ``u0`` with the bounds ``at_lo0`` / ``at_hi0`` held, ``iters``
+    steps at most; ``(u, at_lo, at_hi, half, optimal)``."""
+    n = ud_s.shape[0]
 
     def body(carry):
         u, at_lo, at_hi, half, _, it = carry
@@ -297,6 +264,62 @@ def project_box_halfspace(u_d, w, g, c, lo, hi, iters=None) -> BoxProjection:
 
     carry0 = (u0, at_lo0, at_hi0, jnp.asarray(False), jnp.asarray(False), jnp.asarray(0, jnp.int32))
     u_search, at_lo, at_hi, half, optimal, _ = jax.lax.while_loop(lambda c_: ~c_[4] & (c_[5] < iters), body, carry0)
+    return u_search, at_lo, at_hi, half, optimal
+
+
+_box_search_impl.__name__ = BOX_SEARCH
+_box_search = jax.jit(_box_search_impl)
+
+
+def project_box_halfspace(u_d, w, g, c, lo, hi, iters=None) -> BoxProjection:
+    """``min 1/2 ||u - u_d||_W^2  s.t.  g^T u <= c,  lo <= u <= hi``, exactly: the safety filter's
+    half-space with the arm's torque box (its torque limits and its rate limit around the last command).
+
+    The box is what the robot can do, so it always holds; where the half-space cannot hold inside it
+    (``c < min over the box of g^T u``; ``held`` false) the answer is the box's point nearest (in ``W``)
+    to the half-space's projection of ``u_d``: the torque the half-space asked for, as nearly as the box
+    lets it come (not the box's vertex of least ``g^T u``, a bang-bang torque that a rate-limited loop
+    rings with). ``lo <= hi`` is the caller's (an empty box is
+    read as ``hi``). Solved by the primal active-set method (Nocedal and Wright, *Numerical
+    Optimization*, 2nd ed., algorithm 16.3) over the ``2 n + 1`` rows, from a feasible point (the box's
+    projection of ``u_d``, moved toward the box's vertex of least ``g^T u`` until the half-space holds);
+    each step solves one masked ``n x n`` system, so the search is a ``lax.while_loop`` of ``iters``
+    steps at most (default ``4 (n + 1)``), in a ``jax.jit`` named :data:`BOX_SEARCH` that the C generator
+    writes as the hand-written C of :mod:`fccbf_jax.deploy.kernels`. The answer is then recomputed
+    from the final active set by one equality-constrained solve, so that its derivative is exact wherever
+    the active set is locally constant (the search is not differentiated). ``w`` symmetric positive
+    definite."""
+    n = u_d.shape[0]
+    dtype = u_d.dtype
+    iters = 4 * (n + 1) if iters is None else int(iters)
+    lo = jnp.minimum(lo, hi)
+    sg = jax.lax.stop_gradient
+    gmin = jnp.sum(jnp.where(g > 0, g * lo, g * hi))
+    held = sg(c) >= sg(gmin)
+    # the half-space cannot hold inside the box: the box point nearest (in W) to the half-space's own
+    # projection of u_d, with the row left out (it cannot be met, and the box's vertex of least g^T u, the
+    # point that comes closest to it, is a bang-bang torque that a rate-limited loop rings with)
+    u_half = _halfspace_projection(u_d, cholesky_factor(w), g, c)
+    u_d = jnp.where(held, u_d, u_half)
+    g = jnp.where(held, g, 0.0)
+    c_eff = jnp.where(held, c, 1.0)
+    ws, gs, lo_s, hi_s, ud_s, cs = sg((w, g, lo, hi, u_d, c_eff))
+    eps = 1e3 * jnp.finfo(dtype).eps
+    scale_u = 1.0 + jnp.max(jnp.abs(hi_s - lo_s))
+
+    # a feasible start: the box's projection, moved toward the vertex of least g^T u if the half-space cuts
+    u_box = jnp.clip(ud_s, lo_s, hi_s)
+    vertex = jnp.where(gs > 0, lo_s, jnp.where(gs < 0, hi_s, u_box))
+    over = jnp.sum(gs * u_box) - cs
+    t = jnp.where(over > 0, jnp.clip(over / jnp.maximum(jnp.sum(gs * (u_box - vertex)), jnp.finfo(dtype).tiny),
+                                      0.0, 1.0), 0.0)
+    u0 = u_box + t * (vertex - u_box)
+    at_lo0 = (u0 <= lo_s) & (ud_s < lo_s)
+    at_hi0 = (u0 >= hi_s) & (ud_s > hi_s) & ~at_lo0
+
+    u_search, at_lo, at_hi, half, optimal = _box_search(ws, gs, lo_s, hi_s, ud_s, cs, u0, at_lo0, at_hi0,
+                                                        jnp.asarray(iters, jnp.int32), jnp.asarray(eps, dtype),
+                                                        scale_u)
 
     # the answer from the final active set, differentiably
     fixed = at_lo | at_hi
@@ -345,59 +368,24 @@ def _pick(onehot, values):
     return jnp.sum(jnp.where(onehot[:, None], values, jnp.zeros_like(values)), axis=0)
 
 
-def project_limits(u_d, w, g, c, lo, hi, a, a_lo, a_hi, iters=None) -> LimitProjection:
-    """``min 1/2 ||u - u_d||_W^2`` under three kinds of rows, in the order in which they give way:
+#: The name under which :func:`project_limits`'s search appears in a jaxpr (a ``jit`` of that name): the C
+#: generator (:mod:`fccbf_jax.deploy.codegen`) writes it as one hand-written C function of the same steps
+#: (``fccbf_limits_search_f64`` / ``_f32``) instead of translating its ``while_loop`` equation by equation.
+LIMITS_SEARCH = "fccbf_limits_search"
 
-    1. the box ``lo <= u <= hi`` (what the robot can do: the torque and rate limits), which always holds;
-    2. ``k`` two-sided rows ``a_lo <= a u <= a_hi`` (the joint position and velocity barriers);
-    3. the half-space ``g^T u <= c`` (the force barrier).
 
-    Where they cannot all hold, a row gives way only as the least important member of a set of rows that
-    cannot hold together (kind 3 before kind 2; a row of kind 2 before the box), and the ones that gave way
-    are said (``rows_held``, ``held``). Where the half-space gives way, the answer is the point nearest to
-    the half-space's projection of ``u_d`` that the box and the rows allow (as in
-    :func:`project_box_halfspace`), not the bare ``u_d``. Infinite bounds (an unlimited joint) are allowed;
-    ``lo <= hi`` and ``a_lo <= a_hi`` are the caller's (an empty interval is read as its upper end).
-
-    Solved by the dual active-set method of Goldfarb and Idnani (*Math. Programming* 27, 1983, the method
-    of quadprog), in the coordinates ``x = L^T (u - u_d)`` (``W = L L^T``) in which the metric is the
-    identity: from the unconstrained minimum, the most violated row of the most important kind is added
-    at each step, the rows whose multipliers reach zero leave; the working set stays linearly independent,
-    so it has ``n`` rows at most, and each step is one ``n x n`` Cholesky factorisation of the working
-    rows' Gram matrix (unrolled: the C generator translates it; the search is a ``lax.while_loop`` of
-    ``iters`` steps at most, default ``4 (2 n + 2 k + 1)``). Where a row cannot be added (its normal is a
-    non-positive combination of the working rows', the certificate that this set of rows has no common
-    point), the least important row of that set gives way and the search restarts without it. The search
-    starts with the box bounds ``u_d`` breaks already in its working set where that point is dual feasible
-    (a crash start: the steps that would add them one by one are skipped). The answer
-    is then recomputed from the final working set by one equality-constrained solve, so that its derivative
-    is exact wherever the working set is locally constant. ``w`` symmetric positive definite."""
-    n, k = u_d.shape[0], a.shape[0]
-    m = 2 * n + 2 * k + 1
-    dtype = u_d.dtype
-    iters = 4 * m if iters is None else int(iters)
-    sg = jax.lax.stop_gradient
-    big = jnp.sqrt(jnp.finfo(dtype).max)
-    fin = lambda v: jnp.clip(v, -big, big)  # noqa: E731   an infinite bound: a row that never binds
-    lo, a_lo = jnp.minimum(lo, hi), jnp.minimum(a_lo, a_hi)
-    eye = jnp.eye(n, dtype=dtype)
-    normals = jnp.concatenate([eye, -eye, a, -a, g[None, :]], axis=0)                       # (m, n)
-    bounds = jnp.concatenate([fin(hi), -fin(lo), fin(a_hi), -fin(a_lo), jnp.reshape(c, (1,))])
-    kind = jnp.asarray(np.concatenate([np.zeros(2 * n), np.ones(2 * k), [2]]).astype(np.int32))
+def _limits_search_impl(gx, hx, gnorm, kind, x_half, x0, cm0, slot0, lam0, iters, eps):
+    """The dual active-set search of :func:`project_limits` in ``x = L^T (u - u_d)``: rows ``gx x <= hx``
+    (``(m, n)``; ``gnorm`` their norms, ``kind`` their priority class, 0 the box, 2 the half-space, which is
+    row ``m - 1``; ``x_half`` the point the search restarts from once the half-space gave way), from the
+    working set ``slot0`` (``(n,)``, row indices, -1 an empty slot; ``cm0`` their normals, ``lam0`` their
+    multipliers) at ``x0``; ``iters`` steps at most, ``eps`` the relative tolerance. Returns ``(x, slot,
+    relaxed, optimal, steps)``: the last point, the final working set, the rows that gave way, whether the
+    search ended on the optimum, its steps. No derivative (its inputs are the caller's ``stop_gradient``)."""
+    m, n = gx.shape
+    dtype = gx.dtype
     rows = jnp.arange(m)
     slots = jnp.arange(n)
-
-    # the search, without a derivative, in x = L^T (u - u_d): rows G x <= h
-    fw = cholesky_factor(w)           # one factorisation: the search reads its factor, the answer its solves
-    ud_s, n_s, b_s = sg((u_d, normals, bounds))
-    ls = sg(fw.l)
-    half = forward_substitution(ls, jnp.concatenate([eye, sg(a), sg(g)[None, :]], axis=0).T).T       # L^-1 of each
-    gx = jnp.concatenate([half[:n], -half[:n], half[n:n + k], -half[n:n + k], half[n + k:]], axis=0)  # (m, n)
-    hx = b_s - mv(n_s, ud_s)
-    gnorm = jnp.maximum(jnp.sqrt(jnp.sum(gx * gx, axis=1)), jnp.finfo(dtype).tiny)
-    g_h, h_h = gx[m - 1], hx[m - 1]
-    x_half = g_h * jnp.minimum(h_h, 0.0) / (gnorm[m - 1] ** 2)   # the half-space's projection of x = 0
-    eps = 1e3 * jnp.finfo(dtype).eps
 
     def restart(xt, relaxed, it):
         return (xt, jnp.zeros((n, n), dtype), jnp.full((n,), -1, jnp.int32), jnp.zeros(n, dtype),
@@ -458,6 +446,72 @@ def project_limits(u_d, w, g, c, lo, hi, a, a_lo, a_hi, iters=None) -> LimitProj
         again = restart(xt_n, relaxed_n, it + 1)
         return jax.tree_util.tree_map(lambda s_, r_: jnp.where(infeasible, r_, s_), stepped, again)
 
+    carry0 = (x0, cm0, slot0, lam0, jnp.asarray(-1, jnp.int32), jnp.zeros((), dtype), jnp.zeros(m, bool),
+              jnp.zeros(n, dtype), jnp.asarray(False), jnp.asarray(0, jnp.int32))
+    x, _, slot, _, _, _, relaxed, _, optimal, steps = jax.lax.while_loop(
+        lambda c_: ~c_[8] & (c_[9] < iters), body, carry0)
+    return x, slot, relaxed, optimal, steps
+
+
+_limits_search_impl.__name__ = LIMITS_SEARCH
+_limits_search = jax.jit(_limits_search_impl)
+
+
+def project_limits(u_d, w, g, c, lo, hi, a, a_lo, a_hi, iters=None) -> LimitProjection:
+    """``min 1/2 ||u - u_d||_W^2`` under three kinds of rows, in the order in which they give way:
+
+    1. the box ``lo <= u <= hi`` (what the robot can do: the torque and rate limits), which always holds;
+    2. ``k`` two-sided rows ``a_lo <= a u <= a_hi`` (the joint position and velocity barriers);
+    3. the half-space ``g^T u <= c`` (the force barrier).
+
+    Where they cannot all hold, a row gives way only as the least important member of a set of rows that
+    cannot hold together (kind 3 before kind 2; a row of kind 2 before the box), and the ones that gave way
+    are said (``rows_held``, ``held``). Where the half-space gives way, the answer is the point nearest to
+    the half-space's projection of ``u_d`` that the box and the rows allow (as in
+    :func:`project_box_halfspace`), not the bare ``u_d``. Infinite bounds (an unlimited joint) are allowed;
+    ``lo <= hi`` and ``a_lo <= a_hi`` are the caller's (an empty interval is read as its upper end).
+
+    Solved by the dual active-set method of Goldfarb and Idnani (*Math. Programming* 27, 1983, the method
+    of quadprog), in the coordinates ``x = L^T (u - u_d)`` (``W = L L^T``) in which the metric is the
+    identity: from the unconstrained minimum, the most violated row of the most important kind is added
+    at each step, the rows whose multipliers reach zero leave; the working set stays linearly independent,
+    so it has ``n`` rows at most, and each step is one ``n x n`` Cholesky factorisation of the working
+    rows' Gram matrix (the search is a ``lax.while_loop`` of ``iters`` steps at most, default
+    ``4 (2 n + 2 k + 1)``, in a ``jax.jit`` named :data:`LIMITS_SEARCH`, which the C generator writes as the
+    hand-written C of :mod:`fccbf_jax.deploy.kernels`: the same steps, tested equal). Where a row cannot be added (its normal is a
+    non-positive combination of the working rows', the certificate that this set of rows has no common
+    point), the least important row of that set gives way and the search restarts without it. The search
+    starts with the box bounds ``u_d`` breaks already in its working set where that point is dual feasible
+    (a crash start: the steps that would add them one by one are skipped). The answer
+    is then recomputed from the final working set by one equality-constrained solve, so that its derivative
+    is exact wherever the working set is locally constant. ``w`` symmetric positive definite."""
+    n, k = u_d.shape[0], a.shape[0]
+    m = 2 * n + 2 * k + 1
+    dtype = u_d.dtype
+    iters = 4 * m if iters is None else int(iters)
+    sg = jax.lax.stop_gradient
+    big = jnp.sqrt(jnp.finfo(dtype).max)
+    fin = lambda v: jnp.clip(v, -big, big)  # noqa: E731   an infinite bound: a row that never binds
+    lo, a_lo = jnp.minimum(lo, hi), jnp.minimum(a_lo, a_hi)
+    eye = jnp.eye(n, dtype=dtype)
+    normals = jnp.concatenate([eye, -eye, a, -a, g[None, :]], axis=0)                       # (m, n)
+    bounds = jnp.concatenate([fin(hi), -fin(lo), fin(a_hi), -fin(a_lo), jnp.reshape(c, (1,))])
+    kind = jnp.asarray(np.concatenate([np.zeros(2 * n), np.ones(2 * k), [2]]).astype(np.int32))
+    rows = jnp.arange(m)
+    slots = jnp.arange(n)
+
+    # the search, without a derivative, in x = L^T (u - u_d): rows G x <= h
+    fw = cholesky_factor(w)           # one factorisation: the search reads its factor, the answer its solves
+    ud_s, n_s, b_s = sg((u_d, normals, bounds))
+    ls = sg(fw.l)
+    half = forward_substitution(ls, jnp.concatenate([eye, sg(a), sg(g)[None, :]], axis=0).T).T       # L^-1 of each
+    gx = jnp.concatenate([half[:n], -half[:n], half[n:n + k], -half[n:n + k], half[n + k:]], axis=0)  # (m, n)
+    hx = b_s - mv(n_s, ud_s)
+    gnorm = jnp.maximum(jnp.sqrt(jnp.sum(gx * gx, axis=1)), jnp.finfo(dtype).tiny)
+    g_h, h_h = gx[m - 1], hx[m - 1]
+    x_half = g_h * jnp.minimum(h_h, 0.0) / (gnorm[m - 1] ** 2)   # the half-space's projection of x = 0
+    eps = 1e3 * jnp.finfo(dtype).eps
+
     # a crash start: the box bounds u_d breaks, held as equalities, where that point is dual feasible (every
     # multiplier >= 0: then it is the search's state after adding them, without the steps); else empty
     x0 = jnp.zeros(n, dtype)
@@ -468,20 +522,19 @@ def project_limits(u_d, w, g, c, lo, hi, a, a_lo, a_hi, iters=None) -> LimitProj
     h0 = jnp.where(up, hx[:n], jnp.where(dn, hx[n:2 * n], 0.0))
     mu0 = cholesky_solve_factored(cholesky_factor(mm(cm0, cm0.T) + jnp.diag((~on0).astype(dtype))), -h0)
     crash = jnp.any(on0) & jnp.all(jnp.where(on0, mu0, 0.0) >= 0.0)
-    carry0 = restart(x0, jnp.zeros(m, bool), jnp.asarray(0, jnp.int32))
     slot0 = jnp.where(up, slots, jnp.where(dn, slots + n, -1)).astype(jnp.int32)
-    carry0 = (jnp.where(crash, -mtv(cm0, mu0), x0), jnp.where(crash, cm0, carry0[1]),
-              jnp.where(crash, slot0, carry0[2]), jnp.where(crash, jnp.where(on0, mu0, 0.0), carry0[3]),
-              *carry0[4:])
-    x, _, slot, _, _, _, relaxed, _, optimal, steps = jax.lax.while_loop(
-        lambda c_: ~c_[8] & (c_[9] < iters), body, carry0)
+    x, slot, relaxed, optimal, steps = _limits_search(
+        gx, hx, gnorm, kind, x_half, jnp.where(crash, -mtv(cm0, mu0), x0), jnp.where(crash, cm0, 0.0),
+        jnp.where(crash, slot0, -1).astype(jnp.int32), jnp.where(crash & on0, mu0, 0.0),
+        jnp.asarray(iters, jnp.int32), jnp.asarray(eps, dtype))
 
     # the answer from the final working set, differentiably: u = u_t - W^-1 A^T lam, (A W^-1 A^T) lam = A u_t - b
     u_t = jnp.where(relaxed[m - 1], _halfspace_projection(u_d, fw, g, c), u_d)
     on = slot[:, None] == rows[None, :]                                                    # (n, m)
     empty = slot < 0
-    a_w = jnp.sum(jnp.where(on[:, :, None], normals[None, :, :], 0.0), axis=1)            # (n, n)
-    b_w = jnp.sum(jnp.where(on, bounds[None, :], 0.0), axis=1)
+    at = jnp.maximum(slot, 0)          # point gathers (the C generator's subset): the working rows' normals
+    a_w = jnp.where(empty[:, None], 0.0, normals[at[:, None], slots[None, :]])            # (n, n)
+    b_w = jnp.where(empty, 0.0, bounds[at])
     wia = jax.vmap(lambda v: cholesky_solve_factored(fw, v))(a_w)                          # rows W^-1 a_i
     gram = mm(a_w, wia.T) + jnp.diag(empty.astype(dtype))
     lam = cholesky_solve_factored(cholesky_factor(gram), jnp.where(empty, 0.0, mv(a_w, u_t) - b_w))

@@ -33,6 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .kernels import KERNELS
+
 __all__ = ["CodegenError", "jaxpr_to_c", "c_module", "c_header", "CFunction", "build_library", "C_PRIMITIVES"]
 
 
@@ -268,6 +270,10 @@ class _Emitter:
         name = eqn.primitive.name
         p = eqn.params
         avals = [v.aval for v in eqn.outvars]
+        if name in ("pjit", "jit") and p.get("name") in KERNELS:   # hand-written C for this function
+            out = KERNELS[p["name"]](self, ins, avals, _ctype, CodegenError)
+            if out is not None:
+                return out
         if name in _INLINE:
             key = _INLINE[name]
             sub = p.get(key) if key else None
