@@ -498,14 +498,17 @@ def test_the_panda_behind_the_franka_loop_with_its_joint_limits_in_the_filter(jo
     joint rows (the extended run) the same run diverges (``LIMIT_UNHELD``, then ``NONFINITE``): the joint
     barriers also bound the joint acceleration the QP may ask for, and that is what holds this run
     (docs/real_loop.md)."""
-    from fccbf_jax.apps.loop_options import told_config
+    from fccbf_jax.apps.loop_options import JOINT_VELOCITY_MARGIN, told_config
     from fccbf_jax.apps.scenarios import downward_reference
-    from fccbf_jax.status import JOINT_LIMIT, JOINT_LIMIT_UNHELD, LIMIT_UNHELD
+    from fccbf_jax.status import JOINT_LIMIT, JOINT_LIMIT_UNHELD, JOINT_REFLEX, LIMIT_UNHELD
 
     sc = fj.paper_scenario("experiment", robot="panda")
     loop = loop_preset("franka", 7)
     cfg = told_config(fj.CONTROLLERS["fcscc"].replace(barrier="robust"), loop, robot=sc.robot)
     assert cfg.joint_position_limits is not None and cfg.joint_velocity_limit is not None
+    # the filter is told the robot's velocity limits less a margin (the reflex acts at the limits themselves)
+    np.testing.assert_allclose(cfg.joint_velocity_limit,
+                               np.asarray(loop.joint_velocity_limit) * (1 - JOINT_VELOCITY_MARGIN))
     if not joint_rows:
         cfg = cfg.replace(joint_position_limits=None, joint_velocity_limit=None)
     k = 300.0
@@ -518,10 +521,10 @@ def test_the_panda_behind_the_franka_loop_with_its_joint_limits_in_the_filter(jo
     bits = int(np.bitwise_or.reduce(np.asarray(tr.status)))
     f = np.asarray(tr.force_normal)
     if joint_rows:
-        bad = NONFINITE | TORQUE_CLIPPED | LIMIT_UNHELD | JOINT_LIMIT | JOINT_LIMIT_UNHELD
+        bad = NONFINITE | TORQUE_CLIPPED | LIMIT_UNHELD | JOINT_LIMIT | JOINT_LIMIT_UNHELD | JOINT_REFLEX
         assert not bits & bad, fj.describe_status(bits)
         assert f.max() <= 10.0 * (1 + 1e-5) and f[-1] > 9.0
-        assert np.max(np.abs(np.asarray(tr.qd)) / np.asarray(cfg.joint_velocity_limit)) < 1.0
+        assert np.max(np.abs(np.asarray(tr.qd)) / np.asarray(loop.joint_velocity_limit)) < 1.0   # the reflex's
     else:
         assert bits & NONFINITE and bits & LIMIT_UNHELD
 

@@ -128,9 +128,17 @@ def loop_from_args(args, robot=None):
     return None if spec.is_ideal else spec
 
 
+#: The filter is told the loop's joint velocity limits less this fraction. The robot's reflex acts at the
+#: limit itself; a barrier told exactly that value rides it, and the state it sees is late and predicted:
+#: the Panda's sec.-V-like task with the NDOB behind the franka loop and the joint state 2 samples old
+#: passed 2.61 rad/s on joint 6 by 1e-3 rad/s, and the reflex stopped 34 runs of 1000 (docs/real_loop.md).
+JOINT_VELOCITY_MARGIN = 0.02
+
+
 def joint_limit_fields(loop, robot) -> dict:
     """The :class:`~fccbf_jax.control.controller.ControllerConfig` fields of the joint limits ``loop``
-    names (``robot``: the arm, for its position range)."""
+    names (``robot``: the arm, for its position range; the velocity limits less
+    :data:`JOINT_VELOCITY_MARGIN`)."""
     fields = {}
     if loop.joint_limits:
         if robot is None or isinstance(robot, str):
@@ -142,7 +150,8 @@ def joint_limit_fields(loop, robot) -> dict:
         else:
             fields["joint_position_limits"] = (tuple(q_min), tuple(q_max))
     if loop.joint_velocity_limit is not None:
-        fields["joint_velocity_limit"] = loop.joint_velocity_limit
+        v = np.asarray(loop.joint_velocity_limit, float) * (1.0 - JOINT_VELOCITY_MARGIN)
+        fields["joint_velocity_limit"] = float(v) if v.ndim == 0 else tuple(float(x) for x in v)
     return fields
 
 
