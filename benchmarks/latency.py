@@ -12,7 +12,7 @@ Variants (each fed the same recorded states of the paper's simulation run):
   through ``fccbf_exported.py`` (jax only);
 * ``c_task``, ``c_joint``: the same steps generated as C from their jaxprs
   (:meth:`fccbf_jax.RealtimeController.compile_c`), compiled with the system's
-  ``cc -O2`` and called through ``ctypes`` (no XLA runtime);
+  ``cc -O3`` (``realtime.C_FLAGS``) and called through ``ctypes`` (no XLA runtime);
 * ``numpy``: :func:`fccbf_jax.deploy.numpy_step.numpy_controller_step` (task state in);
 * ``empty``: an AOT-compiled identity of the flat measurement, the floor of a
   compiled call from NumPy on this machine; ``c_empty``: that identity

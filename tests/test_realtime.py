@@ -199,7 +199,7 @@ def test_exported_c_runs_in_a_cpp_host(ndob_rt, ndob_replay, tmp_path):
     folder = ctrl.export(tmp_path / "export")
     host = pathlib.Path(__file__).parents[1] / "examples" / "cpp_host" / "main.cpp"
     obj, exe = tmp_path / "fccbf_controller.o", tmp_path / "replay"
-    subprocess.run(["cc", "-O2", "-std=c99", "-c", str(folder / "fccbf_controller.c"), "-o", str(obj)], check=True)
+    subprocess.run(["cc", "-O3", "-std=c99", "-c", str(folder / "fccbf_controller.c"), "-o", str(obj)], check=True)
     subprocess.run(["c++", "-O2", "-I", str(folder), str(host), str(obj), "-o", str(exe), "-lm"], check=True)
     meas = np.concatenate([np.asarray(x) for x in (tr.q, tr.qd, tr.force)], axis=1)
     meas.astype(np.float64).tofile(tmp_path / "meas.bin")
@@ -516,7 +516,7 @@ def test_the_franka_torque_callback_host(tmp_path):
     assert "fccbf_gravity(q, g)" in (folder / "controller.json").read_text()
     host = pathlib.Path(__file__).parents[1] / "examples" / "cpp_host" / "franka_callback.cpp"
     obj, exe = tmp_path / "fccbf_controller.o", tmp_path / "franka_replay"
-    subprocess.run(["cc", "-O2", "-std=c99", "-c", str(folder / "fccbf_controller.c"), "-o", str(obj)], check=True)
+    subprocess.run(["cc", "-O3", "-std=c99", "-c", str(folder / "fccbf_controller.c"), "-o", str(obj)], check=True)
     subprocess.run(["c++", "-O2", "-std=c++17", "-I", str(folder), str(host), str(obj), "-o", str(exe), "-lm"],
                    check=True)
     meas.astype(np.float64).tofile(tmp_path / "meas.bin")

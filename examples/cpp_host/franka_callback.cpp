@@ -6,7 +6,7 @@
 //   ctrl = RealtimeController(params, belief, told_config(config, loop_preset("franka", 7), robot=arm),
 //                             reference, robot=arm, dt=1e-3);  ctrl.export("my_export")
 // Build (my_export holds fccbf_controller.c and fccbf_controller.h):
-//   cc  -O2 -std=c99 -c my_export/fccbf_controller.c -o fccbf_controller.o
+//   cc  -O3 -std=c99 -c my_export/fccbf_controller.c -o fccbf_controller.o
 //   c++ -O2 -std=c++17 -I my_export examples/cpp_host/franka_callback.cpp fccbf_controller.o -o franka_replay -lm
 // Run the replay driver at the bottom (a recorded run instead of a robot):
 //   ./franka_replay meas.bin out.bin

@@ -1,7 +1,7 @@
 // A C++ host for the controller exported by `RealtimeController.export(folder)`: no Python, no JAX.
 //
 // Build (the export folder holds fccbf_controller.c and fccbf_controller.h):
-//   cc  -O2 -std=c99 -c my_export/fccbf_controller.c -o fccbf_controller.o
+//   cc  -O3 -std=c99 -c my_export/fccbf_controller.c -o fccbf_controller.o
 //   c++ -O2 -I my_export examples/cpp_host/main.cpp fccbf_controller.o -o replay -lm
 // Run:
 //   ./replay meas.bin out.bin [states.bin]

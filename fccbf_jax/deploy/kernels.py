@@ -5,8 +5,9 @@ straight-line arithmetic that is as fast as hand-written C; for a search loop it
 :func:`fccbf_jax.control.qp.project_limits`'s dual active-set search, translated that way, is about 6,000
 lines that touch every row and slot at every step (a one-hot select per index, a mask per working-set
 test): 2.7 us a step on this project's 2-core VM, 14 steps on a median sample of the Panda's franka loop.
-Here the same steps are written once in C, with indices instead of one-hot masks, loops over the working
-set only, and the Gram matrix of the working rows factored in place.
+Here the same steps are written once in C, with indices instead of one-hot masks, and the Gram matrix of
+the working rows kept up to date as rows come and go (the same sums in the same order as computing it
+afresh, so the steps are the translation's bit for bit) instead of recomputed at every step.
 
 A kernel is registered under the name of a ``jax.jit``-wrapped function (``jit`` equations carry their
 function's name); :meth:`codegen._Emitter.eqn` looks the name up before it inlines a ``jit``, so every
@@ -36,7 +37,8 @@ static void fccbf_limits_search_@S@(int n, int m, const @T@ *gx, const @T@ *hx, 
         const int32_t *kind, const @T@ *x_half, const @T@ *x0, const @T@ *cm0, const int32_t *slot0,
         const @T@ *lam0, int32_t iters, @T@ eps, @T@ *x, int32_t *slot, uint8_t *relaxed, uint8_t *optimal_out,
         int32_t *steps_out) {
-    @T@ cm[@MN@ * @MN@], lam[@MN@], xt[@MN@], z[@MN@], r[@MN@], rhs[@MN@], y[@MN@], l[@MN@ * @MN@], np_[@MN@];
+    @T@ cm[@MN@ * @MN@], gram[@MN@ * @MN@], lam[@MN@], xt[@MN@], z[@MN@], r[@MN@], rhs[@MN@], y[@MN@];
+    @T@ l[@MN@ * @MN@], np_[@MN@];
     uint8_t in_work[@MM@], elig[@MM@];
     @T@ viol[@MM@];
     @T@ lam_p = 0;
@@ -48,6 +50,14 @@ static void fccbf_limits_search_@S@(int n, int m, const @T@ *gx, const @T@ *hx, 
         for (int j = 0; j < n; j++) cm[i * n + j] = cm0[i * n + j];
     }
     for (int j = 0; j < m; j++) relaxed[j] = 0;
+    /* the working rows' Gram matrix, kept up to date as rows come and go (the same sums, in the same order,
+       as computing it afresh each step) */
+    for (int i = 0; i < n; i++)
+        for (int j = 0; j < n; j++) {
+            @T@ g = 0;
+            for (int k = 0; k < n; k++) g = g + cm[i * n + k] * cm[j * n + k];
+            gram[i * n + j] = g;
+        }
     while (!optimal && it < iters) {
         /* the rows in the working set; the most violated row of the most important class not in it */
         for (int j = 0; j < m; j++) in_work[j] = 0;
@@ -80,8 +90,7 @@ static void fccbf_limits_search_@S@(int n, int m, const @T@ *gx, const @T@ *hx, 
            identity's); z: the part off them */
         for (int i = 0; i < n; i++) {
             for (int j = 0; j <= i; j++) {
-                @T@ g = 0;
-                for (int k = 0; k < n; k++) g = g + cm[i * n + k] * cm[j * n + k];
+                @T@ g = gram[i * n + j];
                 if (i == j) g = g + (@T@)(slot[i] < 0);
                 l[i * n + j] = g;
             }
@@ -144,7 +153,7 @@ static void fccbf_limits_search_@S@(int n, int m, const @T@ *gx, const @T@ *hx, 
             if (gives == m - 1) for (int i = 0; i < n; i++) xt[i] = x_half[i];
             for (int i = 0; i < n; i++) {
                 x[i] = xt[i]; slot[i] = -1; lam[i] = 0;
-                for (int j = 0; j < n; j++) cm[i * n + j] = 0;
+                for (int j = 0; j < n; j++) { cm[i * n + j] = 0; gram[i * n + j] = 0; }
             }
             p = -1; lam_p = 0;
             it++;
@@ -158,12 +167,15 @@ static void fccbf_limits_search_@S@(int n, int m, const @T@ *gx, const @T@ *hx, 
             int e = 0;
             for (int s = 0; s < n; s++) if (slot[s] < 0) { e = s; break; }
             slot[e] = pp; lam[e] = lam_p_n;
-            for (int i = 0; i < n; i++) cm[e * n + i] = np_[i];
+            for (int i = 0; i < n; i++) {
+                cm[e * n + i] = np_[i];
+                gram[e * n + i] = gram[i * n + e] = i == e ? npn : rhs[i];   /* rhs: the old rows times np_ */
+            }
             p = -1; lam_p = 0;
         } else {
             if (partial) {
                 slot[k1] = -1; lam[k1] = 0;
-                for (int i = 0; i < n; i++) cm[k1 * n + i] = 0;
+                for (int i = 0; i < n; i++) { cm[k1 * n + i] = 0; gram[k1 * n + i] = gram[i * n + k1] = 0; }
             }
             p = pp; lam_p = lam_p_n;
         }

@@ -77,6 +77,12 @@ from .codegen import CodegenError
 
 __all__ = ["RealtimeController", "CStep", "check_flat", "flat_task_state", "load_exported", "paced_loop", "latency_stats", "EXPORT_FORMAT"]
 
+#: The flags :meth:`RealtimeController.compile_c` builds the step with (and ``docs/realtime.md`` builds an
+#: export with). ``-O3`` keeps IEEE arithmetic (no reassociation, no FMA contraction on x86-64's baseline):
+#: the torques are those of ``-O2`` bit for bit, and the Panda's franka-loop step, on the 349 recorded states
+#: where its QP runs, took a median of 13.0 us against 24.6 at ``-O2`` (2-core AMD EPYC VM, 2026-12-21).
+C_FLAGS = ("-O3",)
+
 EXPORT_FORMAT = "fccbf-jax-exported-controller/1"
 OUT_FIELDS = ("tau", "status", "h", "h_dot", "violation", "force")
 
@@ -352,8 +358,8 @@ class RealtimeController:
         from .codegen import CFunction
 
         src = self.c_source()
-        return CStep(self, CFunction(src, "fccbf_step", 4, 2, self.dtype, build_dir=build_dir),
-                     CFunction(src, "fccbf_init", 2, 1, self.dtype, build_dir=build_dir))
+        return CStep(self, CFunction(src, "fccbf_step", 4, 2, self.dtype, build_dir=build_dir, flags=C_FLAGS),
+                     CFunction(src, "fccbf_init", 2, 1, self.dtype, build_dir=build_dir, flags=C_FLAGS))
 
     # -- export -------------------------------------------------------------------------------------------------
     def export(self, out, force: bool = False) -> Path:
