@@ -81,7 +81,8 @@ _EXPORTS = {
     ),
     "sim.rollout": (
         "INTEGRATORS", "STATIC_ARGNAMES", "LOOP_STATIC_ARGNAMES", "JOINT_LIMIT", "NONFINITE",
-        "SINGULAR_JACOBIAN", "Trajectory", "closed_loop", "rollout", "LoopCarry", "loop_init", "loop_step",
+        "SINGULAR_JACOBIAN", "Trajectory", "closed_loop", "rollout", "rollout_jit", "LoopCarry", "loop_init",
+        "loop_step",
     ),
     "sim.fused": (
         "RolloutSummary", "fused_loop", "fused_scan", "monte_carlo_summary",
@@ -99,8 +100,8 @@ _EXPORTS = {
         "ContactBatch", "StiffnessDistribution", "batch_rollout", "contact_batch", "mismatched_stiffness",
         "BATCH_STATIC_ARGNAMES",
     ),
-    "apps.scenarios": (
-        "CONTROLLERS", "SCENARIOS", "Scenario", "downward_reference", "make_params", "paper_scenario",
+    "scenarios": (
+        "CONTROLLERS", "SCENARIOS", "Scenario", "downward_reference", "make_params", "paper_scenario", "simulate",
     ),
     "apps.params_io": (
         "load_params",
@@ -111,7 +112,7 @@ _EXPORTS = {
 }
 _WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
 _SUBMODULES = ("control", "robots", "sim", "apps", "deploy", "linalg", "environment", "status", "validation",
-               "struct", "files", "lanes")
+               "struct", "files", "lanes", "scenarios")
 
 __all__ = sorted(_WHERE) + list(_SUBMODULES)
 __version__ = "0.1.0"

@@ -23,10 +23,11 @@ DOCS = ROOT / "docs"
 
 #: (page, index of its python block) -> "default" | "extended" | a reason it is not run here
 BLOCKS = {
-    ("library.md", 0): "a fragment: the init/step pair in a user's loop (ts, ref, measured_force are theirs)",
-    ("library.md", 1): "extended",
-    ("library.md", 2): "run by tests/test_plant.py::test_the_docs_plant_example_runs",
-    ("library.md", 3): "a fragment: the real-time controller's calls (q, qd, force are the robot's)",
+    ("library.md", 0): "its first call is tests/test_rollout.py::test_simulate_takes_a_scenario_whole's",
+    ("library.md", 1): "a fragment: the init/step pair in a user's loop (ts, ref, measured_force are theirs)",
+    ("library.md", 2): "extended",
+    ("library.md", 3): "run by tests/test_plant.py::test_the_docs_plant_example_runs",
+    ("library.md", 4): "a fragment: the real-time controller's calls (q, qd, force are the robot's)",
     ("real_loop.md", 0): "default",
     ("realtime.md", 0): "extended",
     ("realtime.md", 1): "a fragment: the exported loader, in a process without fccbf_jax (tests/test_realtime.py)",

@@ -28,3 +28,13 @@ def test_the_top_level_names_load_their_layer_on_first_use():
     assert "fccbf_jax.control.controller" in loaded and not any(m.startswith("fccbf_jax.robots") for m in loaded)
     loaded = _modules_after("import fccbf_jax as fj; fj.puma560")
     assert "fccbf_jax.robots.models" in loaded and not any(m.startswith("fccbf_jax.control") for m in loaded)
+
+
+def test_the_presets_are_the_librarys_not_the_applications():
+    """fj.paper_scenario and fj.simulate live in fccbf_jax.scenarios: the library's front door loads no
+    application module (fccbf_jax.apps.scenarios is a name kept for old imports)."""
+    loaded = _modules_after("import fccbf_jax as fj; fj.paper_scenario, fj.simulate, fj.CONTROLLERS")
+    assert "fccbf_jax.scenarios" in loaded
+    assert not any(m.startswith("fccbf_jax.apps") for m in loaded), sorted(loaded)
+    loaded = _modules_after("from fccbf_jax.apps.scenarios import paper_scenario, CONTROLLERS, TOOL_DOWN")
+    assert "fccbf_jax.scenarios" in loaded

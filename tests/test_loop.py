@@ -499,7 +499,7 @@ def test_the_panda_behind_the_franka_loop_with_its_joint_limits_in_the_filter(jo
     barriers also bound the joint acceleration the QP may ask for, and that is what holds this run
     (docs/real_loop.md)."""
     from fccbf_jax.apps.loop_options import JOINT_VELOCITY_MARGIN, told_config
-    from fccbf_jax.apps.scenarios import downward_reference
+    from fccbf_jax.scenarios import downward_reference
     from fccbf_jax.status import JOINT_LIMIT, JOINT_LIMIT_UNHELD, JOINT_REFLEX, LIMIT_UNHELD
 
     sc = fj.paper_scenario("experiment", robot="panda")

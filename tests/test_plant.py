@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import fccbf_jax as fj
-from fccbf_jax.apps.scenarios import paper_scenario
+from fccbf_jax.scenarios import paper_scenario
 from fccbf_jax.sim.plant import AnalyticPlant, Observation
 from conftest import RUN
 

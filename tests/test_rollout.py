@@ -39,6 +39,18 @@ def test_experiment_limit_of_10N_holds(experiment, key):
     assert summ["impedance"]["peak_force_N"] > 12.0
 
 
+def test_simulate_takes_a_scenario_whole(experiment):
+    """fj.simulate(scenario, controller): the reproduce job's rollout (the same compiled program, the same
+    trajectory), without a static-argument tuple; bad input named."""
+    sc, trajs, _ = experiment
+    tr = fj.simulate(sc, "fcscc_ndob")
+    np.testing.assert_array_equal(np.asarray(tr.force_normal), np.asarray(trajs["fcscc_ndob"].force_normal))
+    with pytest.raises(fj.ValidationError, match="controller: accepted values"):
+        fj.simulate(sc, "fcscc_robust")
+    with pytest.raises(fj.ValidationError, match="scenario: expected a Scenario"):
+        fj.simulate("experiment")
+
+
 def test_ndob_estimate_converges_to_true_force(sim, experiment):
     for sc, trajs, _ in (sim, experiment):
         tr = trajs["fcscc_ndob"]

@@ -27,7 +27,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np
 assert len(jax.devices()) == 2, jax.devices()
 from fccbf_jax.apps.montecarlo import monte_carlo
-from fccbf_jax.apps.scenarios import CONTROLLERS, paper_scenario
+from fccbf_jax.scenarios import CONTROLLERS, paper_scenario
 from tuning import TuningProblem
 
 out = {}

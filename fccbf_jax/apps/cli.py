@@ -56,7 +56,7 @@ def _cmd_reproduce(args) -> int:
     from ..files import OutputFolder
     from ..validation import ValidationError
     from .reproduce import format_table, reproduce
-    from .scenarios import paper_scenario
+    from ..scenarios import paper_scenario
 
     scenarios = ("simulation", "experiment") if args.scenario == "all" else (args.scenario,)
     try:  # every option, the arm and its start pose checked before anything is computed or written
@@ -112,7 +112,7 @@ def _cmd_mjx(args) -> int:
 
         model = None    # the arm whose joints the loop's per-joint values must fit (the UR5e has the Puma's 6)
         if loop_options_given(args):
-            from .scenarios import paper_scenario
+            from ..scenarios import paper_scenario
 
             model = checked[0] if arm else paper_scenario("simulation").robot
         loop = loop_from_args(args, model)
@@ -180,7 +180,7 @@ def _cmd_montecarlo(args) -> int:
         check_observer_stability,
     )
     from .params_io import load_params
-    from .scenarios import CONTROLLERS, paper_scenario
+    from ..scenarios import CONTROLLERS, paper_scenario
 
     try:
         _check_common(args)

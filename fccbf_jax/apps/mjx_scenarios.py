@@ -36,7 +36,7 @@ from ..environment import horizontal_plane
 from ..robots.mjcf import arm_to_mjcf, mujoco_compatible
 from ..robots.models import serial_arm
 from ..validation import ValidationError
-from .scenarios import Scenario, downward_reference, make_params, paper_scenario
+from ..scenarios import Scenario, downward_reference, make_params, paper_scenario
 
 #: The UR5e-like arm as shipped MJCF (generated from UR5E_TABLE; a test keeps them equal).
 UR5E_MJCF = str(Path(__file__).parents[1] / "assets" / "ur5e.xml")

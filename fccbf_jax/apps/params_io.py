@@ -30,7 +30,7 @@ from ..control.fccbf import BarrierParams
 from ..control.impedance import ImpedanceGains, NullSpaceGains
 from ..control.ndob import ObserverParams
 from ..validation import ValidationError, check_controller_params
-from .scenarios import SCENARIOS
+from ..scenarios import SCENARIOS
 
 __all__ = ["FORMAT", "VERSION", "params_to_dict", "params_from_dict", "config_to_dict", "config_from_dict", "load_params"]
 

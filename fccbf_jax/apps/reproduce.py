@@ -16,9 +16,9 @@ import numpy as np
 
 from ..files import prepare_output_dir, write_text_atomic
 from ..sim.metrics import summarize
-from ..sim.rollout import STATIC_ARGNAMES, rollout
+from ..sim.rollout import rollout_jit
 from .loop_options import loop_record, told_config
-from .scenarios import CONTROLLERS, paper_scenario
+from ..scenarios import CONTROLLERS, paper_scenario
 
 __all__ = ["run_scenario", "reproduce", "format_table", "prepare_output_dir", "write_text_atomic"]
 
@@ -27,7 +27,7 @@ FIGURES = {
     "experiment": ("fig8a_force.png", "fig8b_position.png", "fig9_control.png"),
 }
 
-_run = jax.jit(rollout, static_argnames=STATIC_ARGNAMES)
+_run = rollout_jit   # shared with fccbf_jax.simulate: one compiled program per configuration
 
 
 def run_scenario(name: str, metric: str = "task", dtype=None, progress=print, barrier: str = "paper",

@@ -24,7 +24,7 @@ from ..files import save_figure_atomic, write_text_atomic
 from ..sim.mjx_plant import load_mjcf, mjx_rollout
 from .mjx_scenarios import UR5E_MJCF, puma_mjx, ur5e_scenario
 from .reproduce import _run, prepare_output_dir
-from .scenarios import CONTROLLERS
+from ..scenarios import CONTROLLERS
 
 __all__ = ["run_mjx", "run_mjx_arm"]
 
@@ -193,7 +193,7 @@ def check_mjx_arm(robot: str, tool: str | None = None):
     from ..robots.registry import load_robot, urdf_path
     from ..robots.urdf import mujoco_model
     from ..validation import ValidationError
-    from .scenarios import paper_scenario
+    from ..scenarios import paper_scenario
 
     tree = load_robot(robot, tool)
     path = robot if str(robot).endswith(".urdf") else urdf_path(robot)

@@ -50,7 +50,7 @@ from .plant import INTEGRATORS, AnalyticPlant, Plant
 from ..status import JOINT_LIMIT, NONFINITE, SINGULAR_JACOBIAN, STATUS_BITS
 from ..validation import ValidationError, check_rollout_inputs
 
-__all__ = ["Trajectory", "rollout", "closed_loop", "LoopCarry", "loop_init", "loop_step", "STATIC_ARGNAMES",
+__all__ = ["Trajectory", "rollout", "rollout_jit", "closed_loop", "LoopCarry", "loop_init", "loop_step", "STATIC_ARGNAMES",
            "LOOP_STATIC_ARGNAMES", "STATUS_BITS",
            "NONFINITE", "SINGULAR_JACOBIAN", "JOINT_LIMIT", "INTEGRATORS"]
 
@@ -146,6 +146,11 @@ def rollout(
     return closed_loop(with_loop(analytic, loop, loop_seed, reference), params, belief, reference,
                        jnp.asarray(q0, dtype), jnp.asarray(qd0, dtype), config=config, steps=steps, remat=remat,
                        force_noise=force_noise, schedule=schedule)
+
+
+#: :func:`rollout` compiled, with its static arguments (:data:`STATIC_ARGNAMES`) already chosen: call it as
+#: ``rollout`` (``config``, ``steps`` and the rest by keyword); one program per distinct static value, cached.
+rollout_jit = jax.jit(rollout, static_argnames=STATIC_ARGNAMES)
 
 
 def with_loop(plant, loop, seed, reference):
