@@ -271,7 +271,7 @@ class _Emitter:
         p = eqn.params
         avals = [v.aval for v in eqn.outvars]
         if name in ("pjit", "jit") and p.get("name") in KERNELS:   # hand-written C for this function
-            out = KERNELS[p["name"]](self, ins, avals, _ctype, CodegenError)
+            out = KERNELS[p["name"]](self, ins, avals, _ctype)
             if out is not None:
                 return out
         if name in _INLINE:

@@ -311,7 +311,7 @@ def limits_search_source(ctype: str) -> str:
     return _source(_LIMITS_SEARCH, ctype)
 
 
-def _emit_limits_search(em, ins, avals, ctype_of, error):
+def _emit_limits_search(em, ins, avals, ctype_of):
     """The call of the search for the jit equation ``(gx, hx, gnorm, kind, x_half, x0, cm0, slot0, lam0,
     iters, eps) -> (x, slot, relaxed, optimal, steps)``; ``None`` where the kernel does not apply (the
     generator then translates the JAX function)."""
@@ -352,7 +352,7 @@ def _copy_in(em, arrays, names, types):
         em.line(f"for (int i = 0; i < {max(a.size, 1)}; i++) ks_{name}[i] = ({t}){a.at('i')};")
 
 
-def _emit_box_search(em, ins, avals, ctype_of, error):
+def _emit_box_search(em, ins, avals, ctype_of):
     """The call of the box search for the jit equation ``(w, g, lo, hi, ud, c, u0, at_lo0, at_hi0, iters, eps,
     scale_u) -> (u, at_lo, at_hi, half, optimal)``; ``None`` where the kernel does not apply."""
     w = ins[0]
@@ -390,6 +390,6 @@ def _literal_eps(dtype) -> str:
     return float(np.asarray(v, dtype)).hex() + ("f" if np.dtype(dtype) == np.float32 else "")
 
 
-#: name of a ``jax.jit``-wrapped function -> ``emit(emitter, ins, avals, ctype_of, error)`` (returns the
+#: name of a ``jax.jit``-wrapped function -> ``emit(emitter, ins, avals, ctype_of)`` (returns the
 #: outputs, or ``None`` to translate the function itself)
 KERNELS = {"fccbf_limits_search": _emit_limits_search, "fccbf_box_search": _emit_box_search}
