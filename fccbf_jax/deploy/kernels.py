@@ -16,7 +16,8 @@ kernel must compute what the JAX function computes, in the same order of operati
 could change a decision: ``tests/test_qp.py`` checks the generated C of the projection against the
 compiled XLA one, and ``benchmarks/latency.py`` does on the Panda's recorded states.
 
-Registered: :data:`fccbf_jax.control.qp.LIMITS_SEARCH` (``fccbf_limits_search``), float64 and float32.
+Registered, each in float64 and float32: :data:`fccbf_jax.control.qp.LIMITS_SEARCH` (``fccbf_limits_search``)
+and :data:`fccbf_jax.control.qp.BOX_SEARCH` (``fccbf_box_search``).
 """
 
 from __future__ import annotations

@@ -79,8 +79,8 @@ __all__ = ["RealtimeController", "CStep", "check_flat", "flat_task_state", "load
 
 #: The flags :meth:`RealtimeController.compile_c` builds the step with (and ``docs/realtime.md`` builds an
 #: export with). ``-O3`` keeps IEEE arithmetic (no reassociation, no FMA contraction on x86-64's baseline):
-#: the torques are those of ``-O2`` bit for bit, and the Panda's franka-loop step, on the 349 recorded states
-#: where its QP runs, took a median of 13.0 us against 24.6 at ``-O2`` (2-core AMD EPYC VM, 2026-12-21).
+#: on the 349 recorded states where the Panda's franka-loop step runs its QP, its outputs and next states
+#: were ``-O2``'s bit for bit, in a median of 13.0 us against 24.6 (a C driver, 2-core AMD EPYC VM, 2026-12-21).
 C_FLAGS = ("-O3",)
 
 EXPORT_FORMAT = "fccbf-jax-exported-controller/1"
