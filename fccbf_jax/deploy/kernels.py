@@ -29,6 +29,40 @@ __all__ = ["KERNELS", "limits_search_source", "box_search_source"]
 #: the largest working set (joints) and row count the kernel's local arrays hold
 MAX_N, MAX_M = 16, 128
 
+_CHOLESKY = r"""
+#ifndef FCCBF_CHOLESKY_@S@
+#define FCCBF_CHOLESKY_@S@
+/* The kernels' n x n Cholesky factor (in place, lower triangle of l) and solve, the operations in the order of
+   fccbf_jax.linalg.cholesky_factor and cholesky_solve_factored (so the searches take the translation's steps). */
+static void fccbf_cholesky_@S@(int n, @T@ *l) {
+    for (int j = 0; j < n; j++) {
+        @T@ s = 0;
+        for (int k = 0; k < j; k++) s = s + l[j * n + k] * l[j * n + k];
+        l[j * n + j] = sqrt(l[j * n + j] - s);
+        for (int i = j + 1; i < n; i++) {
+            @T@ t = 0;
+            for (int k = 0; k < j; k++) t = t + l[i * n + k] * l[j * n + k];
+            l[i * n + j] = (l[i * n + j] - t) / l[j * n + j];
+        }
+    }
+}
+
+/* x = (l l^T)^-1 b; y: scratch of n */
+static void fccbf_cholesky_solve_@S@(int n, const @T@ *l, const @T@ *b, @T@ *y, @T@ *x) {
+    for (int i = 0; i < n; i++) {
+        @T@ s = 0;
+        for (int k = 0; k < i; k++) s = s + l[i * n + k] * y[k];
+        y[i] = (b[i] - s) / l[i * n + i];
+    }
+    for (int i = n - 1; i >= 0; i--) {
+        @T@ s = 0;
+        for (int k = i + 1; k < n; k++) s = s + l[k * n + i] * x[k];
+        x[i] = (y[i] - s) / l[i * n + i];
+    }
+}
+#endif
+"""
+
 _LIMITS_SEARCH = r"""
 /* The dual active-set search of fccbf_jax.control.qp.project_limits (_limits_search_impl), step for step:
    rows gx x <= hx (m x n, row-major), gnorm their norms, kind their class (0 box, 1 joint rows, 2 the
@@ -99,26 +133,8 @@ static void fccbf_limits_search_@S@(int n, int m, const @T@ *gx, const @T@ *hx, 
             for (int k = 0; k < n; k++) b = b + cm[i * n + k] * np_[k];
             rhs[i] = b;
         }
-        for (int j = 0; j < n; j++) {           /* Cholesky, in place, as fccbf_jax.linalg.cholesky_factor */
-            @T@ s = 0;
-            for (int k = 0; k < j; k++) s = s + l[j * n + k] * l[j * n + k];
-            l[j * n + j] = sqrt(l[j * n + j] - s);
-            for (int i = j + 1; i < n; i++) {
-                @T@ t = 0;
-                for (int k = 0; k < j; k++) t = t + l[i * n + k] * l[j * n + k];
-                l[i * n + j] = (l[i * n + j] - t) / l[j * n + j];
-            }
-        }
-        for (int i = 0; i < n; i++) {
-            @T@ s = 0;
-            for (int k = 0; k < i; k++) s = s + l[i * n + k] * y[k];
-            y[i] = (rhs[i] - s) / l[i * n + i];
-        }
-        for (int i = n - 1; i >= 0; i--) {
-            @T@ s = 0;
-            for (int k = i + 1; k < n; k++) s = s + l[k * n + i] * r[k];
-            r[i] = (y[i] - s) / l[i * n + i];
-        }
+        fccbf_cholesky_@S@(n, l);
+        fccbf_cholesky_solve_@S@(n, l, rhs, y, r);
         @T@ rmax = 0;
         for (int s = 0; s < n; s++) { if (slot[s] < 0) r[s] = 0; if (fabs(r[s]) > rmax) rmax = fabs(r[s]); }
         @T@ zn = 0, npn = 0, viol_p = 0;
@@ -210,30 +226,11 @@ static void fccbf_box_search_@S@(int n, const @T@ *w, const @T@ *g, const @T@ *l
         /* the step on the free set: the masked Hessian factored as fccbf_jax.linalg.cholesky_factor */
         for (int i = 0; i < n; i++)
             for (int j = 0; j <= i; j++) l[i * n + j] = (w[i * n + j] * d[i]) * d[j] + (i == j ? (@T@)1 - d[i] : (@T@)0);
-        for (int j = 0; j < n; j++) {
-            @T@ s = 0;
-            for (int k = 0; k < j; k++) s = s + l[j * n + k] * l[j * n + k];
-            l[j * n + j] = sqrt(l[j * n + j] - s);
-            for (int i = j + 1; i < n; i++) {
-                @T@ t = 0;
-                for (int k = 0; k < j; k++) t = t + l[i * n + k] * l[j * n + k];
-                l[i * n + j] = (l[i * n + j] - t) / l[j * n + j];
-            }
-        }
-        for (int pass = 0; pass < 2; pass++) {
-            for (int i = 0; i < n; i++) rhs[i] = pass == 0 ? q[i] * d[i] : g[i] * d[i];
-            @T@ *out = pass == 0 ? p0 : wg;
-            for (int i = 0; i < n; i++) {
-                @T@ s = 0;
-                for (int k = 0; k < i; k++) s = s + l[i * n + k] * y[k];
-                y[i] = (rhs[i] - s) / l[i * n + i];
-            }
-            for (int i = n - 1; i >= 0; i--) {
-                @T@ s = 0;
-                for (int k = i + 1; k < n; k++) s = s + l[k * n + i] * out[k];
-                out[i] = (y[i] - s) / l[i * n + i];
-            }
-        }
+        fccbf_cholesky_@S@(n, l);
+        for (int i = 0; i < n; i++) rhs[i] = q[i] * d[i];
+        fccbf_cholesky_solve_@S@(n, l, rhs, y, p0);
+        for (int i = 0; i < n; i++) rhs[i] = g[i] * d[i];
+        fccbf_cholesky_solve_@S@(n, l, rhs, y, wg);
         @T@ den = 0, ggd = 0, gp0 = 0;
         for (int i = 0; i < n; i++) {
             p0[i] = -p0[i];
@@ -297,7 +294,7 @@ static void fccbf_box_search_@S@(int n, const @T@ *w, const @T@ *g, const @T@ *l
 def _source(template: str, ctype: str) -> str:
     suffix = {"double": "f64", "float": "f32"}[ctype]
     f = "f" if ctype == "float" else ""            # fabsf / sqrtf: no round trip through double
-    text = template.replace("fabs(", f"fabs{f}(").replace("sqrt(", f"sqrt{f}(")
+    text = (_CHOLESKY + template).replace("fabs(", f"fabs{f}(").replace("sqrt(", f"sqrt{f}(")
     return (text.replace("@T@", ctype).replace("@S@", suffix).replace("@MN@", str(MAX_N))
             .replace("@MM@", str(MAX_M)))
 
@@ -310,6 +307,12 @@ def box_search_source(ctype: str) -> str:
 def limits_search_source(ctype: str) -> str:
     """The search's C for ``double`` or ``float``: ``fccbf_limits_search_f64`` / ``_f32``."""
     return _source(_LIMITS_SEARCH, ctype)
+
+
+def _copy_in(em, arrays, names, types):
+    for a, name, t in zip(arrays, names, types):
+        em.line(f"{t} ks_{name}[{max(a.size, 1)}];")
+        em.line(f"for (int i = 0; i < {max(a.size, 1)}; i++) ks_{name}[i] = ({t}){a.at('i')};")
 
 
 def _emit_limits_search(em, ins, avals, ctype_of):
@@ -330,9 +333,7 @@ def _emit_limits_search(em, ins, avals, ctype_of):
     types = (ct, ct, ct, "int32_t", ct, ct, ct, "int32_t", ct)
     em.line("{ /* kernel fccbf_limits_search */")
     em.depth += 1
-    for a, name, t in zip(ins[:9], names, types):
-        em.line(f"{t} ks_{name}[{max(a.size, 1)}];")
-        em.line(f"for (int i = 0; i < {max(a.size, 1)}; i++) ks_{name}[i] = ({t}){a.at('i')};")
+    _copy_in(em, ins[:9], names, types)
     x, slot, relaxed, optimal, steps = outs
     em.line(f"int32_t ks_slot[{n}]; uint8_t ks_rel[{m}], ks_opt; int32_t ks_steps;")
     em.line(f"fccbf_limits_search_{'f64' if ct == 'double' else 'f32'}({n}, {m}, ks_gx, ks_hx, ks_gn, ks_kd, "
@@ -345,12 +346,6 @@ def _emit_limits_search(em, ins, avals, ctype_of):
     em.depth -= 1
     em.line("}")
     return outs
-
-
-def _copy_in(em, arrays, names, types):
-    for a, name, t in zip(arrays, names, types):
-        em.line(f"{t} ks_{name}[{max(a.size, 1)}];")
-        em.line(f"for (int i = 0; i < {max(a.size, 1)}; i++) ks_{name}[i] = ({t}){a.at('i')};")
 
 
 def _emit_box_search(em, ins, avals, ctype_of):
