@@ -171,6 +171,39 @@ def test_dropped_commands_hold_the_last_torque_and_twenty_in_a_row_stop_the_robo
     assert np.array_equal(s2, drive(LoopSpec(drop_rate=0.99), COMMANDS, seed=1)[3])
 
 
+@pytest.mark.parametrize("d_act, d_meas", [(1, 0), (0, 0), (2, 2)])
+def test_the_reported_torque_is_what_the_robot_executes_and_the_low_pass_starts_from_it(d_act, d_meas):
+    """``reports_torque`` (Franka's ``tau_J_d``): each observation carries the torque the probe receives in
+    that sample (with no actuation delay the one it received last; with a joint-state delay that of the
+    sample the state is of), a lost command included, and libfranka's low-pass filters the next command
+    against it, not against its own last output."""
+    spec = LoopSpec(actuation_delay=d_act, measurement_delay=d_meas, command_filter_hz=100.0, drop_rate=0.3,
+                    reports_torque=True)
+    plant = RobotLoop(Probe(), jnp.int32(2), jnp.eye(3), spec)
+
+    def body(state, tau):
+        obs = plant.observe(state, jnp.eye(3))
+        new = plant.step(state, obs._replace(reading=obs.force), tau)
+        return new, (new.inner[1], obs.applied, obs.status)
+
+    _, (received, reported, status) = jax.lax.scan(body, plant.init(jnp.zeros(N), jnp.zeros(N)),
+                                                   jnp.asarray(COMMANDS))
+    received, reported = np.asarray(received), np.asarray(reported)
+    assert np.sum(np.asarray(status) & COMMAND_DROPPED > 0) >= 5
+    hold = np.full(N, 0.5)
+    executed_before = np.vstack([hold, received])     # [k]: what the probe received before sample k
+    now = received if d_act > 0 else executed_before[:-1]
+    want = np.vstack([np.tile(hold, (d_meas, 1)), now[:len(now) - d_meas]])
+    np.testing.assert_array_equal(reported, want)
+    # libfranka's filter from the reported torque: y = g tau + (1 - g) tau_J_d, y acting d_act samples later
+    g = DT / (DT + 1.0 / (2 * np.pi * 100.0))
+    sent = g * COMMANDS + (1 - g) * reported
+    lost = (np.asarray(status)[d_act + 1:] & COMMAND_DROPPED) != 0
+    k = np.arange(d_act, len(COMMANDS) - 1)[~lost[:len(COMMANDS) - 1 - d_act]]   # received, not held
+    np.testing.assert_allclose(received[k], sent[k - d_act], rtol=0, atol=1e-12)
+    assert spec.describe().endswith("(tau_J_d)") and FRANKA.reports_torque
+
+
 @pytest.mark.parametrize("limits, first", [(dict(joint_limits=True), 11), (dict(joint_velocity_limit=0.5), 5)])
 def test_the_robots_reflex_stops_it_beyond_its_joint_limits(limits, first):
     """Beyond its joint position range (the probe's first joint passes 1 rad at sample 11) or its velocity
@@ -335,17 +368,23 @@ def test_the_sensor_lag_bound_is_never_below_the_true_lag(delay, order):
 
 
 @pytest.mark.slow
-def test_the_real_time_step_keeps_its_commands_and_sensor_lag_like_the_rollout():
+@pytest.mark.parametrize("reported", [False, True])
+def test_the_real_time_step_keeps_its_commands_and_sensor_lag_like_the_rollout(reported):
     """The compiled real-time step, told one sample of actuation delay and a force read 2 samples late
     through a 100 Hz filter (robust barrier, sensor), fed the rollout's measurements behind that loop,
     returns the rollout's torques (to rounding: the two programs are fused differently, a few 1e-15 N m in
-    a sample here): its state carries the commands and the lag bound's history."""
+    a sample here): its state carries the commands and the lag bound's history. ``reported``: the loop also
+    low-passes the command at 100 Hz, limits its rate to 1000 N m/s, loses 2 % of commands and reports the
+    torque it executes, which the step is given (``meas`` ends with it)."""
+    from fccbf_jax.apps.loop_options import told_config
     from fccbf_jax.deploy.realtime import RealtimeController
 
     sc = fj.paper_scenario("experiment")
     loop = LoopSpec(actuation_delay=1, force_delay=2, force_filter_hz=100.0)
-    cfg = fj.CONTROLLERS["fcscc"].replace(barrier="robust", singular_damping=0.05, actuation_delay=1,
-                                          force_delay=2, force_filter_hz=100.0)
+    if reported:
+        loop = loop.replace(command_filter_hz=100.0, torque_rate_limit=1000.0, drop_rate=0.02, reports_torque=True)
+    cfg = told_config(fj.CONTROLLERS["fcscc"].replace(barrier="robust", singular_damping=0.05), loop)
+    assert cfg.actuation_delay == 1 and cfg.force_delay == 2 and cfg.reported_torque == reported
     belief = sc.interval_belief(100.0, 2000.0)
     p = sc.params["fcscc"]
     steps = 600
@@ -355,10 +394,16 @@ def test_the_real_time_step_keeps_its_commands_and_sensor_lag_like_the_rollout()
     assert f.max() > 1.0 and f.max() <= float(p.barrier.force_max) + 1e-6
     ctrl = RealtimeController(p, belief, cfg, sc.reference, robot=sc.robot, dt=sc.dt)
     assert ctrl.state_size == 3 * 6 + 18 + 6 + (3 * 3 + 1)
+    assert ctrl.meas_size == 2 * 6 + 3 + 6 * reported
     q, qd, fu = (np.asarray(x) for x in (tr.q, tr.qd, tr.force_used))
+    applied = np.asarray(tr.applied) if reported else [None] * steps
+    if reported:
+        assert np.sum(np.asarray(tr.status) & COMMAND_DROPPED > 0) >= 5
+        with pytest.raises(ValidationError, match="applied_torque"):
+            ctrl.measurement(q[0], qd[0], fu[0])
     state, outs = ctrl.init(q[0], qd[0]), []
     for k in range(steps):
-        out, state = ctrl(state, ctrl.measurement(q[k], qd[k], fu[k]))
+        out, state = ctrl(state, ctrl.measurement(q[k], qd[k], fu[k], applied_torque=applied[k]))
         outs.append(np.asarray(out[:6]))
     np.testing.assert_allclose(np.array(outs), np.asarray(tr.gamma), rtol=1e-12, atol=1e-10)
 
@@ -431,62 +476,77 @@ def test_the_controllers_command_stage_is_what_the_loop_executes():
 
 @pytest.mark.parametrize("told", [True, pytest.param(False, marks=pytest.mark.extended)])
 def test_the_ndob_behind_the_franka_loop(told):
-    """NDOB-FCSCC on the paper's experiment (the Puma) behind the ``franka`` loop without the Panda's torque
-    limits (one sample late, libfranka's 100 Hz command low-pass and 1000 N m/s rate limit, 1e-3 of commands
-    lost, the first command zero): told the loop (its delay and command stage), finite and below F_max; not
-    told, it diverges (the extended run)."""
+    """NDOB-FCSCC (the robust barrier, told [100, 2000] N/m) on the paper's experiment (the Puma) behind the
+    ``franka`` loop without the Panda's torque limits (one sample late, libfranka's 100 Hz command low-pass
+    and 1000 N m/s rate limit, the first command zero, the executed torque reported), with 1 % of commands
+    lost: told the loop (its delay, command stage and report), finite and below F_max, and the observer,
+    comparing the model with what acted, never takes a lost command for a contact the belief cannot explain
+    (no ``BELIEF_VIOLATED``); not told, it diverges (the extended run)."""
     from fccbf_jax.apps.loop_options import told_config
+    from fccbf_jax.status import BELIEF_VIOLATED
 
     sc = fj.paper_scenario("experiment")
-    loop = loop_preset("franka", sc.robot.n_joints).replace(torque_limit=None, joint_limits=False,
+    loop = loop_preset("franka", sc.robot.n_joints).replace(torque_limit=None, joint_limits=False, drop_rate=0.01,
                                                             joint_velocity_limit=None, name="fci-timing")
-    cfg = fj.CONTROLLERS["fcscc_ndob"]
+    cfg = fj.CONTROLLERS["fcscc_ndob"].replace(barrier="robust")
     cfg = told_config(cfg, loop) if told else cfg
     run = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)
-    tr = run(sc.robot, sc.params["fcscc_ndob"], sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg,
-             steps=1500, loop=loop, loop_seed=3)
+    tr = run(sc.robot, sc.params["fcscc_ndob"], sc.interval_belief(100.0, 2000.0), sc.plant, sc.reference, sc.q0,
+             sc.qd0, config=cfg, steps=1500, loop=loop, loop_seed=3)
     f = np.asarray(tr.force_normal)
-    bits = int(np.bitwise_or.reduce(np.asarray(tr.status)))
+    status = np.asarray(tr.status)
+    bits = int(np.bitwise_or.reduce(status))
     if told:
-        assert not bits & NONFINITE and f.max() <= float(sc.params["fcscc_ndob"].barrier.force_max) + 1e-3
+        assert cfg.reported_torque and np.sum(status & COMMAND_DROPPED > 0) >= 5
+        assert not bits & (NONFINITE | BELIEF_VIOLATED), fj.describe_status(bits)
+        assert f.max() <= float(sc.params["fcscc_ndob"].barrier.force_max) + 1e-3
         assert f[-1] > 5.0     # pressing
     else:
         assert bits & NONFINITE
 
 
-@pytest.mark.parametrize("drops_told", [True, pytest.param(False, marks=pytest.mark.extended)])
-def test_the_filter_holds_the_told_torque_and_rate_limits(drops_told):
+@pytest.mark.parametrize("told", ["reported", pytest.param("drops", marks=pytest.mark.extended),
+                                  pytest.param("neither", marks=pytest.mark.extended)])
+def test_the_filter_holds_the_told_torque_and_rate_limits(told):
     """FCSCC on the paper's experiment behind libfranka's 100 Hz command low-pass and its 1000 N m/s rate
     limit, 2 % of commands lost (told): the filter's QP keeps every command inside what the interface
     passes unclipped, so the robot never clips one (no ``TORQUE_CLIPPED``; with ``limits_in_filter=False``
     it clips in 14.5 % of the samples of this run without drops, docs/real_loop.md), while the rate limit
     shapes the torque (``FILTER_LIMITED``), and the force stays below F_max. A lost command leaves the
-    robot holding the one before: with ``command_drops`` (opt-in) the rate box holds around both; without
-    it (the extended run, and ``told_config``'s default) the robot's interface clips after some drops. The box
-    around both halves the slew rate the filter can ask for while the torque moves at the rate limit: on
-    the approach the barrier's half-space then gives way (``LIMIT_UNHELD``, 62 samples of this run, the
-    force still below F_max), as the filter's order says (the box is what the robot can do)."""
+    robot holding the one before. ``reported``: the robot reports the torque it executes (Franka's
+    ``tau_J_d``, ``LoopSpec.reports_torque``), the rate box is around it and the low-pass starts from it, so
+    a lost command costs nothing. Without the report (the extended runs): with ``command_drops`` the rate
+    box holds around both of the last two commands, which halves the slew rate the filter can ask for while
+    the torque moves at the rate limit: on the approach the barrier's half-space then gives way
+    (``LIMIT_UNHELD``, the force still below F_max), as the filter's order says; with neither the robot's
+    interface clips after some drops."""
     from fccbf_jax.apps.loop_options import told_config
     from fccbf_jax.status import FILTER_LIMITED, LIMIT_UNHELD
 
     sc = fj.paper_scenario("experiment")
-    loop = LoopSpec(command_filter_hz=100.0, torque_rate_limit=1000.0, drop_rate=0.02, name="rate-1000")
+    loop = LoopSpec(command_filter_hz=100.0, torque_rate_limit=1000.0, drop_rate=0.02,
+                    reports_torque=told == "reported", name="rate-1000")
     cfg = told_config(fj.CONTROLLERS["fcscc"], loop)
     assert cfg.limits_in_filter and not cfg.command_drops     # opt-in: it costs slew rate (docstring)
-    cfg = cfg.replace(command_drops=drops_told)
+    assert cfg.reported_torque == (told == "reported")
+    cfg = cfg.replace(command_drops=told == "drops")
     tr = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)(
         sc.robot, sc.params["fcscc"], sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=1000,
         loop=loop, loop_seed=0)
     status, f = np.asarray(tr.status), np.asarray(tr.force_normal)
     bits = int(np.bitwise_or.reduce(status))
     assert np.sum(status & COMMAND_DROPPED > 0) >= 10
-    if not drops_told:
+    if told == "neither":
         assert bits & TORQUE_CLIPPED
         return
     assert not bits & (NONFINITE | TORQUE_CLIPPED), fj.describe_status(bits)
     assert np.sum(status & FILTER_LIMITED > 0) > 50
     first_contact = int(np.argmax(f > 0))
     assert not np.any(status[first_contact:] & LIMIT_UNHELD)   # in contact the half-space holds
+    if told == "reported":     # nothing gives way at all, and what the robot executed is in the record
+        assert not bits & LIMIT_UNHELD
+        executed = np.asarray(tr.applied)
+        assert np.max(np.abs(np.diff(executed, axis=0))) <= 1.0 + 1e-9     # 1000 N m/s at 1 kHz
     assert f.max() <= float(sc.params["fcscc"].barrier.force_max) * (1 + 1e-6) and f[-1] > 5.0
 
 

@@ -495,9 +495,11 @@ def test_the_generated_c_step_with_the_limits_in_its_filter(tmp_path):
 @pytest.mark.skipif(shutil.which("c++") is None, reason="no C++ compiler")
 def test_the_franka_torque_callback_host(tmp_path):
     """examples/cpp_host/franka_callback.cpp (the exported Panda controller told the franka loop, in a
-    Franka torque callback's shape) on a recorded run behind that loop: the first command zero, then the
-    compiled XLA step's torque less the model's gravity through libfranka's low-pass, rate and torque
-    limits, to 1e-10 N m; the same status bits, the same clipped samples. The C build takes about 50 s."""
+    Franka torque callback's shape) on a recorded run behind that loop (its rows with the robot's
+    ``tau_J_d``, the executed torque less gravity): the first command zero, then the compiled XLA step's
+    torque (given ``tau_J_d`` plus gravity) less the model's gravity through libfranka's low-pass and rate
+    limit from ``tau_J_d``, and the torque limits, to 1e-10 N m; the same status bits, the same clipped
+    samples. The C build takes about 50 s."""
     import pathlib
 
     from fccbf_jax.apps.loop_options import told_config
@@ -510,8 +512,11 @@ def test_the_franka_torque_callback_host(tmp_path):
     tr = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)(
         sc.robot, sc.params["fcscc"], belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=400,
         dt=sc.dt, loop=loop, loop_seed=0)
-    meas = np.concatenate([np.asarray(x) for x in (tr.q, tr.qd, tr.force)], axis=1)
+    assert cfg.reported_torque
     ctrl = RealtimeController(sc.params["fcscc"], belief, cfg, sc.reference, robot=sc.robot, dt=sc.dt)
+    gravity = jax.jit(ctrl.gravity)
+    tau_j_d = np.asarray(tr.applied) - np.asarray(jax.vmap(gravity)(tr.q))     # what a Franka reports
+    meas = np.concatenate([np.asarray(x) for x in (tr.q, tr.qd, tr.force)] + [tau_j_d], axis=1)
     folder = ctrl.export(tmp_path / "export")
     assert "fccbf_gravity(q, g)" in (folder / "controller.json").read_text()
     host = pathlib.Path(__file__).parents[1] / "examples" / "cpp_host" / "franka_callback.cpp"
@@ -527,18 +532,19 @@ def test_the_franka_torque_callback_host(tmp_path):
     out = np.fromfile(tmp_path / "out.bin").reshape(-1, 9)
     assert len(out) == len(meas) and np.all(out[0] == 0.0)          # ran to the end; the first command zero
     # the callback's arithmetic on the compiled XLA step
-    gravity = jax.jit(ctrl.gravity)
     g = 1e-3 / (1e-3 + 1.0 / (2 * np.pi * 100.0))
     tau_max = np.asarray([87.0] * 4 + [12.0] * 3)
-    state, last, want = ctrl.init(meas[0][:7], meas[0][7:14]), np.zeros(7), [np.zeros(9)]
+    state, want = ctrl.init(meas[0][:7], meas[0][7:14]), [np.zeros(9)]
     for k in range(1, len(meas)):
-        o, state = ctrl(state, meas[k])
+        grav = np.asarray(gravity(meas[k][:7]))
+        o, state = ctrl(state, ctrl.measurement(meas[k][:7], meas[k][7:14], meas[k][14:17],
+                                                applied_torque=meas[k][17:] + grav))
         o = np.asarray(o)
-        tau = g * (o[:7] - np.asarray(gravity(meas[k][:7]))) + (1 - g) * last
+        last = meas[k][17:]
+        tau = g * (o[:7] - grav) + (1 - g) * last
         sent = np.clip(np.clip(tau, last - 1.0, last + 1.0), -tau_max, tau_max)
         want.append(np.r_[sent, o[7], float(np.any(np.abs(sent - tau) > 1e-9))])
-        last = sent
     want = np.asarray(want)
     np.testing.assert_allclose(out[:, :7], want[:, :7], rtol=0, atol=1e-10)
     np.testing.assert_array_equal(out[:, 7:], want[:, 7:])
-    assert np.max(np.abs(np.diff(out[:, :7], axis=0))) <= 1.0 + 1e-12     # 1000 N m/s at 1 kHz
+    assert np.max(np.abs(out[1:, :7] - meas[1:, 17:])) <= 1.0 + 1e-12     # 1000 N m/s at 1 kHz, from tau_J_d

@@ -10,21 +10,25 @@
 //   c++ -O2 -std=c++17 -I my_export examples/cpp_host/franka_callback.cpp fccbf_controller.o -o franka_replay -lm
 // Run the replay driver at the bottom (a recorded run instead of a robot):
 //   ./franka_replay meas.bin out.bin
-// meas.bin: rows of [q (7), dq (7), force (3)] doubles, one per 1 ms tick (force: what the tool applies on
-// the surface, base frame, N: a force/torque sensor's reading; Franka's O_F_ext_hat_K is an estimate whose
-// sign and frame must be checked against this on the arm, which this example does not do);
+// meas.bin: rows of [q (7), dq (7), force (3), tau_J_d (7)] doubles, one per 1 ms tick (force: what the tool
+// applies on the surface, base frame, N: a force/torque sensor's reading; Franka's O_F_ext_hat_K is an
+// estimate whose sign and frame must be checked against this on the arm, which this example does not do;
+// tau_J_d: the robot state's, the torque the robot executes, without gravity);
 // out.bin: rows of [tau_J_d (7), status, clipped] doubles, the torque sent each tick.
 //
-// The callback applies libfranka's command stage itself, in libfranka's order (Robot::control's
-// low-pass at cutoff_hz against the last command, then limitRate at max_rate, then the torque limits),
-// which is the stage the controller told the franka loop plans its torque through; so in a libfranka
-// program call robot.control(callback, /*limit_rate=*/false, /*cutoff_frequency=*/franka::kMaxCutoffFrequency)
+// The franka loop reports the executed torque (its tau_J_d), and the controller told it takes that torque,
+// gravity added, as its last input (meas = [q, qd, force, tau_J_d + g(q)]): its observer compares the model
+// with what acted, a lost command included, and it plans through the command stage from there. The
+// callback applies that stage itself, in libfranka's order and from tau_J_d as libfranka does
+// (Robot::control's low-pass at cutoff_hz, then limitRate at max_rate, both against the state's tau_J_d,
+// then the torque limits); so in a libfranka program call
+// robot.control(callback, /*limit_rate=*/false, /*cutoff_frequency=*/franka::kMaxCutoffFrequency)
 // to apply it once, not twice.
 //
 // In a libfranka program the callback is the control loop's lambda:
 //   FccbfTorqueCallback cb;
 //   robot.control([&](const franka::RobotState& s, franka::Duration d) -> franka::Torques {
-//       fci::RobotState in{s.q, s.dq};
+//       fci::RobotState in{s.q, s.dq, s.tau_J_d};
 //       fci::Torques t = cb(in, read_force_sensor(), d.toSec());
 //       franka::Torques out(t.tau_J);
 //       return t.motion_finished ? franka::MotionFinished(out) : out;
@@ -37,12 +41,13 @@
 #include "fccbf_controller.h"
 
 static_assert(FCCBF_N_JOINTS == 7, "a Franka arm has 7 joints: export the Panda's joint-mode controller");
-static_assert(FCCBF_MEAS_SIZE == 17, "a joint-mode export: meas = [q, qd, force]");
+static_assert(FCCBF_MEAS_SIZE == 24, "a joint-mode export told the franka loop: meas = [q, qd, force, tau_J_d + g]");
 
 namespace fci {
 struct RobotState {                 // the fields of franka::RobotState this callback reads
     std::array<double, 7> q{};      // joint position (rad)
     std::array<double, 7> dq{};     // joint velocity (rad/s)
+    std::array<double, 7> tau_J_d{};  // the torque the robot executes, without gravity (N m)
 };
 struct Torques {                    // franka::Torques, and whether to finish the motion
     std::array<double, 7> tau_J{};  // the command, without gravity (the FCI adds it)
@@ -67,33 +72,36 @@ class FccbfTorqueCallback {
     }
 
     fci::Torques operator()(const fci::RobotState& s, const std::array<double, 3>& force, double period_s) {
-        double meas[FCCBF_MEAS_SIZE];
-        for (int i = 0; i < 7; ++i) { meas[i] = s.q[i]; meas[7 + i] = s.dq[i]; }
+        double meas[FCCBF_MEAS_SIZE], grav[7];
+        fccbf_gravity(s.q.data(), grav);
+        for (int i = 0; i < 7; ++i) {
+            meas[i] = s.q[i];
+            meas[7 + i] = s.dq[i];
+            meas[17 + i] = s.tau_J_d[i] + grav[i];   // the executed torque, gravity included
+        }
         for (int i = 0; i < 3; ++i) meas[14 + i] = force[i];
         fci::Torques t;
         if (!started_) {            // the first command is zero torque; the controller starts from this state
             fccbf_init(FCCBF_GAINS, meas, state_);
             started_ = true;
-            last_ = t.tau_J;
             status_ = 0;
             return t;
         }
         if (period_s > 1.5 * FCCBF_DT) ++late_;   // samples were missed: the step still advances one dt
-        double out[FCCBF_OUT_SIZE], next[FCCBF_STATE_SIZE], grav[7];
+        double out[FCCBF_OUT_SIZE], next[FCCBF_STATE_SIZE];
         fccbf_step(FCCBF_GAINS, state_, FCCBF_SETPOINT, meas, out, next);
-        fccbf_gravity(meas, grav);
         for (int i = 0; i < FCCBF_STATE_SIZE; ++i) state_[i] = next[i];
         status_ = static_cast<long>(out[7]);
         const double step = max_rate_ * FCCBF_DT;
         clipped_ = false;
-        for (int i = 0; i < 7; ++i) {   // the low-pass, then limitRate, then the torque limits
-            double tau = gain_ * (out[i] - grav[i]) + (1.0 - gain_) * last_[i];
-            double lim = std::fmin(std::fmax(tau, last_[i] - step), last_[i] + step);
+        for (int i = 0; i < 7; ++i) {   // the low-pass, then limitRate (both from tau_J_d), then the torque limits
+            const double last = s.tau_J_d[i];
+            double tau = gain_ * (out[i] - grav[i]) + (1.0 - gain_) * last;
+            double lim = std::fmin(std::fmax(tau, last - step), last + step);
             lim = std::fmin(std::fmax(lim, -tau_max_[i]), tau_max_[i]);
             clipped_ = clipped_ || std::fabs(lim - tau) > 1e-9;   // more than rounding
             t.tau_J[i] = lim;
         }
-        last_ = t.tau_J;
         t.motion_finished = (status_ & kStopBits) != 0;
         return t;
     }
@@ -108,7 +116,6 @@ class FccbfTorqueCallback {
     bool started_ = false, clipped_ = false;
     long status_ = 0, late_ = 0;
     double state_[FCCBF_STATE_SIZE] = {};
-    std::array<double, 7> last_{};
 };
 
 int main(int argc, char** argv) {
@@ -132,7 +139,7 @@ int main(int argc, char** argv) {
     for (; k < ticks; ++k) {
         const double* m = &rows[k * FCCBF_MEAS_SIZE];
         fci::RobotState s;
-        for (int i = 0; i < 7; ++i) { s.q[i] = m[i]; s.dq[i] = m[7 + i]; }
+        for (int i = 0; i < 7; ++i) { s.q[i] = m[i]; s.dq[i] = m[7 + i]; s.tau_J_d[i] = m[17 + i]; }
         fci::Torques t = cb(s, {m[14], m[15], m[16]}, k == 0 ? 0.0 : FCCBF_DT);
         outs.insert(outs.end(), t.tau_J.begin(), t.tau_J.end());
         outs.push_back(static_cast<double>(cb.status()));

@@ -54,6 +54,9 @@ def add_loop_args(p) -> None:
     g.add_argument("--joint-velocity-limit", default=None, metavar="RAD_S[,RAD_S...]|off",
                    help="rad/s, one value or one per joint, told to the filter (--loop franka: 2.175 on joints "
                         "1-4, 2.61 on 5-7); off: none")
+    g.add_argument("--reported-torque", choices=("on", "off"), default=None,
+                   help="the robot reports the torque it executes with each state (Franka's tau_J_d) and the "
+                        "controller uses it (default: the preset's, on with --loop franka)")
     g.add_argument("--friction", default=None, metavar="VISCOUS[,COULOMB]",
                    help="joint friction unknown to the controller: N m s/rad viscous and N m Coulomb, every joint")
 
@@ -70,7 +73,8 @@ def _numbers(flag, text):
 
 def loop_options_given(args) -> bool:
     """Whether any of the loop's options (``--loop`` or a single value) is on the command line."""
-    names = (*LOOP_OPTIONS, "loop", "torque_limit", "friction", "joint_limits", "joint_velocity_limit")
+    names = (*LOOP_OPTIONS, "loop", "torque_limit", "friction", "joint_limits", "joint_velocity_limit",
+             "reported_torque")
     return any(getattr(args, k, None) is not None for k in names)
 
 
@@ -104,6 +108,8 @@ def loop_from_args(args, robot=None):
             changes["torque_limit"] = vals[0] if len(vals) == 1 else tuple(vals)
     if getattr(args, "joint_limits", None) is not None:
         changes["joint_limits"] = args.joint_limits == "on"
+    if getattr(args, "reported_torque", None) is not None:
+        changes["reports_torque"] = args.reported_torque == "on"
     if getattr(args, "joint_velocity_limit", None) is not None:
         if str(args.joint_velocity_limit).strip().lower() == "off":
             changes["joint_velocity_limit"] = None
@@ -169,7 +175,7 @@ def loop_banner(loop, untold=False) -> str:
 def told_config(config, loop, untold=False, robot=None):
     """``config`` told what ``loop`` does that it can use: the actuation delay, the joint state's delay (the
     controller predicts the state to now) and the command stage (its
-    low-pass, rate and torque limits), for the robust barrier with a sensor the force's delay and filter,
+    low-pass, rate and torque limits; the torque the robot reports, ``LoopSpec.reports_torque``), for the robust barrier with a sensor the force's delay and filter,
     and the joint limits the loop names (``LoopSpec.joint_limits``: ``robot``'s position range, which it
     then needs; ``LoopSpec.joint_velocity_limit``). ``untold``: none of them."""
     if loop is None or untold:
@@ -178,7 +184,7 @@ def told_config(config, loop, untold=False, robot=None):
         config = config.replace(**joint_limit_fields(loop, robot))
     limit = loop.torque_limit
     config = config.replace(actuation_delay=int(loop.actuation_delay), measurement_delay=int(loop.measurement_delay),
-                            command_filter_hz=float(loop.command_filter_hz),
+                            command_filter_hz=float(loop.command_filter_hz), reported_torque=bool(loop.reports_torque),
                             torque_rate_limit=float(loop.torque_rate_limit) if np.isfinite(loop.torque_rate_limit)
                             else 0.0, torque_limit=limit)
     if config.barrier == "robust" and config.force_source == "sensor":

@@ -96,6 +96,7 @@ __all__ = [
     "BARRIERS",
     "controller_init",
     "controller_step",
+    "reported_index",
 ]
 
 FORCE_SOURCES = ("sensor", "observer")
@@ -141,7 +142,13 @@ class ControllerConfig(Struct):
     command as that stage leaves it (:func:`command_stage`). ``command_drops``: the robot may lose a
     command and hold the torque it executed last (Franka's interface, ``LoopSpec.drop_rate``); the filter's
     rate box then also holds around the command before the last (:func:`command_box`), so that one lost
-    command does not make the next break the rate limit. ``force_delay`` (samples)
+    command does not make the next break the rate limit. ``reported_torque``: the robot reports, with each
+    state, the torque it executes (Franka's ``tau_J_d``, gravity added back; the controller step's
+    ``applied_torque``): the controller's record of the command that acts at the measured sample becomes
+    the report, so the observer compares the model with what acted (a lost command included), libfranka's
+    low-pass starts from it as libfranka's does, and the rate box is around it (the robot's own check) where
+    it is the last command (one sample of actuation delay and none of measurement, Franka's loop); a lost
+    command then costs nothing, and ``command_drops`` is not needed. ``force_delay`` (samples)
     and ``force_filter_hz`` / ``force_filter_order`` (the sensor's low-pass):
     the robust barrier with a sensor bounds what the force can have grown
     above the late, filtered reading it gets
@@ -176,6 +183,7 @@ class ControllerConfig(Struct):
     torque_limit: Any = None
     limits_in_filter: bool = True
     command_drops: bool = False
+    reported_torque: bool = False
     joint_position_limits: Any = None
     joint_velocity_limit: Any = None
     joint_barrier_rate: float = 10.0
@@ -264,9 +272,20 @@ def command_buffer(config: "ControllerConfig") -> int:
     the last one where a command stage is told (:func:`command_stage`)."""
     staged = config.command_filter_hz > 0 or config.torque_rate_limit > 0 or config.torque_limit is not None
     kept = 1 if staged else 0
-    if config.command_drops and config.torque_rate_limit > 0:
+    if config.command_drops and config.torque_rate_limit > 0 and not config.reported_torque:
         kept = 2    # the command before the last: where a lost command leaves the robot (command_box)
-    return max(int(config.actuation_delay) + int(config.measurement_delay), kept)
+    d_act, d_meas = int(config.actuation_delay), int(config.measurement_delay)
+    if config.reported_torque:   # the reported one is kept too (reported_index)
+        kept = max(kept, d_meas + 1)
+    return max(d_act + d_meas, kept)
+
+
+def reported_index(config: "ControllerConfig") -> int:
+    """Where the robot's reported torque (:attr:`ControllerConfig.reported_torque`) goes in
+    :attr:`ControllerState.commands`: the command that acts at the measured sample (``actuation_delay``
+    samples before it), or with no actuation delay the one before (the one that acts is being computed)."""
+    d_act, d_meas = int(config.actuation_delay), int(config.measurement_delay)
+    return command_buffer(config) - d_meas - max(d_act, 1)
 
 
 def predict_task_state(ts: TaskState, torques, tau_ext, mass_solve, dt) -> TaskState:
@@ -293,15 +312,16 @@ def command_filter_gain(hz, dt):
     return dt / (dt + 1.0 / (2.0 * np.pi * hz))
 
 
-def command_stage(config: "ControllerConfig", tau, last, dt):
+def command_stage(config: "ControllerConfig", tau, last, dt, filter_last=None):
     """The command as the robot's interface leaves it (the stage the controller is told): libfranka's
-    low-pass ``g tau + (1 - g) last``, ``g = dt / (dt + 1 / (2 pi f_c))``, then the rate limit against the
-    last command, then the torque limits (``fccbf_jax.sim.loop.RobotLoop`` does the same to what it
-    executes)."""
+    low-pass ``g tau + (1 - g) filter_last``, ``g = dt / (dt + 1 / (2 pi f_c))``, then the rate limit
+    against the last command ``last``, then the torque limits (``fccbf_jax.sim.loop.RobotLoop`` does the
+    same to what it executes). ``filter_last``: what the low-pass starts from (default ``last``; the
+    robot's reported torque where it reports one, as libfranka filters against ``tau_J_d``)."""
     sent = tau
     if config.command_filter_hz > 0:
         g = command_filter_gain(config.command_filter_hz, dt)
-        sent = g * sent + (1.0 - g) * last
+        sent = g * sent + (1.0 - g) * (last if filter_last is None else filter_last)
     if config.torque_rate_limit > 0:
         step = config.torque_rate_limit * dt
         sent = jnp.clip(sent, last - step, last + step)
@@ -360,7 +380,7 @@ def joint_rows(config: "ControllerConfig", ts: TaskState, mass_solve, tau_ext):
     return acc_lo + drift, acc_hi + drift
 
 
-def command_box(config: "ControllerConfig", last, dt, n: int, dtype, before=None):
+def command_box(config: "ControllerConfig", last, dt, n: int, dtype, before=None, filter_last=None):
     """The torques the told command stage (:func:`command_stage`) passes unclipped, ``(lo, hi)`` on the
     controller's torque: the rate limit's box around the last command ``last`` met with the torque limits,
     and through libfranka's low-pass ``g tau + (1 - g) last`` the box of ``tau`` that it maps into it.
@@ -370,7 +390,8 @@ def command_box(config: "ControllerConfig", last, dt, n: int, dtype, before=None
     ``before``: the command before the last, where the robot may lose a command
     (:attr:`ControllerConfig.command_drops`): if the last is lost, the robot holds ``before`` when this one
     arrives, and its rate limit is taken against that; the rate box is then the one around both (one lost
-    command in a row covered; it narrows the box only while the torque moves at the rate limit)."""
+    command in a row covered; it narrows the box only while the torque moves at the rate limit).
+    ``filter_last``: what the low-pass starts from (:func:`command_stage`; default ``last``)."""
     lo = jnp.full(n, -jnp.inf, dtype)
     hi = jnp.full(n, jnp.inf, dtype)
     if config.torque_rate_limit > 0:
@@ -385,7 +406,8 @@ def command_box(config: "ControllerConfig", last, dt, n: int, dtype, before=None
         lo = jnp.minimum(lo, hi)
     if config.command_filter_hz > 0:
         g = command_filter_gain(config.command_filter_hz, dt)
-        lo, hi = (lo - (1 - g) * last) / g, (hi - (1 - g) * last) / g
+        start = last if filter_last is None else filter_last
+        lo, hi = (lo - (1 - g) * start) / g, (hi - (1 - g) * start) / g
     return lo, hi
 
 
@@ -590,14 +612,14 @@ def _observer_status(params: ControllerParams, belief: EnvironmentBelief, config
 
 
 def _limited_filter(config: ControllerConfig, ts: TaskState, mass_solve, hs, tau_closed, tau_nominal, last, dt,
-                    tau_ext, before=None):
+                    tau_ext, before=None, filter_last=None):
     """The filter with the told torque, rate and joint limits (:attr:`ControllerConfig.limits_in_filter`):
     the closed form's torque where it is inside :func:`command_box` (and the joint rows, :func:`joint_rows`),
     else the QP of the half-space, the box (and the joint rows) in the filter's metric; ``(tau, status
     bits)``."""
     n = tau_nominal.shape[0]
     dtype = tau_nominal.dtype
-    lo, hi = command_box(config, last, dt, n, dtype, before)
+    lo, hi = command_box(config, last, dt, n, dtype, before, filter_last)
     inside = jnp.all((tau_closed >= lo) & (tau_closed <= hi))
     if joint_limits_told(config):
         a_lo, a_hi = joint_rows(config, ts, mass_solve, tau_ext)
@@ -639,6 +661,7 @@ def controller_step(
     ref: Reference,
     measured_force: jax.Array,
     dt,
+    applied_torque: jax.Array | None = None,
 ) -> tuple[ControllerState, ControlOutput]:
     """One control sample: nominal impedance torque, FCCBF filter, observer update.
 
@@ -646,6 +669,10 @@ def controller_step(
     environment, base frame (used when ``force_source == "sensor"``).
     ``belief``: what the controller assumes about the surface.
     ``dt``: sample time (s), for the observer.
+    ``applied_torque``: ``(n,)`` the torque the robot reports it executes at the measured sample
+    (N m, gravity included: Franka's ``tau_J_d`` plus the gravity torque the FCI adds), required with
+    :attr:`ControllerConfig.reported_torque` and not used without it; a non-finite report is not taken
+    (``NONFINITE_INPUT``).
 
     Never returns a silent NaN torque: a non-finite measured force is
     replaced by the last finite one, a torque that is not finite by the last
@@ -685,9 +712,24 @@ def controller_step(
     ts_meas = ts     # the state as measured: the observer's (with the torque that acted then)
     d_meas = int(config.measurement_delay)
     # commands[old] acted at the measured sample (the buffer may keep one more for command_drops)
-    old = state.commands.shape[0] - (d_meas + int(config.actuation_delay))
+    commands = state.commands
+    old = commands.shape[0] - (d_meas + int(config.actuation_delay))
+    filter_last, applied_ok = None, True
+    if config.reported_torque:   # the record of what acted at the measured sample becomes the robot's report
+        if applied_torque is None:
+            raise ValidationError(f"applied_torque: ControllerConfig(reported_torque=True) needs the torque the "
+                                  f"robot reports it executes, ({n_q},) N m, at each step")
+        applied = jnp.asarray(applied_torque, ts.pose.dtype)
+        if applied.shape != (n_q,):
+            raise ValidationError(f"applied_torque: expected shape ({n_q},) (N m, one per joint), got "
+                                  f"{tuple(applied.shape)}")
+        r = reported_index(config)
+        applied_ok = jnp.all(jnp.isfinite(applied))
+        report = jnp.where(applied_ok, applied, commands[r])
+        commands = jnp.concatenate([commands[:r], report[None], commands[r + 1:]])   # (no scatter: C-translatable)
+        filter_last = commands[r]
     if d_meas > 0:   # the rest of the step works on the state predicted to now
-        ts = predict_task_state(ts, [state.commands[old + j] for j in range(d_meas)], tau_ext, mass_solve, dt)
+        ts = predict_task_state(ts, [commands[old + j] for j in range(d_meas)], tau_ext, mass_solve, dt)
     tau_nominal = impedance_torque(params.impedance, ref, ts, f_ext, tau_ext, jac_solve)
     if n_q > 6:  # no effect on the task acceleration, hence none on the barrier's constraint
         tau_nominal = tau_nominal + nullspace_torque(params.nullspace, ts, jac_solve_t)
@@ -719,10 +761,11 @@ def controller_step(
             tau_nominal, hs.normal, hs.offset, direction, params.barrier.smoothing
         )
         if limits_in_filter(config):
-            kept = state.commands.shape[0]
+            kept = commands.shape[0]
+            drops = config.command_drops and not config.reported_torque and kept > 1
             tau, limit_bits = _limited_filter(config, ts, mass_solve, hs, tau, tau_nominal,
-                                              state.commands[-1] if kept else tau_nominal, dt, tau_ext,
-                                              state.commands[-2] if config.command_drops and kept > 1 else None)
+                                              commands[-1] if kept else tau_nominal, dt, tau_ext,
+                                              commands[-2] if drops else None, filter_last)
     else:
         tau = tau_nominal
         violation = dot(hs.normal, tau_nominal) - hs.offset
@@ -734,7 +777,7 @@ def controller_step(
     tau = jnp.where(tau_ok, tau, held)
     active = jnp.logical_and(config.safety_filter, violation > 0)
     status = (
-        jnp.where(input_ok, 0, st.NONFINITE_INPUT)
+        jnp.where(input_ok & applied_ok, 0, st.NONFINITE_INPUT)
         | jnp.where(tau_ok, 0, st.HOLD)
         | jnp.where(jac_rcond < config.rcond_min, st.SINGULAR_JACOBIAN, 0)
         | jnp.where(active, st.FILTER_ACTIVE, 0)
@@ -746,10 +789,9 @@ def controller_step(
 
     # the torque that acts on the arm this sample: the command of actuation_delay samples ago, as the
     # robot's interface leaves it (the command stage the controller is told)
-    commands = state.commands
     sent = tau
     if commands.shape[0] > 0:
-        sent = command_stage(config, tau, commands[-1], dt)
+        sent = command_stage(config, tau, commands[-1], dt, filter_last)
     # (with a told measurement delay d the observer's sample is d old: commands[old] is the torque that acted
     # then; with an actuation delay alone commands[old] is the one acting now)
     acting = commands[old] if (d_meas > 0 or config.actuation_delay > 0) else sent

@@ -21,7 +21,9 @@ time for fixed shapes and dtypes, and calls it with four flat arrays:
   model of the arm (``robot=...``), or the robot's dynamic quantities
   ``[pose, velocity, J (row-major), Jdot qd, M, bias, qd, force]``
   ``(6 + 6 + 6n + 6 + n^2 + n + n + 3,)`` for any other arm
-  (:func:`flat_task_state`).
+  (:func:`flat_task_state`); with ``ControllerConfig(reported_torque=True)`` the torque the robot reports
+  it executes (``(n,)`` N m, gravity included: Franka's ``tau_J_d`` plus its gravity torque) follows the
+  force (:meth:`RealtimeController.measurement`'s ``applied_torque``).
 
 It returns ``(out, state)`` with ``out = [tau (n), status, h, h_dot,
 violation, force used (3)]`` (``status`` as a float holding the int bits of
@@ -164,6 +166,8 @@ class RealtimeController:
         self._lag = lag_size(config)
         self.state_size = 3 * n + 3 + self._lag + len(CONTACT_FIELDS) + command_buffer(config) * n
         self.meas_size = 2 * n + 3 if self.mode == "joint" else 6 + 6 + 6 * n + 6 + n * n + n + n + 3
+        self._applied = n if config.reported_torque else 0     # the reported torque, after the force
+        self.meas_size += self._applied
         self.out_size = n + 7
         spec = lambda size: jax.ShapeDtypeStruct((size,), self.dtype)  # noqa: E731
         self._specs = {"gains": spec(flat.size), "state": spec(self.state_size), "setpoint": spec(24),
@@ -185,11 +189,19 @@ class RealtimeController:
                  for k in ("pose", "velocity", "acceleration", "force")]
         return jnp.concatenate([jnp.asarray(x, self.dtype) for x in parts])
 
-    def measurement(self, *parts) -> np.ndarray:
+    def measurement(self, *parts, applied_torque=None) -> np.ndarray:
         """``meas`` from ``(q, qd, force)`` (joint mode) or ``(task_state, force)`` (task mode); each part
         is checked against its own shape (``q`` and ``qd`` ``(n,)``, ``force`` ``(3,)``; the task state's
-        fields), so a short ``q`` cannot shift the others into its place."""
+        fields), so a short ``q`` cannot shift the others into its place. ``applied_torque`` ``(n,)``: the
+        torque the robot reports it executes, required with ``ControllerConfig(reported_torque=True)``
+        (N m, gravity included) and refused without it."""
         n = self.n
+        if self._applied and applied_torque is None:
+            raise ValidationError(f"applied_torque: this controller is told the robot reports the torque it "
+                                  f"executes (reported_torque=True); pass it, ({n},) N m")
+        if not self._applied and applied_torque is not None:
+            raise ValidationError("applied_torque: this controller is not told the robot reports its torque "
+                                  "(ControllerConfig(reported_torque=False)); leave it out")
         if self.mode == "joint":
             if len(parts) != 3:
                 raise ValidationError(f"measurement: expected (q, qd, force), got {len(parts)} parts")
@@ -203,6 +215,8 @@ class RealtimeController:
                       "bias": (n,), "qd": (n,)}
             flat = [_part(f"task_state.{k}", x, shape) for (k, shape), x in zip(shapes.items(), ts[:7])]
             flat.append(_part("force", force, (3,)))
+        if self._applied:
+            flat.append(_part("applied_torque", applied_torque, (n,)))
         return np.concatenate([np.ravel(x) for x in flat]).astype(self.dtype)
 
     def _unpack(self, gains, setpoint, meas):
@@ -210,6 +224,8 @@ class RealtimeController:
         ref = Reference(pose=setpoint[0:6], velocity=setpoint[6:12], acceleration=setpoint[12:18],
                         force=setpoint[18:24], orientation_frame=frame)
         n = self.n
+        applied = meas[meas.shape[0] - n:] if self._applied else None
+        meas = meas[:meas.shape[0] - self._applied]
         if self.mode == "joint":
             ts = task_state(self.robot, meas[:n], meas[n:2 * n], frame)
             force = meas[2 * n:]
@@ -222,7 +238,7 @@ class RealtimeController:
             pose, vel, jac, jdq, mass, bias, qd = parts
             ts = TaskState(pose, vel, jac.reshape(6, n), jdq, mass.reshape(n, n), bias, qd)
             force = meas[i:]
-        return params, belief, ref, ts, force
+        return params, belief, ref, ts, force, applied
 
     def _pack_state(self, s: ControllerState):
         return jnp.concatenate([s.observer.z, s.lag_bound, s.last_force, s.last_tau, s.contact, s.last_tau_ext,
@@ -236,22 +252,23 @@ class RealtimeController:
                                commands=v[c + n:].reshape(command_buffer(self.config), n))
 
     def _flat_init(self, gains, meas):
-        params, _, _, ts, _ = self._unpack(gains, jnp.zeros(24, self.dtype), meas)
+        params, _, _, ts, _, _ = self._unpack(gains, jnp.zeros(24, self.dtype), meas)
         return self._pack_state(controller_init(params, self.config, ts))
 
     def _flat_step(self, gains, state, setpoint, meas):
-        params, belief, ref, ts, force = self._unpack(gains, setpoint, meas)
+        params, belief, ref, ts, force, applied = self._unpack(gains, setpoint, meas)
         new, out = controller_step(params, belief, self.config, self._unpack_state(state), ts, ref, force,
-                                   jnp.asarray(self.dt, self.dtype))
+                                   jnp.asarray(self.dt, self.dtype), applied)
         info = jnp.stack([out.status.astype(self.dtype), out.h, out.h_dot, out.violation])
         return jnp.concatenate([out.tau, info, out.force]), self._pack_state(new)
 
     # -- calls --------------------------------------------------------------------------------------------------
     def init_measurement(self, *parts) -> np.ndarray:
         """``meas`` for :meth:`init`: ``(q, qd)`` (joint mode) or a task state (task mode), no force."""
+        applied = np.zeros(self.n) if self._applied else None     # not read by the init
         if self.mode == "joint":
-            return self.measurement(parts[0], parts[1], np.zeros(3))
-        return self.measurement(parts[0], np.zeros(3))
+            return self.measurement(parts[0], parts[1], np.zeros(3), applied_torque=applied)
+        return self.measurement(parts[0], np.zeros(3), applied_torque=applied)
 
     def init(self, *parts) -> jax.Array:
         """Initial state from ``(q, qd)`` (joint mode) or a task state (task mode)."""
@@ -395,7 +412,8 @@ class RealtimeController:
                                  {"name": "state", "shape": [self.state_size], "dtype": dt_name}]},
             "init": {"inputs": [{"name": "gains"}, {"name": "meas"}], "outputs": [{"name": "state"}]},
             "meas_layout": (["q", "qd", "force"] if self.mode == "joint" else
-                            ["pose", "velocity", "jacobian", "jdot_qd", "mass", "bias", "qd", "force"]),
+                            ["pose", "velocity", "jacobian", "jdot_qd", "mass", "bias", "qd", "force"])
+                           + (["applied_torque"] if self._applied else []),
             "setpoint_layout": ["pose", "velocity", "acceleration", "force"],
             "state_layout": ["observer.z", "lag_bound", "last_force", "last_tau", "contact", "last_tau_ext",
                              "commands"],
@@ -452,9 +470,9 @@ class CStep:
             self._cache = (self.ctrl.gains, self.ctrl.setpoint, g_np, sp_np, g_addr, sp_addr)
         return g_np, sp_np, g_addr, sp_addr
 
-    def measurement(self, *parts) -> np.ndarray:
+    def measurement(self, *parts, applied_torque=None) -> np.ndarray:
         """``meas`` as :meth:`RealtimeController.measurement`."""
-        return np.ascontiguousarray(self.ctrl.measurement(*parts), self.dtype)
+        return np.ascontiguousarray(self.ctrl.measurement(*parts, applied_torque=applied_torque), self.dtype)
 
     def init(self, *parts):
         """Initial state from ``(q, qd)`` (joint mode) or a task state (task mode), by the C init."""

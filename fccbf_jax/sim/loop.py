@@ -21,6 +21,11 @@ torque-controlled arm's interface does instead, as described by a :class:`LoopSp
 * ``drop_rate``: each command is lost with this probability (the last executed torque is held;
   ``COMMAND_DROPPED``); after ``max_drops`` in a row the robot stops (``LOOP_STOPPED``, sticky: the arm is
   held where it is, as a robot's brakes do);
+* ``reports_torque``: each observation carries the torque the robot executes at that sample
+  (``Observation.applied``; Franka's ``tau_J_d``, of the same, possibly late, sample as the joint state; with
+  no actuation delay the one it executed last), and the command's low-pass starts from it, as libfranka's
+  does (else from its own last output); the controller is told it
+  (:attr:`fccbf_jax.control.controller.ControllerConfig.reported_torque`);
 * ``viscous_friction`` (N m s/rad) and ``coulomb_friction`` (N m, smoothed over 1 mrad/s) per joint act
   against the joint velocity, unknown to the controller;
 * ``joint_limits`` and ``joint_velocity_limit`` (rad/s, one value or one per joint): the joint limits the
@@ -85,6 +90,7 @@ class LoopSpec:
     first_command_zero: bool = False
     joint_limits: bool = False            # the arm's joint position range: told to the controller, the reflex
     joint_velocity_limit: Any = None      # rad/s: None (none), one value, or a tuple per joint
+    reports_torque: bool = False          # each observation carries the executed torque (tau_J_d)
     name: str = "custom"
 
     def __post_init__(self):
@@ -114,8 +120,9 @@ class LoopSpec:
                 np.asarray(self.joint_velocity_limit, float))) or np.any(np.asarray(self.joint_velocity_limit, float) <= 0)):
             raise ValidationError(f"--joint-velocity-limit (rad/s): expected one number > 0 or one per joint, got "
                                   f"{self.joint_velocity_limit!r}")
-        if not isinstance(self.joint_limits, (bool, np.bool_)):
-            raise ValidationError(f"joint_limits: expected true or false, got {self.joint_limits!r}")
+        for flag in ("joint_limits", "first_command_zero", "reports_torque"):
+            if not isinstance(getattr(self, flag), (bool, np.bool_)):
+                raise ValidationError(f"{flag}: expected true or false, got {getattr(self, flag)!r}")
         for name in ("torque_limit", "viscous_friction", "coulomb_friction", "joint_velocity_limit"):   # hashable
             v = getattr(self, name)
             if v is not None and np.ndim(v) == 1:
@@ -167,6 +174,8 @@ class LoopSpec:
                 lim = np.unique(np.asarray(self.joint_velocity_limit, float))
                 what.append("joint velocity limits " + "/".join(f"{x:g}" for x in lim) + " rad/s")
             parts.append(" and ".join(what) + " (told to the filter; beyond them the robot's reflex stops it)")
+        if self.reports_torque:
+            parts.append("the executed torque reported with each state (tau_J_d)")
         return f"the {self.name} loop: " + ", ".join(parts)
 
     def replace(self, **changes) -> "LoopSpec":
@@ -180,11 +189,13 @@ class LoopSpec:
 #: (``kMaxTorqueRate``); a lost packet holds the last torque, 20 in a row stop the robot (the issue's
 #: reading of the FCI documents); the first command is zero; the joint position limits of the arm's model
 #: and joint velocity limits 2.175 rad/s (joints 1-4) and 2.61 rad/s (5-7), both told to the filter (the
-#: FCI stops the motion where they are broken).
+#: FCI stops the motion where they are broken); the robot state's ``tau_J_d``, the torque the robot
+#: executes, from which libfranka's low-pass and rate limit start (``reports_torque``).
 FRANKA = LoopSpec(actuation_delay=1, command_filter_hz=100.0,
                   torque_limit=(87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0), torque_rate_limit=1000.0,
                   drop_rate=1e-3, max_drops=20, first_command_zero=True, joint_limits=True,
-                  joint_velocity_limit=(2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61), name="franka")
+                  joint_velocity_limit=(2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61), reports_torque=True,
+                  name="franka")
 LOOP_PRESETS = {"ideal": LoopSpec(name="ideal"), "franka": FRANKA}
 
 
@@ -218,6 +229,7 @@ class LoopState(NamedTuple):
     command_filter: jax.Array  # (n,): the command low-pass's last output
     applied: jax.Array         # (n,): the torque the robot executed in the last sample
     observations: Any          # the TaskStates of the last measurement_delay samples (stacked), oldest first
+    reports: Any               # (measurement_delay, n) their reported torques (reports_torque), or None
     forces: jax.Array          # (force_delay, 3): readings on their way, oldest first
     force_filter: jax.Array    # (order, 3): the force low-pass's sections
     velocity_filter: jax.Array  # (n,)
@@ -267,15 +279,18 @@ class RobotLoop(Struct):
         obs = self.inner.observe(inner, self.frame)
         hold = jnp.asarray(obs.task.bias, dtype)       # what the robot applies before the first command
         stack = lambda x, d: jnp.broadcast_to(x, (d,) + jnp.shape(x))  # noqa: E731
-        queue = None
+        queue = reports = None
         if s.measurement_delay > 0:        # before the first sample: the start, as often as the delay
             queue = jax.tree_util.tree_map(lambda x: stack(jnp.asarray(x), s.measurement_delay), obs.task)
+            if s.reports_torque:
+                reports = stack(hold, s.measurement_delay)
         return LoopState(
             inner=inner,
             commands=stack(hold, s.actuation_delay),
             command_filter=hold,
             applied=hold,
             observations=queue,
+            reports=reports,
             forces=jnp.zeros((s.force_delay, 3), dtype),
             force_filter=jnp.zeros((s.force_filter_order, 3), dtype),
             velocity_filter=jnp.asarray(qd0, dtype),
@@ -293,15 +308,20 @@ class RobotLoop(Struct):
         qd_read = _quantize(qd_f, s.velocity_quantum)
         now = ts._replace(qd=qd_read, velocity=mv(ts.jacobian, qd_read)) if (
             s.velocity_filter_hz > 0 or s.velocity_quantum > 0) else ts
-        queue = state.observations
+        queue, reports, applied = state.observations, state.reports, None
+        if s.reports_torque:     # what the robot executes now (decided before the command now computed acts)
+            applied = self._execute(state, ts.bias)[0] if s.actuation_delay > 0 else state.applied
+        push = lambda q, x: jnp.concatenate([q[1:], x[None]])  # noqa: E731
         if s.measurement_delay > 0:
             visible = jax.tree_util.tree_map(lambda x: x[0], queue)
-            queue = jax.tree_util.tree_map(lambda q, x: jnp.concatenate([q[1:], x[None]]), queue, now)
+            queue = jax.tree_util.tree_map(push, queue, now)
+            if s.reports_torque:
+                applied, reports = reports[0], push(reports, applied)
         else:
             visible = now
-        context = (true.context, true.task, qd_f, queue)
+        context = (true.context, true.task, qd_f, queue, reports, applied)
         status = state.flags | getattr(true, "status", 0)
-        return Observation(task=visible, force=true.force, context=context, status=status)
+        return Observation(task=visible, force=true.force, context=context, status=status, applied=applied)
 
     def _read(self, state: LoopState, raw):
         """The force reading after the delay, the filter and the quantum, and the new pipeline states."""
@@ -342,21 +362,17 @@ class RobotLoop(Struct):
             out = out | jnp.any(jnp.abs(qd) > v)
         return out
 
-    def step(self, state: LoopState, observation: Observation, tau) -> LoopState:
+    def _execute(self, state: LoopState, bias, arriving=None):
+        """What the robot executes this sample: ``arriving`` (default: the command on its way that arrives
+        now), the first command zero (the hold torque ``bias``), the last executed torque held where it is
+        lost, the robot's torque and rate limits, the hold torque where it has stopped; ``(executed,
+        dropped, drops, stopped, reflex, was_clipped)``. With an actuation delay it depends on the state
+        alone, so that :meth:`observe` reports it (``reports_torque``) and :meth:`step` executes it."""
         s = self.spec
-        inner_ctx, true_task, qd_f, queue = observation.context
-        dtype = jnp.result_type(tau)
-        _, forces, filt = self._read(state, observation.reading)
-        # the client's low-pass on the command, then the command on its way, or the one arriving now
-        sent = tau
-        if s.command_filter_hz > 0:
-            g = command_filter_gain(s.command_filter_hz, self.dt)
-            sent = g * tau + (1.0 - g) * state.command_filter
-        if s.actuation_delay > 0:
-            arriving, commands = state.commands[0], jnp.concatenate([state.commands[1:], sent[None]])
-        else:
-            arriving, commands = sent, state.commands
-        hold = jnp.asarray(true_task.bias, dtype)
+        dtype = jnp.result_type(state.applied)
+        if arriving is None:
+            arriving = state.commands[0]
+        hold = jnp.asarray(bias, dtype)
         if s.first_command_zero:
             arriving = jnp.where(state.k == 0, hold, arriving)
         # dropped: the last executed torque is held
@@ -369,7 +385,7 @@ class RobotLoop(Struct):
         stopped = ((state.flags & LOOP_STOPPED) != 0) | (drops >= s.max_drops) | reflex
         executed = jnp.where(dropped, state.applied, arriving)
         # the robot's limits
-        n = jnp.shape(tau)[0]
+        n = jnp.shape(arriving)[0]
         limit = jnp.asarray(s.torque_limits(n), dtype)
         clipped = jnp.clip(executed, -limit, limit)
         if np.isfinite(s.torque_rate_limit):
@@ -377,6 +393,26 @@ class RobotLoop(Struct):
             clipped = jnp.clip(clipped, state.applied - step_max, state.applied + step_max)
         was_clipped = jnp.any(jnp.abs(clipped - executed) > 1e-9 * (1.0 + jnp.abs(executed)))
         executed = jnp.where(stopped, hold, clipped)
+        return executed, dropped, drops, stopped, reflex, was_clipped
+
+    def step(self, state: LoopState, observation: Observation, tau) -> LoopState:
+        s = self.spec
+        inner_ctx, true_task, qd_f, queue, reports, reported = observation.context
+        dtype = jnp.result_type(tau)
+        _, forces, filt = self._read(state, observation.reading)
+        # the client's low-pass on the command (from the torque the robot reports where it does, as
+        # libfranka's from tau_J_d; else from its own last output), then the command on its way, or the one
+        # arriving now
+        sent = tau
+        if s.command_filter_hz > 0:
+            g = command_filter_gain(s.command_filter_hz, self.dt)
+            sent = g * tau + (1.0 - g) * (reported if s.reports_torque else state.command_filter)
+        if s.actuation_delay > 0:
+            arriving, commands = state.commands[0], jnp.concatenate([state.commands[1:], sent[None]])
+        else:
+            arriving, commands = sent, state.commands
+        executed, dropped, drops, stopped, reflex, was_clipped = self._execute(state, true_task.bias, arriving)
+        n = jnp.shape(tau)[0]
         # friction the controller does not know
         applied = executed
         visc = _vec(s.viscous_friction, n, "viscous friction")
@@ -391,5 +427,6 @@ class RobotLoop(Struct):
                                            self.inner.hold(state.inner), inner)
         flags = (jnp.where(was_clipped, TORQUE_CLIPPED, 0) | jnp.where(dropped, COMMAND_DROPPED, 0)
                  | jnp.where(stopped, LOOP_STOPPED, 0) | jnp.where(reflex, JOINT_REFLEX, 0)).astype(jnp.int32)
-        return LoopState(inner=inner, commands=commands, command_filter=sent, applied=executed, observations=queue, forces=forces,
+        return LoopState(inner=inner, commands=commands, command_filter=sent, applied=executed, observations=queue,
+                         reports=reports, forces=forces,
                          force_filter=filt, velocity_filter=qd_f, drops=drops, flags=flags, k=state.k + 1)

@@ -62,6 +62,7 @@ class Observation(NamedTuple):
     context: Any  # the plant's own, handed back to its step
     status: Any = 0  # the plant's own status bits (int32; fccbf_jax.status), OR-ed into the record's
     reading: Any = None  # set by the loop: the force sensor's raw reading (the true force plus its noise)
+    applied: Any = None  # (n,) the torque the robot reports it executes (RobotLoop with reports_torque), or None
 
 
 class Plant(Protocol):

@@ -83,6 +83,8 @@ class Trajectory(NamedTuple):
     active: jax.Array  # (T,) bool: the filter changed the torque
     stiffness_bound: jax.Array  # (T,) K_bar of the robust barrier (the believed K with the paper's)
     status: jax.Array  # (T,) int32 status bits
+    applied: Any = None  # (T, n) the torque the plant reported it executed (a RobotLoop with reports_torque:
+    #                     Franka's tau_J_d, what the controller was given), None where it reports none
 
 
 def check_integration(integrator: str, substeps: int) -> None:
@@ -258,7 +260,11 @@ def loop_step(plant: Plant, params: ControllerParams, belief: EnvironmentBelief,
     raw = force if noise is None else force + noise
     obs = obs._replace(reading=raw)
     sensed = plant.read(obs, state) if hasattr(plant, "read") else raw
-    ctrl_next, out = controller_step(params, belief, config, ctrl, ts, reference, sensed, dt)
+    if config.reported_torque and obs.applied is None:
+        raise ValidationError("config.reported_torque: this plant reports no executed torque (a RobotLoop whose "
+                              "LoopSpec has reports_torque=True does, e.g. the franka loop)")
+    ctrl_next, out = controller_step(params, belief, config, ctrl, ts, reference, sensed, dt,
+                                     obs.applied if config.reported_torque else None)
     state_next = plant.step(state, obs, out.tau)
     q_next, qd_next = plant.joints(state_next)
 
@@ -281,7 +287,7 @@ def loop_step(plant: Plant, params: ControllerParams, belief: EnvironmentBelief,
         | obs.status
         | jnp.where(jnp.any((q < plant.q_min) | (q > plant.q_max)), JOINT_LIMIT, 0)
     ).astype(jnp.int32)
-    record = _record(k, q, qd, ts, force, out, plant.normal, status, dt)
+    record = _record(k, q, qd, ts, force, out, plant.normal, status, dt)._replace(applied=obs.applied)
     return LoopCarry(state_next, ctrl_next, failed_next), record
 
 
