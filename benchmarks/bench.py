@@ -7,7 +7,6 @@ Reports, never asserts. Writes ``results.json`` and ``results.md`` to --out.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import platform
@@ -229,21 +228,8 @@ def bench_mjx(batches, steps, log):
     return out
 
 
-@contextlib.contextmanager
-def _c_lanes(lanes):
-    """The fused C loop's vector width (``fused.C_LANES``, read while tracing) set for a block: 0 is the
-    scalar C body."""
-    from fccbf_jax.sim import fused
-
-    saved, fused.C_LANES = fused.C_LANES, lanes
-    try:
-        yield
-    finally:
-        fused.C_LANES = saved
-
-
 def bench_fused(dtype_names, batches, steps, block, reps, log, ref_max_batch=None, backend=None):
-    """The fused closed loop (:func:`fccbf_jax.sim.fused.monte_carlo_summary`: one generated CUDA kernel on a
+    """The fused closed loop (:func:`fccbf_jax.jaxc.fused.monte_carlo_summary`: one generated CUDA kernel on a
     GPU with nvcc, else one Pallas kernel; generated C on a CPU) beside the same loop through ``jax.vmap``
     (the previous implementation), both reduced to the peak force and status on the fly; float32 checked
     against float64 on the same draws. The first compile of the CUDA kernel includes its nvcc build (the
@@ -252,13 +238,12 @@ def bench_fused(dtype_names, batches, steps, block, reps, log, ref_max_batch=Non
     import numpy as np
 
     import fccbf_jax as fj
-    from fccbf_jax.sim.fused import C_BLOCK, monte_carlo_summary
+    from fccbf_jax.jaxc.fused import C_BLOCK, monte_carlo_summary
     from fccbf_jax.sim.plant import AnalyticPlant
     from fccbf_jax.sim.rollout import loop_init, loop_step
 
-    from fccbf_jax.sim import fused as fused_mod
-    from fccbf_jax.sim import fused_cuda
-    from fccbf_jax.sim.fused import default_backend
+    from fccbf_jax.jaxc import FusedOptions, default_backend
+    from fccbf_jax.jaxc import cuda as fused_cuda
 
     cfg = fj.CONTROLLERS["fcscc_ndob"]
     backend = backend or default_backend()
@@ -299,14 +284,15 @@ def bench_fused(dtype_names, batches, steps, block, reps, log, ref_max_batch=Non
             div = (np.asarray(got.status) & fj.NONFINITE) != 0
             peaks.setdefault(b, {})[dtype_name] = (peak, div)
             entry.update(seconds=sec, steps_per_s=b * steps / sec, divergent_runs=int(div.sum()))
-            if backend == "c" and fused_mod.C_LANES > 1:   # the scalar C body beside the vector one
-                lanes = fused_mod.C_LANES
-                with _c_lanes(0):
-                    scalar = jax.jit(lambda ks: monte_carlo_summary(make_loop, ks, steps, fused=True, block=block,
-                                                                    backend="c")).lower(ks).compile()
+            opts = FusedOptions()
+            if backend == "c" and opts.lanes > 1:   # the scalar C body beside the vector one
+                lanes = opts.lanes
+                scalar = jax.jit(lambda ks: monte_carlo_summary(make_loop, ks, steps, fused=True, block=block,
+                                                                backend="c", options=opts.replace(lanes=0))
+                                 ).lower(ks).compile()
                 s_got = jax.block_until_ready(scalar(ks))
                 s_sec = _median_time(lambda: scalar(ks), reps)
-                entry.update(lanes=lanes, libmvec=fused_mod.C_LIBMVEC, scalar_c_steps_per_s=b * steps / s_sec,
+                entry.update(lanes=lanes, libmvec=opts.libmvec, scalar_c_steps_per_s=b * steps / s_sec,
                              over_scalar_c=s_sec / sec,
                              identical_to_scalar_c=all(np.array_equal(np.asarray(u), np.asarray(v))
                                                        for u, v in zip(got, s_got)))
@@ -416,8 +402,7 @@ def bench_fused_grad(dtype_name, batch, steps, block, reps, log):
     import numpy as np
 
     import fccbf_jax as fj
-    from fccbf_jax.sim import fused as fused_mod
-    from fccbf_jax.sim.fused import C_BLOCK
+    from fccbf_jax.jaxc import C_BLOCK, FusedOptions
 
     dtype = getattr(jnp, dtype_name)
     sc = fj.paper_scenario("simulation", dtype=dtype)
@@ -430,28 +415,28 @@ def bench_fused_grad(dtype_name, batch, steps, block, reps, log):
     f_d, f_max = sc.force_desired, sc.force_max
     late = jnp.arange(steps) * sc.dt > 0.5
 
-    def loss(p, fused):
+    def loss(p, fused, opts=None):
         tr = fj.batch_rollout(sc.robot, p, contacts, sc.q0, sc.qd0, config=cfg, steps=steps, dt=sc.dt,
-                              fused=fused, block=block, fields=("force_normal",))
+                              fused=fused, block=block, fields=("force_normal",), fused_options=opts)
         f = tr.force_normal
         return jnp.mean(jnp.maximum(f - f_max, 0.0) ** 2) + jnp.mean(jnp.where(late, (f - f_d) ** 2, 0.0))
 
     out = {"dtype": dtype_name, "batch": batch, "steps": steps, "block": block or C_BLOCK, "singular_damping": 0.05,
-           "lanes": fused_mod.C_LANES, "libmvec": fused_mod.C_LIBMVEC}
+           "lanes": FusedOptions().lanes, "libmvec": FusedOptions().libmvec}
     grads = {}
-    lanes = fused_mod.C_LANES
+    lanes = FusedOptions().lanes
     # the scalar C body (one example per call) beside the vector one, as the previous implementation
     runs = (("vmap", False, lanes), ("fused", True, lanes)) + ((("fused_scalar", True, 0),) if lanes > 1 else ())
     for name, fused, run_lanes in runs:
-        fwd = jax.jit(lambda p, fused=fused: loss(p, fused))
-        vg = jax.jit(jax.value_and_grad(lambda p, fused=fused: loss(p, fused)))
-        with _c_lanes(run_lanes):     # read while tracing: the first calls below build with it
-            t = time.perf_counter()
-            jax.block_until_ready(fwd(params))
-            first_fwd = time.perf_counter() - t
-            t = time.perf_counter()
-            grads[name] = jax.block_until_ready(vg(params))
-            first_vg = time.perf_counter() - t
+        opts = FusedOptions(lanes=run_lanes)
+        fwd = jax.jit(lambda p, fused=fused, opts=opts: loss(p, fused, opts))
+        vg = jax.jit(jax.value_and_grad(lambda p, fused=fused, opts=opts: loss(p, fused, opts)))
+        t = time.perf_counter()
+        jax.block_until_ready(fwd(params))
+        first_fwd = time.perf_counter() - t
+        t = time.perf_counter()
+        grads[name] = jax.block_until_ready(vg(params))
+        first_vg = time.perf_counter() - t
         t_fwd, t_vg = _median_time(lambda: fwd(params), reps), _median_time(lambda: vg(params), reps)
         out[name] = {"forward_s": t_fwd, "value_and_grad_s": t_vg, "ratio": t_vg / t_fwd,
                      "first_forward_s": first_fwd, "first_value_and_grad_s": first_vg,
@@ -647,7 +632,7 @@ def to_markdown(r):
         mjx = {e["batch"]: e["steps_per_s"] for e in r.get("baseline_mjx", {}).get("batched", []) if "steps_per_s" in e}
         how = {"pallas": "one Pallas kernel", "cuda": "one generated CUDA kernel, a thread per example",
                "c": "generated C, OpenMP over blocks"}[fu.get("backend", "pallas")]
-        lines += ["", f"Fused batched rollout (fccbf_jax.sim.fused: {how}; block {fu['block']}, {fu['steps']} "
+        lines += ["", f"Fused batched rollout (fccbf_jax.jaxc.fused: {how}; block {fu['block']}, {fu['steps']} "
                   "steps, peak force and status reduced on the fly) beside the same loop through jax.vmap, and "
                   "the MJX plant of this run (float64):", "",
                   "| dtype | batch | kernel (steps/s) | vmap loop (steps/s) | kernel / vmap | kernel / MJX | "

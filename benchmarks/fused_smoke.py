@@ -27,7 +27,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import fccbf_jax as fj  # noqa: E402
-from fccbf_jax.sim.fused import monte_carlo_summary  # noqa: E402
+from fccbf_jax.jaxc.fused import monte_carlo_summary  # noqa: E402
 from fccbf_jax.sim.plant import AnalyticPlant  # noqa: E402
 from fccbf_jax.sim.rollout import loop_init, loop_step  # noqa: E402
 

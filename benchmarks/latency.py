@@ -95,7 +95,7 @@ def _callers(key, export_dir):
         out, box["c_joint"] = c_joint(box["c_joint"], meas_joint[i % m])
         return out
 
-    from fccbf_jax.deploy.codegen import CFunction, jaxpr_to_c
+    from fccbf_jax.jaxc.codegen import CFunction, jaxpr_to_c
 
     spec = jax.ShapeDtypeStruct((meas_task[0].size,), jnp.float64)
     ident = CFunction(jaxpr_to_c(jax.make_jaxpr(lambda x: x)(spec), "fccbf_empty", ("meas",), ("out",)),
@@ -211,7 +211,8 @@ def bench_latency_limits(calls: int, log) -> dict:
     states of its sec.-V-like run behind the ``franka`` loop (recorded with the robot clipping, which stays
     finite): ``ideal`` (a controller told nothing about its
     loop, the half-space's closed form only) beside ``torque_rate`` (told the loop's delay, libfranka's
-    low-pass, the 1000 N m/s rate limit and the 87/12 N m torque limits: the box QP,
+    low-pass, the 1000 N m/s rate limit and the 87/12 N m torque limits, given the torque the loop reports it
+    executes: the box QP,
     :func:`~fccbf_jax.control.qp.project_box_halfspace`) and ``franka`` (told all of the loop, its joint
     position and velocity limits too: :func:`~fccbf_jax.control.qp.project_limits`). Median / p99 /
     p99.9 / max over ``calls`` calls, and over the calls where the limits shaped the torque
@@ -238,7 +239,8 @@ def bench_latency_limits(calls: int, log) -> dict:
               config=told.replace(limits_in_filter=False), steps=sc.steps, dt=sc.dt,
               loop=loop.replace(joint_limits=False, joint_velocity_limit=None))
     q, qd, f = (np.asarray(x) for x in (tr.q, tr.qd, tr.force))
-    if not all(np.all(np.isfinite(x)) for x in (q, qd, f)):
+    applied = np.asarray(tr.applied)     # the franka loop reports the torque it executes (tau_J_d, with gravity)
+    if not all(np.all(np.isfinite(x)) for x in (q, qd, f, applied)):
         raise RuntimeError("latency-limits: the recorded run is not finite; its states cannot be timed")
     m = len(q)
     res = {"robot": "panda", "scenario": "simulation", "loop": loop.to_dict(), "samples": m}
@@ -246,7 +248,8 @@ def bench_latency_limits(calls: int, log) -> dict:
     for name, cfg in (("ideal", base), ("torque_rate", no_joints), ("franka", told)):
         ctrl = RealtimeController(params, belief, cfg, sc.reference, robot=sc.robot, dt=sc.dt)
         c = ctrl.compile_c()
-        meas = [c.measurement(q[i], qd[i], f[i]) for i in range(m)]
+        meas = [c.measurement(q[i], qd[i], f[i], applied_torque=applied[i] if cfg.reported_torque else None)
+                for i in range(m)]
         # the states the step itself makes along the recorded measurements (its last command, its box)
         states, state = [], c.init(q[0], qd[0])
         limited, nonfinite = np.zeros(m, bool), np.zeros(m, bool)

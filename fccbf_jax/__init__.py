@@ -84,11 +84,8 @@ _EXPORTS = {
         "SINGULAR_JACOBIAN", "Trajectory", "closed_loop", "rollout", "rollout_jit", "LoopCarry", "loop_init",
         "loop_step",
     ),
-    "sim.fused": (
-        "RolloutSummary", "fused_loop", "fused_scan", "monte_carlo_summary",
-    ),
-    "lanes": (
-        "batch_minor",
+    "jaxc": (
+        "RolloutSummary", "fused_loop", "fused_scan", "monte_carlo_summary", "batch_minor",
     ),
     "sim.plant": (
         "AnalyticPlant", "Observation", "Plant",
@@ -112,7 +109,7 @@ _EXPORTS = {
 }
 _WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
 _SUBMODULES = ("control", "robots", "sim", "apps", "deploy", "linalg", "environment", "status", "validation",
-               "struct", "files", "lanes", "scenarios")
+               "struct", "files", "jaxc", "scenarios")
 
 __all__ = sorted(_WHERE) + list(_SUBMODULES)
 __version__ = "0.1.0"

@@ -12,7 +12,7 @@ import textwrap
 
 import pytest
 
-from fccbf_jax.deploy.codegen import CodegenError, build_library, load_library
+from fccbf_jax.jaxc.codegen import CodegenError, build_library, load_library
 from fccbf_jax.jaxc import cache
 
 pytestmark = pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc") is None,
@@ -102,7 +102,7 @@ def test_a_cache_folder_of_another_user_is_refused(tmp_path, monkeypatch):
 def test_two_processes_building_at_once_build_once(cache_root, tmp_path):
     script = textwrap.dedent(f"""
         import sys
-        from fccbf_jax.deploy.codegen import build_library
+        from fccbf_jax.jaxc.codegen import build_library
         lib = build_library({SOURCE!r} + "/* " + sys.argv[1] + " */\\n")
         print(lib)
     """)

@@ -1,4 +1,4 @@
-"""The C generator (fccbf_jax.deploy.codegen) against XLA on the primitives the controller step uses."""
+"""The C generator (fccbf_jax.jaxc.codegen) against XLA on the primitives the controller step uses."""
 
 import shutil
 
@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fccbf_jax.deploy.codegen import CFunction, CodegenError, jaxpr_to_c
+from fccbf_jax.jaxc.codegen import CFunction, CodegenError, jaxpr_to_c
 
 pytestmark = pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc") is None,
                                 reason="no C compiler")

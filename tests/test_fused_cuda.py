@@ -11,9 +11,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fccbf_jax.deploy import codegen
-from fccbf_jax.sim import fused_cuda
-from fccbf_jax.sim.fused import _dce, _groups, _scalar_body, fused_scan
+from fccbf_jax.jaxc import codegen
+from fccbf_jax.jaxc import cuda as fused_cuda
+from fccbf_jax.jaxc.fused import _dce, dtype_groups, _scalar_body, fused_scan
 from fccbf_jax.validation import ValidationError
 
 from test_lanes import _close, _pendulum
@@ -52,7 +52,7 @@ def test_generated_kernel_run_on_the_host_matches_the_vmap_loop(tmp_path):
     n, steps, threads = 13, 300, 4           # 13 examples in CUDA blocks of 4: the last block is partly idle
     carry = _pendulum_carry(n)
     jaxpr, row_dts, leaves, tree = _program(_pendulum, carry)
-    groups = _groups(row_dts)
+    groups = dtype_groups(row_dts)
     src = fused_cuda.kernel_source(jaxpr, row_dts, "k", threads)
     ctypes_of = {np.dtype(np.float64): "double", np.dtype(np.int32): "int32_t"}
     params = ", ".join(f"{ctypes_of[d]} *g{g}" for g, (d, _) in enumerate(groups))
@@ -122,7 +122,7 @@ def test_kernel_on_the_gpu_matches_the_vmap_loop(dtype):
     """On a GPU: the generated kernel run through XLA's FFI equals the vmap loop (pendulum, 300 examples,
     not a multiple of the block), and the closed loop's peak forces and status bits equal the vmap loop's."""
     import fccbf_jax as fj
-    from fccbf_jax.sim.fused import monte_carlo_summary
+    from fccbf_jax.jaxc.fused import monte_carlo_summary
     from fccbf_jax.sim.plant import AnalyticPlant
     from fccbf_jax.sim.rollout import loop_init, loop_step
 

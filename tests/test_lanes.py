@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 import fccbf_jax as fj
-from fccbf_jax.lanes import LaneError, batch_minor
+from fccbf_jax.jaxc.lanes import LaneError, batch_minor
 from fccbf_jax.linalg import cholesky_solve, mm, mv, solve
-from fccbf_jax.sim.fused import fused_loop, fused_scan, monte_carlo_summary
+from fccbf_jax.jaxc.fused import fused_loop, fused_scan, monte_carlo_summary
 from fccbf_jax.sim.plant import AnalyticPlant
 from fccbf_jax.sim.rollout import loop_init, loop_step
 from fccbf_jax.validation import ValidationError
@@ -229,22 +229,22 @@ def test_fused_loop_values_and_gradients_match_lax_scan(reverse):
     _close(grads(fused, (0,), 0), grads(ref, (0,), 0), tol=1e-11)
 
 
-def test_fused_loop_through_pure_callback_equals_the_ffi_call(monkeypatch):
-    from fccbf_jax.sim import fused, fused_c_ffi
+def test_fused_loop_through_pure_callback_equals_the_ffi_call():
+    from fccbf_jax.jaxc import ffi as fused_c_ffi, fused
 
     if not fused_c_ffi.available():
         pytest.skip(f"the FFI handler does not build here: {fused_c_ffi.why_not()}")
     carry, xs = _driven_case(n=6, length=20)
 
-    def value_and_grad(c, x):
+    def value_and_grad(c, x, opts):
         def loss(q0, gain):
-            return _loop_loss(lambda a, b: fused_loop(_driven, a, b, block=4), (q0, c[1], gain, c[3], c[4]), x)
+            return _loop_loss(lambda a, b: fused_loop(_driven, a, b, block=4, options=opts),
+                              (q0, c[1], gain, c[3], c[4]), x)
         return jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))(c[0], c[2])
 
     got = {}
     for ffi in (True, False):
-        monkeypatch.setattr(fused, "C_FFI", ffi)
-        got[ffi] = value_and_grad(carry, xs)
+        got[ffi] = value_and_grad(carry, xs, fused.FusedOptions(ffi=ffi))
     for a, b in zip(jax.tree_util.tree_leaves(got[True]), jax.tree_util.tree_leaves(got[False]), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
@@ -346,3 +346,23 @@ def test_batch_rollout_fields_keep_the_measures_and_bad_options_are_refused():
         run(fields=("force_normal", "torque"))
     with pytest.raises(ValidationError, match="takes no schedule"):
         run(fused=True, schedule=jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (40,) + jnp.shape(x)), params))
+
+
+def test_fused_options_are_checked_and_read_the_environment_only_as_defaults(monkeypatch):
+    from fccbf_jax.jaxc import FusedOptions
+    from fccbf_jax.validation import ValidationError
+
+    monkeypatch.setenv("FCCBF_C_LANES", "0")
+    monkeypatch.setenv("FCCBF_C_FFI", "0")
+    opts = FusedOptions()
+    assert opts.lanes == 0 and not opts.ffi and opts == FusedOptions(lanes=0, ffi=False)
+    assert hash(opts) == hash(FusedOptions(lanes=0, ffi=False))      # static: part of a compiled program
+    monkeypatch.setenv("FCCBF_C_LANES", "4")
+    assert opts.lanes == 0 and FusedOptions().lanes == 4             # read when an object is made, not later
+    for bad, name in ((dict(lanes=-1), "lanes"), (dict(block=6), "block"), (dict(backend="tpu"), "backend"),
+                      (dict(ffi="no"), "ffi")):
+        with pytest.raises(ValidationError, match=name):
+            FusedOptions(**bad)
+    monkeypatch.setenv("FCCBF_C_LANES", "four")
+    with pytest.raises(ValidationError, match="FCCBF_C_LANES"):
+        FusedOptions()

@@ -38,3 +38,71 @@ def test_the_presets_are_the_librarys_not_the_applications():
     assert not any(m.startswith("fccbf_jax.apps") for m in loaded), sorted(loaded)
     loaded = _modules_after("from fccbf_jax.apps.scenarios import paper_scenario, CONTROLLERS, TOOL_DOWN")
     assert "fccbf_jax.scenarios" in loaded
+
+
+# -- the compiler package (fccbf_jax.jaxc, issue 29) --------------------------------------------------------
+
+import ast  # noqa: E402
+import pathlib  # noqa: E402
+
+PACKAGE = pathlib.Path(__file__).parents[1] / "fccbf_jax"
+PHYSICS = ("control", "robots", "sim", "deploy", "apps", "environment", "scenarios", "linalg", "struct", "files",
+           "status")
+
+
+def _imports(path: pathlib.Path):
+    """``(module, names)`` of every import in ``path``, relative ones resolved against the package."""
+    tree = ast.parse(path.read_text())
+    here = path.relative_to(PACKAGE.parent).with_suffix("").parts
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                yield a.name, []
+        elif isinstance(node, ast.ImportFrom):
+            base = here[:len(here) - node.level] if node.level else ()
+            mod = ".".join([*base, *(node.module.split(".") if node.module else [])])
+            yield mod, [a.name for a in node.names]
+
+
+def test_the_compiler_package_imports_nothing_of_the_physics():
+    files = sorted((PACKAGE / "jaxc").glob("*.py"))
+    assert {f.stem for f in files} >= {"codegen", "vector_c", "kernels", "lanes", "fused", "ffi", "cuda", "cache"}
+    for f in files:
+        for mod, names in _imports(f):
+            if mod.startswith("fccbf_jax") and not mod.startswith("fccbf_jax.jaxc"):
+                assert mod == "fccbf_jax.validation" or (mod == "fccbf_jax" and names == ["validation"]), (f.name, mod)
+            # no private name crosses a module boundary inside the package either
+            if mod.startswith("fccbf_jax.jaxc"):
+                assert not [n for n in names if n.startswith("_")], (f.name, mod, names)
+
+
+def test_the_physics_uses_only_the_compilers_public_names():
+    import fccbf_jax.jaxc as jaxc
+
+    public = set(jaxc.__all__)
+    for layer in ("control", "robots"):
+        for f in (PACKAGE / layer).glob("*.py"):
+            assert not [m for m, _ in _imports(f) if m.startswith("fccbf_jax.jaxc")], f   # never imported there
+    for f in [*PACKAGE.glob("*.py"), *(p for layer in PHYSICS if (PACKAGE / layer).is_dir()
+                                       for p in (PACKAGE / layer).glob("*.py"))]:
+        for mod, names in _imports(f):
+            if f.parent.name == "sim":
+                assert not mod.startswith("fccbf_jax.deploy"), (f, mod)    # the layers run one way
+            if mod.startswith("fccbf_jax.jaxc"):
+                assert mod == "fccbf_jax.jaxc" and set(names) <= public, (f, mod, names)
+
+
+def test_the_one_private_jax_import_is_isolated_and_still_works():
+    """``jax._src`` appears once in the compiler package, in ``fused._dce`` (JAX's dead-code elimination has
+    no public name); if JAX moves it this fails instead of the fused loops silently keeping dead code."""
+    import jax
+    import jax.numpy as jnp
+
+    from fccbf_jax.jaxc.fused import _dce
+
+    hits = [(f.name, line) for f in (PACKAGE / "jaxc").glob("*.py") for line in f.read_text().splitlines()
+            if "jax._src" in line and not line.lstrip().startswith("#")]
+    assert len(hits) == 1 and hits[0][0] == "fused.py", hits
+    closed = jax.make_jaxpr(lambda x: (jnp.sin(x) * 2.0, x + 1.0)[1])(1.0)
+    assert len(_dce(closed).jaxpr.eqns) < len(closed.jaxpr.eqns)
+

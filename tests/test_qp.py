@@ -206,7 +206,7 @@ def _directional_derivatives(loss, args, arg_k, rng, symmetric=()):
 
 def _kernel_against_xla_and_translation(f, shapes, names, inst, kernel, tmp_path, monkeypatch):
     """``f`` (a QP's answer ``(N,)``, then its flags) as generated C
-    on ``inst``: its search is the hand-written ``kernel`` of fccbf_jax.deploy.kernels; float64 gives XLA's
+    on ``inst``: its search is the hand-written ``kernel`` of fccbf_jax.jaxc.kernels; float64 gives XLA's
     answers to 1e-10 (and its flags but where rounding picks another path, in at most 1 %), float32 to 2e-3
     in 95 % of the instances; and in float64 the kernel is the generator's own translation of the JAX search,
     step for step (every flag equal, the answers to 1e-12)."""
@@ -214,8 +214,8 @@ def _kernel_against_xla_and_translation(f, shapes, names, inst, kernel, tmp_path
 
     if shutil.which("cc") is None and shutil.which("gcc") is None:
         pytest.skip("no C compiler")
-    import fccbf_jax.deploy.codegen as codegen
-    from fccbf_jax.deploy.codegen import CFunction, jaxpr_to_c
+    import fccbf_jax.jaxc.codegen as codegen
+    from fccbf_jax.jaxc.codegen import CFunction, jaxpr_to_c
 
     def build(dtype, src):
         return CFunction(src, "qp", len(names), 1, dtype, build_dir=tmp_path)

@@ -1,4 +1,4 @@
-"""The fused C loop's vector form (GCC vector extensions, fccbf_jax.deploy.vector_c) against its scalar form
+"""The fused C loop's vector form (GCC vector extensions, fccbf_jax.jaxc.vector_c) against its scalar form
 and against jax.vmap of the same body."""
 
 import jax
@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from jax import lax
 
-from fccbf_jax.deploy import codegen, vector_c
-from fccbf_jax.sim import fused
-from fccbf_jax.sim.fused import fused_scan
+from fccbf_jax.jaxc import codegen, vector_c
+from fccbf_jax.jaxc import fused
+from fccbf_jax.jaxc.fused import fused_scan
 
 
 def _mixed(c):
@@ -61,9 +61,8 @@ def test_vector_body_equals_the_scalar_body_and_matches_vmap(monkeypatch, count_
     want = jax.vmap(lambda c: lax.fori_loop(0, length, lambda _, v: _mixed(v), c), in_axes=-1, out_axes=-1)(carry)
     runs = {}
     for name, lanes, mvec in (("vector", 4, False), ("libmvec", 4, True), ("scalar", 0, False)):
-        monkeypatch.setattr(fused, "C_LANES", lanes)
-        monkeypatch.setattr(fused, "C_LIBMVEC", mvec)
-        runs[name] = fused_scan(_mixed, carry, length, block=8, backend="c")
+        opts = fused.FusedOptions(lanes=lanes, libmvec=mvec)
+        runs[name] = fused_scan(_mixed, carry, length, block=8, backend="c", options=opts)
     assert count_vector == {"ok": 2, "refused": 0}             # the vector form ran twice, not the fallback
     assert np.any(np.asarray(want[3])) and not np.all(np.asarray(want[3]))
     for g, m, s, w in zip(runs["vector"], runs["libmvec"], runs["scalar"], want, strict=True):
@@ -80,9 +79,9 @@ def test_vector_body_equals_the_scalar_body_and_matches_vmap(monkeypatch, count_
 
 
 def test_a_body_the_vector_form_lacks_runs_as_scalar_c(monkeypatch, count_vector):
-    monkeypatch.setattr(fused, "C_LANES", 4)
     x = jnp.linspace(-3.0, 3.0, 8)
-    got = fused_scan(lambda v: lax.clamp(-1.0, v * 1.5, 2.0), x, 3, block=4, backend="c")
+    got = fused_scan(lambda v: lax.clamp(-1.0, v * 1.5, 2.0), x, 3, block=4, backend="c",
+                     options=fused.FusedOptions(lanes=4))
     assert count_vector == {"ok": 0, "refused": 1}
     want = x
     for _ in range(3):

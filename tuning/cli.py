@@ -127,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_loop_args(p)
     p.add_argument("--fused", action="store_true",
                    help="run each training batch and its gradient as generated C loops (CPU; the first build "
-                        "takes minutes, then cached): fccbf_jax.sim.fused.fused_loop")
+                        "takes minutes, then cached): fccbf_jax.jaxc.fused.fused_loop")
     p.add_argument("--no-remat", action="store_true", help="do not checkpoint the scan body (more memory)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p

@@ -415,8 +415,7 @@ def run_command(func, args) -> int:
     a full disk or another OS error while writing (exit 1; a folder the run created is removed), a
     compiler that cannot build the generated code or a build cache that cannot be used safely (exit 1),
     an interrupt (exit 130)."""
-    from ..deploy.codegen import CodegenError
-    from ..jaxc.cache import CacheError
+    from ..jaxc import CacheError, CodegenError
     from ..validation import ValidationError
 
     try:

@@ -108,12 +108,12 @@ def resolve_engine(engine: str = "auto", loop=None) -> tuple:
         why = f"the fused C loop runs the ideal loop only; this run's robot loop is {loop.name!r}"
     elif jax.default_backend() != "cpu":
         why = (f"the fused Monte Carlo is generated C for the CPU; JAX's backend here is {jax.default_backend()} "
-               "(the CUDA kernel reduces only peak, last force and status: fccbf_jax.sim.fused.monte_carlo_summary)")
+               "(the CUDA kernel reduces only peak, last force and status: fccbf_jax.jaxc.fused.monte_carlo_summary)")
     else:
-        from ..deploy.codegen import CodegenError, _compiler
+        from ..jaxc import CodegenError, compiler_command
 
         try:
-            _compiler()
+            compiler_command()
         except CodegenError as exc:
             why = str(exc)
     if why is None:

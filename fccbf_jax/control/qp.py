@@ -13,7 +13,7 @@ barriers on the joint acceleration. This module projects onto all of them at onc
   residual ``r = E y - f`` gives ``x = -r_{1:n} / r_{n+1}``, and ``r = 0`` means the constraints admit no
   point. The method ends after finitely many steps (each visits a new active set); here it runs as a
   ``lax.while_loop`` bounded by ``3 m`` outer steps, so it jits and vmaps (the C generator of
-  :mod:`fccbf_jax.deploy.codegen` does not translate it: this solver is not on the real-time path yet);
+  :mod:`fccbf_jax.jaxc.codegen` does not translate it: this solver is not on the real-time path yet);
 * the answer is then recomputed from its active set by one equality-constrained solve, outside the search,
   so that its derivative is the exact one of the solution wherever the active set does not change (the
   search itself is not differentiated).
@@ -24,7 +24,7 @@ hold together is kept, and the rest are dropped (their rows reported in ``QPSolu
 
 The controller's filter uses two solvers whose steps are ``n x n`` (not ``m x m``) systems on
 :mod:`fccbf_jax.linalg`'s unrolled code, so they compile in seconds, and whose searches the C generator
-writes as hand-written C (:mod:`fccbf_jax.deploy.kernels`; the rest of each it translates):
+writes as hand-written C (:mod:`fccbf_jax.jaxc.kernels`; the rest of each it translates):
 :func:`project_box_halfspace` (the barrier's half-space and the torque box: the torque and rate limits;
 ``docs/real_loop.md``, "The torque and rate limits inside the filter") and :func:`project_limits` (the
 same with two-sided rows: the joint position and velocity barriers; "Joint limits inside the filter").
@@ -215,7 +215,7 @@ def _eqp_step(w, q, g, free, with_half):
 
 
 #: The name of :func:`project_box_halfspace`'s search in a jaxpr (as :data:`LIMITS_SEARCH`): the C generator
-#: writes it as the hand-written ``fccbf_box_search_f64`` / ``_f32`` of :mod:`fccbf_jax.deploy.kernels`.
+#: writes it as the hand-written ``fccbf_box_search_f64`` / ``_f32`` of :mod:`fccbf_jax.jaxc.kernels`.
 BOX_SEARCH = "fccbf_box_search"
 
 
@@ -285,7 +285,7 @@ def project_box_halfspace(u_d, w, g, c, lo, hi, iters=None) -> BoxProjection:
     projection of ``u_d``, moved toward the box's vertex of least ``g^T u`` until the half-space holds);
     each step solves one masked ``n x n`` system, so the search is a ``lax.while_loop`` of ``iters``
     steps at most (default ``4 (n + 1)``), in a ``jax.jit`` named :data:`BOX_SEARCH` that the C generator
-    writes as the hand-written C of :mod:`fccbf_jax.deploy.kernels`. The answer is then recomputed
+    writes as the hand-written C of :mod:`fccbf_jax.jaxc.kernels`. The answer is then recomputed
     from the final active set by one equality-constrained solve, so that its derivative is exact wherever
     the active set is locally constant (the search is not differentiated). ``w`` symmetric positive
     definite."""
@@ -369,7 +369,7 @@ def _pick(onehot, values):
 
 
 #: The name under which :func:`project_limits`'s search appears in a jaxpr (a ``jit`` of that name): the C
-#: generator (:mod:`fccbf_jax.deploy.codegen`) writes it as one hand-written C function of the same steps
+#: generator (:mod:`fccbf_jax.jaxc.codegen`) writes it as one hand-written C function of the same steps
 #: (``fccbf_limits_search_f64`` / ``_f32``) instead of translating its ``while_loop`` equation by equation.
 LIMITS_SEARCH = "fccbf_limits_search"
 
@@ -478,7 +478,7 @@ def project_limits(u_d, w, g, c, lo, hi, a, a_lo, a_hi, iters=None) -> LimitProj
     so it has ``n`` rows at most, and each step is one ``n x n`` Cholesky factorisation of the working
     rows' Gram matrix (the search is a ``lax.while_loop`` of ``iters`` steps at most, default
     ``4 (2 n + 2 k + 1)``, in a ``jax.jit`` named :data:`LIMITS_SEARCH`, which the C generator writes as the
-    hand-written C of :mod:`fccbf_jax.deploy.kernels`: the same steps, tested equal). Where a row cannot be added (its normal is a
+    hand-written C of :mod:`fccbf_jax.jaxc.kernels`: the same steps, tested equal). Where a row cannot be added (its normal is a
     non-positive combination of the working rows', the certificate that this set of rows has no common
     point), the least important row of that set gives way and the search restarts without it. The search
     starts with the box bounds ``u_d`` breaks already in its working set where that point is dual feasible

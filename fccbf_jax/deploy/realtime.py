@@ -75,7 +75,7 @@ from ..control.task import TaskState, task_state
 from ..files import check_output_dir, write_bytes_atomic, write_text_atomic
 from ..status import STATUS_BITS
 from ..validation import ValidationError, check_belief, check_controller_params
-from .codegen import CodegenError
+from ..jaxc import CodegenError
 
 __all__ = ["RealtimeController", "CStep", "check_flat", "flat_task_state", "load_exported", "paced_loop", "latency_stats", "EXPORT_FORMAT"]
 
@@ -338,14 +338,14 @@ class RealtimeController:
         return self.robot.bias_forces(q, jnp.zeros_like(q))
 
     def c_source(self, prefix: str = "fccbf", functions=None) -> str:
-        """The step and the init as C99 source, generated from their jaxprs (:mod:`fccbf_jax.deploy.codegen`).
+        """The step and the init as C99 source, generated from their jaxprs (:mod:`fccbf_jax.jaxc.codegen`).
 
         ``int fccbf_step(gains, state, setpoint, meas, out, state_out)`` and
         ``int fccbf_init(gains, meas, state_out)``: the same flat arrays as
         :meth:`__call__` and :meth:`init`, in :attr:`dtype`; the gains and the
         setpoint stay inputs (new gains without regenerating).
         """
-        from .codegen import c_module
+        from ..jaxc import c_module
 
         note = (f"fccbf-jax {self.mode}-mode controller: {self.n} joints, dt {self.dt:g} s, "
                 f"force source {self.config.force_source}, barrier {self.config.barrier}")
@@ -354,12 +354,12 @@ class RealtimeController:
     def c_header(self, prefix: str = "fccbf", functions=None) -> str:
         """A C/C++ header for :meth:`c_source`: the prototypes, the array sizes and this object's gains and
         setpoint as constant arrays (``<PREFIX>_GAINS``, ``<PREFIX>_SETPOINT``)."""
-        from .codegen import _ctype, _literal, c_header
+        from ..jaxc import c_header, c_literal, c_type
 
         up = prefix.upper()
-        ct = _ctype(self.dtype)
+        ct = c_type(self.dtype)
         arr = lambda name, v: (f"static const {ct} {up}_{name}[{v.size}] = {{"  # noqa: E731
-                               + ", ".join(_literal(x, self.dtype) for x in np.asarray(v)) + "};")
+                               + ", ".join(c_literal(x, self.dtype) for x in np.asarray(v)) + "};")
         extra = "\n".join([
             f"#define {up}_N_JOINTS {self.n}", f"#define {up}_GAINS_SIZE {self.gains.size}",
             f"#define {up}_STATE_SIZE {self.state_size}", f"#define {up}_SETPOINT_SIZE 24",
@@ -372,7 +372,7 @@ class RealtimeController:
     def compile_c(self, build_dir=None) -> "CStep":
         """The step generated as C, compiled with the system's C compiler, called through ``ctypes``:
         ``(out, state) = c(state, meas)`` like this object, without XLA's runtime (see ``docs/realtime.md``)."""
-        from .codegen import CFunction
+        from ..jaxc import CFunction
 
         src = self.c_source()
         return CStep(self, CFunction(src, "fccbf_step", 4, 2, self.dtype, build_dir=build_dir, flags=C_FLAGS),

@@ -3,9 +3,10 @@
 :mod:`.plant` (the plant interface of the closed loop, and the analytic
 plant: a robot model and a contact law), :mod:`.rollout` (one closed loop on
 ``lax.scan`` for every plant), :mod:`.batch` (vmapped batches over surfaces), :mod:`.metrics`
-(per-rollout measures), :mod:`.fused` (a batched loop in one GPU kernel or
-one generated C loop) and :mod:`.mjx_plant` (MuJoCo MJX as an independent
-plant; needs ``mujoco-mjx``).
+(per-rollout measures), :mod:`.loop` (a robot's loop around any plant) and
+:mod:`.mjx_plant` (MuJoCo MJX as an independent plant; needs ``mujoco-mjx``).
+A batched loop as one generated C loop or GPU kernel is the compiler package's,
+:mod:`fccbf_jax.jaxc`.
 """
 
 from .batch import BATCH_STATIC_ARGNAMES, ContactBatch, StiffnessDistribution, batch_rollout, contact_batch

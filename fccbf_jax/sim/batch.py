@@ -275,6 +275,7 @@ def batch_rollout(
     fields: tuple | None = None,
     loop=None,
     loop_seeds=None,
+    fused_options=None,
     **kwargs,
 ) -> Trajectory:
     """:func:`~fccbf_jax.sim.rollout.rollout` vmapped over a :class:`ContactBatch`
@@ -283,19 +284,21 @@ def batch_rollout(
     gains is shared by every run).
 
     ``fused=True`` (CPU) runs the whole batch as one generated C loop
-    (:func:`fccbf_jax.sim.fused.fused_loop`, ``block`` examples per vector;
+    (:func:`fccbf_jax.jaxc.fused.fused_loop`, ``block`` examples per vector;
     the same numbers to rounding), and its reverse mode as two more: the
     gradient of a tuning loss costs a fraction of the ``jax.vmap`` one's. Its
     three C loops are built once per controller and dtype (minutes) and cached.
     It takes no ``schedule``, and ``remat`` has no effect on it (its reverse
-    pass always recomputes one sample at a time).
+    pass always recomputes one sample at a time). ``fused_options``: a
+    :class:`fccbf_jax.jaxc.FusedOptions` (the C loop's vector width, vector
+    math, FFI; static).
 
     ``fields``: the :class:`Trajectory` fields to record (default all); the
     others come back ``None``. The fused loop computes only what they need
     (a C loop's outputs are not pruned by XLA the way an unused ``jax.vmap``
     output is): :data:`~fccbf_jax.sim.metrics.MEASURE_FIELDS` for the measures
     of tuning and Monte Carlo. With ``jax.jit``, name ``fused``, ``block``,
-    ``fields`` and ``loop`` static (:data:`BATCH_STATIC_ARGNAMES`).
+    ``fields``, ``loop`` and ``fused_options`` static (:data:`BATCH_STATIC_ARGNAMES`).
 
     ``loop``: the robot's loop (a :class:`~fccbf_jax.sim.loop.LoopSpec`) around every run's plant, and
     ``loop_seeds`` ``(B,)`` int the seed of each run's dropped commands (default the run's index). The
@@ -316,7 +319,8 @@ def batch_rollout(
                               "fused=False (the jax.vmap loop) or limits_in_filter=False")
     if fused:
         return _fused_batch_rollout(robot, params, batch, q0, qd0, config=config, steps=steps,
-                                    force_noise=force_noise, block=block, fields=fields, **kwargs)
+                                    force_noise=force_noise, block=block, fields=fields, options=fused_options,
+                                    **kwargs)
 
     if ideal:
         loop, loop_seeds = None, jnp.zeros(batch.size, jnp.int32)
@@ -336,8 +340,8 @@ def _only(traj, fields):
 
 
 def _fused_batch_rollout(robot, params, batch, q0, qd0, *, config, steps, force_noise, block, fields, dt=1e-3,
-                         integrator="euler", substeps=1, remat=False, schedule=None):
-    from .fused import fused_loop
+                         integrator="euler", substeps=1, remat=False, schedule=None, options=None):
+    from ..jaxc import fused_loop
     from .plant import AnalyticPlant
     from .rollout import check_integration, joint_arrays, loop_init, loop_step
     from ..validation import check_rollout_inputs
@@ -379,12 +383,12 @@ def _fused_batch_rollout(robot, params, batch, q0, qd0, *, config, steps, force_
         return (c[0], lc), rec if fields is None else _only(rec, fields)
 
     carry = ((gains, minor(batch.plant), minor(batch.belief), minor(batch.reference)), carry0)
-    _, recs = fused_loop(body, carry, xs, block=block)
+    _, recs = fused_loop(body, carry, xs, block=block, options=options)
     return jax.tree_util.tree_map(lambda y: jnp.moveaxis(y, -1, 0), recs)
 
 
 #: :data:`~fccbf_jax.sim.rollout.STATIC_ARGNAMES` with :func:`batch_rollout`'s own static arguments
-BATCH_STATIC_ARGNAMES = ("config", "steps", "integrator", "substeps", "remat", "fused", "block", "fields", "loop")
+BATCH_STATIC_ARGNAMES = ("config", "steps", "integrator", "substeps", "remat", "fused", "block", "fields", "loop", "fused_options")
 
 
 def batch_measures(traj: Trajectory, batch: ContactBatch, force_max, dt):

@@ -248,7 +248,7 @@ def loop_step(plant: Plant, params: ControllerParams, belief: EnvironmentBelief,
     ``k``: the sample's index (its record's time is ``k dt``); ``noise``: the
     force sensor's error this sample, or ``None``. Returns the next carry and
     the sample's record (a :class:`Trajectory` without the time axis). Pure:
-    :func:`fccbf_jax.sim.fused.fused_scan` runs it in one GPU kernel.
+    :func:`fccbf_jax.jaxc.fused.fused_scan` runs it in one GPU kernel.
     """
     dt = plant.dt
     frame = reference.orientation_frame

@@ -1,6 +1,6 @@
 """The fused C loop called from XLA as an FFI custom call on the CPU, on XLA's own buffers.
 
-:func:`fccbf_jax.sim.fused._c_rows` runs a generated C loop (``fccbf_fused_loop`` in a shared
+:func:`fccbf_jax.jaxc.fused._c_rows` runs a generated C loop (``fccbf_fused_loop`` in a shared
 library). Through ``jax.pure_callback`` every call goes through Python, and XLA copies what the loop
 returns into buffers of its own: for the gradient's loops, which hand each step's carry from the
 forward loop to the backward one, that was about as long as the loops themselves (batch 128,
@@ -109,8 +109,8 @@ def available() -> bool:
         return True
     if "error" in _STATE:
         return False
-    from ..deploy.codegen import CodegenError
-    from ..jaxc.cache import CacheError, cached_build
+    from .codegen import CodegenError
+    from .cache import CacheError, cached_build
 
     cxx = _cxx()
     if cxx is None:

@@ -1,9 +1,12 @@
 """The fused loop as one CUDA kernel: one thread per example, the whole loop in registers.
 
-:func:`~fccbf_jax.sim.fused.fused_scan` with ``backend="cuda"`` lands here.
+**Experimental**: this backend has not yet run on a GPU (the GPU run of issue 31 is owed); its tests
+(``tests/test_fused_cuda.py``) skip without one.
+
+:func:`~fccbf_jax.jaxc.fused.fused_scan` with ``backend="cuda"`` lands here.
 The body's jaxpr is evaluated lane-wise at a block of one (every scalar of
 the model one scalar: the 6x6 products, the recursions over the joints and
-the QP all unrolled) and translated to C by :mod:`fccbf_jax.deploy.codegen`
+the QP all unrolled) and translated to C by :mod:`fccbf_jax.jaxc.codegen`
 as an inlined ``__device__`` function. A generated kernel loads its
 example's carry, runs ``length`` iterations without touching memory, and
 stores the carry back; XLA calls it through a generated XLA FFI handler
@@ -70,18 +73,18 @@ def kernel_source(body_closed, row_dtypes, name: str, threads: int = THREADS) ->
     """CUDA C++ of the loop's kernel ``{name}_kernel(n, length, g0, g1, ...)``: ``body_closed`` (one
     iteration, one scalar per row in and out, as ``(1,)`` arrays) through ``codegen.c_module(...,
     device=True)``, inlined into a loop over ``length`` iterations per thread. ``g`` are the rows' dtype
-    groups (``fused._groups``), each ``(rows, n)``, read at the start and written at the end."""
-    from ..deploy import codegen
-    from .fused import _groups
+    groups (``fused.dtype_groups``), each ``(rows, n)``, read at the start and written at the end."""
+    from . import codegen
+    from .fused import dtype_groups
 
     nr = len(row_dtypes)
     body = codegen.c_module([(body_closed, "fccbf_fused_body", [f"in_{i}" for i in range(nr)],
                               [f"out_{i}" for i in range(nr)])],
                             header_comment="one iteration of a fused loop, one example", device=True)
-    groups = _groups(row_dtypes)
-    ct = [codegen._ctype(d) for d in row_dtypes]
+    groups = dtype_groups(row_dtypes)
+    ct = [codegen.c_type(d) for d in row_dtypes]
     where = {r: (g, p) for g, (_, idx) in enumerate(groups) for p, r in enumerate(idx)}
-    params = ", ".join(f"{codegen._ctype(d)} *__restrict__ g{g}" for g, (d, _) in enumerate(groups))
+    params = ", ".join(f"{codegen.c_type(d)} *__restrict__ g{g}" for g, (d, _) in enumerate(groups))
     k = [f"extern \"C\" __global__ void __launch_bounds__({threads}) {name}_kernel(int64_t n, int64_t length, "
          f"{params}) {{",
          "    const int64_t i = (int64_t)blockIdx.x * blockDim.x + threadIdx.x;",
@@ -100,12 +103,12 @@ def handler_source(row_dtypes, name: str, threads: int = THREADS) -> str:
     """The XLA FFI handler ``name`` that launches ``{name}_kernel`` on XLA's stream: one ``(rows, n)``
     array per dtype group in and out (aliased; copied first where XLA did not alias them), attribute
     ``length``."""
-    from ..deploy import codegen
-    from .fused import _groups
+    from . import codegen
+    from .fused import dtype_groups
 
-    groups = _groups(row_dtypes)
+    groups = dtype_groups(row_dtypes)
     ng = len(groups)
-    gtypes = [codegen._ctype(d) for d, _ in groups]
+    gtypes = [codegen.c_type(d) for d, _ in groups]
     rows_per = ", ".join(str(len(idx)) for _, idx in groups)
     h = ["#include <cuda_runtime.h>",
          "#include <string>",
@@ -161,7 +164,7 @@ def build(source: str, *, arch: str, flags=("-O3",), build_dir=None) -> Path:
                               "(or use backend='pallas')")
     cmd = [nvcc, *flags, f"-arch={arch}", "-std=c++17", "-shared", "-Xcompiler", "-fPIC",
            f"-I{jax.ffi.include_dir()}"]
-    from ..jaxc.cache import cached_build
+    from .cache import cached_build
 
     return cached_build(source, lambda src, out: [*cmd, "-o", str(out), str(src)],
                         key=" ".join(cmd[1:]) + " jaxlib " + jax.__version__, compiler=nvcc, build_dir=build_dir,

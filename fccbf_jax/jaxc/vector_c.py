@@ -1,8 +1,8 @@
 """C of an element-wise jaxpr over several examples at once, in GCC's vector extensions.
 
-The fused CPU loop (:mod:`fccbf_jax.sim.fused`) runs a body that the lane-wise
-evaluation (:mod:`fccbf_jax.lanes`) has reduced to a few thousand element-wise
-operations on one scalar per example. :mod:`fccbf_jax.deploy.codegen` writes
+The fused CPU loop (:mod:`fccbf_jax.jaxc.fused`) runs a body that the lane-wise
+evaluation (:mod:`fccbf_jax.jaxc.lanes`) has reduced to a few thousand element-wise
+operations on one scalar per example. :mod:`fccbf_jax.jaxc.codegen` writes
 that body as scalar C, one example per call; gcc does not vectorise a loop of
 such calls over a block's examples (docs/performance.md, "Fused batched rollouts"). Here
 every value of the body is instead one vector of ``lanes`` examples
@@ -13,10 +13,10 @@ values stay in registers.
 What it translates: a jaxpr whose every value has one element (shape ``()``
 or ``(1,)``), made of the arithmetic, comparison, logical, select,
 conversion and ``max``/``min``/``abs`` primitives natively, and of the
-element-wise primitives of :mod:`fccbf_jax.deploy.codegen` lane by lane
+element-wise primitives of :mod:`fccbf_jax.jaxc.codegen` lane by lane
 (``sin``, ``sqrt``, ``atan2``, ...: the scalar C expression applied to each
 lane, so its results are those of the scalar C). Anything else raises
-:class:`~fccbf_jax.deploy.codegen.CodegenError`, and the caller keeps the
+:class:`~fccbf_jax.jaxc.codegen.CodegenError`, and the caller keeps the
 scalar C.
 
 Where the compiler targets AVX2 and ``FCCBF_LIBMVEC`` is defined, the libm
@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .codegen import _BINARY, _INLINE, _UNARY, CodegenError, _ctype, _is_float, _literal, walk_jaxpr
+from .codegen import BINARY_OPS, INLINED_CALLS, UNARY_OPS, CodegenError, c_type, is_float_dtype, c_literal, walk_jaxpr
 
 __all__ = ["vector_function", "vector_types"]
 
@@ -66,7 +66,7 @@ def vector_types(lanes: int, dtypes) -> str:
     names = {_ivname(np.int64): ("int64_t", 8)}      # name: (C element type, bytes)
     for d in map(np.dtype, dtypes):
         if d != np.bool_:
-            names[_vname(d)] = (_ctype(d), d.itemsize)
+            names[_vname(d)] = (c_type(d), d.itemsize)
             names[_ivname(d)] = (_INT_OF_WIDTH[d.itemsize], d.itemsize)
     out = [f"typedef int64_t {MASK} __attribute__((vector_size({8 * lanes})));"]
     out += [f"typedef {ct} {name} __attribute__((vector_size({size * lanes})));"
@@ -104,7 +104,7 @@ class _VecEmitter:
         self.dtypes.add(np.dtype(dtype))
         if np.dtype(dtype) == np.bool_:
             return _Val(f"(({MASK}){{}} - {1 if v else 0})", dtype)
-        return _Val(f"(({_vname(dtype)}){{}} + {_literal(v, dtype)})", dtype)
+        return _Val(f"(({_vname(dtype)}){{}} + {c_literal(v, dtype)})", dtype)
 
     # -- masks and conversions ------------------------------------------------------------------------------
     def mask_of(self, expr, operand_dtype) -> str:
@@ -137,7 +137,7 @@ class _VecEmitter:
         vt = _vname(out_dtype)
         text = (f"static inline {vt} {key}({params}) {{\n"
                 f"    {vt} r;\n"
-                f"    for (int i = 0; i < {self.lanes}; i++) r[i] = ({_ctype(out_dtype)}){expr};\n"
+                f"    for (int i = 0; i < {self.lanes}; i++) r[i] = ({c_type(out_dtype)}){expr};\n"
                 "    return r;\n}")
         mvec = _LIBMVEC.get(name) if self.lanes == 4 and all(np.dtype(d) == np.float64 for d in
                                                              (*arg_dtypes, out_dtype)) else None
@@ -165,8 +165,8 @@ class _VecEmitter:
     def eqn(self, eqn, ins) -> list[_Val]:
         name, p = eqn.primitive.name, eqn.params
         out_dtype = np.dtype(eqn.outvars[0].aval.dtype) if eqn.outvars else None
-        if name in _INLINE:
-            key = _INLINE[name]
+        if name in INLINED_CALLS:
+            key = INLINED_CALLS[name]
             sub = p.get(key) if key else None
             if sub is None:
                 raise CodegenError(f"vector C: primitive {name!r}: no inner jaxpr to inline")
@@ -201,7 +201,7 @@ class _VecEmitter:
             a, b = ins
             op = ">" if name == "max" else "<"
             pick = _Val(self.select(self.mask_of(f"{a.expr} {op} {b.expr}", a.dtype), a, b, out_dtype), out_dtype)
-            if not _is_float(out_dtype):
+            if not is_float_dtype(out_dtype):
                 return [self.new(pick.expr, out_dtype)]
             # XLA's max/min propagate a NaN from either side
             inner = _Val(self.select(self.mask_of(f"{b.expr} != {b.expr}", b.dtype), b, pick, out_dtype), out_dtype)
@@ -209,7 +209,7 @@ class _VecEmitter:
                              out_dtype)]
         if name == "abs":
             (a,) = ins
-            if _is_float(out_dtype):
+            if is_float_dtype(out_dtype):
                 bits = out_dtype.itemsize * 8
                 return [self.new(f"(({_vname(out_dtype)})(({_ivname(out_dtype)}){a.expr} & "
                                  f"(({_ivname(out_dtype)}){{}} + (int{bits}_t)((1ULL << {bits - 1}) - 1))))",
@@ -239,16 +239,16 @@ class _VecEmitter:
                     b = self.new(f"{b.expr} * {b.expr}", out_dtype)
             acc = acc if acc is not None else self.const(1, out_dtype)
             return [self.new(f"1 / {acc.expr}", out_dtype) if y < 0 else acc]
-        if name == "rem" and not _is_float(out_dtype):
+        if name == "rem" and not is_float_dtype(out_dtype):
             a, b = ins
             return [self.new(f"{a.expr} % {b.expr}", out_dtype)]
         if name == "rem":
             return [self.new(f"{self.lane_helper(name, 'fmod({a}, {b})', [a.dtype for a in ins], out_dtype)}"
                              f"({ins[0].expr}, {ins[1].expr})", out_dtype)]
-        if name in _UNARY or name in _BINARY:
+        if name in UNARY_OPS or name in BINARY_OPS:
             if any(a.dtype == np.bool_ for a in ins) or out_dtype == np.bool_:
                 raise CodegenError(f"vector C: primitive {name!r} on booleans")
-            template = (_UNARY | _BINARY)[name]
+            template = (UNARY_OPS | BINARY_OPS)[name]
             helper = self.lane_helper(name, template, [a.dtype for a in ins], out_dtype)
             return [self.new(f"{helper}({', '.join(a.expr for a in ins)})", out_dtype)]
         raise CodegenError(f"vector C: primitive {name!r} is not translated")

@@ -87,7 +87,7 @@ _INLINE = {"pjit": "jaxpr", "jit": "jaxpr", "closed_call": "call_jaxpr", "core_c
 _CUSTOM = {"custom_jvp_call": "call_jaxpr", "custom_vjp_call": "call_jaxpr", "custom_vjp_call_jaxpr": "fun_jaxpr"}
 
 
-class _Eval:
+class LaneEvaluator:
     def __init__(self, batch: int, rewrites: dict | None = None, packed_size: int | None = None):
         self.batch = batch
         self.packed_size = PACKED_SIZE if packed_size is None else packed_size
@@ -699,7 +699,7 @@ def batch_minor(fun: Callable, in_axes: Any = -1) -> Callable:
                    for x, ax in zip(flat_args, flat_axes)]
         closed, out_shape = jax.make_jaxpr(lambda *f: fun(*jax.tree_util.tree_unflatten(tree, f)),
                                            return_shape=True)(*example)
-        ev = _Eval(int(batch))
+        ev = LaneEvaluator(int(batch))
         ins = []
         for x, ax, v in zip(flat_args, flat_axes, closed.jaxpr.invars):
             x = jnp.asarray(x)

@@ -6,7 +6,7 @@ sample, and every intermediate of a step makes a round trip through memory.
 The arithmetic is a few thousand operations per step.
 
 :func:`fused_scan` runs ``length`` iterations of a per-example ``body`` for a
-whole batch. The body's jaxpr is evaluated lane-wise (:mod:`fccbf_jax.lanes`:
+whole batch. The body's jaxpr is evaluated lane-wise (:mod:`fccbf_jax.jaxc.lanes`:
 every scalar of the model one vector over a block of examples, the slices and
 stacks resolved while tracing), and then
 
@@ -15,20 +15,20 @@ stacks resolved while tracing), and then
   registers for the whole loop. Nothing leaves the kernel but the final carry.
 * ``backend="cuda"`` (the default on a CUDA GPU where ``nvcc`` is found):
   the body through the C generator at a block of one, as one CUDA kernel
-  with a thread per example (:mod:`fccbf_jax.sim.fused_cuda`; ``block`` is
+  with a thread per example (:mod:`fccbf_jax.jaxc.cuda`; ``block`` is
   the threads per CUDA block). It compiles in seconds where Triton takes
   minutes.
 * ``backend="c"`` (the default on a CPU): the body at a block of one as C
-  in GCC's vector extensions (:mod:`fccbf_jax.deploy.vector_c`: every value
-  one vector of :data:`C_LANES` examples, glibc's vector math for ``sin``
-  and its kind, :data:`C_LIBMVEC`), in a driver that runs blocks of
+  in GCC's vector extensions (:mod:`fccbf_jax.jaxc.vector_c`: every value
+  one vector of ``FusedOptions.lanes`` examples, glibc's vector math for ``sin``
+  and its kind, ``FusedOptions.libmvec``), in a driver that runs blocks of
   examples in parallel (OpenMP) and, per iteration, the body on the block's
   examples a vector at a time, so its intermediates stay in registers;
   XLA calls it as an FFI custom call on its own buffers
-  (:mod:`fccbf_jax.sim.fused_c_ffi`; else through ``jax.pure_callback``).
+  (:mod:`fccbf_jax.jaxc.ffi`; else through ``jax.pure_callback``).
   Where the vector form does not
   apply (a block smaller than a vector, an operation it lacks, a compiler
-  without vector types) the scalar C of :mod:`fccbf_jax.deploy.codegen`
+  without vector types) the scalar C of :mod:`fccbf_jax.jaxc.codegen`
   runs the body one example at a time. The library is built once (about
   10 s for the closed loop) and cached by its source's hash.
 
@@ -53,6 +53,8 @@ are forward only.
 from __future__ import annotations
 
 import ctypes
+import dataclasses
+import functools
 import os
 from typing import Any, Callable, NamedTuple
 
@@ -62,15 +64,16 @@ import numpy as np
 from jax import lax
 from jax.custom_derivatives import SymbolicZero
 
-from .. import lanes as _lanes
-from . import fused_c_ffi
+from . import lanes as _lanes
+from . import ffi
 from ..validation import ValidationError
 
-__all__ = ["fused_scan", "fused_loop", "monte_carlo_summary", "RolloutSummary"]
+__all__ = ["fused_scan", "fused_loop", "monte_carlo_summary", "RolloutSummary", "FusedOptions", "default_backend",
+           "C_BLOCK", "BACKENDS"]
 
 
 #: Examples per C block: the unit of the OpenMP loop and of the per-step rows' layout; the body runs on
-#: it :data:`C_LANES` examples at a time (two vectors of four). Measured with an earlier C (every operation
+#: it ``FusedOptions.lanes`` examples at a time (two vectors of four). Measured with an earlier C (every operation
 #: a loop over the block) on the 2-core Xeon, float64, batch 4096: 9.9e5 steps/s at 8 against 6.6e5 at 64.
 C_BLOCK = 8
 
@@ -119,36 +122,39 @@ def default_backend() -> str:
     ``"pallas"`` on another GPU, ``"c"`` on a CPU."""
     if jax.default_backend() != "gpu":
         return "c"
-    from . import fused_cuda
+    from . import cuda
 
-    return "cuda" if fused_cuda.available() else "pallas"
+    return "cuda" if cuda.available() else "pallas"
 
 
 def fused_scan(body: Callable, carry: Any, length: int, *, block: int | None = None, backend: str | None = None,
-               interpret: bool = False, num_warps: int | None = None) -> Any:
+               interpret: bool = False, num_warps: int | None = None, options: FusedOptions | None = None) -> Any:
     """``length`` iterations of ``carry = body(carry)`` for a batch, fused (module docstring).
 
     ``carry``: a pytree of arrays whose last axis is the batch (batch-minor,
-    as :func:`fccbf_jax.lanes.batch_minor`), per-example shapes small (the
+    as :func:`fccbf_jax.jaxc.lanes.batch_minor`), per-example shapes small (the
     carry lives in registers); ``body``: the per-example function, carry to
     carry of the same structure. What the body closes over must be concrete
     (NumPy or a concrete ``jax.Array``: it is folded in while tracing); pass
     anything traced through the carry. ``block``: examples per program, C
     block or CUDA block (a power of two; default 128 for Pallas and CUDA, :data:`C_BLOCK` for C, less for a
     smaller batch). ``backend``: ``"cuda"``, ``"pallas"`` or ``"c"`` (default: CUDA on a GPU where nvcc
-    is found, else Pallas; Pallas with ``interpret``; C on a CPU). Returns the final carry, batch-minor.
+    is found, else Pallas; Pallas with ``interpret``; C on a CPU). ``options``: a :class:`FusedOptions`
+    (``block`` and ``backend``, where given, override its own). Returns the final carry, batch-minor.
     """
+    if backend is not None and backend not in BACKENDS:
+        raise ValidationError(f"backend must be 'pallas', 'cuda' or 'c', got {backend!r}")
+    options = _options(options, block=block, backend=backend)
+    block, backend = options.block, options.backend
     if backend is None:
         backend = "pallas" if interpret else default_backend()
-    if backend not in ("pallas", "c", "cuda"):
-        raise ValidationError(f"backend must be 'pallas', 'cuda' or 'c', got {backend!r}")
     if backend == "cuda" and jax.default_backend() != "gpu":
         raise ValidationError(f"backend='cuda' needs a CUDA GPU as JAX's default backend, not "
                               f"{jax.default_backend()!r}")
     if int(length) < 1:
         raise ValidationError(f"length must be >= 1, got {length}")
     if backend == "c":   # the C loop without per-iteration inputs or outputs
-        return fused_loop(lambda c, _: (body(c), None), carry, length=int(length), block=block)[0]
+        return fused_loop(lambda c, _: (body(c), None), carry, length=int(length), options=options)[0]
     leaves, tree = jax.tree_util.tree_flatten(carry)
     leaves = [jnp.asarray(x) for x in leaves]
     if not leaves:
@@ -210,7 +216,7 @@ def _is_float(x):
 
 
 def fused_loop(body: Callable, carry: Any, xs: Any = None, length: int | None = None, *, reverse: bool = False,
-               block: int | None = None) -> tuple[Any, Any]:
+               block: int | None = None, options: FusedOptions | None = None) -> tuple[Any, Any]:
     """``jax.lax.scan(body, carry, xs, length, reverse)`` for a batch, as one generated C loop (CPU),
     differentiable in reverse mode by two more generated C loops.
 
@@ -219,7 +225,8 @@ def fused_loop(body: Callable, carry: Any, xs: Any = None, length: int | None = 
     last axis, ``xs``' leaves ``(length, ..., batch)``; returns the final
     carry and the stacked ``ys`` ``(length, ..., batch)``, as ``lax.scan`` of
     ``jax.vmap(body)`` would. ``block``: examples per C block (default :data:`C_BLOCK`, or the
-    power of two at or above a smaller batch).
+    power of two at or above a smaller batch). ``options``: a :class:`FusedOptions` (its vector width,
+    vector math and FFI; ``block``, where given, overrides its own).
 
     Gradients (``jax.grad`` or ``jax.vjp`` of anything computed from the
     result) flow to the floating-point leaves of ``carry`` and ``xs``. Put
@@ -233,6 +240,52 @@ def fused_loop(body: Callable, carry: Any, xs: Any = None, length: int | None = 
     three loops is built once (for the closed loop on a 2-core VM, about
     10 s for the forward and 50 s for the other two) and cached.
     """
+    plan, c_leaves, x_leaves = _trace_loop(body, carry, xs, length, reverse, block, options)
+    c_out, ys = _loop(plan, c_leaves, x_leaves)
+    return jax.tree_util.tree_unflatten(plan.c_tree, c_out), jax.tree_util.tree_unflatten(plan.y_tree, ys)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _LoopPlan:
+    """What :func:`fused_loop` traced: static, the ``nondiff`` argument of :func:`_loop` (compared by
+    identity). ``body``: the flat per-example body ``(*carry_leaves, *x_leaves) -> carry_leaves + y_leaves``;
+    ``closed`` its jaxpr; ``*_ex``: one example's leaf types; ``passthrough``: which carry leaves the body
+    returns unchanged (their cotangent is the sum of the iterations')."""
+
+    body: Callable
+    closed: Any
+    c_tree: Any
+    x_tree: Any
+    y_tree: Any
+    c_ex: tuple
+    x_ex: tuple
+    y_ex: tuple
+    passthrough: tuple
+    batch: int
+    length: int
+    block: int
+    reverse: bool
+    options: FusedOptions
+
+    @property
+    def c_float(self):      # the float leaves get cotangents; the others (counters, status bits) ride along
+        return [_is_float(e) for e in self.c_ex]
+
+    @property
+    def x_float(self):
+        return [_is_float(e) for e in self.x_ex]
+
+    @property
+    def y_float(self):
+        return [_is_float(e) for e in self.y_ex]
+
+    @property
+    def k_ex(self):         # the carry leaves the body changes: stored per iteration for the reverse loop
+        return [e for e, pt in zip(self.c_ex, self.passthrough) if not pt]
+
+
+def _trace_loop(body, carry, xs, length, reverse, block, options):
+    """:func:`fused_loop`'s arguments checked and its body traced: ``(plan, carry leaves, x leaves)``."""
     c_leaves, c_tree = jax.tree_util.tree_flatten(carry)
     c_leaves = [jnp.asarray(x) for x in c_leaves]
     x_leaves, x_tree = jax.tree_util.tree_flatten(xs)
@@ -240,9 +293,10 @@ def fused_loop(body: Callable, carry: Any, xs: Any = None, length: int | None = 
     if not c_leaves:
         raise ValidationError("carry: expected at least one array")
     batch = _batch_of(c_leaves, "carry")
-    block = _c_block(batch) if block is None else int(block)
-    if block < 1 or block & (block - 1):
+    if block is not None and (int(block) < 1 or int(block) & (int(block) - 1)):
         raise ValidationError(f"block must be a power of two, got {block}")
+    options = _options(options, block=None if block is None else int(block))
+    block = _c_block(batch) if options.block is None else int(options.block)
     if x_leaves:
         if _batch_of(x_leaves, "xs", lead=1) != batch:
             raise ValidationError(f"xs: batch {x_leaves[0].shape[-1]} differs from the carry's {batch}")
@@ -254,10 +308,10 @@ def fused_loop(body: Callable, carry: Any, xs: Any = None, length: int | None = 
         length = lengths.pop()
     if length is None or int(length) < 1:
         raise ValidationError(f"length must be >= 1 (or given by xs), got {length}")
-    length = int(length)
     c_ex = [jax.ShapeDtypeStruct(x.shape[:-1], x.dtype) for x in c_leaves]
     x_ex = [jax.ShapeDtypeStruct(x.shape[1:-1], x.dtype) for x in x_leaves]
     nc = len(c_leaves)
+    y_trees = []
 
     def flat_body(*f):
         c2, y = body(jax.tree_util.tree_unflatten(c_tree, f[:nc]), jax.tree_util.tree_unflatten(x_tree, f[nc:]))
@@ -265,7 +319,7 @@ def fused_loop(body: Callable, carry: Any, xs: Any = None, length: int | None = 
         if c2_tree != c_tree:
             raise ValidationError(f"body: must return a carry of the same structure; got {c2_tree}, want {c_tree}")
         y_leaves, y_tree = jax.tree_util.tree_flatten(y)
-        flat_body.y_tree = y_tree
+        y_trees.append(y_tree)
         return list(c2_leaves) + list(y_leaves)
 
     closed, out_shape = jax.make_jaxpr(flat_body, return_shape=True)(*c_ex, *x_ex)
@@ -275,121 +329,132 @@ def fused_loop(body: Callable, carry: Any, xs: Any = None, length: int | None = 
     got = [(tuple(o.shape), o.dtype) for o in out_shape[:nc]]
     if got != [(tuple(e.shape), e.dtype) for e in c_ex]:
         raise ValidationError(f"body: the carry it returns must keep the shapes and dtypes; got {got}")
-    y_tree, y_ex = flat_body.y_tree, list(out_shape[nc:])
+    passthrough = tuple(o is i for o, i in zip(closed.jaxpr.outvars[:nc], closed.jaxpr.invars[:nc]))
+    plan = _LoopPlan(body=flat_body, closed=closed, c_tree=c_tree, x_tree=x_tree, y_tree=y_trees[-1],
+                     c_ex=tuple(c_ex), x_ex=tuple(x_ex), y_ex=tuple(out_shape[nc:]), passthrough=passthrough,
+                     batch=batch, length=int(length), block=block, reverse=bool(reverse), options=options)
+    return plan, c_leaves, x_leaves
 
-    # the float leaves get cotangents; the others (step counters, status bits) ride along
-    c_float = [_is_float(e) for e in c_ex]
-    x_float = [_is_float(e) for e in x_ex]
-    y_float = [_is_float(e) for e in y_ex]
 
-    def run(body_flat, cl, xl, y_types, rev, pre=None):
-        """A C loop of ``body_flat(*carry_leaves, *x_leaves) -> carry_leaves + y_leaves`` (per example).
-        ``pre``: ``(arrays, rows, types)``, the first x leaves (``types``: per example) as rows of another
-        loop's packed outputs (``_c_rows``' ``x_pre``). Returns the carry and y leaves, and the y rows
-        as packed with their places (``_layout``)."""
-        cl = [jnp.asarray(x) for x in cl]
-        pre_arrays, pre_rows, pre_types = pre if pre is not None else ([], [], [])
-        c_types = [jax.ShapeDtypeStruct(x.shape[:-1], x.dtype) for x in cl]
-        x_types = list(pre_types) + [jax.ShapeDtypeStruct(x.shape[1:-1], x.dtype) for x in xl]
-        jx = _dce(jax.make_jaxpr(body_flat)(*c_types, *x_types))
-        padded = -(-batch // block) * block
+def _packed_places(y_types):
+    """The C loop's packed outputs for y leaves of ``y_types`` (per example): each row's ``(array,
+    position, dtype)`` (:func:`_layout`)."""
+    dts = [_store_dtype(t.dtype) for t in y_types for _ in range(int(np.prod(t.shape)))]
+    return [(a, p, d) for (a, _, p), d in zip(_layout(dts), dts)]
 
-        def pad(a):
-            return a if padded == batch else jnp.concatenate(
-                [a, jnp.broadcast_to(a[..., :1], a.shape[:-1] + (padded - batch,))], axis=-1)
 
-        rows = [r for x in cl for r in pad(x.reshape(-1, batch).astype(_store_dtype(x.dtype)))]
-        x_rows = [r for x in xl for r in jnp.moveaxis(pad(x.reshape(length, -1, batch)
-                                                          .astype(_store_dtype(x.dtype))), 1, 0)]
-        y_rows_dt = [_store_dtype(t.dtype) for t in y_types for _ in range(int(np.prod(t.shape)))]
-        step = _row_step(jx, [t.shape for t in c_types + x_types], [t.dtype for t in c_types + x_types], 1,
-                         out_dtypes=[t.dtype for t in c_types + y_types])
-        c_out, y_out, y_packed = _c_rows(step, rows, length, block, padded, x_rows, y_rows_dt, rev,
-                                         (pre_arrays, pre_rows) if pre_rows else None)
-        res_c = _leaves_of_rows(c_out, [t.shape for t in c_types], [t.dtype for t in c_types], batch)
-        res_y, pos = [], 0
-        for t in y_types:
-            n = int(np.prod(t.shape))
-            part = (jnp.stack(y_out[pos:pos + n], axis=1) if n
-                    else jnp.zeros((length, 0, padded), _store_dtype(t.dtype)))
-            res_y.append(part[..., :batch].reshape((length,) + t.shape + (batch,)).astype(t.dtype))
-            pos += n
-        return res_c, res_y, (y_packed, [(a, p, d) for (a, _, p), d in zip(_layout(y_rows_dt), y_rows_dt)])
+def _run_loop(plan: _LoopPlan, body_flat, cl, xl, y_types, rev, pre=None):
+    """A C loop of ``body_flat(*carry_leaves, *x_leaves) -> carry_leaves + y_leaves`` (per example) over
+    the plan's batch, length and block. ``pre``: ``(arrays, rows, types)``, the first x leaves (``types``:
+    per example) as rows of another loop's packed outputs (``_c_rows``' ``x_pre``). Returns the carry and y
+    leaves, and the y rows as packed (:func:`_packed_places` gives their places)."""
+    batch, length, block = plan.batch, plan.length, plan.block
+    cl = [jnp.asarray(x) for x in cl]
+    pre_arrays, pre_rows, pre_types = pre if pre is not None else ([], [], [])
+    c_types = [jax.ShapeDtypeStruct(x.shape[:-1], x.dtype) for x in cl]
+    x_types = list(pre_types) + [jax.ShapeDtypeStruct(x.shape[1:-1], x.dtype) for x in xl]
+    jx = _dce(jax.make_jaxpr(body_flat)(*c_types, *x_types))
+    padded = -(-batch // block) * block
 
-    def primal(cl, xl):
-        return run(flat_body, cl, xl, y_ex, reverse)[:2]
+    def pad(a):
+        return a if padded == batch else jnp.concatenate(
+            [a, jnp.broadcast_to(a[..., :1], a.shape[:-1] + (padded - batch,))], axis=-1)
 
-    @jax.custom_vjp
-    def loop(cl, xl):
-        return primal(cl, xl)
+    rows = [r for x in cl for r in pad(x.reshape(-1, batch).astype(_store_dtype(x.dtype)))]
+    x_rows = [r for x in xl for r in jnp.moveaxis(pad(x.reshape(length, -1, batch)
+                                                      .astype(_store_dtype(x.dtype))), 1, 0)]
+    y_rows_dt = [_store_dtype(t.dtype) for t in y_types for _ in range(int(np.prod(t.shape)))]
+    step = _row_step(jx, [t.shape for t in c_types + x_types], [t.dtype for t in c_types + x_types], 1,
+                     out_dtypes=[t.dtype for t in c_types + y_types])
+    c_out, y_out, y_packed = _c_rows(step, rows, length, block, padded, x_rows, y_rows_dt, rev,
+                                     x_pre=(pre_arrays, pre_rows) if pre_rows else None, options=plan.options)
+    res_c = _leaves_of_rows(c_out, [t.shape for t in c_types], [t.dtype for t in c_types], batch)
+    res_y, pos = [], 0
+    for t in y_types:
+        n = int(np.prod(t.shape))
+        part = (jnp.stack(y_out[pos:pos + n], axis=1) if n
+                else jnp.zeros((length, 0, padded), _store_dtype(t.dtype)))
+        res_y.append(part[..., :batch].reshape((length,) + t.shape + (batch,)).astype(t.dtype))
+        pos += n
+    return res_c, res_y, y_packed
 
-    # a carry leaf the body returns unchanged (the gains, the plant's parameters): its cotangent is the
-    # sum of the iterations' contributions, and it is needed only if the input is differentiated
-    passthrough = [o is i for o, i in zip(closed.jaxpr.outvars[:nc], closed.jaxpr.invars[:nc])]
-    perturbed = {}
 
-    def loop_fwd(cl, xl):
-        perturbed["c"] = [p.perturbed for p in cl]
-        perturbed["x"] = [p.perturbed for p in xl]
-        cl, xl = [p.value for p in cl], [p.value for p in xl]
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _loop(plan: _LoopPlan, cl, xl):
+    """The traced loop forwards: its final carry leaves and stacked y leaves."""
+    c_out, ys, _ = _run_loop(plan, plan.body, cl, xl, list(plan.y_ex), plan.reverse)
+    return tuple(c_out), tuple(ys)
 
-        def with_carry(*f):       # the iteration, also returning the carry it started from (but the constants)
-            out = flat_body(*f)
-            return out + [v for v, pt in zip(f[:nc], passthrough) if not pt]
-        c_out, ys, (packed, places) = run(with_carry, cl, xl, y_ex + [e for e, pt in zip(c_ex, passthrough) if not pt],
-                                          reverse)
-        # the carries stay in the loop's packed outputs, which the reverse loop reads as they are
-        perturbed["cs_rows"] = places[sum(int(np.prod(e.shape)) for e in y_ex):]   # static: where they are
-        return (c_out, ys[:len(y_ex)]), (packed, xl, [v for v, pt in zip(cl, passthrough) if pt])
 
-    def loop_bwd(res, ct):
-        # the carry at each iteration's start (but the constants; packed rows), the inputs, the constants
-        cs_packed, xl, consts = res
-        cs_rows = perturbed["cs_rows"]
-        ct_c, ct_y = ct
-        k_ex = [e for e, pt in zip(c_ex, passthrough) if not pt]
-        nk, npt = len(k_ex), len(consts)
-        # what the reverse loop carries and returns: the float carry (but an unchanged one that is not
-        # differentiated), the differentiated float inputs; the outputs whose cotangent is not zero
-        c_diff = [f and (pe or not pt) for f, pe, pt in zip(c_float, perturbed["c"], passthrough)]
-        x_diff = [f and pe for f, pe in zip(x_float, perturbed["x"])]
-        y_need = [f and not isinstance(g, SymbolicZero) for f, g in zip(y_float, ct_y)]
-        ct_cf = [jnp.zeros(x.shape, x.dtype) if isinstance(g, SymbolicZero) else jnp.asarray(g, x.dtype)
-                 for g, x, d in zip(ct_c, c_leaves, c_diff) if d]
-        ct_yf = [jnp.asarray(g, e.dtype) for g, e, d in zip(ct_y, y_ex, y_need) if d]
-        nf = len(ct_cf)
+def _loop_fwd(plan: _LoopPlan, cl, xl):
+    """Forwards for the reverse mode: the loop also returns the carry each iteration started from (but the
+    leaves it never changes), left packed as the C loop wrote it. Residuals: those packed carries, the x
+    leaves, the unchanged carry leaves, and which inputs are differentiated (as ``None`` or a 0-d marker
+    per leaf: static, in the residuals' tree structure)."""
+    marks = lambda ps: tuple(jnp.zeros((), jnp.int8) if p.perturbed else None for p in ps)  # noqa: E731
+    perturbed = (marks(cl), marks(xl))
+    cl, xl = [p.value for p in cl], [p.value for p in xl]
 
-        def back(*f):   # cotangent of the carry after an iteration -> before it, and of the iteration's x
-            g_c2, const = list(f[:nf]), list(f[nf:nf + npt])      # the constants ride in the reverse carry
-            rest = f[nf + npt:]
-            it_k, it_p = iter(rest[:nk]), iter(const)
-            c_t = [next(it_p) if pt else next(it_k) for pt in passthrough]
-            x_t, g_y = rest[nk:nk + len(x_ex)], rest[nk + len(x_ex):]
+    def with_carry(*f):
+        out = plan.body(*f)
+        return out + [v for v, pt in zip(f[:len(cl)], plan.passthrough) if not pt]
 
-            def float_part(cf, xf):
-                it_c, it_x = iter(cf), iter(xf)
-                cc = [next(it_c) if d else v for v, d in zip(c_t, c_diff)]
-                xx = [next(it_x) if d else v for v, d in zip(x_t, x_diff)]
-                out = flat_body(*cc, *xx)
-                return [o for o, d in zip(out, c_diff + y_need) if d]
+    c_out, ys, packed = _run_loop(plan, with_carry, cl, xl, list(plan.y_ex) + plan.k_ex, plan.reverse)
+    consts = [v for v, pt in zip(cl, plan.passthrough) if pt]
+    return (tuple(c_out), tuple(ys[:len(plan.y_ex)])), (packed, xl, consts, perturbed)
 
-            cf = [v for v, d in zip(c_t, c_diff) if d]
-            xf = [v for v, d in zip(x_t, x_diff) if d]
-            _, vjp = jax.vjp(float_part, cf, xf)
-            g_cf, g_xf = vjp(g_c2 + list(g_y))
-            return list(g_cf) + const + list(g_xf)
 
-        xf_types = [e for e, d in zip(x_ex, x_diff) if d]
-        g0, g_xs, _ = run(back, ct_cf + list(consts), list(xl) + ct_yf, xf_types, not reverse,
-                          pre=(cs_packed, cs_rows, k_ex))
-        it_c, it_x = iter(g0[:nf]), iter(g_xs)
-        g_c = [next(it_c) if d else None for d in c_diff]
-        g_x = [next(it_x) if d else None for d in x_diff]
-        return g_c, g_x
+def _loop_bwd(plan: _LoopPlan, res, ct):
+    """The reverse loop: the cotangent of the carry after each iteration to the one before it (and of
+    its x), iterations from the last, each recomputed from its stored start (:func:`jax.vjp` of one
+    iteration); the cotangent of an unchanged carry leaf is the sum of the iterations'."""
+    cs_packed, xl, consts, (pert_c, pert_x) = res
+    passthrough, c_float, x_float, y_float = plan.passthrough, plan.c_float, plan.x_float, plan.y_float
+    c_ex, x_ex, y_ex, k_ex = plan.c_ex, plan.x_ex, plan.y_ex, plan.k_ex
+    # where the stored carries lie in the forward loop's packed outputs (after the y rows)
+    cs_rows = _packed_places(list(y_ex) + k_ex)[sum(int(np.prod(e.shape)) for e in y_ex):]
+    ct_c, ct_y = ct
+    nk, npt = len(k_ex), len(consts)
+    # what the reverse loop carries and returns: the float carry (but an unchanged one that is not
+    # differentiated), the differentiated float inputs; the outputs whose cotangent is not zero
+    c_diff = [f and (pe is not None or not pt) for f, pe, pt in zip(c_float, pert_c, passthrough)]
+    x_diff = [f and pe is not None for f, pe in zip(x_float, pert_x)]
+    y_need = [f and not isinstance(g, SymbolicZero) for f, g in zip(y_float, ct_y)]
+    ct_cf = [jnp.zeros(e.shape + (plan.batch,), e.dtype) if isinstance(g, SymbolicZero)
+             else jnp.asarray(g, e.dtype) for g, e, d in zip(ct_c, c_ex, c_diff) if d]
+    ct_yf = [jnp.asarray(g, e.dtype) for g, e, d in zip(ct_y, y_ex, y_need) if d]
+    nf = len(ct_cf)
 
-    loop.defvjp(loop_fwd, loop_bwd, symbolic_zeros=True)
-    c_out, ys = loop(c_leaves, x_leaves)
-    return jax.tree_util.tree_unflatten(c_tree, c_out), jax.tree_util.tree_unflatten(y_tree, ys)
+    def back(*f):   # cotangent of the carry after an iteration -> before it, and of the iteration's x
+        g_c2, const = list(f[:nf]), list(f[nf:nf + npt])      # the constants ride in the reverse carry
+        rest = f[nf + npt:]
+        it_k, it_p = iter(rest[:nk]), iter(const)
+        c_t = [next(it_p) if pt else next(it_k) for pt in passthrough]
+        x_t, g_y = rest[nk:nk + len(x_ex)], rest[nk + len(x_ex):]
+
+        def float_part(cf, xf):
+            it_c, it_x = iter(cf), iter(xf)
+            cc = [next(it_c) if d else v for v, d in zip(c_t, c_diff)]
+            xx = [next(it_x) if d else v for v, d in zip(x_t, x_diff)]
+            out = plan.body(*cc, *xx)
+            return [o for o, d in zip(out, c_diff + y_need) if d]
+
+        cf = [v for v, d in zip(c_t, c_diff) if d]
+        xf = [v for v, d in zip(x_t, x_diff) if d]
+        _, vjp = jax.vjp(float_part, cf, xf)
+        g_cf, g_xf = vjp(g_c2 + list(g_y))
+        return list(g_cf) + const + list(g_xf)
+
+    xf_types = [e for e, d in zip(x_ex, x_diff) if d]
+    g0, g_xs, _ = _run_loop(plan, back, ct_cf + list(consts), list(xl) + ct_yf, xf_types, not plan.reverse,
+                            pre=(cs_packed, cs_rows, k_ex))
+    it_c, it_x = iter(g0[:nf]), iter(g_xs)
+    g_c = [next(it_c) if d else None for d in c_diff]
+    g_x = [next(it_x) if d else None for d in x_diff]
+    return g_c, g_x
+
+
+_loop.defvjp(_loop_fwd, _loop_bwd, symbolic_zeros=True)
 
 
 #: In a fused body every intermediate is lanes (a kernel has no room for large arrays, and Triton wants
@@ -398,15 +463,15 @@ _BODY_PACKED_SIZE = 1 << 16
 
 
 def _cuda_scan(closed, leaves, shapes, dtypes, batch, length, threads):
-    """:func:`fused_scan` as one CUDA kernel (:mod:`fccbf_jax.sim.fused_cuda`): the carry's scalars
+    """:func:`fused_scan` as one CUDA kernel (:mod:`fccbf_jax.jaxc.cuda`): the carry's scalars
     grouped by dtype into ``(rows, batch)`` arrays, one thread per example, ``threads`` per CUDA block."""
-    from . import fused_cuda
+    from . import cuda
 
     rows = [r for x, d in zip(leaves, dtypes) for r in x.reshape(-1, batch).astype(_store_dtype(d))]
     body, row_dts = _scalar_body(closed, shapes, dtypes)
-    groups = _groups(row_dts)
+    groups = dtype_groups(row_dts)
     packed = [jnp.stack([rows[i] for i in idx]) for _, idx in groups]
-    out = fused_cuda.loop_call(body, row_dts, length, packed, threads=threads)
+    out = cuda.loop_call(body, row_dts, length, packed, threads=threads)
     out_rows = [None] * len(rows)
     for arr, (_, idx) in zip(out, groups):
         for p, i in enumerate(idx):
@@ -445,7 +510,7 @@ def _row_step(closed, shapes, dtypes, block, out_dtypes=None):
     out_dtypes = dtypes if out_dtypes is None else out_dtypes
 
     def step(*vs):
-        ev = _lanes._Eval(block, rewrites=_kernel_rewrites(), packed_size=_BODY_PACKED_SIZE)
+        ev = _lanes.LaneEvaluator(block, rewrites=_kernel_rewrites(), packed_size=_BODY_PACKED_SIZE)
         ins, pos = [], 0
         for s, d, c in zip(shapes, dtypes, counts):
             arr = np.empty(c, object)
@@ -492,7 +557,7 @@ def _pallas_rows(step, rows, length, block, padded, interpret, num_warps):
     return call(*rows)
 
 
-def _groups(dts):
+def dtype_groups(dts):
     """Row indices by dtype, in first-seen order: the per-iteration rows of one dtype share one array."""
     out = {}
     for i, d in enumerate(dts):
@@ -500,11 +565,11 @@ def _groups(dts):
     return list(out.items())
 
 
-def _c_rows(step, rows, length, block, padded, x_rows=(), y_dtypes=(), reverse=False, x_pre=None):
+def _c_rows(step, rows, length, block, padded, x_rows=(), y_dtypes=(), reverse=False, x_pre=None, options=None):
     """The loop as generated C (:func:`_c_library`: the body on vectors of examples, or one example at a
     time), inside a driver that runs every block's ``length`` iterations (blocks in parallel with
-    OpenMP where the compiler has it), called as an XLA FFI custom call (:mod:`fccbf_jax.sim.fused_c_ffi`,
-    :data:`C_FFI`) or else through ``jax.pure_callback``.
+    OpenMP where the compiler has it), called as an XLA FFI custom call (:mod:`fccbf_jax.jaxc.ffi`,
+    ``options.ffi``, :class:`FusedOptions`) or else through ``jax.pure_callback``.
 
     ``rows``: the carry, one ``(padded,)`` vector per scalar; ``x_rows``: the per-iteration inputs, one
     ``(length, padded)`` array per scalar; the step maps carry and input rows to carry and output
@@ -521,15 +586,16 @@ def _c_rows(step, rows, length, block, padded, x_rows=(), y_dtypes=(), reverse=F
     y_dts = [np.dtype(d) for d in y_dtypes]
     layout = ([(a, pre_arrays[a].shape[2], p) for a, p, _ in pre_rows]
               + _layout(x_dts[len(pre_rows):], first=len(pre_arrays)))
-    lib = _c_library(step, c_dts, x_dts, y_dts, block, layout)
+    options = options or FusedOptions()
+    lib = _c_library(step, c_dts, x_dts, y_dts, block, layout, options)
     nb = padded // block
-    y_groups = _groups(y_dts)
+    y_groups = dtype_groups(y_dts)
     x_packed = list(pre_arrays) + [
         jnp.stack([x_rows[i] for i in idx], axis=1).reshape(length, len(idx), nb, block).transpose(0, 2, 1, 3)
-        for _, idx in _groups(x_dts[len(pre_rows):])]
+        for _, idx in dtype_groups(x_dts[len(pre_rows):])]
     y_types = [jax.ShapeDtypeStruct((length, nb, len(idx), block), d) for d, idx in y_groups]
-    if C_FFI and jax.default_backend() == "cpu" and fused_c_ffi.available():   # on XLA's buffers
-        out = fused_c_ffi.loop_call(lib.path, rows, x_packed, y_types, n_blocks=nb, length=length, padded=padded,
+    if options.ffi and jax.default_backend() == "cpu" and ffi.available():   # on XLA's buffers
+        out = ffi.loop_call(lib.path, rows, x_packed, y_types, n_blocks=nb, length=length, padded=padded,
                                     reverse=reverse)
     else:
         out = jax.pure_callback(_host_loop(lib, c_dts, [a.dtype for a in x_packed], y_groups, length, nb, padded,
@@ -565,7 +631,7 @@ def _host_loop(lib, c_dts, x_dtypes, y_groups, length, nb, padded, reverse):
 
 class _CLoop:
     def __init__(self, path):
-        from ..deploy.codegen import load_library
+        from .codegen import load_library
 
         self.path = path
         self._lib = load_library(path)
@@ -587,45 +653,87 @@ def _env_lanes() -> int:
     return int(text)
 
 
-#: Examples per vector in the fused C loop's vector form (GCC vector extensions,
-#: :mod:`fccbf_jax.deploy.vector_c`; environment variable ``FCCBF_C_LANES``): four float64 lanes are one
-#: AVX2 register. 0 (or a count that does not divide the block) keeps the scalar C, one example per call
-#: of the body.
-C_LANES = _env_lanes()
-#: Whether the vector form calls glibc's vector math (libmvec: ``sin``, ``exp``, ``pow``, ... on four
-#: float64 lanes per call, within 4 ulp) where the compiler targets AVX2 and the library links; else each
-#: lane calls libm, and the vector form's results equal the scalar C's bit for bit. Environment variable
-#: ``FCCBF_LIBMVEC=0`` turns it off.
-C_LIBMVEC = os.environ.get("FCCBF_LIBMVEC", "1") != "0"
-#: Whether XLA calls the C loop as an FFI custom call on its own buffers (:mod:`fccbf_jax.sim.fused_c_ffi`;
-#: where a C++ compiler builds the handler) rather than through ``jax.pure_callback``. Environment
-#: variable ``FCCBF_C_FFI=0`` turns it off.
-C_FFI = os.environ.get("FCCBF_C_FFI", "1") != "0"
+BACKENDS = ("c", "cuda", "pallas")
 
 
-def _c_library(step, c_dts, x_dts, y_dts, block, x_layout=None):
+@dataclasses.dataclass(frozen=True)
+class FusedOptions:
+    """How a fused loop is built: frozen and hashable (what it names is part of the compiled program), passed
+    to :func:`fused_loop`, :func:`fused_scan` and :func:`monte_carlo_summary` as ``options=`` (and to
+    ``batch_rollout(fused_options=)``). The environment variables are only the defaults, read when an
+    object is made.
+
+    ``backend``: :func:`fused_scan`'s, ``"c"``, ``"cuda"`` (**experimental**: not yet run on a GPU) or
+    ``"pallas"``; None: :func:`default_backend`. ``block``: examples per C block or GPU program (a power of
+    two; None: :data:`C_BLOCK` for C, or the power of two at or above a smaller batch; 128 on a GPU).
+    ``lanes``: examples per vector in the C loop's vector form (GCC vector extensions,
+    :mod:`fccbf_jax.jaxc.vector_c`; default ``$FCCBF_C_LANES`` or 4, one AVX2 register of float64); 0, or a
+    count that does not divide the block, keeps the scalar C, one example per call of the body.
+    ``libmvec``: whether the vector form calls glibc's vector math (``sin``, ``exp``, ``pow``, ... on four
+    float64 lanes per call, within 4 ulp) where the compiler targets AVX2 and the library links, else each
+    lane calls libm and the results equal the scalar C's bit for bit (default: on unless
+    ``$FCCBF_LIBMVEC=0``). ``ffi``: whether XLA calls the C loop as an FFI custom call on its own buffers
+    (:mod:`fccbf_jax.jaxc.ffi`, where a C++ compiler builds the handler) rather than through
+    ``jax.pure_callback`` (default: on unless ``$FCCBF_C_FFI=0``)."""
+
+    backend: str | None = None
+    block: int | None = None
+    lanes: int = dataclasses.field(default_factory=_env_lanes)
+    libmvec: bool = dataclasses.field(default_factory=lambda: os.environ.get("FCCBF_LIBMVEC", "1") != "0")
+    ffi: bool = dataclasses.field(default_factory=lambda: os.environ.get("FCCBF_C_FFI", "1") != "0")
+
+    def __post_init__(self):
+        if self.backend is not None and self.backend not in BACKENDS:
+            raise ValidationError(f"backend must be one of {BACKENDS} (or None: the default), got {self.backend!r}")
+        if self.block is not None and (isinstance(self.block, bool) or not isinstance(self.block, (int, np.integer))
+                                       or self.block < 1 or self.block & (self.block - 1)):
+            raise ValidationError(f"block must be a power of two (or None: the default), got {self.block!r}")
+        if isinstance(self.lanes, bool) or not isinstance(self.lanes, (int, np.integer)) or self.lanes < 0:
+            raise ValidationError(f"lanes must be an integer >= 0 (0: the scalar C body), got {self.lanes!r}")
+        for name in ("libmvec", "ffi"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValidationError(f"{name}: expected true or false, got {getattr(self, name)!r}")
+
+    def replace(self, **changes) -> "FusedOptions":
+        return dataclasses.replace(self, **changes)
+
+
+def _options(options, **given) -> FusedOptions:
+    """``options`` (default :class:`FusedOptions()`) with the keyword arguments a caller gave beside it
+    (those not None) on top."""
+    if options is None:
+        options = FusedOptions()
+    elif not isinstance(options, FusedOptions):
+        raise ValidationError(f"options: expected a FusedOptions, got {type(options).__name__}")
+    changes = {k: v for k, v in given.items() if v is not None}
+    return options.replace(**changes) if changes else options
+
+
+def _c_library(step, c_dts, x_dts, y_dts, block, x_layout=None, options=None):
     """The step (``step``: one example, a ``(1,)`` row per scalar) in a C driver
     ``int fccbf_fused_loop(n_blocks, length, padded, reverse, void **carry, void **xs, void **ys)``:
     ``carry[i]`` the ``(padded,)`` row of carry scalar ``i`` (updated in place), ``xs[g]`` and ``ys[g]``
-    the ``(length, n_blocks, rows, block)`` inputs and outputs of dtype group ``g`` (:func:`_groups`; the
+    the ``(length, n_blocks, rows, block)`` inputs and outputs of dtype group ``g`` (:func:`dtype_groups`; the
     inputs where ``x_layout`` places them, if given: one ``(array, rows in it, position)`` per input row).
 
     Blocks run in parallel (OpenMP); within a block, each iteration runs the body on the block's
-    examples :data:`C_LANES` at a time, every value of the body one vector of that many examples
-    (:func:`fccbf_jax.deploy.vector_c.vector_function`), or, where the body has an operation that form
+    examples ``options.lanes`` at a time (:class:`FusedOptions`), every value of the body one vector of that many examples
+    (:func:`fccbf_jax.jaxc.vector_c.vector_function`), or, where the body has an operation that form
     lacks, the block is smaller than a vector, or the compiler refuses vector types, one example at a time
-    through the scalar C of :func:`fccbf_jax.deploy.codegen.c_module`. Either way the body's
+    through the scalar C of :func:`fccbf_jax.jaxc.codegen.c_module`. Either way the body's
     intermediates live in registers, not in memory."""
-    from ..deploy import codegen
+    from . import codegen
 
+    options = options or FusedOptions()
+    lanes = int(options.lanes)
     avals = [jax.ShapeDtypeStruct((1,), d) for d in c_dts + x_dts]
     closed = jax.make_jaxpr(step)(*avals)
     sources = [lambda: _c_scalar_source(closed, c_dts, x_dts, y_dts, block, x_layout)]
-    if C_LANES > 1 and block % C_LANES == 0:
-        sources.insert(0, lambda: _c_vector_source(closed, c_dts, x_dts, y_dts, block, C_LANES, x_layout))
+    if lanes > 1 and block % lanes == 0:
+        sources.insert(0, lambda: _c_vector_source(closed, c_dts, x_dts, y_dts, block, lanes, x_layout))
     err = None
     attempts = [(("-march=native", "-fopenmp"), ()), (("-fopenmp",), ()), ((), ())]   # the best the compiler takes
-    if C_LIBMVEC:
+    if options.libmvec:
         attempts.insert(0, (("-march=native", "-fopenmp", "-DFCCBF_LIBMVEC"), ("-lmvec",)))
     for make_source in sources:
         try:
@@ -650,10 +758,10 @@ def _c_library(step, c_dts, x_dts, y_dts, block, x_layout=None):
 
 
 def _layout(dts, first=0):
-    """Where each row lives in the per-dtype packed arrays (:func:`_groups`): ``(array, rows in it, position)``,
+    """Where each row lives in the per-dtype packed arrays (:func:`dtype_groups`): ``(array, rows in it, position)``,
     the arrays numbered from ``first``."""
     out = [None] * len(dts)
-    for g, (_, idx) in enumerate(_groups(dts)):
+    for g, (_, idx) in enumerate(dtype_groups(dts)):
         for p, j in enumerate(idx):
             out[j] = (first + g, len(idx), p)
     return out
@@ -662,12 +770,12 @@ def _layout(dts, first=0):
 def _row_pointers(x_dts, y_dts, block, x_layout=None):
     """The C pointer expressions of each input and output row at lane ``l`` of step ``step``; ``x_layout``
     (default :func:`_layout`) places the input rows."""
-    from ..deploy import codegen
+    from . import codegen
 
     x_layout = _layout(x_dts) if x_layout is None else x_layout
-    x_at = [f"(const {codegen._ctype(d)} *)xs[{a}] + (step * {n} + {p}) * {block} + l"
+    x_at = [f"(const {codegen.c_type(d)} *)xs[{a}] + (step * {n} + {p}) * {block} + l"
             for d, (a, n, p) in zip(x_dts, x_layout)]
-    y_at = [f"({codegen._ctype(d)} *)ys[{a}] + (step * {n} + {p}) * {block} + l"
+    y_at = [f"({codegen.c_type(d)} *)ys[{a}] + (step * {n} + {p}) * {block} + l"
             for d, (a, n, p) in zip(y_dts, _layout(y_dts))]
     return x_at, y_at
 
@@ -675,9 +783,9 @@ def _row_pointers(x_dts, y_dts, block, x_layout=None):
 def _driver(c_dts, block, inner, head="#pragma omp simd", stride=1):
     """The loop over blocks (parallel) and steps around ``inner`` (the lines of one iteration at lane ``l``
     of a block, which reads and writes the block's carry ``x{i}[block]``)."""
-    from ..deploy import codegen
+    from . import codegen
 
-    ct = [codegen._ctype(d) for d in c_dts]
+    ct = [codegen.c_type(d) for d in c_dts]
     lines = ["", "#include <stdint.h>", "#include <string.h>",
              "int fccbf_fused_loop(int64_t n_blocks, int64_t length, int64_t padded, int64_t reverse,",
              "                     void **carry, void **xs, void **ys) {",
@@ -703,13 +811,13 @@ def _driver(c_dts, block, inner, head="#pragma omp simd", stride=1):
 
 def _c_scalar_source(closed, c_dts, x_dts, y_dts, block, x_layout=None):
     """The driver around the scalar C body, one example per call (an ``omp simd`` loop over the block)."""
-    from ..deploy import codegen
+    from . import codegen
 
     nc, nx, ny = len(c_dts), len(x_dts), len(y_dts)
     body = codegen.c_module([(closed, "fccbf_fused_body", [f"arg_in{i}" for i in range(nc + nx)],
                               [f"arg_out{i}" for i in range(nc + ny)])],
                             header_comment="one iteration of a fused loop, one example", inline=True)
-    ct = [codegen._ctype(d) for d in c_dts]
+    ct = [codegen.c_type(d) for d in c_dts]
     x_at, y_at = _row_pointers(x_dts, y_dts, block, x_layout)
     args = [f"&u{i}" for i in range(nc)] + x_at + [f"&w{i}" for i in range(nc)] + y_at
     inner = ([f"{t} u{i} = x{i}[l], w{i};" for i, t in enumerate(ct)]
@@ -719,7 +827,7 @@ def _c_scalar_source(closed, c_dts, x_dts, y_dts, block, x_layout=None):
 
 def _c_vector_source(closed, c_dts, x_dts, y_dts, block, lanes, x_layout=None):
     """The driver around the vector C body: ``lanes`` examples per call, each value one vector."""
-    from ..deploy import vector_c
+    from . import vector_c
 
     nc = len(c_dts)
     fn, dtypes, (in_t, out_t) = vector_c.vector_function(closed, "fccbf_fused_body", lanes)
@@ -732,7 +840,7 @@ def _c_vector_source(closed, c_dts, x_dts, y_dts, block, lanes, x_layout=None):
     inner += [f"fccbf_fused_body({', '.join(args)});"]
     inner += [f"memcpy(x{i} + l, &w{i}, sizeof w{i});" for i in range(nc)]
     inner += [f"memcpy({p}, &yv{j}, sizeof yv{j});" for j, p in enumerate(y_at)]
-    head = ["/* Generated by fccbf_jax.sim.fused from the jaxpr of one iteration; do not edit.",
+    head = ["/* Generated by fccbf_jax.jaxc.fused from the jaxpr of one iteration; do not edit.",
             f" * One iteration of a fused loop, {lanes} examples at a time (GCC vector extensions). */",
             "#include <math.h>", "#include <stdint.h>", "#include <string.h>",
             vector_c.vector_types(lanes, dtypes)]
@@ -750,8 +858,8 @@ class RolloutSummary(NamedTuple):
 
 
 def monte_carlo_summary(make_loop: Callable, batch_args: Any, steps: int, *, fused: bool = True,
-                        block: int | None = None, backend: str | None = None, interpret: bool = False
-                        ) -> RolloutSummary:
+                        block: int | None = None, backend: str | None = None, interpret: bool = False,
+                        options: FusedOptions | None = None) -> RolloutSummary:
     """The closed loop for a batch, reduced to :class:`RolloutSummary` on the fly.
 
     ``make_loop(args) -> (carry0, step)`` builds one example's loop from its
@@ -760,8 +868,8 @@ def monte_carlo_summary(make_loop: Callable, batch_args: Any, steps: int, *, fus
     :func:`~fccbf_jax.sim.rollout.loop_step` with the example's plant, gains
     and belief bound. ``fused=True`` runs the batch in one Pallas kernel
     (:func:`fused_scan`); ``False`` in ``jax.vmap`` of ``lax.scan`` (the same
-    numbers up to summation order: the reference). Returns batch-minor
-    summaries ``(B,)``.
+    numbers up to summation order: the reference); ``options``: its :class:`FusedOptions`. Returns
+    batch-minor summaries ``(B,)``.
     """
     floats = [x for x in jax.tree_util.tree_leaves(batch_args) if jnp.issubdtype(jnp.result_type(x), jnp.floating)]
     dtype = jnp.result_type(*floats) if floats else jnp.result_type(float)
@@ -780,7 +888,7 @@ def monte_carlo_summary(make_loop: Callable, batch_args: Any, steps: int, *, fus
 
     c0 = jax.vmap(init, in_axes=-1, out_axes=-1)(batch_args)
     if fused:
-        c = fused_scan(body, c0, steps, block=block, backend=backend, interpret=interpret)
+        c = fused_scan(body, c0, steps, block=block, backend=backend, interpret=interpret, options=options)
     else:
         c = jax.vmap(lambda c: lax.fori_loop(0, int(steps), lambda _, x: body(x), c), in_axes=-1, out_axes=-1)(c0)
     _, _, peak, last, status, final_status, _ = c

@@ -47,23 +47,23 @@ _CTYPE = {"float64": "double", "float32": "float", "int64": "int64_t", "int32": 
           "bool": "uint8_t"}
 
 
-def _ctype(dtype) -> str:
+def c_type(dtype) -> str:
     name = np.dtype(dtype).name
     if name not in _CTYPE:
         raise CodegenError(f"dtype {name} has no C type here (accepted: {sorted(_CTYPE)})")
     return _CTYPE[name]
 
 
-def _is_float(dtype) -> bool:
+def is_float_dtype(dtype) -> bool:
     return np.issubdtype(np.dtype(dtype), np.floating)
 
 
-def _literal(value, dtype) -> str:
+def c_literal(value, dtype) -> str:
     """A C expression of exactly ``value`` in ``dtype`` (hex floats: no rounding in the round trip)."""
     name = np.dtype(dtype).name
     if name == "bool":
         return "1" if bool(value) else "0"
-    if _is_float(dtype):
+    if is_float_dtype(dtype):
         v = float(np.asarray(value, np.float64))
         if math.isnan(v):
             text = "NAN"
@@ -73,7 +73,7 @@ def _literal(value, dtype) -> str:
             text = f"({v.hex()})"
         return f"((float){text})" if name == "float32" else text
     v = int(value)
-    return f"(({_ctype(dtype)}){v}LL)" if name.startswith("int") else f"(({_ctype(dtype)}){v}ULL)"
+    return f"(({c_type(dtype)}){v}LL)" if name.startswith("int") else f"(({c_type(dtype)}){v}ULL)"
 
 
 def _strides(shape) -> list[int]:
@@ -110,7 +110,7 @@ class _Arr:
         return f"{self.name}[{flat}]" if self.size != 1 else f"{self.name}[0]"
 
 
-_UNARY = {
+UNARY_OPS = {
     "neg": "(-{a})", "sin": "sin({a})", "cos": "cos({a})", "tan": "tan({a})", "asin": "asin({a})",
     "acos": "acos({a})", "atan": "atan({a})", "sinh": "sinh({a})", "cosh": "cosh({a})", "tanh": "tanh({a})",
     "sqrt": "sqrt({a})", "rsqrt": "(1 / sqrt({a}))", "cbrt": "cbrt({a})", "exp": "exp({a})", "exp2": "exp2({a})",
@@ -120,7 +120,7 @@ _UNARY = {
 }
 _FLOAT_ONLY = {"sin", "cos", "tan", "asin", "acos", "atan", "sinh", "cosh", "tanh", "sqrt", "rsqrt", "cbrt", "exp",
                "exp2", "expm1", "log", "log1p", "floor", "ceil", "logistic", "erf", "is_finite"}
-_BINARY = {
+BINARY_OPS = {
     "add": "({a} + {b})", "add_any": "({a} + {b})", "sub": "({a} - {b})", "mul": "({a} * {b})",
     "div": "({a} / {b})", "atan2": "atan2({a}, {b})", "pow": "pow({a}, {b})", "nextafter": "nextafter({a}, {b})",
     # XLA's max/min propagate a NaN from either side (C's fmax does not)
@@ -131,7 +131,7 @@ _BINARY = {
 }
 _BITWISE = {"and": ("&&", "&"), "or": ("||", "|"), "xor": ("!=", "^")}
 _ALIAS = {"reshape", "squeeze", "stop_gradient", "copy", "copy_p", "reduce_precision", "optimization_barrier"}
-_INLINE = {"pjit": "jaxpr", "jit": "jaxpr", "closed_call": "call_jaxpr", "core_call": "call_jaxpr",
+INLINED_CALLS = {"pjit": "jaxpr", "jit": "jaxpr", "closed_call": "call_jaxpr", "core_call": "call_jaxpr",
            "custom_jvp_call": "call_jaxpr", "custom_vjp_call": "call_jaxpr", "custom_vjp_call_jaxpr": "fun_jaxpr",
            "checkpoint": "jaxpr", "remat": "jaxpr", "custom_lin": None}
 _OTHER = {"broadcast_in_dim", "transpose", "slice", "concatenate", "stack", "split", "pad", "rev", "iota",
@@ -140,7 +140,7 @@ _OTHER = {"broadcast_in_dim", "transpose", "slice", "concatenate", "stack", "spl
           "gather", "scatter", "scatter-add", "scatter_add", "cond", "platform_index", "eigh", "not", "rem",
           "shift_right_logical", "dot_general", "abs", "while", "unstack"}
 #: every primitive the generator translates
-C_PRIMITIVES = frozenset(_UNARY) | frozenset(_BINARY) | frozenset(_BITWISE) | _ALIAS | frozenset(_INLINE) | _OTHER
+C_PRIMITIVES = frozenset(UNARY_OPS) | frozenset(BINARY_OPS) | frozenset(_BITWISE) | _ALIAS | frozenset(INLINED_CALLS) | _OTHER
 
 _EIGH_HELPER = r"""
 /* Eigen-decomposition of a symmetric n x n matrix (its lower triangle) by cyclic Jacobi rotations:
@@ -226,17 +226,17 @@ class _Emitter:
     def new(self, shape, dtype) -> _Arr:
         self.count += 1
         arr = _Arr(f"v{self.count}", shape, dtype)
-        self.decls[arr.name] = (_ctype(dtype), max(arr.size, 1), np.dtype(dtype).itemsize)
+        self.decls[arr.name] = (c_type(dtype), max(arr.size, 1), np.dtype(dtype).itemsize)
         return arr
 
     def const(self, value, dtype=None) -> _Arr:
         value = np.asarray(value) if dtype is None else np.asarray(value, dtype)
         if value.size == 1 and value.ndim == 0:
-            return _Arr("", (), value.dtype, scalar=_literal(value.item(), value.dtype), value=value.item())
+            return _Arr("", (), value.dtype, scalar=c_literal(value.item(), value.dtype), value=value.item())
         self.count += 1
         name = f"k{self.count}"
-        body = ", ".join(_literal(x, value.dtype) for x in value.ravel()) or "0"
-        self.consts.append(f"static const {_ctype(value.dtype)} {name}[{max(value.size, 1)}] = {{{body}}};")
+        body = ", ".join(c_literal(x, value.dtype) for x in value.ravel()) or "0"
+        self.consts.append(f"static const {c_type(value.dtype)} {name}[{max(value.size, 1)}] = {{{body}}};")
         return _Arr(name, value.shape, value.dtype)
 
     def line(self, text: str):
@@ -271,11 +271,11 @@ class _Emitter:
         p = eqn.params
         avals = [v.aval for v in eqn.outvars]
         if name in ("pjit", "jit") and p.get("name") in KERNELS:   # hand-written C for this function
-            out = KERNELS[p["name"]](self, ins, avals, _ctype)
+            out = KERNELS[p["name"]](self, ins, avals, c_type)
             if out is not None:
                 return out
-        if name in _INLINE:
-            key = _INLINE[name]
+        if name in INLINED_CALLS:
+            key = INLINED_CALLS[name]
             sub = p.get(key) if key else None
             if sub is None:
                 raise CodegenError(f"primitive {name!r}: no inner jaxpr to inline")
@@ -285,17 +285,17 @@ class _Emitter:
         if name in _ALIAS:
             return [_Arr(a.name, av.shape, av.dtype, a.scalar, a.value) for a, av in zip(ins, avals)]
         handler = getattr(self, "p_" + name.replace("-", "_"), None)
-        if name in _UNARY:
-            return [self.elementwise(_UNARY[name], ins, avals[0], name)]
-        if name in _BINARY:
-            return [self.elementwise(_BINARY[name], ins, avals[0], name)]
+        if name in UNARY_OPS:
+            return [self.elementwise(UNARY_OPS[name], ins, avals[0], name)]
+        if name in BINARY_OPS:
+            return [self.elementwise(BINARY_OPS[name], ins, avals[0], name)]
         if name in _BITWISE:
             logical, bitwise = _BITWISE[name]
             op = logical if avals[0].dtype == np.bool_ else bitwise
             return [self.elementwise(f"({{a}} {op} {{b}})", ins, avals[0], name)]
         if handler is None:
             raise CodegenError(f"primitive {name!r} has no C translation (the translated ones: "
-                               "fccbf_jax.deploy.codegen.C_PRIMITIVES)")
+                               "fccbf_jax.jaxc.codegen.C_PRIMITIVES)")
         self.line(f"{{ /* {name} */")      # a block per equation: its temporaries stay local
         self.depth += 1
         out = handler(ins, avals, **p)
@@ -319,10 +319,10 @@ class _Emitter:
         return a.at(_flat(src, a.shape))
 
     def elementwise(self, template, ins, aval, name) -> _Arr:
-        if name in _FLOAT_ONLY and not _is_float(ins[0].dtype):
+        if name in _FLOAT_ONLY and not is_float_dtype(ins[0].dtype):
             raise CodegenError(f"primitive {name!r} on {ins[0].dtype}: only floating point is translated")
         out = self.new(aval.shape, aval.dtype)
-        cast = f"({_ctype(aval.dtype)})"
+        cast = f"({c_type(aval.dtype)})"
         n = out.size
         if all(a.size == 1 or tuple(a.shape) == tuple(aval.shape) for a in ins):   # flat: one loop
             idx = "i" if n != 1 else "0"
@@ -343,7 +343,7 @@ class _Emitter:
         return out
 
     def p_abs(self, ins, avals):
-        tpl = "fabs({a})" if _is_float(avals[0].dtype) else "(({a}) < 0 ? -({a}) : ({a}))"
+        tpl = "fabs({a})" if is_float_dtype(avals[0].dtype) else "(({a}) < 0 ? -({a}) : ({a}))"
         return self.elementwise(tpl, ins, avals[0], "abs")
 
     def p_not(self, ins, avals):
@@ -351,7 +351,7 @@ class _Emitter:
         return self.elementwise(f"({op}{{a}})", ins, avals[0], "not")
 
     def p_rem(self, ins, avals):
-        tpl = "fmod({a}, {b})" if _is_float(avals[0].dtype) else "({a} % {b})"
+        tpl = "fmod({a}, {b})" if is_float_dtype(avals[0].dtype) else "({a} % {b})"
         return self.elementwise(tpl, ins, avals[0], "rem")
 
     def p_shift_right_logical(self, ins, avals):
@@ -368,7 +368,7 @@ class _Emitter:
             self.line(f"for (int i = 0; i < {n}; i++) {{")
         else:
             self.line("{")
-        ct = _ctype(aval.dtype)
+        ct = c_type(aval.dtype)
         self.line(f"    {ct} b = {x.at(idx)}, acc = 1; int first = 1;")
         e = abs(int(y))
         steps = []
@@ -416,7 +416,7 @@ class _Emitter:
     def p_iota(self, ins, avals, dtype, shape, dimension, **_):
         out = self.new(shape, dtype)
         idx = self.loops(shape)
-        self.line(f"{out.name}[{_flat(idx, shape)}] = ({_ctype(dtype)}){idx[dimension]};")
+        self.line(f"{out.name}[{_flat(idx, shape)}] = ({c_type(dtype)}){idx[dimension]};")
         self.close(len(shape))
         return out
 
@@ -514,7 +514,7 @@ class _Emitter:
         out = self.new(aval.shape, aval.dtype)
         keep = [d for d in range(len(x.shape)) if d not in axes]
         idx = self.loops(aval.shape)
-        ct = _ctype(aval.dtype)
+        ct = c_type(aval.dtype)
         self.line(f"{ct} acc = {init};")
         red = self.loops([x.shape[d] for d in axes], "r")
         src = [None] * len(x.shape)
@@ -535,11 +535,11 @@ class _Emitter:
         return self._reduce(ins[0], avals[0], axes, "1", "acc = acc * v;")
 
     def p_reduce_max(self, ins, avals, axes, **_):
-        init = "(-INFINITY)" if _is_float(avals[0].dtype) else _int_bound(avals[0].dtype, "min")
+        init = "(-INFINITY)" if is_float_dtype(avals[0].dtype) else _int_bound(avals[0].dtype, "min")
         return self._reduce(ins[0], avals[0], axes, init, "if (v != v || v > acc) acc = (acc != acc) ? acc : v;")
 
     def p_reduce_min(self, ins, avals, axes, **_):
-        init = "INFINITY" if _is_float(avals[0].dtype) else _int_bound(avals[0].dtype, "max")
+        init = "INFINITY" if is_float_dtype(avals[0].dtype) else _int_bound(avals[0].dtype, "max")
         return self._reduce(ins[0], avals[0], axes, init, "if (v != v || v < acc) acc = (acc != acc) ? acc : v;")
 
     def p_reduce_and(self, ins, avals, axes, **_):
@@ -557,13 +557,13 @@ class _Emitter:
         src = [None] * len(x.shape)
         for k, d in enumerate(keep):
             src[d] = idx[k]
-        ct = _ctype(x.dtype)
+        ct = c_type(x.dtype)
         src[axis] = "0"
         self.line(f"{ct} best = {x.at(_flat(src, x.shape))}; int bi = 0;")
         src[axis] = "r"
         self.line(f"for (int r = 1; r < {x.shape[axis]}; r++) {{ {ct} v = {x.at(_flat(src, x.shape))}; "
                   f"if (best != best) break; if (v != v || v {better} best) {{ best = v; bi = r; }} }}")
-        self.line(f"{out.name}[{_flat(idx, aval.shape)}] = ({_ctype(index_dtype)})bi;")
+        self.line(f"{out.name}[{_flat(idx, aval.shape)}] = ({c_type(index_dtype)})bi;")
         self.close(len(aval.shape))
         return out
 
@@ -581,7 +581,7 @@ class _Emitter:
         n = x.shape[axis]
         src = list(idx)
         src[axis] = f"{n - 1} - r" if reverse else "r"
-        ct = _ctype(aval.dtype)
+        ct = c_type(aval.dtype)
         self.line(f"{ct} acc = 0; for (int r = 0; r < {n}; r++) {{ {ct} v = {x.at(_flat(src, x.shape))}; "
                   f"acc = (r == 0) ? v : ({update}); {out.name}[{_flat(src, x.shape)}] = acc; }}")
         self.close(len(other))
@@ -661,7 +661,7 @@ class _Emitter:
         k = len(x.shape)
         fill = "FILL_OR_DROP" in str(mode)
         self._point_coords(ind, idx, aval.shape, x.shape, clamp=not fill)
-        fv = _literal(fill_value if fill_value is not None else (np.nan if _is_float(aval.dtype) else 0), aval.dtype)
+        fv = c_literal(fill_value if fill_value is not None else (np.nan if is_float_dtype(aval.dtype) else 0), aval.dtype)
         src = _flat([f"c[{d}]" for d in range(k)], x.shape)
         self.line(f"  {out.name}[{_flat(idx, aval.shape)}] = ok ? {x.at(src)} : {fv}; }}")
         self.close(len(aval.shape))
@@ -874,8 +874,8 @@ def _split_body(closed, name, arg_names, out_names, decls, code, split):
 def _params(closed_jaxpr, arg_names, out_names, qualifier="restrict ") -> list[str]:
     """The C parameters of a generated function: ``const T *q arg`` per input, ``T *q out`` per output."""
     jaxpr = closed_jaxpr.jaxpr
-    return ([f"const {_ctype(v.aval.dtype)} *{qualifier}{a}" for a, v in zip(arg_names, jaxpr.invars)]
-            + [f"{_ctype(v.aval.dtype)} *{qualifier}{o}" for o, v in zip(out_names, jaxpr.outvars)])
+    return ([f"const {c_type(v.aval.dtype)} *{qualifier}{a}" for a, v in zip(arg_names, jaxpr.invars)]
+            + [f"{c_type(v.aval.dtype)} *{qualifier}{o}" for o, v in zip(out_names, jaxpr.outvars)])
 
 
 def _signature(closed_jaxpr, name, arg_names, out_names) -> str:
@@ -897,13 +897,13 @@ def c_module(functions, *, header_comment: str = "", split: int | None = None, i
     allocates: ``long name_ctx_size(void)`` and ``int name_with(void *ctx,
     ...)`` replace ``name`` (a compiler optimises tens of thousands of lines
     in one function superlinearly slowly: the batched body of
-    :mod:`fccbf_jax.sim.fused`). One function per module in this form.
+    :mod:`fccbf_jax.jaxc.fused`). One function per module in this form.
 
     ``inline``: each function ``static inline`` and always inlined, for a
-    driver in the same source (:mod:`fccbf_jax.sim.fused`); not with ``split``.
+    driver in the same source (:mod:`fccbf_jax.jaxc.fused`); not with ``split``.
     ``device``: CUDA C++ instead, every function, helper and constant
     ``static __device__`` (the functions inlined), for a kernel that includes
-    the source (:mod:`fccbf_jax.sim.fused_cuda`); not with ``split``.
+    the source (:mod:`fccbf_jax.jaxc.cuda`); not with ``split``.
     """
     if split is not None and len(functions) != 1:
         raise CodegenError("split: one function per module")
@@ -936,7 +936,7 @@ def c_module(functions, *, header_comment: str = "", split: int | None = None, i
                     + "\n" + "\n".join(f" *   {o} (out): {v.aval.dtype}{list(v.aval.shape)}"
                                        for o, v in zip(out_names, jaxpr.outvars)))
     parts = [
-        "/* Generated by fccbf_jax.deploy.codegen from the jaxprs of jitted functions; do not edit.",
+        "/* Generated by fccbf_jax.jaxc.codegen from the jaxprs of jitted functions; do not edit.",
         f" * {header_comment}" if header_comment else " *",
         " * Flat row-major arrays in and out; every function returns 0.",
         *docs,
@@ -971,7 +971,7 @@ def c_header(functions, *, guard: str = "FCCBF_GENERATED_H", extra: str = "") ->
                       f"#endif  /* {guard} */", ""])
 
 
-def _compiler() -> list[str]:
+def compiler_command() -> list[str]:
     """The C compiler's command: ``$CC`` (split into words, so ``CC="ccache gcc"`` works), else ``cc``,
     ``gcc`` or ``clang`` on the PATH."""
     import shlex
@@ -997,9 +997,9 @@ def build_library(source: str, flags=("-O2",), *, build_dir=None, prefix: str = 
     """``source`` compiled (C99, ``flags``) to a shared library linked with ``libs`` (``-lname``) and libm,
     once (:func:`fccbf_jax.jaxc.cache.cached_build`: the user's verified build cache). Raises
     :class:`CodegenError` with the compiler's message if it fails."""
-    from ..jaxc.cache import cached_build
+    from .cache import cached_build
 
-    cc = _compiler()
+    cc = compiler_command()
     return cached_build(source, lambda src, out: [*cc, *flags, "-std=c99", "-fPIC", "-shared", "-o",
                                                   str(out), str(src), *libs, "-lm"],
                         key=" ".join((*cc[1:], *flags, *libs)), compiler=cc[0], build_dir=build_dir,
