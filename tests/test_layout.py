@@ -106,3 +106,18 @@ def test_the_one_private_jax_import_is_isolated_and_still_works():
     closed = jax.make_jaxpr(lambda x: (jnp.sin(x) * 2.0, x + 1.0)[1])(1.0)
     assert len(_dce(closed).jaxpr.eqns) < len(closed.jaxpr.eqns)
 
+
+def test_the_old_compiler_module_names_still_import_with_a_deprecation_warning():
+    import importlib
+    import sys
+
+    import pytest
+
+    import fccbf_jax.jaxc as jaxc
+
+    for name, attr in (("fccbf_jax.sim.fused", "fused_loop"), ("fccbf_jax.deploy.codegen", "c_module"),
+                       ("fccbf_jax.lanes", "batch_minor")):
+        sys.modules.pop(name, None)
+        with pytest.warns(DeprecationWarning, match="fccbf_jax.jaxc"):
+            mod = importlib.import_module(name)
+        assert getattr(mod, attr) is getattr(jaxc, attr)
