@@ -548,7 +548,7 @@ def bench_sharding(total_batch, per_device, steps, dtype_name, tune_batch, log):
             log(f"[sharding {kind}] {d} devices, batch {b}: {entry['steps_per_s']:.3g} steps/s "
                 f"(efficiency per device {entry['efficiency_per_device']:.2f})")
     if tune_batch:
-        from tuning import TuningProblem
+        from fccbf_tuning import TuningProblem
 
         for d in counts:
             if tune_batch % d:

@@ -80,7 +80,7 @@ def test_a_read_only_out_is_refused_before_any_computing(tmp_path, capsys, monke
     import time
 
     import fccbf_jax.files as files
-    from tuning.cli import main as tune_main
+    from fccbf_tuning.cli import main as tune_main
 
     out = tmp_path / "ro"
     out.mkdir()

@@ -1,4 +1,4 @@
-"""tuning.search and tuning.compare: CMA-ES and random search on a problem
+"""fccbf_tuning.search and fccbf_tuning.compare: CMA-ES and random search on a problem
 without rollouts (an ill-conditioned quadratic, so they are tested in
 milliseconds), their budgets in rollouts and seconds, the trust region and
 the schedule of the gradient optimiser, and the comparison harness end to
@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 
 from fccbf_jax import ValidationError
-from tuning.compare import compare, plot_compare, summary_table, _theta_at
-from tuning.optimize import make_optimizer, tune
-from tuning.params import knot_weights
-from tuning.search import cma_es, random_search
+from fccbf_tuning.compare import compare, plot_compare, summary_table, _theta_at
+from fccbf_tuning.optimize import make_optimizer, tune
+from fccbf_tuning.params import knot_weights
+from fccbf_tuning.search import cma_es, random_search
 
 from test_tuning import PB
 

@@ -121,3 +121,24 @@ def test_the_old_compiler_module_names_still_import_with_a_deprecation_warning()
         with pytest.warns(DeprecationWarning, match="fccbf_jax.jaxc"):
             mod = importlib.import_module(name)
         assert getattr(mod, attr) is getattr(jaxc, attr)
+
+
+def test_the_packages_named_in_pyproject_are_every_package_and_tuning_installs_as_fccbf_tuning():
+    import importlib
+    import sys
+    import tomllib
+
+    import pytest
+
+    root = PACKAGE.parent
+    conf = tomllib.loads((root / "pyproject.toml").read_text())
+    listed = set(conf["tool"]["setuptools"]["packages"])
+    found = {".".join(p.parent.relative_to(root).parts) for p in (root / "fccbf_jax").rglob("__init__.py")}
+    assert found <= listed and {"fccbf_tuning", "tuning"} <= listed, sorted(found - listed)
+    assert conf["tool"]["setuptools"]["package-dir"] == {"fccbf_tuning": "tuning"}
+    assert conf["project"]["scripts"]["fccbf-tune"] == "fccbf_tuning.cli:main"
+    mod = importlib.import_module("fccbf_tuning")
+    assert pathlib.Path(mod.__file__).parent == root / "tuning" and hasattr(mod, "TuningProblem")
+    sys.modules.pop("tuning", None)
+    with pytest.warns(DeprecationWarning, match="fccbf_tuning"):
+        importlib.import_module("tuning")

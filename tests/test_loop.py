@@ -600,7 +600,7 @@ def test_the_commands_refuse_bad_loop_options_before_writing(tmp_path, capsys):
         out = tmp_path / "out"
         assert main([*argv, "--out", str(out)]) == 2, argv
         assert match in capsys.readouterr().err and not out.exists()
-    from tuning.cli import main as tune_main
+    from fccbf_tuning.cli import main as tune_main
 
     for argv, match in [(["--loop", "franka"], "the Panda's"), (["--actuation-delay", "1", "--fused"], "ideal loop"),
                         (["--untold-delay", "--actuation-delay", "1"], "--untold-delay")]:
@@ -627,7 +627,7 @@ def test_the_tuners_gradient_flows_through_the_loop():
     """fccbf-tune behind a loop (one sample late, 100 Hz command low-pass; the controller told): the
     gradient of the loss against Richardson's central difference along a random direction of every group
     (measured here: 6e-5 relative)."""
-    from tuning import TuningProblem
+    from fccbf_tuning import TuningProblem
 
     pb = TuningProblem(scenario="simulation", controller="fcscc_ndob", horizon=300, batch_size=2,
                        loop=LoopSpec(actuation_delay=1, command_filter_hz=100.0))

@@ -214,7 +214,6 @@ def _kernel_against_xla_and_translation(f, shapes, names, inst, kernel, tmp_path
 
     if shutil.which("cc") is None and shutil.which("gcc") is None:
         pytest.skip("no C compiler")
-    import fccbf_jax.jaxc.codegen as codegen
     from fccbf_jax.jaxc.codegen import CFunction, jaxpr_to_c
 
     def build(dtype, src):
@@ -239,9 +238,7 @@ def _kernel_against_xla_and_translation(f, shapes, names, inst, kernel, tmp_path
         # rows cannot all hold can drive the multipliers to 1e22 before the certificate shows)
         assert np.mean(np.all(got[:, N:] == want[:, N:], axis=1)) >= (0.99 if dtype == np.float64 else 0.9)
         if dtype == np.float64:
-            monkeypatch.setattr(codegen, "KERNELS", {})
-            loop_src = jaxpr_to_c(jax.make_jaxpr(f)(*spec), "qp", names, ("out",))
-            monkeypatch.undo()
+            loop_src = jaxpr_to_c(jax.make_jaxpr(f)(*spec), "qp", names, ("out",), kernels={})
             assert "for (;;)" in loop_src
             translated = run(build(dtype, loop_src), dtype, want)
             np.testing.assert_array_equal(got[:, N:], translated[:, N:])

@@ -114,7 +114,7 @@ def test_exported_step_in_a_fresh_process_with_only_jax(ndob_rt, tmp_path):
 
         class Block:  # the library is installed here: make it unimportable
             def find_spec(self, name, path=None, target=None):
-                if name.split(".")[0] in ("fccbf_jax", "tuning"):
+                if name.split(".")[0] in ("fccbf_jax", "fccbf_tuning", "tuning"):
                     raise ImportError(f"blocked: {{name}}")
 
         sys.meta_path.insert(0, Block())

@@ -113,7 +113,7 @@ def test_montecarlo_refuses_an_unstable_observer_gain(tmp_path, good_doc, capsys
 
 @pytest.mark.parametrize("content", [b"", b"PK\x03\x04 truncated", bytes(range(256)) * 10])
 def test_corrupt_checkpoints_are_a_clear_error(tmp_path, content):
-    from tuning.optimize import load_checkpoint
+    from fccbf_tuning.optimize import load_checkpoint
 
     f = tmp_path / "checkpoint.npz"
     f.write_bytes(content)
@@ -185,13 +185,13 @@ def test_commands_refuse_before_anything_is_created(argv, match, tmp_path, capsy
     (["--resume"], "--resume: no checkpoint.npz"), (["--robot", "arm.urdf"], "URDF file not found"),
 ])
 def test_fccbf_tune_refuses_before_compiling(argv, match, tmp_path, capsys):
-    from tuning.cli import main as tune_main
+    from fccbf_tuning.cli import main as tune_main
 
     _refused(argv, match, tmp_path, capsys, cli=tune_main)
 
 
 def test_a_corrupt_resume_checkpoint_is_refused_before_compiling(tmp_path, capsys):
-    from tuning.cli import main as tune_main
+    from fccbf_tuning.cli import main as tune_main
 
     out = tmp_path / "tune"
     out.mkdir()

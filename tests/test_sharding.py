@@ -28,7 +28,7 @@ import numpy as np
 assert len(jax.devices()) == 2, jax.devices()
 from fccbf_jax.apps.montecarlo import monte_carlo
 from fccbf_jax.scenarios import CONTROLLERS, paper_scenario
-from tuning import TuningProblem
+from fccbf_tuning import TuningProblem
 
 out = {}
 sc = paper_scenario("simulation")  # contact at ~0.06 s

@@ -301,7 +301,7 @@ def test_panda_ndob_fcscc_holds_the_limit_with_a_bounded_posture():
 
 def test_commands_name_a_bad_robot(tmp_path, capsys):
     from fccbf_jax.apps.cli import main
-    from tuning.cli import main as tune_main
+    from fccbf_tuning.cli import main as tune_main
 
     for argv in (["reproduce", "--robot", "nope", "--out", str(tmp_path / "r")],
                  ["montecarlo", "--robot", "nope", "--out", str(tmp_path / "m")]):

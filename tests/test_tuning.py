@@ -17,10 +17,10 @@ import pytest
 
 import fccbf_jax as fj
 from fccbf_jax import ValidationError
-from tuning import CostWeights, TuningProblem, decode, encode, poles_from_coefficients
-from tuning.costs import cost_terms, total_cost
-from tuning.optimize import CHECKPOINT, make_optimizer, tune
-from tuning.search import random_search
+from fccbf_tuning import CostWeights, TuningProblem, decode, encode, poles_from_coefficients
+from fccbf_tuning.costs import cost_terms, total_cost
+from fccbf_tuning.optimize import CHECKPOINT, make_optimizer, tune
+from fccbf_tuning.search import random_search
 
 # contact at ~0.06 s, the barrier active from ~0.1 s: both kinks inside 300 steps. The exact J^-1
 # (singular_damping=0): this path passes the wrist singularity at ~0.13 s, where the damping's
@@ -253,7 +253,7 @@ def test_gradient_at_3000_steps_matches_central_differences():
     """The tuning horizon itself (sec. VI scenario, 3 s): reverse mode vs
     central differences per group. Measured (docs/tuning_montecarlo.md): 4e-8 to 9e-8 for four
     groups, 2.8e-5 for the observer gain; asserted 1e-4."""
-    from tuning.gradcheck import gradient_check
+    from fccbf_tuning.gradcheck import gradient_check
 
     pb = TuningProblem(scenario="experiment", horizon=3000, batch_size=1)
     res = gradient_check(pb)
@@ -318,7 +318,7 @@ def test_robust_objective_gradient_matches_finite_differences():
 def test_fccbf_tune_then_montecarlo_commands(tmp_path, capsys):
     from fccbf_jax.apps.cli import main as fccbf_main
     from fccbf_jax.apps.params_io import FORMAT
-    from tuning.cli import main as tune_main
+    from fccbf_tuning.cli import main as tune_main
 
     out = tmp_path / "tune"
     args = ["--out", str(out), "--scenario", "simulation", "--horizon", "300", "--batch", "2", "--steps", "2",

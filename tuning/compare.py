@@ -1,5 +1,5 @@
 """Tuning methods compared at equal wall-clock on the same machine:
-``python -m tuning.compare``.
+``python -m fccbf_tuning.compare``.
 
 Every method starts from the paper's gains, gets the same seconds of
 wall-clock (``--budget``) on the same problem and training draws (per seed),
@@ -309,7 +309,7 @@ def write_params_files(problem, doc, out) -> list:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m tuning.compare", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m fccbf_tuning.compare", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--problem", choices=PROBLEMS, default="default")
     p.add_argument("--methods", default=",".join(("lbfgs", "adam", "random", "cmaes")),

@@ -1,7 +1,7 @@
 """Check reverse-mode gradients of a tuning loss against central finite
 differences (and forward mode), one random direction per parameter group.
 
-    python -m tuning.gradcheck --horizon 3000 --scenario experiment --batch 1
+    python -m fccbf_tuning.gradcheck --horizon 3000 --scenario experiment --batch 1
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ def gradient_check(problem, theta=None, batch=None, *, eps=1e-5, seed=0, smoothi
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m tuning.gradcheck", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m fccbf_tuning.gradcheck", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", choices=("experiment", "simulation"), default="experiment")
     ap.add_argument("--horizon", type=int, default=3000)

@@ -222,7 +222,7 @@ def tune(problem, *, theta0=None, optimizer="adam", steps=60, lr=0.05, clip=1.0,
 
     Stops after ``steps`` steps or, with ``budget_s``, when that many seconds
     of wall-clock have passed (no step starts after it; compilation counts
-    unless it happened before, see :mod:`tuning.compare`).
+    unless it happened before, see :mod:`fccbf_tuning.compare`).
 
     Returns a dict with ``theta`` (best point), ``best_loss``, ``history``
     (one entry per step: loss, terms, grad norm, accepted, rollouts, time),

@@ -214,7 +214,8 @@ def walk_jaxpr(jaxpr, consts, args, literal, emit):
 
 
 class _Emitter:
-    def __init__(self):
+    def __init__(self, kernels=None):
+        self.kernels = KERNELS if kernels is None else kernels   # name -> hand-written C (.kernels)
         self.decls: dict[str, tuple[str, int, int]] = {}   # value name: (C type, elements, bytes each)
         self.code: list[str] = []
         self.consts: list[str] = []
@@ -270,8 +271,8 @@ class _Emitter:
         name = eqn.primitive.name
         p = eqn.params
         avals = [v.aval for v in eqn.outvars]
-        if name in ("pjit", "jit") and p.get("name") in KERNELS:   # hand-written C for this function
-            out = KERNELS[p["name"]](self, ins, avals, c_type)
+        if name in ("pjit", "jit") and p.get("name") in self.kernels:   # hand-written C for this function
+            out = self.kernels[p["name"]](self, ins, avals, c_type)
             if out is not None:
                 return out
         if name in INLINED_CALLS:
@@ -883,7 +884,7 @@ def _signature(closed_jaxpr, name, arg_names, out_names) -> str:
 
 
 def c_module(functions, *, header_comment: str = "", split: int | None = None, inline: bool = False,
-             device: bool = False) -> str:
+             device: bool = False, kernels=None) -> str:
     """C99 source of several jaxprs: ``functions`` is a list of ``(closed_jaxpr, name, arg_names, out_names)``;
     each becomes ``int name(const T *arg0, ..., T *out0, ...)`` (returns 0).
 
@@ -904,12 +905,14 @@ def c_module(functions, *, header_comment: str = "", split: int | None = None, i
     ``device``: CUDA C++ instead, every function, helper and constant
     ``static __device__`` (the functions inlined), for a kernel that includes
     the source (:mod:`fccbf_jax.jaxc.cuda`); not with ``split``.
+    ``kernels``: the hand-written C to write for ``jax.jit`` functions by name (default
+    :data:`fccbf_jax.jaxc.kernels.KERNELS`; ``{}`` translates every equation).
     """
     if split is not None and len(functions) != 1:
         raise CodegenError("split: one function per module")
     if split is not None and (device or inline):
         raise CodegenError("split: not for inlined or device code")
-    em = _Emitter()
+    em = _Emitter(kernels)
     bodies, docs = [], []
     for closed, name, arg_names, out_names in functions:
         jaxpr = closed.jaxpr
@@ -958,9 +961,9 @@ def _on_device(text: str) -> str:
         "restrict ", "__restrict__ ")
 
 
-def jaxpr_to_c(closed_jaxpr, name: str, arg_names, out_names, *, header_comment: str = "") -> str:
+def jaxpr_to_c(closed_jaxpr, name: str, arg_names, out_names, *, header_comment: str = "", kernels=None) -> str:
     """C99 source of one jaxpr as ``int name(...)``: :func:`c_module` of one function."""
-    return c_module([(closed_jaxpr, name, arg_names, out_names)], header_comment=header_comment)
+    return c_module([(closed_jaxpr, name, arg_names, out_names)], header_comment=header_comment, kernels=kernels)
 
 
 def c_header(functions, *, guard: str = "FCCBF_GENERATED_H", extra: str = "") -> str:

@@ -22,6 +22,8 @@ and :data:`fccbf_jax.control.qp.BOX_SEARCH` (``fccbf_box_search``).
 
 from __future__ import annotations
 
+import types
+
 import numpy as np
 
 __all__ = ["KERNELS", "limits_search_source", "box_search_source"]
@@ -388,4 +390,4 @@ def _literal_eps(dtype) -> str:
 
 #: name of a ``jax.jit``-wrapped function -> ``emit(emitter, ins, avals, ctype_of)`` (returns the
 #: outputs, or ``None`` to translate the function itself)
-KERNELS = {"fccbf_limits_search": _emit_limits_search, "fccbf_box_search": _emit_box_search}
+KERNELS = types.MappingProxyType({"fccbf_limits_search": _emit_limits_search, "fccbf_box_search": _emit_box_search})
