@@ -133,7 +133,7 @@ def test_one_kernel_closed_loop_matches_the_vmap_loop():
 def _pendulum(c):
     """A small body with what the closed loop has: trigonometry, a solve, a select, a flag, a counter."""
     q, qd, hit, k = c
-    m = jnp.array([[2.0, 0.3], [0.3, 1.0]]) + 0.1 * jnp.diag(jnp.cos(q))
+    m = jnp.array([[2.0, 0.3], [0.3, 1.0]], q.dtype) + 0.1 * jnp.diag(jnp.cos(q))   # keeps float32 float32
     qdd = solve(m, -9.81 * jnp.sin(q) - 0.2 * qd)
     qd = qd + 1e-2 * qdd
     q = jnp.where(jnp.abs(q) > 2.5, q - 0.1 * jnp.sign(q), q + 1e-2 * qd)

@@ -12,7 +12,7 @@ It imports nothing of the physics (``control``, ``robots``, ``sim``, ``deploy``,
   QPs' active-set searches, registered by the name of their ``jax.jit``);
 * :mod:`.vector_c`: the same C with every value a vector of examples (GCC's vector extensions);
 * :mod:`.fused`: :func:`fused_loop` and :func:`fused_scan`, a batched scan as one generated C loop (CPU),
-  CUDA kernel (**experimental**: it has not yet run on a GPU) or Pallas kernel; :mod:`.ffi` calls the C loop
+  CUDA kernel (run on one H200 so far, jax 0.11.2: docs/performance.md) or Pallas kernel; :mod:`.ffi` calls the C loop
   as an XLA FFI custom call, :mod:`.cuda` builds the kernel;
 * :mod:`.cache`: the per-user build cache that verifies a library before it is loaded.
 """

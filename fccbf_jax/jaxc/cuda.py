@@ -1,7 +1,7 @@
 """The fused loop as one CUDA kernel: one thread per example, the whole loop in registers.
 
-**Experimental**: this backend has not yet run on a GPU (the GPU run of issue 31 is owed); its tests
-(``tests/test_fused_cuda.py``) skip without one.
+Run on a GPU once so far: an H200 with jax 0.11.2 (2026-12-21, ``docs/performance.md``), where
+``tests/test_fused_cuda.py`` passes; the tests skip without a GPU, so CI does not run them.
 
 :func:`~fccbf_jax.jaxc.fused.fused_scan` with ``backend="cuda"`` lands here.
 The body's jaxpr is evaluated lane-wise at a block of one (every scalar of

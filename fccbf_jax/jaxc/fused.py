@@ -663,7 +663,7 @@ class FusedOptions:
     ``batch_rollout(fused_options=)``). The environment variables are only the defaults, read when an
     object is made.
 
-    ``backend``: :func:`fused_scan`'s, ``"c"``, ``"cuda"`` (**experimental**: not yet run on a GPU) or
+    ``backend``: :func:`fused_scan`'s, ``"c"``, ``"cuda"`` (run on one H200 so far) or
     ``"pallas"``; None: :func:`default_backend`. ``block``: examples per C block or GPU program (a power of
     two; None: :data:`C_BLOCK` for C, or the power of two at or above a smaller batch; 128 on a GPU).
     ``lanes``: examples per vector in the C loop's vector form (GCC vector extensions,
