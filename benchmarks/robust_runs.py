@@ -71,27 +71,26 @@ CONFIGS = {
                                ["--scenario", "experiment", "--force-delay", "5", "--untold-delay"], "loop"),
     "v_force_delay5": ("sec. V, force read 5 samples late, told", ["--scenario", "simulation", "--force-delay", "5"],
                        "loop"),
-    # the FCI's timing (one sample late, libfranka's 100 Hz command low-pass, 1e-3 of commands lost, the
-    # executed torque reported: tau_J_d) on the Puma, whose gravity torques (273 N m on joint 2) the Panda's
-    # torque limits cannot hold
-    "vi_fci_timing": ("sec. VI, one sample late, 100 Hz command low-pass, 1e-3 lost, tau_J_d reported, told",
+    # the FCI's timing (one sample late, libfranka's 100 Hz command low-pass, 1e-3 of commands lost) on the
+    # Puma, whose gravity torques (273 N m on joint 2) the Panda's torque limits cannot hold
+    "vi_fci_timing": ("sec. VI, one sample late, 100 Hz command low-pass, 1e-3 lost, told",
                       ["--scenario", "experiment", "--actuation-delay", "1", "--command-filter-hz", "100",
-                       "--drop-rate", "0.001", "--reported-torque", "on"], "loop"),
-    "v_fci_timing": ("sec. V, one sample late, 100 Hz command low-pass, 1e-3 lost, tau_J_d reported, told",
+                       "--drop-rate", "0.001"], "loop"),
+    "v_fci_timing": ("sec. V, one sample late, 100 Hz command low-pass, 1e-3 lost, told",
                      ["--scenario", "simulation", "--actuation-delay", "1", "--command-filter-hz", "100",
-                      "--drop-rate", "0.001", "--reported-torque", "on"], "loop"),
+                      "--drop-rate", "0.001"], "loop"),
     "vi_fci_timing_fd5": ("sec. VI, the same and the force read 5 samples late, told",
                           ["--scenario", "experiment", "--actuation-delay", "1", "--command-filter-hz", "100",
-                           "--drop-rate", "0.001", "--reported-torque", "on", "--force-delay", "5"], "loop"),
+                           "--drop-rate", "0.001", "--force-delay", "5"], "loop"),
     "v_fci_timing_fd5": ("sec. V, the same and the force read 5 samples late, told",
                          ["--scenario", "simulation", "--actuation-delay", "1", "--command-filter-hz", "100",
-                          "--drop-rate", "0.001", "--reported-torque", "on", "--force-delay", "5"], "loop"),
+                          "--drop-rate", "0.001", "--force-delay", "5"], "loop"),
     "vi_fci_timing_md2": ("sec. VI, the same and the joint state 2 samples old, told",
                           ["--scenario", "experiment", "--actuation-delay", "1", "--command-filter-hz", "100",
-                           "--drop-rate", "0.001", "--reported-torque", "on", "--measurement-delay", "2"], "loop"),
+                           "--drop-rate", "0.001", "--measurement-delay", "2"], "loop"),
     "v_fci_timing_md2": ("sec. V, the same and the joint state 2 samples old, told",
                          ["--scenario", "simulation", "--actuation-delay", "1", "--command-filter-hz", "100",
-                          "--drop-rate", "0.001", "--reported-torque", "on", "--measurement-delay", "2"], "loop"),
+                          "--drop-rate", "0.001", "--measurement-delay", "2"], "loop"),
     # the Panda behind --loop franka (its torque and rate limits too), the sec.-V-like task
     "panda_v_ideal": ("Panda, sec.-V-like task, the ideal loop", ["--robot", "panda", "--scenario", "simulation"],
                       "loop"),
