@@ -368,7 +368,7 @@ def test_the_sensor_lag_bound_is_never_below_the_true_lag(delay, order):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("reported", [False, True])
+@pytest.mark.parametrize("reported", [pytest.param(False, marks=pytest.mark.extended), True])
 def test_the_real_time_step_keeps_its_commands_and_sensor_lag_like_the_rollout(reported):
     """The compiled real-time step, told one sample of actuation delay and a force read 2 samples late
     through a 100 Hz filter (robust barrier, sensor), fed the rollout's measurements behind that loop,
