@@ -160,10 +160,8 @@ def fused_scan(body: Callable, carry: Any, length: int, *, block: int | None = N
     if not leaves:
         raise ValidationError("carry: expected at least one array")
     batch = _batch_of(leaves, "carry")
-    if block is None:
+    if block is None:      # (a given block is checked by FusedOptions)
         block = 128
-    if block < 1 or block & (block - 1):
-        raise ValidationError(f"block must be a power of two, got {block}")
     shapes = [x.shape[:-1] for x in leaves]
     dtypes = [x.dtype for x in leaves]
     example = [jax.ShapeDtypeStruct(s, d) for s, d in zip(shapes, dtypes)]
@@ -249,11 +247,10 @@ def fused_loop(body: Callable, carry: Any, xs: Any = None, length: int | None = 
 class _LoopPlan:
     """What :func:`fused_loop` traced: static, the ``nondiff`` argument of :func:`_loop` (compared by
     identity). ``body``: the flat per-example body ``(*carry_leaves, *x_leaves) -> carry_leaves + y_leaves``;
-    ``closed`` its jaxpr; ``*_ex``: one example's leaf types; ``passthrough``: which carry leaves the body
+    ``*_ex``: one example's leaf types; ``passthrough``: which carry leaves the body
     returns unchanged (their cotangent is the sum of the iterations')."""
 
     body: Callable
-    closed: Any
     c_tree: Any
     x_tree: Any
     y_tree: Any
@@ -293,9 +290,7 @@ def _trace_loop(body, carry, xs, length, reverse, block, options):
     if not c_leaves:
         raise ValidationError("carry: expected at least one array")
     batch = _batch_of(c_leaves, "carry")
-    if block is not None and (int(block) < 1 or int(block) & (int(block) - 1)):
-        raise ValidationError(f"block must be a power of two, got {block}")
-    options = _options(options, block=None if block is None else int(block))
+    options = _options(options, block=None if block is None else int(block))   # checks it: a power of two
     block = _c_block(batch) if options.block is None else int(options.block)
     if x_leaves:
         if _batch_of(x_leaves, "xs", lead=1) != batch:
@@ -330,7 +325,7 @@ def _trace_loop(body, carry, xs, length, reverse, block, options):
     if got != [(tuple(e.shape), e.dtype) for e in c_ex]:
         raise ValidationError(f"body: the carry it returns must keep the shapes and dtypes; got {got}")
     passthrough = tuple(o is i for o, i in zip(closed.jaxpr.outvars[:nc], closed.jaxpr.invars[:nc]))
-    plan = _LoopPlan(body=flat_body, closed=closed, c_tree=c_tree, x_tree=x_tree, y_tree=y_trees[-1],
+    plan = _LoopPlan(body=flat_body, c_tree=c_tree, x_tree=x_tree, y_tree=y_trees[-1],
                      c_ex=tuple(c_ex), x_ex=tuple(x_ex), y_ex=tuple(out_shape[nc:]), passthrough=passthrough,
                      batch=batch, length=int(length), block=block, reverse=bool(reverse), options=options)
     return plan, c_leaves, x_leaves

@@ -317,6 +317,17 @@ def _copy_in(em, arrays, names, types):
         em.line(f"for (int i = 0; i < {max(a.size, 1)}; i++) ks_{name}[i] = ({t}){a.at('i')};")
 
 
+def _copy_out(em, pairs, ctype_of):
+    """Each kernel output ``(out, local, size)`` written from the kernel's local array (``size`` elements;
+    0: the scalar ``local`` itself), cast to the output's C type."""
+    for out, local, size in pairs:
+        t = ctype_of(out.dtype)
+        if size:
+            em.line(f"for (int i = 0; i < {size}; i++) {out.name}[i] = ({t}){local}[i];")
+        else:
+            em.line(f"{out.name}[0] = ({t}){local};")
+
+
 def _emit_limits_search(em, ins, avals, ctype_of):
     """The call of the search for the jit equation ``(gx, hx, gnorm, kind, x_half, x0, cm0, slot0, lam0,
     iters, eps) -> (x, slot, relaxed, optimal, steps)``; ``None`` where the kernel does not apply (the
@@ -341,10 +352,8 @@ def _emit_limits_search(em, ins, avals, ctype_of):
     em.line(f"fccbf_limits_search_{'f64' if ct == 'double' else 'f32'}({n}, {m}, ks_gx, ks_hx, ks_gn, ks_kd, "
             f"ks_xh, ks_x0, ks_cm, ks_sl, ks_lm, (int32_t){ins[9].at('0')}, ({ct}){ins[10].at('0')}, "
             f"{x.name}, ks_slot, ks_rel, &ks_opt, &ks_steps);")
-    em.line(f"for (int i = 0; i < {n}; i++) {slot.name}[i] = ({ctype_of(slot.dtype)})ks_slot[i];")
-    em.line(f"for (int i = 0; i < {m}; i++) {relaxed.name}[i] = ({ctype_of(relaxed.dtype)})ks_rel[i];")
-    em.line(f"{optimal.name}[0] = ({ctype_of(optimal.dtype)})ks_opt;")
-    em.line(f"{steps.name}[0] = ({ctype_of(steps.dtype)})ks_steps;")
+    _copy_out(em, ((slot, "ks_slot", n), (relaxed, "ks_rel", m), (optimal, "ks_opt", 0), (steps, "ks_steps", 0)),
+              ctype_of)
     em.depth -= 1
     em.line("}")
     return outs
@@ -373,10 +382,8 @@ def _emit_box_search(em, ins, avals, ctype_of):
     em.line(f"fccbf_box_search_{'f64' if ct == 'double' else 'f32'}({n}, ks_w, ks_g, ks_lo, ks_hi, ks_ud, ks_c[0], "
             f"ks_u0, ks_al, ks_ah, (int32_t){ins[9].at('0')}, ({ct}){ins[10].at('0')}, ({ct}){ins[11].at('0')}, "
             f"{eps_eqp}, {u.name}, ks_lo_o, ks_hi_o, &ks_half, &ks_opt);")
-    em.line(f"for (int i = 0; i < {n}; i++) {at_lo.name}[i] = ({ctype_of(at_lo.dtype)})ks_lo_o[i];")
-    em.line(f"for (int i = 0; i < {n}; i++) {at_hi.name}[i] = ({ctype_of(at_hi.dtype)})ks_hi_o[i];")
-    em.line(f"{half.name}[0] = ({ctype_of(half.dtype)})ks_half;")
-    em.line(f"{optimal.name}[0] = ({ctype_of(optimal.dtype)})ks_opt;")
+    _copy_out(em, ((at_lo, "ks_lo_o", n), (at_hi, "ks_hi_o", n), (half, "ks_half", 0), (optimal, "ks_opt", 0)),
+              ctype_of)
     em.depth -= 1
     em.line("}")
     return outs

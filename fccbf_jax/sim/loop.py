@@ -308,9 +308,13 @@ class RobotLoop(Struct):
         qd_read = _quantize(qd_f, s.velocity_quantum)
         now = ts._replace(qd=qd_read, velocity=mv(ts.jacobian, qd_read)) if (
             s.velocity_filter_hz > 0 or s.velocity_quantum > 0) else ts
-        queue, reports, applied = state.observations, state.reports, None
+        queue, reports, applied, decided = state.observations, state.reports, None, None
         if s.reports_torque:     # what the robot executes now (decided before the command now computed acts)
-            applied = self._execute(state, ts.bias)[0] if s.actuation_delay > 0 else state.applied
+            if s.actuation_delay > 0:
+                decided = self._execute(state, ts.bias)      # step executes this, not a second evaluation
+                applied = decided[0]
+            else:
+                applied = state.applied
         push = lambda q, x: jnp.concatenate([q[1:], x[None]])  # noqa: E731
         if s.measurement_delay > 0:
             visible = jax.tree_util.tree_map(lambda x: x[0], queue)
@@ -319,7 +323,7 @@ class RobotLoop(Struct):
                 applied, reports = reports[0], push(reports, applied)
         else:
             visible = now
-        context = (true.context, true.task, qd_f, queue, reports, applied)
+        context = (true.context, true.task, qd_f, queue, reports, applied, decided)
         status = state.flags | getattr(true, "status", 0)
         return Observation(task=visible, force=true.force, context=context, status=status, applied=applied)
 
@@ -397,7 +401,7 @@ class RobotLoop(Struct):
 
     def step(self, state: LoopState, observation: Observation, tau) -> LoopState:
         s = self.spec
-        inner_ctx, true_task, qd_f, queue, reports, reported = observation.context
+        inner_ctx, true_task, qd_f, queue, reports, reported, decided = observation.context
         dtype = jnp.result_type(tau)
         _, forces, filt = self._read(state, observation.reading)
         # the client's low-pass on the command (from the torque the robot reports where it does, as
@@ -411,7 +415,9 @@ class RobotLoop(Struct):
             arriving, commands = state.commands[0], jnp.concatenate([state.commands[1:], sent[None]])
         else:
             arriving, commands = sent, state.commands
-        executed, dropped, drops, stopped, reflex, was_clipped = self._execute(state, true_task.bias, arriving)
+        if decided is None:
+            decided = self._execute(state, true_task.bias, arriving)
+        executed, dropped, drops, stopped, reflex, was_clipped = decided
         n = jnp.shape(tau)[0]
         # friction the controller does not know
         applied = executed
