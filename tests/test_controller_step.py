@@ -63,3 +63,56 @@ def test_singular_damping_bounds_the_torque_near_the_wrist_singularity(sim):
     np.testing.assert_array_equal(tau(exact, q_far), tau(damped, q_far))
     with pytest.raises(ValueError, match="singular_damping"):
         fj.ControllerConfig(singular_damping=-1.0)
+
+
+def test_the_observer_reconstruction_is_the_contact_torque_of_the_last_sample():
+    """One explicit-Euler step of the plant ``M qdd = tau - bias - tau_e`` and of the NDOB on the same model:
+    the reconstruction from the two estimates is the contact torque that acted, to rounding (random SPD mass
+    matrix and gains; the robust barrier's second force bound and the NDOB's joint rows use it)."""
+    from fccbf_jax.control.ndob import (ObserverParams, ObserverState, observer_estimate, observer_reconstruction,
+                                        observer_update)
+
+    rng = np.random.default_rng(3)
+    dt = 1e-3
+    for _ in range(20):
+        a = rng.normal(size=(7, 7))
+        m = a @ a.T + 0.1 * np.eye(7)
+        p = ObserverParams(gain=rng.uniform(5.0, 80.0, 7))
+        z, qd, bias, tau, tau_e = (rng.normal(size=7) for _ in range(5))
+        s0 = ObserverState(z=z)
+        e0 = observer_estimate(p, s0, qd)
+        s1 = observer_update(p, s0, lambda v: np.linalg.solve(m, v), bias, qd, tau, dt)
+        qd1 = qd + dt * np.linalg.solve(m, tau - bias - tau_e)
+        e1 = observer_estimate(p, s1, qd1)
+        got = observer_reconstruction(p, e1, e0, m, dt)
+        np.testing.assert_allclose(got, tau_e, rtol=0, atol=1e-9 * (1 + np.abs(tau_e).max()))
+        assert np.abs(e1 - tau_e).max() > 1e-3     # the estimate itself lags: the reconstruction is not it
+
+
+def test_the_joint_rows_with_two_contact_torques_hold_for_both():
+    """``joint_rows`` given the NDOB's estimate and its reconstruction: each side the tighter of the two
+    candidates' rows, a row whose sides cross is its upper side, and the rows of one candidate unchanged."""
+    import jax.numpy as jnp
+
+    from fccbf_jax.control.controller import joint_rows
+    from fccbf_jax.control.task import TaskState
+
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(7, 7))
+    m = a @ a.T + 0.1 * np.eye(7)
+    solve = lambda v: jnp.linalg.solve(m, v)  # noqa: E731
+    ts = TaskState(pose=jnp.zeros(6), velocity=jnp.zeros(6), jacobian=jnp.eye(6, 7), jdot_qd=jnp.zeros(6), mass=jnp.asarray(m),
+                   bias=jnp.asarray(rng.normal(size=7)), qd=jnp.asarray(rng.uniform(-1, 1, 7)),
+                   q=jnp.asarray(rng.uniform(-1, 1, 7)))
+    cfg = fj.ControllerConfig(joint_position_limits=((-2.0,) * 7, (2.0,) * 7), joint_velocity_limit=2.0)
+    t1, t2 = jnp.asarray(rng.normal(size=7)), jnp.asarray(rng.normal(size=7))
+    lo1, hi1 = joint_rows(cfg, ts, solve, t1)
+    lo2, hi2 = joint_rows(cfg, ts, solve, t2)
+    lo, hi = joint_rows(cfg, ts, solve, (t1, t2))
+    np.testing.assert_allclose(hi, np.minimum(hi1, hi2))
+    np.testing.assert_allclose(lo, np.minimum(np.maximum(lo1, lo2), hi))
+    assert np.all(np.asarray(lo) <= np.asarray(hi))
+    big = 1e3 * (t1 - t2)      # candidates so far apart that some rows cross
+    lo3, hi3 = joint_rows(cfg, ts, solve, (t1, t1 + big))
+    assert np.any(np.maximum(*[joint_rows(cfg, ts, solve, t)[0] for t in (t1, t1 + big)]) > hi3)
+    assert np.all(np.asarray(lo3) <= np.asarray(hi3))

@@ -555,8 +555,10 @@ def test_the_panda_behind_the_franka_loop_with_its_joint_limits_in_the_filter(jo
     """The Panda's sec.-VI-like task on a 300 N/m surface (F_d 10 N, the robust barrier told [100, 2000] N/m,
     a sensor) behind ``--loop franka``, told the loop and the joint limits it names (the arm's position
     range, 2.175 / 2.61 rad/s): finite, below F_max, pressing, nothing clipped by the robot. Without the
-    joint rows (the extended run) the same run diverges (``LIMIT_UNHELD``, then ``NONFINITE``): the joint
-    barriers also bound the joint acceleration the QP may ask for, and that is what holds this run
+    joint rows (the extended run) the robot's reflex stops the same run in its first 50 samples (joints 1
+    and 3 pass 2.175 rad/s at sample 15, in free space), and with the reflex off it diverges
+    (``LIMIT_UNHELD``, ``JOINT_LIMIT``, then ``NONFINITE``): the joint barriers also bound the joint
+    acceleration the impedance law and the QP may ask for, and that is what holds this run
     (docs/real_loop.md)."""
     from fccbf_jax.apps.loop_options import JOINT_VELOCITY_MARGIN, told_config
     from fccbf_jax.scenarios import downward_reference
@@ -586,7 +588,45 @@ def test_the_panda_behind_the_franka_loop_with_its_joint_limits_in_the_filter(jo
         assert f.max() <= 10.0 * (1 + 1e-5) and f[-1] > 9.0
         assert np.max(np.abs(np.asarray(tr.qd)) / np.asarray(loop.joint_velocity_limit)) < 1.0   # the reflex's
     else:
-        assert bits & NONFINITE and bits & LIMIT_UNHELD
+        from fccbf_jax.status import LOOP_STOPPED
+
+        status = np.asarray(tr.status)
+        assert bits & JOINT_REFLEX and not bits & NONFINITE, fj.describe_status(bits)
+        assert np.argmax(status & JOINT_REFLEX != 0) < 50 and np.all(status[50:] & LOOP_STOPPED)
+        free = dataclasses.replace(loop, joint_limits=False, joint_velocity_limit=None)   # no reflex
+        tr = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)(
+            sc.robot, sc.params["fcscc"], sc.interval_belief(100.0, 2000.0), plant, ref, sc.q0, sc.qd0,
+            config=cfg, steps=2000, dt=sc.dt, loop=free, loop_seed=0)
+        bits = int(np.bitwise_or.reduce(np.asarray(tr.status)))
+        assert bits & NONFINITE and bits & LIMIT_UNHELD and bits & JOINT_LIMIT, fj.describe_status(bits)
+
+
+@pytest.mark.extended
+def test_the_ndobs_joint_rows_hold_the_pandas_wrist_behind_a_late_joint_state():
+    """The Panda's sec.-V-like task (F_max 50 N) with NDOB-FCSCC, the robust barrier told [100, 2000] N/m and
+    one fixed belief of 450 N/m, behind ``--loop franka`` with the joint state 2 samples old, on a 182.6 N/m
+    surface (run 772 of the 1000-surface row in docs/real_loop.md, without its sensor noise, which the NDOB
+    does not read). The joint rows took the NDOB's estimate as the contact torque: it lagged the contact by
+    about 3 N, joint 6 accelerated at 3.5 rad/s^2 where its velocity row allowed 0.2, passed the told 2.558
+    rad/s without ``JOINT_LIMIT_UNHELD`` and the reflex stopped the arm at 2.61 rad/s (10 of the 1000 runs,
+    all at 182-186 N/m). With the rows held for the estimate and its one-sample-late reconstruction the
+    wrist stays below the told limit and nothing stops."""
+    from fccbf_jax.apps.loop_options import told_config
+    from fccbf_jax.sim.batch import contact_batch
+    from fccbf_jax.status import JOINT_REFLEX, LOOP_STOPPED
+
+    sc = fj.paper_scenario("simulation", robot="panda")
+    loop = dataclasses.replace(loop_preset("franka", 7), measurement_delay=2)
+    cfg = told_config(fj.CONTROLLERS["fcscc_ndob"].replace(barrier="robust"), loop, robot=sc.robot)
+    batch = contact_batch(sc, jnp.asarray([182.6]), model_stiffness=jnp.asarray([450.0]),
+                          belief_interval=(100.0, 2000.0))
+    tr = fj.batch_rollout(sc.robot, sc.params["fcscc_ndob"], batch, sc.q0, sc.qd0, config=cfg, steps=1000,
+                          dt=sc.dt, loop=loop, loop_seeds=jnp.asarray([12345 + 772], jnp.int32))
+    bits = int(np.bitwise_or.reduce(np.asarray(tr.status[0])))
+    assert not bits & (NONFINITE | LOOP_STOPPED | JOINT_REFLEX), fj.describe_status(bits)
+    qd6 = np.abs(np.asarray(tr.qd[0, :, 5]))
+    assert qd6.max() < cfg.joint_velocity_limit[5], qd6.max()
+    assert np.asarray(tr.force_normal[0]).max() <= 50.0 * 1.02
 
 
 def test_the_commands_refuse_bad_loop_options_before_writing(tmp_path, capsys):

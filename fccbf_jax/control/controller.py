@@ -28,6 +28,7 @@ is static.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Literal, NamedTuple
 
 import jax
@@ -73,6 +74,7 @@ from .ndob import (
     ObserverState,
     observer_estimate,
     observer_init,
+    observer_reconstruction,
     observer_update,
 )
 from .robust import (
@@ -354,7 +356,12 @@ def joint_limits_told(config: "ControllerConfig") -> bool:
 def joint_rows(config: "ControllerConfig", ts: TaskState, mass_solve, tau_ext):
     """The told joint limits as rows on the torque, ``(a_lo, a_hi)`` with ``a_lo <= M^-1 tau <= a_hi``: the
     bounds the joint-acceleration barriers of :class:`ControllerConfig` give, moved by
-    ``M^-1 (C qd + G + tau_ext)`` (the rows' matrix ``M^-1`` is the QP's to form, where it runs)."""
+    ``M^-1 (C qd + G + tau_ext)`` (the rows' matrix ``M^-1`` is the QP's to form, where it runs).
+
+    ``tau_ext``: the contact torque, or a tuple of candidates for it (the NDOB's estimate and its
+    one-sample-late reconstruction, :func:`~fccbf_jax.control.ndob.observer_reconstruction`): the rows then
+    hold for every contact torque between them (the tightest bound of each side; where the two sides
+    cross, the row is the upper side's value)."""
     n = ts.qd.shape[0]
     dtype = ts.qd.dtype
     if ts.q is None:
@@ -376,8 +383,11 @@ def joint_rows(config: "ControllerConfig", ts: TaskState, mass_solve, tau_ext):
         v_max = jnp.broadcast_to(jnp.asarray(config.joint_velocity_limit, dtype), (n,))
         acc_hi = jnp.minimum(acc_hi, w * (v_max - ts.qd))
         acc_lo = jnp.maximum(acc_lo, w * (-v_max - ts.qd))
-    drift = mass_solve(ts.bias + tau_ext)
-    return acc_lo + drift, acc_hi + drift
+    candidates = tau_ext if isinstance(tau_ext, tuple) else (tau_ext,)
+    drifts = [mass_solve(ts.bias + t) for t in candidates]
+    a_lo = functools.reduce(jnp.maximum, [acc_lo + d for d in drifts])
+    a_hi = functools.reduce(jnp.minimum, [acc_hi + d for d in drifts])
+    return jnp.minimum(a_lo, a_hi), a_hi
 
 
 def command_box(config: "ControllerConfig", last, dt, n: int, dtype, before=None, filter_last=None):
@@ -761,10 +771,17 @@ def controller_step(
             tau_nominal, hs.normal, hs.offset, direction, params.barrier.smoothing
         )
         if limits_in_filter(config):
+            rows_ext = tau_ext
+            if config.force_source == "observer" and joint_limits_told(config):
+                # the joint rows hold for the NDOB's estimate and for the contact torque its last update
+                # measured: the estimate lags the contact by 1 / L, enough on the Panda's wrist to break a
+                # velocity limit (docs/real_loop.md, "Joint limits inside the filter")
+                late = observer_reconstruction(params.observer, tau_ext, state.last_tau_ext, ts_meas.mass, dt)
+                rows_ext = (tau_ext, jnp.where(jnp.all(jnp.isfinite(late)), late, tau_ext))
             kept = commands.shape[0]
             drops = config.command_drops and not config.reported_torque and kept > 1
             tau, limit_bits = _limited_filter(config, ts, mass_solve, hs, tau, tau_nominal,
-                                              commands[-1] if kept else tau_nominal, dt, tau_ext,
+                                              commands[-1] if kept else tau_nominal, dt, rows_ext,
                                               commands[-2] if drops else None, filter_last)
     else:
         tau = tau_nominal

@@ -25,6 +25,7 @@ from typing import NamedTuple
 
 import jax
 
+from ..linalg import mv
 from ..struct import Struct
 
 __all__ = [
@@ -33,6 +34,7 @@ __all__ = [
     "observer_init",
     "observer_estimate",
     "observer_update",
+    "observer_reconstruction",
 ]
 
 
@@ -73,3 +75,14 @@ def observer_update(
     z_dot = params.gain * mass_solve(bias - tau - p - state.z)
     return ObserverState(z=state.z + dt * z_dot)
 
+
+
+def observer_reconstruction(params: ObserverParams, estimate: jax.Array, last_estimate: jax.Array, mass: jax.Array,
+                            dt) -> jax.Array:
+    """The contact torque of the last sample, ``(n,)``, that the observer's one-sample update has learnt:
+    with the plant and the observer on the same model the update is exactly
+    ``tau_e_hat(k) = tau_e_hat(k-1) + dt Lambda M^-1 (tau_e(k-1) - tau_e_hat(k-1))``, so
+    ``tau_e(k-1) = tau_e_hat(k-1) + M Lambda^-1 (tau_e_hat(k) - tau_e_hat(k-1)) / dt`` (``estimate``:
+    ``tau_e_hat(k)``, ``last_estimate``: ``tau_e_hat(k-1)``, ``mass``: ``M``). One sample late and
+    unfiltered: what the arm's acceleration said, without the observer's lag ``1 / L``."""
+    return last_estimate + mv(mass, (estimate - last_estimate) / params.gain) / dt

@@ -52,6 +52,7 @@ import jax.numpy as jnp
 from ..linalg import dot, mtv, mv
 from .belief import EnvironmentBelief
 from .fccbf import BarrierParams, HalfSpace, normal_acceleration_halfspace
+from .ndob import ObserverParams, observer_reconstruction
 from .task import TaskState
 
 __all__ = ["fast_root", "stiffness_bound", "robust_constraint", "lag_bound_update", "lag_bounds_update",
@@ -437,7 +438,7 @@ def observer_normal_force(bp: BarrierParams, belief: EnvironmentBelief, ts: Task
     lag = lag_bounds_update(bp, belief, lag, bandwidth, force_normal, dot(n, ts.velocity[:3]), depth, dt, contact,
                             pen)
     last = tau_ext if last_tau_ext is None else last_tau_ext
-    tau_late = last + mv(ts.mass, (tau_ext - last) / gain) / dt
+    tau_late = observer_reconstruction(ObserverParams(gain), tau_ext, last, ts.mass, dt)
     late_vec = jacobian_solve_t(tau_late)[:3]
     late = jnp.where(ok, dot(x, tau_late) / jnp.where(ok, normal_gain, 1.0), dot(n, late_vec))
     return force_normal, lag, late, late_vec
