@@ -1,6 +1,6 @@
 """The robust barrier's Monte Carlo tables, run and rendered from their results files.
 
-    python -m benchmarks.robust_runs run [--n 1000] [--n-loop 256] [--only NAME,...] [--out DIR]   # an hour
+    python -m benchmarks.robust_runs run [--n 1000] [--n-loop 256] [--only NAME,...] [--controller C,...] [--out DIR]   # an hour
     python -m benchmarks.robust_runs render [--group inside|outside|loop]           # the tables, from JSON
 
 ``run`` calls ``fccbf-jax montecarlo`` once per configuration below (sensor and NDOB), into
@@ -137,7 +137,7 @@ def run(args) -> int:
     for name in names:
         label, extra, inside = CONFIGS[name]
         n = args.n_loop if inside == "loop" else args.n
-        for ctrl in CONTROLLERS:
+        for ctrl in (c for c in CONTROLLERS if not args.controller or c in args.controller.split(",")):
             out = Path(args.out) / f"{name}_{ctrl}"
             argv = ["montecarlo", *COMMON, *extra, "--controller", ctrl, "--n", str(n), "--out", str(out),
                     "--force"]
@@ -219,6 +219,8 @@ def main(argv=None) -> int:
     r = sub.add_parser("run")
     r.add_argument("--n", type=int, default=1000)
     r.add_argument("--n-loop", type=int, default=256, help="surfaces of the robot-loop rows (the vmap engine)")
+    r.add_argument("--controller", default=None,
+                   help=f"comma-separated controllers to run (default: all of {', '.join(CONTROLLERS)})")
     r.add_argument("--only", default="")
     r.add_argument("--out", default="fccbf-out/robust")
     rd = sub.add_parser("render")
