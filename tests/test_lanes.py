@@ -366,3 +366,21 @@ def test_fused_options_are_checked_and_read_the_environment_only_as_defaults(mon
     monkeypatch.setenv("FCCBF_C_LANES", "four")
     with pytest.raises(ValidationError, match="FCCBF_C_LANES"):
         FusedOptions()
+
+
+def test_scan_counts_reads_the_operands_groups_of_this_jax():
+    """The lane-wise evaluator's one reading of a ``scan`` equation's layout (JAX 0.10 names the counts,
+    JAX 0.11 groups the operands): 2 closed-over constants, a carry of 3 arrays, 2 scanned inputs."""
+    from jax import lax
+
+    from fccbf_jax.jaxc.lanes import scan_counts
+
+    def f(a, b, c0, c1, c2, x0, x1):
+        def body(c, x):
+            return (c[0] + a * x[0], c[1] + b, c[2] * x[1]), c[0]
+        return lax.scan(body, (c0, c1, c2), (x0, x1))
+
+    z = np.zeros(())
+    closed = jax.make_jaxpr(f)(1.0, 2.0, z, z, z, np.ones(4), np.ones(4))
+    (eqn,) = [e for e in closed.jaxpr.eqns if e.primitive.name == "scan"]
+    assert scan_counts(eqn) == (2, 3)

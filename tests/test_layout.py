@@ -137,8 +137,10 @@ def test_the_packages_named_in_pyproject_are_every_package_and_tuning_installs_a
     assert found <= listed and {"fccbf_tuning", "tuning"} <= listed, sorted(found - listed)
     assert conf["tool"]["setuptools"]["package-dir"] == {"fccbf_tuning": "tuning"}
     assert conf["project"]["scripts"]["fccbf-tune"] == "fccbf_tuning.cli:main"
-    mod = importlib.import_module("fccbf_tuning")       # the folder tuning/ (of the checkout pip installed)
-    assert pathlib.Path(mod.__file__).parent.name == "tuning" and hasattr(mod, "TuningProblem")
+    mod = importlib.import_module("fccbf_tuning")   # the folder tuning/, or (not editable) a copy of its modules
+    here = pathlib.Path(mod.__file__).parent
+    assert hasattr(mod, "TuningProblem")
+    assert here.name == "tuning" or {p.name for p in here.glob("*.py")} == {p.name for p in (root / "tuning").glob("*.py")}
     sys.modules.pop("tuning", None)
     with pytest.warns(DeprecationWarning, match="fccbf_tuning"):
         importlib.import_module("tuning")

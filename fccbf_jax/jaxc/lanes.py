@@ -87,6 +87,22 @@ _INLINE = {"pjit": "jaxpr", "jit": "jaxpr", "closed_call": "call_jaxpr", "core_c
 _CUSTOM = {"custom_jvp_call": "call_jaxpr", "custom_vjp_call": "call_jaxpr", "custom_vjp_call_jaxpr": "fun_jaxpr"}
 
 
+def scan_counts(eqn) -> tuple[int, int]:
+    """``(consts, carry)``: how many of a ``scan`` equation's operands are constants and how many the
+    carry (the rest are the scanned inputs). JAX up to 0.10 names them (``num_consts``, ``num_carry``);
+    JAX 0.11 gives the operands' three groups instead (``ft_in``, a flat tree whose ``elts`` are the
+    constants, the carry and the inputs, each of one leaf per operand). Any other layout is refused with :class:`LaneError`, so that a JAX that changes it again
+    fails here, loudly (``tests/test_lanes.py``)."""
+    p = eqn.params
+    if "num_consts" in p and "num_carry" in p:
+        return int(p["num_consts"]), int(p["num_carry"])
+    groups = getattr(p.get("ft_in"), "elts", None)   # jax 0.11: a flat tree of (consts, carry, xs)
+    if isinstance(groups, tuple) and len(groups) == 3 and sum(len(g) for g in groups) == len(eqn.invars):
+        return len(groups[0]), len(groups[1])
+    raise LaneError(f"scan: this JAX ({jax.__version__}) gives a scan's operands as {sorted(p)}, which the "
+                    "lane-wise evaluator does not know; use the vmap engine")
+
+
 class LaneEvaluator:
     def __init__(self, batch: int, rewrites: dict | None = None, packed_size: int | None = None):
         self.batch = batch
@@ -323,7 +339,7 @@ class LaneEvaluator:
 
     def scan(self, eqn, ins):
         p = eqn.params
-        n_c, n_k = p["num_consts"], p["num_carry"]
+        n_c, n_k = scan_counts(eqn)
         body = p["jaxpr"]
         consts, carry, xs = ins[:n_c], ins[n_c:n_c + n_k], ins[n_c + n_k:]
         c_avals = [v.aval for v in eqn.invars[n_c:n_c + n_k]]
