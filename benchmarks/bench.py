@@ -37,6 +37,26 @@ def _median_time(fn, reps):
     return statistics.median(ts)
 
 
+def commit_id() -> str:
+    """The commit the benchmark runs at (``FCCBF_COMMIT`` where the tree is not a git checkout, as on the GPU
+    machine), ``+changes`` where tracked code outside ``benchmarks/results`` differs from it."""
+    if os.environ.get("FCCBF_COMMIT"):
+        return os.environ["FCCBF_COMMIT"]
+    import subprocess
+    from pathlib import Path
+
+    here = Path(__file__).parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=here,
+                              timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ":/",
+                                ":(exclude,top)benchmarks/results"], capture_output=True,   # results are not code
+                               text=True, cwd=here, timeout=10).stdout.strip()
+        return (head or "unknown") + ("+changes" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
 def machine_info():
     cpu = platform.processor() or platform.machine()
     try:
@@ -808,7 +828,10 @@ def _run(args, out, skip, batch_lists) -> int:
     gpu = jax.default_backend() == "gpu"
     batches = batch_lists["--batches"] or ([1, 16, 256, 4096, 16384, 65536] if gpu else [1, 16, 256, 1024, 4096])
     log = lambda s: print(s, flush=True)  # noqa: E731
-    r = {"machine": machine_info(), "steps": args.steps, "targets": TARGETS, "dtypes": {},
+    import datetime
+
+    r = {"machine": machine_info(), "commit": commit_id(), "date": datetime.date.today().isoformat(),
+         "steps": args.steps, "targets": TARGETS, "dtypes": {},
          "setup": {"pin_cpu": args.pin_cpu, "async_dispatch": not args.no_async_dispatch}}
     log(f"machine: {r['machine']}")
     for dt in ([] if "rollout" in skip else args.dtypes.split(",")):

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -116,15 +115,9 @@ GROUP_NAMES = {True: "inside", False: "outside", "loop": "loop"}
 
 
 def _commit() -> str:
-    try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).parent, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ":/",
-                                ":(exclude,top)benchmarks/results"], capture_output=True,   # results are not code
-                               text=True, cwd=Path(__file__).parent, timeout=10).stdout.strip()
-        return head + ("+changes" if dirty else "")
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
+    from .bench import commit_id
+
+    return commit_id()
 
 
 def run(args) -> int:
@@ -170,45 +163,53 @@ def _fmt(v, f):
     return "-" if v is None else f.format(v)
 
 
-def render(args) -> int:
+def render_lines(group=None) -> list[str]:
+    """The tables of ``group`` (``inside``, ``outside``, ``loop`` or all), from the results files alone."""
     files = sorted(RESULTS.glob("*.json"))
     if not files:
-        print(f"no results in {RESULTS}; run python -m benchmarks.robust_runs run first", file=sys.stderr)
-        return 2
+        raise FileNotFoundError(f"no results in {RESULTS}; run python -m benchmarks.robust_runs run first")
     docs = {(d["name"], d["controller"]): d for d in (json.loads(f.read_text()) for f in files)}
+    out = []
     for ctrl, title in (("fcscc", "Force sensor (FCSCC, sec. VI gains a = 300, b = 35; sec. V the same poles)"),
                         ("fcscc_ndob", "Sensorless (NDOB-FCSCC, the paper's gains of each section)")):
         for inside in (True, False, "loop"):
-            group = GROUP_NAMES[inside]
-            if args.group and group != args.group:
+            if group and GROUP_NAMES[inside] != group:
                 continue
             rows = [docs[(n, ctrl)] for n in CONFIGS if (n, ctrl) in docs and CONFIGS[n][2] == inside]
             if not rows:
                 continue
             where = {True: "inside the statement", False: "outside the statement",
                      "loop": "behind a robot's loop, inside the statement"}[inside]
-            print(f"\n{title}, {where}:\n")
-            print("| conditions | column | divergent | flagged | peak max / F_max | P(peak > 1.02 F_max) (95 % upper) "
-                  "| tracking IAE mean (N s) | 2 % settling median (s) |" + (" clipped | stopped |" if inside == "loop" else ""))
-            print("|---|---|---|---|---|---|---|---|" + ("---|---|" if inside == "loop" else ""))
+            out += ["", f"{title}, {where}:", ""]
+            out.append("| conditions | column | divergent | flagged | peak max / F_max | P(peak > 1.02 F_max) (95 % upper) "
+                       "| tracking IAE mean (N s) | 2 % settling median (s) |" + (" clipped | stopped |" if inside == "loop" else ""))
+            out.append("|---|---|---|---|---|---|---|---|" + ("---|---|" if inside == "loop" else ""))
             for d in rows:
                 for i, (col, st) in enumerate(d["stats"].items()):
                     told = " (**told the true K**)" if d["exact"].get(col) else ""
                     peak = st.get("peak_max_N")
                     label = (d['label'] + (f" ({d['n']} runs, {d['commit']})" if inside == "loop" else "")) if i == 0 else ""
-                    print(f"| {label} | {col}{told} | {st['divergent']} | "
-                          f"{_fmt(st.get('flagged'), '{:d}')} | {_fmt(None if peak is None else peak / d['force_max_N'], '{:.4f}')} | "
-                          f"{_fmt(st.get('p_exceed_1.02fmax'), '{:.3f}')} ({_fmt(st.get('upper95_1.02fmax'), '{:.1e}')}) | "
-                          f"{_fmt(st.get('tracking_iae_mean_Ns'), '{:.3f}')} | {_fmt(st.get('settling_median_s'), '{:.3f}')} |"
-                          + (f" {_fmt(st.get('clipped'), '{:d}')} | {_fmt(st.get('stopped'), '{:d}')} |"
-                             if inside == "loop" else ""))
-    shown = [d for d in docs.values() if not args.group or args.group == GROUP_NAMES[CONFIGS[d["name"]][2]]]
-    first = shown[0]
-    m = first["machine"]
-    print(f"\n{sorted({d['n'] for d in shown})} held-out surfaces a row; {m['cpu']}, {m['cores']} cores, jax "
-          f"{m['jax']}, engines {sorted({d['engine']['name'] for d in shown})}; commits "
-          f"{sorted({d['commit'] for d in shown})}, dates {sorted({d['date'] for d in shown})}; results in "
-          "benchmarks/results/robust/.")
+                    out.append(f"| {label} | {col}{told} | {st['divergent']} | "
+                               f"{_fmt(st.get('flagged'), '{:d}')} | {_fmt(None if peak is None else peak / d['force_max_N'], '{:.4f}')} | "
+                               f"{_fmt(st.get('p_exceed_1.02fmax'), '{:.3f}')} ({_fmt(st.get('upper95_1.02fmax'), '{:.1e}')}) | "
+                               f"{_fmt(st.get('tracking_iae_mean_Ns'), '{:.3f}')} | {_fmt(st.get('settling_median_s'), '{:.3f}')} |"
+                               + (f" {_fmt(st.get('clipped'), '{:d}')} | {_fmt(st.get('stopped'), '{:d}')} |"
+                                  if inside == "loop" else ""))
+    shown = [d for d in docs.values() if not group or group == GROUP_NAMES[CONFIGS[d["name"]][2]]]
+    m = shown[0]["machine"]
+    out += ["", f"{sorted({d['n'] for d in shown})} held-out surfaces a row; {m['cpu']}, {m['cores']} cores, jax "
+            f"{m['jax']}, engines {sorted({d['engine']['name'] for d in shown})}; commits "
+            f"{sorted({d['commit'] for d in shown})}, dates {sorted({d['date'] for d in shown})}; results in "
+            "benchmarks/results/robust/."]
+    return out
+
+
+def render(args) -> int:
+    try:
+        print("\n".join(render_lines(args.group)))
+    except FileNotFoundError as exc:
+        print(exc, file=sys.stderr)
+        return 2
     return 0
 
 

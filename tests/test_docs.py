@@ -102,3 +102,19 @@ def test_the_tuning_example_runs(capsys):
     """docs/library.md: 20 steps of the tuner from Python."""
     ns, _ = _run_page("library.md", "extended", capsys)
     assert ns["gains"].barrier.a.shape == ()
+
+
+def test_the_generated_tables_are_those_of_their_results_files():
+    """Every block of ``docs/*.md`` marked ``<!-- table: NAME ... -->`` is what ``benchmarks.doc_tables``
+    renders from the results files today (``python -m benchmarks.doc_tables update`` rewrites them), and
+    the pages hold every table it knows."""
+    sys.path.insert(0, str(ROOT))
+    try:
+        from benchmarks import doc_tables
+    finally:
+        sys.path.remove(str(ROOT))
+    assert doc_tables.check() == []
+    used = {name for page in doc_tables.pages() for name, _, _ in doc_tables.blocks(page.read_text())}
+    assert used == set(doc_tables.TABLES)
+    with pytest.raises(ValueError, match="has no"):
+        doc_tables.blocks("<!-- table: gpu-h200 (python -m benchmarks.doc_tables update) -->\n| a |")

@@ -1,0 +1,149 @@
+"""The tables of measured figures in ``docs/``, generated from ``benchmarks/results/`` so that none can drift.
+
+    python -m benchmarks.doc_tables check     # exit 1, naming each block that differs from its results files
+    python -m benchmarks.doc_tables update    # rewrite every block from its results files
+    python -m benchmarks.doc_tables list      # the tables and the pages that hold them
+
+A page marks a generated block with two HTML comments (invisible on the site)::
+
+    <!-- table: NAME (python -m benchmarks.doc_tables update) -->
+    ...the table, written by this module...
+    <!-- end table -->
+
+Each ``NAME`` is a function of :data:`TABLES` that reads results files only (no run, no clock): the
+figures and the machine, date and commit of each come from the run that wrote the file.
+``tests/test_docs.py`` runs ``check``.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "benchmarks" / "results"
+DOCS = ROOT / "docs"
+BEGIN = re.compile(r"^<!-- table: (?P<name>[a-z0-9-]+) \(python -m benchmarks\.doc_tables update\) -->$")
+END = "<!-- end table -->"
+
+
+def _reproduce(scenario: str) -> list[str]:
+    from fccbf_jax.apps.reproduce import format_table
+
+    d = json.loads((RESULTS / f"reproduce_{scenario}.json").read_text())
+    m = d["machine"]
+    return [f"`{d['command']}`, {d['dtype']}, {m['cpu']}, {m['cores']} cores, jax {m['jax']} ({m['backend']}); "
+            f"commit {d['commit']}, {d['date']}; `benchmarks/results/reproduce_{scenario}.json`:", "",
+            *format_table(d["runs"]).split("\n")]
+
+
+def _robust(group: str) -> list[str]:
+    from .robust_runs import render_lines
+
+    return render_lines(group)[1:]     # without the leading blank line
+
+
+def _provenance(d: dict, files: str) -> str:
+    m = d["machine"]
+    return (f"Run on {m['device'] if m['backend'] != 'cpu' else m['cpu']} ({m['cores']} cores), jax {m['jax']}, "
+            f"commit {d.get('commit', 'unknown')}, {d.get('date', 'date unknown')}; {files}.")
+
+
+def _gpu() -> list[str]:
+    from .gpu_tables import DEFAULT, tables
+
+    d = json.loads(Path(f"{DEFAULT}_fused_cuda.json").read_text())
+    return [_provenance(d, "`benchmarks/results/gpu_h200_{fused_cuda,mjx,grad}.json`"), "", *tables(DEFAULT)]
+
+
+def _latency_limits() -> list[str]:
+    from .latency import latency_markdown
+
+    d = json.loads((RESULTS / "cpu_epyc_2core_latency_limits.json").read_text())
+    return [_provenance(d, "`benchmarks/results/cpu_epyc_2core_latency_limits.json`"), "",
+            *latency_markdown({}, {}, d["latency_limits"])[1:]]
+
+
+#: name -> the block's lines, from results files alone
+TABLES = {
+    "reproduce-simulation": lambda: _reproduce("simulation"),
+    "reproduce-experiment": lambda: _reproduce("experiment"),
+    "robust-inside": lambda: _robust("inside"),
+    "robust-outside": lambda: _robust("outside"),
+    "robust-loop": lambda: _robust("loop"),
+    "gpu-h200": _gpu,
+    "latency-limits": _latency_limits,
+}
+
+
+def blocks(text: str):
+    """``(name, first line index, end line index)`` of every generated block of a page."""
+    lines = text.split("\n")
+    out, i = [], 0
+    while i < len(lines):
+        m = BEGIN.match(lines[i])
+        if m:
+            try:
+                j = lines.index(END, i + 1)
+            except ValueError:
+                raise ValueError(f"the block {m['name']!r} opened at line {i + 1} has no {END!r}") from None
+            if m["name"] not in TABLES:
+                raise ValueError(f"line {i + 1}: no table named {m['name']!r} (known: {', '.join(TABLES)})")
+            out.append((m["name"], i, j))
+            i = j
+        i += 1
+    return out
+
+
+def render_page(text: str) -> str:
+    """The page with every generated block rewritten from its results files."""
+    lines = text.split("\n")
+    for name, i, j in reversed(blocks(text)):
+        lines[i + 1:j] = TABLES[name]()
+    return "\n".join(lines)
+
+
+def pages():
+    return sorted(DOCS.glob("*.md"))
+
+
+def check() -> list[str]:
+    """The blocks that differ from what their results files give (``page: name``)."""
+    stale = []
+    for page in pages():
+        lines = page.read_text().split("\n")
+        for name, i, j in blocks("\n".join(lines)):
+            if lines[i + 1:j] != TABLES[name]():
+                stale.append(f"{page.relative_to(ROOT)}: {name}")
+    return stale
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    cmd = argv[0] if argv else "check"
+    if cmd == "list":
+        for page in pages():
+            for name, _, _ in blocks(page.read_text()):
+                print(f"{name:24s} {page.relative_to(ROOT)}")
+        return 0
+    if cmd == "update":
+        for page in pages():
+            text = page.read_text()
+            new = render_page(text)
+            if new != text:
+                page.write_text(new)
+                print(f"updated {page.relative_to(ROOT)}")
+        return 0
+    if cmd == "check":
+        stale = check()
+        for s in stale:
+            print(f"stale: {s} (python -m benchmarks.doc_tables update)")
+        return 1 if stale else 0
+    print(__doc__, file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
