@@ -66,6 +66,49 @@ def _latency_limits() -> list[str]:
             *latency_markdown({}, {}, d["latency_limits"])[1:]]
 
 
+def _sci(x) -> str:
+    """``4.27e6`` style (three significant digits), ``-`` for none."""
+    if x is None:
+        return "-"
+    m, e = f"{x:.2e}".split("e")
+    return f"{m}e{int(e)}"
+
+
+def _fused_cpu() -> list[str]:
+    d = json.loads((RESULTS / "cpu_epyc_2core_fused.json").read_text())
+    f64 = d["fused"]["dtypes"]["float64"]
+    one = f64["single"]
+    lines = [_provenance(d, "`benchmarks/results/cpu_epyc_2core_fused.json`"), "",
+             "| batch | fused, vector C (steps/s) | scalar C (steps/s) | `jax.vmap` loop (steps/s) | vector / scalar C "
+             "| vector / vmap | peak force, max difference vs vmap (N) |", "|---|---|---|---|---|---|---|",
+             f"| 1 (a block of one: scalar C) | - | {_sci(one['steps_per_s'])} | {_sci(one['vmap_steps_per_s'])} | - | "
+             f"{one['over_vmap']:.1f} | {one['peak_diff_vs_vmap_N']:.2g} |"]
+    for e in f64["batched"]:
+        lines.append(f"| {e['batch']} | {_sci(e['steps_per_s'])} | {_sci(e['scalar_c_steps_per_s'])} | "
+                     f"{_sci(e['vmap_steps_per_s'])} | {e['over_scalar_c']:.2f} | {e['over_vmap']:.1f} | "
+                     f"{e['max_peak_diff_vs_vmap_N']:.1e} |")
+    return lines
+
+
+def _fused_grad_cpu() -> list[str]:
+    def grad(name):
+        return json.loads((RESULTS / f"{name}.json").read_text())
+
+    d = grad("cpu_epyc_2core_fused_grad")
+    g = d["fused_grad"]
+    row = lambda label, r: f"| {label} | {r['forward_s']:.3f} | {r['value_and_grad_s']:.3f} | {r['ratio']:.2f} |"  # noqa: E731
+    lines = [_provenance(d, "`benchmarks/results/cpu_epyc_2core_fused_grad.json`; the last three rows: earlier runs, "
+                         "each in its own file, same machine"), "",
+             "| path | forward (s) | value_and_grad (s) | value_and_grad / forward |", "|---|---|---|---|",
+             row("`jax.vmap`", g["vmap"]), row("fused, vector C", g["fused"]), row("fused, scalar C", g["fused_scalar"])]
+    for name, label in (("cpu_epyc_2core_fused_grad_scalar", "earlier run, scalar C through `jax.pure_callback`"),
+                        ("cpu_epyc_2core_fused_grad_scalar_run1", "another run of it"),
+                        ("cpu_epyc_2core_fused_grad_previous", "per-operation block loops, pure_callback")):
+        e = grad(name)
+        lines.append(row(f"{label} (`{name}.json`, {e['commit']})", e["fused_grad"]["fused"]))
+    return lines
+
+
 #: name -> the block's lines, from results files alone
 TABLES = {
     "reproduce-simulation": lambda: _reproduce("simulation"),
@@ -75,6 +118,8 @@ TABLES = {
     "robust-loop": lambda: _robust("loop"),
     "gpu-h200": _gpu,
     "latency-limits": _latency_limits,
+    "fused-cpu": _fused_cpu,
+    "fused-grad-cpu": _fused_grad_cpu,
 }
 
 
