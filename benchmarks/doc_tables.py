@@ -109,6 +109,14 @@ def _fused_grad_cpu() -> list[str]:
     return lines
 
 
+def _latency_c() -> list[str]:
+    from .latency import latency_markdown
+
+    d = json.loads((RESULTS / "cpu_epyc_2core_latency_c.json").read_text())
+    return [_provenance(d, "`benchmarks/results/cpu_epyc_2core_latency_c.json`"), "",
+            *latency_markdown(d["latency"], {})[1:]]
+
+
 #: name -> the block's lines, from results files alone
 TABLES = {
     "reproduce-simulation": lambda: _reproduce("simulation"),
@@ -120,6 +128,7 @@ TABLES = {
     "latency-limits": _latency_limits,
     "fused-cpu": _fused_cpu,
     "fused-grad-cpu": _fused_grad_cpu,
+    "latency-c": _latency_c,
 }
 
 
