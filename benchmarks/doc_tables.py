@@ -117,6 +117,55 @@ def _latency_c() -> list[str]:
             *latency_markdown(d["latency"], {})[1:]]
 
 
+def _arms_speed() -> list[str]:
+    d = json.loads((RESULTS / "cpu_xeon_2core_arms.json").read_text())
+    names = {"puma560": "Puma 560 (DH)", "panda": "Panda (tree)", "ur5": "UR5 (tree)"}
+    lines = [_provenance(d, "`benchmarks/results/cpu_xeon_2core_arms.json`"), "",
+             "| arm | joints | analytic plant (steps/s) | MJX from the same URDF (steps/s) | analytic / MJX |",
+             "|---|---|---|---|---|"]
+    for key, a in d["arms"].items():
+        mjx = a.get("mjx_steps_per_s")
+        lines.append(f"| {names.get(key, key)} | {a['n_joints']} | {_sci(a['steps_per_s'])} | "
+                     f"{'-' if mjx is None else format(mjx, '.3g')} | "
+                     f"{'-' if mjx is None else format(a['analytic_over_mjx'], '.0f')} |")
+    return lines
+
+
+def _xla(columns, targets) -> list[str]:
+    """The XLA loop's summary (``python -m benchmarks``): ``columns`` ``[(heading, file, dtype)]``."""
+    cols = []
+    for heading, name, dtype in columns:
+        d = json.loads((RESULTS / f"{name}.json").read_text())
+        cols.append((heading, name, d, d["dtypes"][dtype]))
+    files = {name: d for _, name, d, _ in cols}
+    lines = [" ".join(_provenance(d, f"`benchmarks/results/{name}.json`")
+                      + (f" ({', '.join(h for h, n, *_ in cols if n == name)})" if len(files) > 1 else "")
+                      for name, d in files.items()), "",
+             "| quantity | " + " | ".join(h for h, *_ in cols) + " | target |", "|---|" + "---|" * len(cols) + "---|"]
+
+    def row(label, f, target=""):
+        lines.append(f"| {label} | " + " | ".join(f(c[3]) for c in cols) + f" | {target} |")
+
+    def batch(b):
+        def cell(d):
+            e = next((e for e in d["batched"] if e["batch"] == b), None)
+            return "-" if e is None or "steps_per_s" not in e else _sci(e["steps_per_s"])
+        return cell
+
+    row("compile (s)", lambda d: f"{d['compile_s']:.2f}", "<= 10")
+    row("single rollout (steps/s)", lambda d: _sci(d["single_steps_per_s"]), targets.get("single", ""))
+    batches = sorted({e["batch"] for c in cols for e in c[3]["batched"]})
+    for b in batches:
+        row(f"batch {b} (steps/s)", batch(b), targets.get("batch", "") if b == batches[-1] else "")
+    row("value_and_grad / forward", lambda d: f"{d['grad_plain']['ratio']:.2f}", "<= 4")
+    row("value_and_grad / forward, `jax.checkpoint`", lambda d: f"{d['grad_checkpoint']['ratio']:.2f}",
+        targets.get("checkpoint", ""))
+    mb = lambda key: lambda d: f"{(d[key]['temp_bytes'] or 0) / 1e6:.2f}"  # noqa: E731
+    row("gradient temp memory (MB)", mb("grad_plain"))
+    row("gradient temp memory, `jax.checkpoint` (MB)", mb("grad_checkpoint"))
+    return lines
+
+
 #: name -> the block's lines, from results files alone
 TABLES = {
     "reproduce-simulation": lambda: _reproduce("simulation"),
@@ -129,6 +178,12 @@ TABLES = {
     "fused-cpu": _fused_cpu,
     "fused-grad-cpu": _fused_grad_cpu,
     "latency-c": _latency_c,
+    "arms-speed": _arms_speed,
+    "xla-cpu": lambda: _xla([("float64", "cpu_xeon_2core", "float64"), ("float32", "cpu_xeon_2core", "float32")],
+                            {"single": ">= 1e5", "batch": ">= 2e6"}),
+    "xla-gpu-h100": lambda: _xla([("float64 (einsum)", "gpu_h100_f64_einsum", "float64"),
+                                  ("float32", "gpu_h100_f32", "float32")],
+                                 {"batch": ">= 1e9 (float32)", "checkpoint": "<= 4"}),
 }
 
 
