@@ -76,7 +76,6 @@ def observer_update(
     return ObserverState(z=state.z + dt * z_dot)
 
 
-
 def observer_reconstruction(params: ObserverParams, estimate: jax.Array, last_estimate: jax.Array, mass: jax.Array,
                             dt) -> jax.Array:
     """The contact torque of the last sample, ``(n,)``, that the observer's one-sample update has learnt:

@@ -91,8 +91,8 @@ def scan_counts(eqn) -> tuple[int, int]:
     """``(consts, carry)``: how many of a ``scan`` equation's operands are constants and how many the
     carry (the rest are the scanned inputs). JAX up to 0.10 names them (``num_consts``, ``num_carry``);
     JAX 0.11 gives the operands' three groups instead (``ft_in``, a flat tree whose ``elts`` are the
-    constants, the carry and the inputs, each of one leaf per operand). Any other layout is refused with :class:`LaneError`, so that a JAX that changes it again
-    fails here, loudly (``tests/test_lanes.py``)."""
+    constants, the carry and the inputs, each of one leaf per operand). Any other layout is refused with
+    :class:`LaneError`, so that a JAX that changes it again fails here, loudly (``tests/test_lanes.py``)."""
     p = eqn.params
     if "num_consts" in p and "num_carry" in p:
         return int(p["num_consts"]), int(p["num_carry"])
