@@ -166,6 +166,21 @@ def _xla(columns, targets) -> list[str]:
     return lines
 
 
+def _arms_reproduce() -> list[str]:
+    rows, provenance = [], []
+    for key, label in (("panda", "Panda (7)"), ("ur5", "UR5 (6)")):
+        d = json.loads((RESULTS / f"reproduce_simulation_{key}.json").read_text())
+        provenance.append(_provenance(d, f"`benchmarks/results/reproduce_simulation_{key}.json`"))
+        for ctrl, name in (("impedance", "impedance"), ("fcscc", "FCSCC"), ("fcscc_ndob", "NDOB-FCSCC")):
+            r = d["runs"][ctrl]
+            settle = "never" if r["settling_time_s"] is None else f"{r['settling_time_s']:.3f}"
+            rows.append(f"| {label} | {name} | {r['peak_force_N']:.4f} | {r['final_force_N']:.4f} | {settle} | "
+                        f"{r['max_tangential_drift_m']:.4f} |")
+    return [" ".join(provenance), "",
+            "| arm | controller | peak F (N) | final F (N) | settling 2 % (s) | tangential drift (m) |",
+            "|---|---|---|---|---|---|", *rows]
+
+
 #: name -> the block's lines, from results files alone
 TABLES = {
     "reproduce-simulation": lambda: _reproduce("simulation"),
@@ -179,6 +194,7 @@ TABLES = {
     "fused-grad-cpu": _fused_grad_cpu,
     "latency-c": _latency_c,
     "arms-speed": _arms_speed,
+    "arms-reproduce": _arms_reproduce,
     "xla-cpu": lambda: _xla([("float64", "cpu_xeon_2core", "float64"), ("float32", "cpu_xeon_2core", "float32")],
                             {"single": ">= 1e5", "batch": ">= 2e6"}),
     "xla-gpu-h100": lambda: _xla([("float64 (einsum)", "gpu_h100_f64_einsum", "float64"),
