@@ -90,6 +90,16 @@ CONFIGS = {
     "v_fci_timing_md2": ("sec. V, the same and the joint state 2 samples old, told",
                          ["--scenario", "simulation", "--actuation-delay", "1", "--command-filter-hz", "100",
                           "--drop-rate", "0.001", "--measurement-delay", "2"], "loop"),
+    # the same with the executed torque reported (Franka's tau_J_d): the NDOB compares its model with what
+    # acted, a lost command included (run for the NDOB; the rows above ran before the report existed)
+    "vi_fci_timing_report": ("sec. VI, one sample late, 100 Hz command low-pass, 1e-3 lost, the executed torque "
+                             "reported, told",
+                             ["--scenario", "experiment", "--actuation-delay", "1", "--command-filter-hz", "100",
+                              "--drop-rate", "0.001", "--reported-torque", "on"], "loop"),
+    "v_fci_timing_report": ("sec. V, one sample late, 100 Hz command low-pass, 1e-3 lost, the executed torque "
+                            "reported, told",
+                            ["--scenario", "simulation", "--actuation-delay", "1", "--command-filter-hz", "100",
+                             "--drop-rate", "0.001", "--reported-torque", "on"], "loop"),
     # the Panda behind --loop franka (its torque and rate limits too), the sec.-V-like task
     "panda_v_ideal": ("Panda, sec.-V-like task, the ideal loop", ["--robot", "panda", "--scenario", "simulation"],
                       "loop"),
