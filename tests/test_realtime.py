@@ -492,6 +492,42 @@ def test_the_generated_c_step_with_the_limits_in_its_filter(tmp_path):
 
 @needs_cc
 @pytest.mark.extended
+def test_the_ndobs_generated_c_step_behind_the_franka_loop(tmp_path):
+    """The Panda's NDOB-FCSCC joint-mode step told all of the franka loop (the executed torque reported, the
+    joint rows held for the observer's estimate and its reconstruction: ``ndob.observer_reconstruction``)
+    as generated C, against the compiled XLA step on the 300 states of a rollout behind that loop: the
+    torques to 1e-9 (relative) and the status bits on all but at most 1 % of the states. Measured
+    (2026-12-21): 1.9e-10 and no status difference; the reconstruction divides by ``dt Lambda``, which
+    makes the rounding differences larger than the sensor step's (1.8e-11, docs/real_loop.md)."""
+    from fccbf_jax.apps.loop_options import told_config
+    from fccbf_jax.sim.loop import loop_preset
+
+    sc = fj.paper_scenario("simulation", robot="panda")
+    belief = sc.interval_belief(100.0, 2000.0)
+    loop = loop_preset("franka", 7)
+    cfg = told_config(fj.CONTROLLERS["fcscc_ndob"].replace(barrier="robust"), loop, robot=sc.robot)
+    params = sc.params["fcscc_ndob"]
+    tr = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)(
+        sc.robot, params, belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=300, dt=sc.dt,
+        loop=loop, loop_seed=0)
+    ctrl = RealtimeController(params, belief, cfg, sc.reference, robot=sc.robot, dt=sc.dt)
+    c = ctrl.compile_c(build_dir=tmp_path)
+    q, qd, f, applied = (np.asarray(x) for x in (tr.q, tr.qd, tr.force, tr.applied))
+    state, worst, bits_differ = np.asarray(ctrl.init(q[0], qd[0])), 0.0, 0
+    n = sc.robot.n_joints
+    for k in range(len(q)):
+        m = ctrl.measurement(q[k], qd[k], f[k], applied_torque=applied[k])
+        out, nxt = (np.asarray(x) for x in ctrl(state, m))
+        c_out, _ = c(state, c.measurement(q[k], qd[k], f[k], applied_torque=applied[k]))
+        c_out = np.asarray(c_out)
+        worst = max(worst, float(np.abs(c_out[:n] - out[:n]).max() / (1 + np.abs(out[:n]).max())))
+        bits_differ += int(c_out[n] != out[n])
+        state = nxt
+    assert worst < 1e-9 and bits_differ <= 3, (worst, bits_differ)
+
+
+@needs_cc
+@pytest.mark.extended
 @pytest.mark.skipif(shutil.which("c++") is None, reason="no C++ compiler")
 def test_the_franka_torque_callback_host(tmp_path):
     """examples/cpp_host/franka_callback.cpp (the exported Panda controller told the franka loop, in a
