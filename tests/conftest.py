@@ -23,6 +23,23 @@ if _CACHE != "0":
 
 import fccbf_jax as fj  # noqa: E402
 
+
+def installed(dist: str) -> bool:
+    """Whether the distribution ``dist`` is installed (an optional extra's package)."""
+    from importlib import metadata
+
+    try:
+        metadata.distribution(dist)
+        return True
+    except metadata.PackageNotFoundError:
+        return False
+
+
+#: the URDF arms (the Panda, the UR5, ...) come from example-robot-data (the [robots] extra; the test extras
+#: install it)
+needs_erd = pytest.mark.skipif(not installed("example-robot-data"),
+                               reason="example-robot-data (the [robots] extra) is not installed")
+
 #: One jitted rollout shared by every test (and by fccbf_jax.apps.reproduce), so each
 #: static configuration compiles once per session.
 from fccbf_jax.apps.reproduce import _run as RUN  # noqa: E402,F401

@@ -22,23 +22,11 @@ from fccbf_jax.sim.loop import FRANKA, LoopSpec, RobotLoop, loop_preset
 from fccbf_jax.sim.plant import Observation
 from fccbf_jax.status import COMMAND_DROPPED, LOOP_STOPPED, NONFINITE, TORQUE_CLIPPED
 from fccbf_jax.validation import ValidationError
+from conftest import needs_erd
 
 N = 3
 DT = 1e-3
 
-
-def _installed(dist: str) -> bool:
-    from importlib import metadata
-
-    try:
-        metadata.distribution(dist)
-        return True
-    except metadata.PackageNotFoundError:
-        return False
-
-
-#: the Panda's URDF comes from example-robot-data (the [robots] extra; the test extras install it)
-needs_panda = pytest.mark.skipif(not _installed("example-robot-data"), reason="needs example-robot-data")
 
 
 @jax.tree_util.register_dataclass
@@ -564,7 +552,7 @@ def test_the_filter_holds_the_told_torque_and_rate_limits(told):
     assert f.max() <= float(sc.params["fcscc"].barrier.force_max) * (1 + 1e-6) and f[-1] > 5.0
 
 
-@needs_panda
+@needs_erd
 @pytest.mark.parametrize("joint_rows", [True, pytest.param(False, marks=pytest.mark.extended)])
 def test_the_panda_behind_the_franka_loop_with_its_joint_limits_in_the_filter(joint_rows):
     """The Panda's sec.-VI-like task on a 300 N/m surface (F_d 10 N, the robust barrier told [100, 2000] N/m,
@@ -616,7 +604,7 @@ def test_the_panda_behind_the_franka_loop_with_its_joint_limits_in_the_filter(jo
         assert bits & NONFINITE and bits & LIMIT_UNHELD and bits & JOINT_LIMIT, fj.describe_status(bits)
 
 
-@needs_panda
+@needs_erd
 @pytest.mark.extended
 def test_the_ndobs_joint_rows_hold_the_pandas_wrist_behind_a_late_joint_state():
     """The Panda's sec.-V-like task (F_max 50 N) with NDOB-FCSCC, the robust barrier told [100, 2000] N/m and

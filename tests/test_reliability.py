@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import fccbf_jax as fj
-from conftest import RUN
+from conftest import RUN, installed, needs_erd
 from fccbf_jax.apps.cli import main as fccbf_main
 from fccbf_jax.apps.params_io import FORMAT, config_to_dict, load_params, params_to_dict
 
@@ -127,20 +127,10 @@ import errno  # noqa: E402
 import os  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
-from importlib import metadata  # noqa: E402
 
 from fccbf_jax.files import OutputFolder  # noqa: E402
 
 
-def _have(dist):
-    try:
-        metadata.distribution(dist)
-        return True
-    except metadata.PackageNotFoundError:
-        return False
-
-
-needs_erd = pytest.mark.skipif(not _have("example-robot-data"), reason="needs example-robot-data")
 
 
 def _refused(argv, match, tmp_path, capsys, cli=None):
@@ -170,7 +160,7 @@ def _refused(argv, match, tmp_path, capsys, cli=None):
     (["mjx", "--steps", "0"], "--steps"),
 ])
 def test_commands_refuse_before_anything_is_created(argv, match, tmp_path, capsys):
-    if "panda" in argv and not _have("example-robot-data"):
+    if "panda" in argv and not installed("example-robot-data"):
         pytest.skip("needs example-robot-data")
     if argv[0] == "mjx":
         pytest.importorskip("mujoco")

@@ -2,7 +2,6 @@
 and the operational-space controller of redundant arms."""
 
 import functools
-import importlib.metadata
 
 import jax
 import jax.numpy as jnp
@@ -12,18 +11,9 @@ import pytest
 import fccbf_jax as fj
 from fccbf_jax.robots.tree import tree_from_dh
 from fccbf_jax.robots.urdf import parse_urdf_string, urdf_for_mujoco
+from conftest import installed, needs_erd
 
-def _have(dist):
-    try:
-        importlib.metadata.version(dist)
-        return True
-    except importlib.metadata.PackageNotFoundError:
-        return False
-
-
-needs_erd = pytest.mark.skipif(not _have("example-robot-data"),
-                               reason="example-robot-data (the [robots] extra) is not installed")
-needs_pin = pytest.mark.skipif(not _have("pin"), reason="Pinocchio (pin, the [robots] extra) is not installed")
+needs_pin = pytest.mark.skipif(not installed("pin"), reason="Pinocchio (pin, the [robots] extra) is not installed")
 
 N_STATES = 25
 
