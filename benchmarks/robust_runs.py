@@ -111,6 +111,10 @@ CONFIGS = {
     "panda_v_franka_md2": ("Panda, sec.-V-like task, --loop franka and the joint state 2 samples old, told",
                            ["--robot", "panda", "--scenario", "simulation", "--loop", "franka",
                             "--measurement-delay", "2"], "loop"),
+    "panda_v_franka_md2_drops": ("Panda, sec.-V-like task, --loop franka and the joint state 2 samples old, told, "
+                                 "and told that commands may be lost (--told-drops on)",
+                                 ["--robot", "panda", "--scenario", "simulation", "--loop", "franka",
+                                  "--measurement-delay", "2", "--told-drops", "on"], "loop"),
     # the sec.-VI-like task on the Panda (gains a Franka can follow), the same loop
     "panda_vi_ideal": ("Panda, sec.-VI-like task, the ideal loop", ["--robot", "panda", "--scenario", "experiment"],
                        "loop"),

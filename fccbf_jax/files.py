@@ -25,6 +25,7 @@ import tempfile
 from pathlib import Path
 
 __all__ = ["prepare_output_dir", "check_output_dir", "OutputFolder", "write_text_atomic", "write_bytes_atomic",
+           "write_npz_atomic",
            "save_figure_atomic"]
 
 #: the free space a run needs on the output folder's disk unless it says otherwise (figures and JSON)
@@ -157,6 +158,17 @@ def write_bytes_atomic(path, data: bytes) -> None:
 
 def write_text_atomic(path, text: str) -> None:
     write_bytes_atomic(path, text.encode())
+
+
+def write_npz_atomic(path, arrays: dict) -> None:
+    """``numpy.savez_compressed`` of ``arrays`` (name -> array) through a temporary file."""
+    import io
+
+    import numpy as np
+
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    write_bytes_atomic(path, buf.getvalue())
 
 
 def save_figure_atomic(fig, path, **kwargs) -> None:

@@ -155,16 +155,32 @@ def spec_from_args(args, robot=None):
     validation, errors naming the options)."""
     from .montecarlo import MonteCarloSpec
 
+    saved = getattr(args, "saved_spec", None)
+    if saved is not None:      # --from: the saved spec, with the runs of --n / --target-rate if given
+        from .montecarlo import MonteCarloSpec
+
+        spec = MonteCarloSpec.from_dict(saved)
+        return spec if args.n is None else spec.replace(n=args.n)
     belief = args.belief or ("mismatch" if args.mismatch > 0 else "fixed")
     from .loop_options import loop_from_args
 
     return MonteCarloSpec(loop=loop_from_args(args, robot),
-        n=args.n, seed=args.seed, steps=args.steps, k_low=args.k_low, k_high=args.k_high, k_dist=args.k_dist,
+        n=256 if args.n is None else args.n, seed=args.seed, steps=args.steps, k_low=args.k_low, k_high=args.k_high, k_dist=args.k_dist,
         contact=args.contact, surface_offset_std=args.surface_offset_std, tilt_std=args.tilt_std, slope=args.slope,
         slide_speed=args.slide_speed, noise=args.noise, bias=args.bias, belief=belief,
         model_stiffness=args.model_stiffness, mismatch=args.mismatch, belief_k_low=args.belief_k_low,
         belief_k_high=args.belief_k_high, belief_surface_offset=args.belief_surface_offset,
         law_exponent=args.law_exponent, reference=args.reference, reference_depth=args.reference_depth)
+
+
+def truth_line(belief: str, exact_columns=()) -> str:
+    """The first line of every output in which a controller is given the true stiffness ("" if none is)."""
+    if belief == "exact":
+        return "NOTE: every controller here is told the TRUE stiffness and position of each surface (--belief exact)"
+    if exact_columns:
+        return (f"NOTE: column(s) {', '.join(exact_columns)}: the controller is told the TRUE stiffness and position "
+                "of each surface (a best case); the others are not")
+    return ""
 
 
 def _cmd_montecarlo(args) -> int:
@@ -183,6 +199,16 @@ def _cmd_montecarlo(args) -> int:
     from ..scenarios import CONTROLLERS, paper_scenario
 
     try:
+        if args.from_file is not None:
+            _options_from(args)
+        if args.target_rate is not None:
+            from .montecarlo import runs_for_rate
+
+            if args.n is not None:
+                raise ValidationError("--n and --target-rate: give one (--target-rate picks the number of runs)")
+            args.n = runs_for_rate(args.target_rate)
+            print(f"--target-rate {args.target_rate:g}: {args.n} runs bound the violation rate below it (95 %, exact) "
+                  "if none of them violates")
         _check_common(args)
         spec = spec_from_args(args, None)      # checked once here, again with the arm's joints below
         if args.chunk < 1:
@@ -228,33 +254,91 @@ def _cmd_montecarlo(args) -> int:
         if params is None:
             params = paper_params
         margin = (args.force_margin if args.force_margin is not None
-                  else default_force_margin(config.force_source, args.noise, args.bias))
+                  else default_force_margin(config.force_source, spec.noise, spec.bias))
         # a robust params file keeps its (tuned) margin unless --force-margin overrides it
         file_margin = doc is not None and config.barrier == "robust" and args.force_margin is None
         config = config.replace(barrier=barrier, singular_damping=args.singular_damping)
         from .loop_options import told_config
 
         config = told_config(config, spec.loop, args.untold_delay, robot=scenario.robot)
+        if args.told_drops == "on":
+            if spec.loop is None or not (spec.loop.drop_rate > 0 and np.isfinite(spec.loop.torque_rate_limit)):
+                raise ValidationError("--told-drops on: this run's loop loses no command or has no rate limit (give "
+                                      "--drop-rate and --torque-rate-limit, or --loop franka)")
+            config = config.replace(command_drops=True)
         if barrier == "robust" and not file_margin:
             params = params.replace(barrier=params.barrier.replace(force_margin=jnp.asarray(margin, params.barrier.a.dtype)))
         if barrier == "robust" and float(params.barrier.contact_force) == 0:   # a threshold from the stated noise
-            f_c = default_contact_force(config.force_source, args.noise, args.bias)
+            f_c = default_contact_force(config.force_source, spec.noise, spec.bias)
             params = params.replace(barrier=params.barrier.replace(contact_force=jnp.asarray(f_c, params.barrier.a.dtype)))
         check_controller_params(params, scenario.robot.n_joints)
         if config.force_source == "observer":
             check_observer_stability(scenario.robot, params, scenario.q0, scenario.dt)
         n_cols = 2 + bool(args.exact_baseline)
-        claim = OutputFolder(args.out, args.force, need_bytes=DEFAULT_NEED_BYTES + 400 * n_cols * args.n)
+        claim = OutputFolder(args.out, args.force, need_bytes=DEFAULT_NEED_BYTES + 400 * n_cols * spec.n)
     except (ValidationError, OSError) as exc:
         return _refuse(exc)
     with claim as out:
         return _montecarlo_run(args, out, spec, scenario, config, params, paper_params, barrier, doc)
 
 
+#: what ``--from`` takes from a saved ``montecarlo.json`` beside its spec (the options that are not draws)
+FROM_OPTIONS = ("scenario", "robot", "tool", "controller", "barrier", "params", "force_margin", "label",
+                "exact_baseline", "singular_damping", "untold_delay", "told_drops")
+#: the options that may be given beside ``--from``
+FROM_FREE = ("n", "target_rate", "engine", "chunk", "devices", "out", "force", "from_file", "func", "command")
+#: ``montecarlo.json`` keeps every run's measures in ``per_run`` up to this many runs (all of them are
+#: always in ``montecarlo_runs.npz``)
+JSON_PER_RUN_MAX = 10_000
+
+
+def _file_sha256(path) -> str:
+    import hashlib
+
+    return hashlib.sha256(open(path, "rb").read()).hexdigest()
+
+
+def _options_from(args):
+    """``--from``: the saved run's options onto ``args`` (refusing the options it would override) and its
+    spec as ``args.saved_spec``."""
+    import json
+
+    from ..validation import ValidationError
+
+    path = args.from_file
+    try:
+        doc = json.loads(open(path, encoding="utf-8").read())
+    except FileNotFoundError:
+        raise ValidationError(f"--from {path}: no such file") from None
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise ValidationError(f"--from {path}: not a readable montecarlo.json ({str(exc)[:200]})") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("spec"), dict) or not isinstance(doc.get("options"), dict):
+        raise ValidationError(f"--from {path}: not a montecarlo.json written by fccbf-jax montecarlo (no spec and "
+                              "options; files from before --from existed cannot be rerun)")
+    defaults = vars(build_parser().parse_args(["montecarlo"]))
+    given = sorted(k for k, v in vars(args).items() if k not in FROM_FREE and k in defaults and v != defaults[k])
+    if given:
+        raise ValidationError(f"--from: {', '.join('--' + k.replace('_', '-') for k in given)} cannot be given beside "
+                              f"it (the saved run sets them); accepted beside --from: --n, --target-rate, --engine, "
+                              "--chunk, --devices, --out, --force")
+    for k in FROM_OPTIONS:
+        setattr(args, k, doc["options"].get(k, defaults[k]))
+    if args.params is not None:
+        want = doc["options"].get("params_sha256")
+        try:
+            now = _file_sha256(args.params)
+        except OSError as exc:
+            raise ValidationError(f"--from {path}: its params file {args.params} cannot be read ({exc})") from None
+        if want is not None and now != want:
+            raise ValidationError(f"--from {path}: its params file {args.params} has changed since that run "
+                                  "(sha256 differs); rerun with --params instead")
+    args.saved_spec = dict(doc["spec"], n=doc["spec"]["n"] if args.n is None else args.n)
+
+
 def _montecarlo_run(args, out, spec, scenario, config, params, paper_params, barrier, doc) -> int:
     import json
 
-    from .montecarlo import format_table, monte_carlo, plot_monte_carlo
+    from .montecarlo import format_table, monte_carlo, plot_monte_carlo, plot_safety
     from .params_io import config_to_dict
     from ..files import write_text_atomic
 
@@ -265,8 +349,9 @@ def _montecarlo_run(args, out, spec, scenario, config, params, paper_params, bar
         candidates[label] = (params, config)
     if args.exact_baseline:
         candidates["paper_told_K"] = (paper_params, paper_cfg, True)
-    if spec.belief == "exact":
-        print("NOTE: every controller here is told the TRUE stiffness and position of each surface (--belief exact)")
+    told_truth = truth_line(spec.belief, [nm for nm, c in candidates.items() if len(c) > 2 and c[2]])
+    if told_truth:
+        print(told_truth)
     print(f"Monte Carlo: {spec.n} held-out runs x {len(candidates)} candidates on scenario {scenario.name!r}, "
           f"controller {config.label}, writing {out}")
     for line in spec.statement_breaks():
@@ -280,6 +365,8 @@ def _montecarlo_run(args, out, spec, scenario, config, params, paper_params, bar
     print(f"engine: {engine} ({why})")
     res = monte_carlo(scenario, candidates, spec, chunk=args.chunk, devices=args.devices, engine=engine)
     table = format_table(res)
+    if told_truth:
+        table = told_truth + "\n\n" + table
     print(table)
     keys = ("spec", "statement_breaks", "engine", "n", "seed", "steps", "reference", "reference_depth_m", "belief", "model_stiffness_N_per_m", "mismatch",
             "noise_std_N", "bias_N", "surface_offset_std_m", "belief_interval_N_per_m", "belief_surface_offset_m",
@@ -289,12 +376,24 @@ def _montecarlo_run(args, out, spec, scenario, config, params, paper_params, bar
     doc_out.update(params_file=str(args.params) if args.params else None, scenario=scenario.name,
                    robot=scenario.robot.name,
                    controller=config_to_dict(config), force_margin_N=float(params.barrier.force_margin),
-                   per_run={nm: {k: v.tolist() for k, v in m.items()} for nm, m in res["measures"].items()})
+                   options={k: getattr(args, k) for k in FROM_OPTIONS})
+    if told_truth:
+        doc_out = {"told_truth": told_truth, **doc_out}
+    if args.params:
+        doc_out["options"]["params_sha256"] = _file_sha256(args.params)
+    if spec.n <= JSON_PER_RUN_MAX:
+        doc_out["per_run"] = {nm: {k: v.tolist() for k, v in m.items()} for nm, m in res["measures"].items()}
+    from ..files import write_npz_atomic
+
+    write_npz_atomic(out / "montecarlo_runs.npz",
+                     {f"{nm}/{k}": np.asarray(v) for nm, m in res["measures"].items() for k, v in m.items()})
     write_text_atomic(out / "montecarlo.json", json.dumps(_json_safe(doc_out), indent=1, allow_nan=False) + "\n")
     write_text_atomic(out / "montecarlo.md", table)
-    plot_monte_carlo(res, out / "montecarlo.png",
-                     title=f"{scenario.robot.name}, {scenario.name}, {config.label}: " + " vs ".join(candidates))
-    print(f"wrote {out}/montecarlo.json, montecarlo.md and montecarlo.png")
+    title = f"{scenario.robot.name}, {scenario.name}, {config.label}: " + " vs ".join(candidates)
+    plot_monte_carlo(res, out / "montecarlo.png", title=title)
+    plot_safety(res, out / "montecarlo_safety.png", title=title)
+    print(f"wrote {out}/montecarlo.json, montecarlo.md, montecarlo_runs.npz, montecarlo.png and montecarlo_safety.png "
+          f"(rerun: fccbf-jax montecarlo --from {out}/montecarlo.json)")
     return 0
 
 
@@ -339,7 +438,14 @@ def build_parser() -> argparse.ArgumentParser:
                     help="barrier of the candidate column (default: the params file's, else robust); the paper's "
                          "barrier with the paper's gains is always beside it")
     _add_robot_args(mc)
-    mc.add_argument("--n", type=int, default=256, help="held-out runs (default: %(default)s)")
+    mc.add_argument("--n", type=int, default=None, help="held-out runs (default: 256, or --target-rate's)")
+    mc.add_argument("--target-rate", type=float, default=None, metavar="RATE",
+                    help="run as many surfaces as bound the violation rate below RATE (95 %%, exact) if none "
+                         "violates: 29957 for 1e-4 (instead of --n)")
+    mc.add_argument("--from", dest="from_file", default=None, metavar="MONTECARLO_JSON",
+                    help="rerun the Monte Carlo saved in this montecarlo.json (its draws, belief, loop, "
+                         "controller and gains); only --n/--target-rate, --engine, --chunk, --devices, --out and "
+                         "--force may be given beside it")
     mc.add_argument("--seed", type=int, default=12345, help="seed of the held-out draws (fccbf-tune trains on seed 0)")
     mc.add_argument("--k-low", type=float, default=100.0, help="plant stiffness range, N/m (default: 100-2000)")
     mc.add_argument("--k-high", type=float, default=2000.0)
@@ -390,6 +496,11 @@ def build_parser() -> argparse.ArgumentParser:
     from .loop_options import add_loop_args
 
     add_loop_args(mc)
+    mc.add_argument("--told-drops", choices=("on", "off"), default="off",
+                    help="tell the filter that a command may be lost (ControllerConfig.command_drops): its rate box "
+                         "then also holds around the command before the last, so that the robot's rate limiter "
+                         "never clips the command after a lost one, at the cost of half the slew rate "
+                         "(docs/real_loop.md; default: %(default)s)")
     mc.add_argument("--engine", choices=("auto", "fused", "vmap"), default="auto",
                     help="fused: each chunk as one generated C loop (CPU, a C compiler; built once and cached); "
                          "vmap: jax.vmap of the XLA loop; auto (default): fused where it runs, with the reason "

@@ -50,7 +50,8 @@ from ..validation import ValidationError, check_integer, check_number
 
 __all__ = ["BELIEF_MODES", "MonteCarloSpec", "spec_from_draws", "Conditions", "check_draws", "draw_conditions",
            "evaluate", "statistics", "monte_carlo", "format_table", "plot_monte_carlo", "MAX_RUNS", "ENGINES",
-           "resolve_engine", "rate_upper_bound", "runs_for_rate"]
+           "resolve_engine", "rate_upper_bound", "runs_for_rate", "violation_by_stiffness", "plot_safety",
+           "progress_line"]
 
 TRACE_EVERY = 10  # keep every 10th force sample of the traced runs (10 ms at 1 kHz)
 BELIEF_MODES = ("fixed", "mismatch", "exact")
@@ -442,6 +443,7 @@ def evaluate(scenario, params, config, cond: Conditions, *, exact=False, steps=N
     n_traces = min(int(n_traces), chunk)
     noisy = cond.noise_std > 0 or bool(np.any(np.asarray(cond.bias) != 0))
     out, traces = [], None
+    n_chunks, logged, after_first = -(-n // chunk), -1, None
     for start in range(0, n, chunk):
         stop = min(start + chunk, n)
         # pad the last chunk to the chunk size (same shapes: no second compile)
@@ -457,13 +459,32 @@ def evaluate(scenario, params, config, cond: Conditions, *, exact=False, steps=N
         out.append(m)
         if traces is None:
             traces = np.asarray(tr)[: stop - start]
-        if progress:
-            progress(f"  runs {stop}/{n} ({time.perf_counter() - t0:.1f} s)")
+        if progress:   # every chunk where there are few, else every tenth of the runs; the first chunk compiles
+            decile = (10 * stop) // n
+            if n_chunks <= 20 or decile != logged or stop == n:
+                logged = decile
+                now = time.perf_counter()
+                rate = None if after_first is None else (stop - after_first[0]) / max(now - after_first[1], 1e-9)
+                progress(progress_line(stop, n, now - t0, rate))
+            if after_first is None:
+                after_first = (stop, time.perf_counter())
     meas = {k: np.concatenate([getattr(m, k) for m in out]) for k in out[0]._fields}
     meas["plant_stiffness"] = np.asarray(cond.plant_stiffness)
     meas["model_stiffness"] = np.asarray(cond.plant_stiffness if exact else cond.model_stiffness)
     meas["surface_offset"] = np.asarray(cond.surface_offset)
     return meas, traces
+
+
+def progress_line(done: int, total: int, chunk_s: float, rate=None) -> str:
+    """One progress line of a Monte Carlo: runs done, the last chunk's seconds, runs/s and the time left.
+    ``rate`` (runs/s) is measured from the end of the first chunk, whose time includes building the
+    program (compiling, or building the generated C loop): ``None`` for the first chunk."""
+    frac = done / max(total, 1)
+    bar = "#" * int(20 * frac) + "." * (20 - int(20 * frac))
+    if rate is None:
+        return f"  [{bar}] runs {done}/{total} (first chunk, build included: {chunk_s:.1f} s)"
+    eta = (total - done) / max(rate, 1e-9)
+    return f"  [{bar}] runs {done}/{total} ({chunk_s:.1f} s; {rate:,.0f} runs/s, ETA {eta:.0f} s)"
 
 
 def _batch_of(scenario, cond: Conditions, idx, exact):
@@ -695,6 +716,69 @@ def plot_monte_carlo(result: dict, path, title=None):
     finite = any((~result["measures"][nm]["diverged"].astype(bool)).any() for nm in result["stats"])
     ax[2].set(xscale="log" if finite else "linear", xlabel="plant stiffness (N/m)", ylabel="tracking IAE (N s)",
               title="force-tracking error" + ("" if finite else " (every run diverged)"))
+    for a in ax:
+        a.legend(fontsize=8)
+        a.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    save_figure_atomic(fig, path, dpi=120)
+    plt.close(fig)
+
+
+def violation_by_stiffness(result: dict, name: str, bins: int = 12, limit: float = 1.0) -> dict:
+    """Per stiffness bin (log-spaced over the world's range) of candidate ``name``: its runs, those whose
+    peak is above ``limit`` x F_max, that rate and its exact 95 % upper bound (:func:`rate_upper_bound`).
+    Divergent runs count as above the limit."""
+    m = result["measures"][name]
+    k = np.asarray(m["plant_stiffness"], float)
+    peak = np.asarray(m["peak_force"], float)
+    bad = ~(peak <= limit * result["force_max_N"])          # NaN (divergent) counts as a violation
+    d = result["distribution"]
+    edges = np.geomspace(d["low"], d["high"], bins + 1)
+    which = np.clip(np.searchsorted(edges, k, side="right") - 1, 0, bins - 1)
+    runs = np.bincount(which, minlength=bins)
+    above = np.bincount(which, weights=bad.astype(float), minlength=bins).astype(int)
+    upper = np.array([rate_upper_bound(a, r) if r else np.nan for a, r in zip(above, runs)])
+    rate = np.where(runs > 0, above / np.maximum(runs, 1), np.nan)
+    return {"edges_N_per_m": edges, "runs": runs, "above": above, "rate": rate, "upper95": upper}
+
+
+def plot_safety(result: dict, path, title=None, max_dots: int = 200_000):
+    """Every run's peak force against its surface's stiffness (one dot a run, F_max and 1.02 F_max as
+    lines) and the rate of runs above F_max per stiffness bin with its exact 95 % upper bound, candidates
+    side by side. Above ``max_dots`` runs a candidate's dots are an even subsample (said in the legend);
+    the rates always count every run."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(result["stats"])
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    f_max = result["force_max_N"]
+    fig, ax = plt.subplots(1, 2, figsize=(13, 4.4))
+    for i, nm in enumerate(names):
+        c = colors[i % len(colors)]
+        m = result["measures"][nm]
+        k, peak = np.asarray(m["plant_stiffness"]), np.asarray(m["peak_force"], float)
+        step = max(1, -(-k.size // max_dots))
+        label = nm if step == 1 else f"{nm} (every {step}th run)"
+        ax[0].scatter(k[::step], peak[::step], s=2, color=c, alpha=0.5, lw=0, label=label, rasterized=True)
+        v = violation_by_stiffness(result, nm)
+        centres = np.sqrt(v["edges_N_per_m"][:-1] * v["edges_N_per_m"][1:])
+        shift = 1.0 + 0.03 * (i - (len(names) - 1) / 2)
+        ax[1].plot(centres * shift, v["rate"], "o", color=c, label=f"{nm}: runs above F_max / runs")
+        ax[1].vlines(centres * shift, 0, v["upper95"], color=c, lw=2, alpha=0.5)
+    ax[0].axhline(f_max, color="k", ls="--", lw=0.8, label="F_max")
+    ax[0].axhline(1.02 * f_max, color="r", ls=":", lw=0.8, label="1.02 F_max")
+    ax[0].set(xscale="log", xlabel="plant stiffness (N/m)", ylabel="peak normal force (N)",
+              title=f"peak force of every run ({result['n']} runs)")
+    ax[1].set_yscale("symlog", linthresh=1e-4)
+    ax[1].set(xscale="log", xlabel="plant stiffness (N/m)", ylabel="rate of runs above F_max",
+              title="violation rate per stiffness bin (bar: exact 95 % upper bound)")
+    ax[1].set_ylim(0, 1)
+    ax[1].yaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda y, _: f"{y:g}"))
     for a in ax:
         a.legend(fontsize=8)
         a.grid(alpha=0.3)

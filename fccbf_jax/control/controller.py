@@ -274,12 +274,25 @@ def command_buffer(config: "ControllerConfig") -> int:
     the last one where a command stage is told (:func:`command_stage`)."""
     staged = config.command_filter_hz > 0 or config.torque_rate_limit > 0 or config.torque_limit is not None
     kept = 1 if staged else 0
-    if config.command_drops and config.torque_rate_limit > 0 and not config.reported_torque:
+    if drops_in_box(config):
         kept = 2    # the command before the last: where a lost command leaves the robot (command_box)
     d_act, d_meas = int(config.actuation_delay), int(config.measurement_delay)
     if config.reported_torque:   # the reported one is kept too (reported_index)
         kept = max(kept, d_meas + 1)
     return max(d_act + d_meas, kept)
+
+
+def drops_in_box(config: "ControllerConfig") -> bool:
+    """Whether the filter's rate box also holds around the command before the last (:func:`command_box`):
+    ``command_drops`` told with a rate limit, and no report of the executed torque that already says
+    whether the last command arrived. A report does where it is the last command (one sample of actuation
+    delay, none of measurement: Franka's loop); a late one (a joint state ``measurement_delay`` samples old,
+    or more actuation delay) says it only for an older command, so the box still needs the one before."""
+    if not (config.command_drops and config.torque_rate_limit > 0):
+        return False
+    if not config.reported_torque:
+        return True
+    return int(config.measurement_delay) + max(int(config.actuation_delay), 1) > 1
 
 
 def reported_index(config: "ControllerConfig") -> int:
@@ -779,7 +792,7 @@ def controller_step(
                 late = observer_reconstruction(params.observer, tau_ext, state.last_tau_ext, ts_meas.mass, dt)
                 rows_ext = (tau_ext, jnp.where(jnp.all(jnp.isfinite(late)), late, tau_ext))
             kept = commands.shape[0]
-            drops = config.command_drops and not config.reported_torque and kept > 1
+            drops = drops_in_box(config) and kept > 1
             tau, limit_bits = _limited_filter(config, ts, mass_solve, hs, tau, tau_nominal,
                                               commands[-1] if kept else tau_nominal, dt, rows_ext,
                                               commands[-2] if drops else None, filter_last)
