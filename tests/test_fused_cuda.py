@@ -161,3 +161,31 @@ def test_kernel_on_the_gpu_matches_the_vmap_loop(dtype):
         rel = np.abs(pa - pb) / np.abs(pb)
         print(f"float32: peak force within 5e-3 in {int((rel <= 5e-3).sum())} of {rel.size} runs, worst {rel.max():.2e}")
         assert np.mean(rel <= 5e-3) >= 0.98 and rel.max() <= 0.05
+
+
+@pytest.mark.skipif(not fused_cuda.available(), reason="needs a CUDA GPU and nvcc")
+def test_the_monte_carlos_measures_summed_in_the_kernel_match_the_vmap_loop():
+    """The Monte Carlo's CUDA engine (``fccbf-jax montecarlo`` on a GPU with nvcc): every run's measures
+    summed on the fly in one generated kernel equal those of the ``jax.vmap`` reference (float64; nvcc's
+    FMAs differ from XLA's in the last bits, so 1e-6 relative), with the same flags."""
+    import fccbf_jax as fj
+    from fccbf_jax.sim.batch import batch_measures_on_the_fly
+
+    sc = fj.paper_scenario("experiment", dtype=jnp.float64)
+    cfg = fj.CONTROLLERS["fcscc"].replace(barrier="robust", singular_damping=0.05)
+    params = sc.params["fcscc"]
+    batch = fj.contact_batch(sc, jnp.linspace(100.0, 2000.0, 300), model_stiffness=jnp.full((300,), 450.0),
+                             belief_interval=(100.0, 2000.0))
+
+    def run(fused):
+        return jax.jit(lambda p: batch_measures_on_the_fly(sc.robot, p, batch, sc.q0, sc.qd0, config=cfg, steps=1500,
+                                                           dt=sc.dt, fused=fused))(params)
+
+    got, want = run(True), run(False)
+    for name, g, w in zip(got._fields, got, want):
+        g, w = np.asarray(g), np.asarray(w)
+        if g.dtype == bool:
+            np.testing.assert_array_equal(g, w, err_msg=name)
+        else:
+            np.testing.assert_allclose(g, w, rtol=1e-6, atol=1e-9, err_msg=name)
+    assert np.asarray(want.peak_force).max() > 5.0

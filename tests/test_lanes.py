@@ -384,3 +384,46 @@ def test_scan_counts_reads_the_operands_groups_of_this_jax():
     closed = jax.make_jaxpr(f)(1.0, 2.0, z, z, z, np.ones(4), np.ones(4))
     (eqn,) = [e for e in closed.jaxpr.eqns if e.primitive.name == "scan"]
     assert scan_counts(eqn) == (2, 3)
+
+
+def test_measures_summed_on_the_fly_equal_those_of_the_trajectory():
+    """:func:`measures_step` over a record, one sample at a time, gives :func:`rollout_measures` of the whole
+    record (random records, one that never touches, a sliding reference), and the closed loop reduced on the
+    fly (``batch_measures_on_the_fly``, the ``jax.vmap`` reference; the fused kernel is checked against it on
+    a GPU in tests/test_fused_cuda.py) gives the measures of its trajectory."""
+    from types import SimpleNamespace
+
+    from fccbf_jax.sim.batch import batch_measures, batch_measures_on_the_fly
+    from fccbf_jax.sim.metrics import measure_sums_init, measures_of_sums, measures_step, rollout_measures
+    from fccbf_jax.status import BELIEF_VIOLATED
+
+    rng = np.random.default_rng(5)
+    dt, steps = 1e-3, 50
+    ref, vel, nrm = jnp.asarray([0.1, 0.2, 0.3]), jnp.asarray([0.05, 0.0, 0.0]), jnp.asarray([0.0, 0.0, 1.0])
+    for touch in (True, False):
+        f = rng.uniform(-1.0, 12.0, steps) if touch else -rng.uniform(0.0, 1.0, steps)
+        if touch:
+            f[:7] = -0.5          # the first contact at sample 7
+        tr = SimpleNamespace(force_normal=jnp.asarray(f), pose=jnp.asarray(rng.normal(size=(steps, 6))),
+                             gamma=jnp.asarray(rng.normal(size=(steps, 6))),
+                             status=jnp.asarray(np.where(np.arange(steps) == 20, BELIEF_VIOLATED, 0), jnp.int32))
+        want = rollout_measures(tr, 10.0, 11.0, ref, nrm, dt, vel)
+        acc = measure_sums_init(jnp.float64)
+        for k in range(steps):
+            acc = measures_step(acc, k, tr.force_normal[k], tr.pose[k], tr.gamma[k], tr.status[k], 10.0, 11.0,
+                                ref, nrm, dt, vel)
+        _close(measures_of_sums(acc, dt), want, tol=1e-12)
+    sc = fj.paper_scenario("simulation", dtype=jnp.float64)
+    cfg, params = fj.CONTROLLERS["fcscc_ndob"], sc.params["fcscc_ndob"]
+    batch = fj.contact_batch(sc, jnp.array([300.0, 1200.0, 1900.0]))
+    steps = 300
+
+    def both(p):
+        tr = fj.batch_rollout(sc.robot, p, batch, sc.q0, sc.qd0, config=cfg, steps=steps, dt=sc.dt)
+        return (batch_measures(tr, batch, p.barrier.force_max, sc.dt),
+                batch_measures_on_the_fly(sc.robot, p, batch, sc.q0, sc.qd0, config=cfg, steps=steps, dt=sc.dt,
+                                          fused=False))
+
+    want, got = jax.jit(both)(params)
+    assert np.all(np.isfinite(np.asarray(want.contact_time)))       # the horizon reaches the contact
+    _close(got, want, tol=1e-10)      # sums in sample order against XLA's pairwise reductions

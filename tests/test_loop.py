@@ -638,6 +638,7 @@ def test_the_commands_refuse_bad_loop_options_before_writing(tmp_path, capsys):
 
     for argv, match in [(["montecarlo", "--torque-limit", "1,2"], "one per joint"),
                         (["montecarlo", "--force-delay", "5", "--engine", "fused"], "ideal loop"),
+                        (["montecarlo", "--told-drops", "on"], "--told-drops on"),
                         (["reproduce", "--actuation-delay", "-1"], "--actuation-delay"),
                         (["reproduce", "--untold-delay"], "--untold-delay"),
                         (["mjx", "--loop", "franka"], "the Panda's"), (["mjx", "--torque-limit", "1,2"], "one per joint")]:

@@ -109,6 +109,7 @@ def test_vmapped_batch_and_gradient_through_mjx(puma_spring):
     assert abs(float(fwd)) > 0
 
 
+@pytest.mark.extended     # 460 s of a CI worker (the suite's longest test); docs/mjx.md keeps its figures
 def test_the_robust_barrier_holds_the_limit_on_mujocos_own_contact(puma_spring):
     """Issue 27's last row, on the one plant none of us wrote: MuJoCo's soft contact passes a jump of the push
     to the force within the step (docs/robust_barrier.md, "The push bound"). Told only [100, 1000] N/m,

@@ -21,6 +21,7 @@ def _mjx_rank_promotion():
         yield
 
 
+@pytest.mark.extended     # 275 s of a CI worker for its own MJX compile; docs/mjx.md keeps its figures
 def test_fcscc_holds_the_limit_on_the_ur5e_in_mjx():
     """FCSCC on the UR5e in MJX; the unfiltered impedance controller is the same compiled loop with a
     limit far above any force (the barrier never binds), so one MJX program serves both."""

@@ -93,6 +93,22 @@ def test_statistics_of_known_measures():
     assert m["tracking_runs"] == 3
 
 
+def test_the_violation_rate_per_stiffness_bin_and_its_bound():
+    from fccbf_jax.apps.montecarlo import progress_line, rate_upper_bound, runs_for_rate, violation_by_stiffness
+
+    k = np.array([100.0, 150.0, 1000.0, 1500.0, 1999.0, 2000.0])
+    peak = np.array([9.0, 10.5, 9.9, 10.1, np.nan, 9.0])      # NaN: a divergent run counts as above
+    res = {"measures": {"c": {"plant_stiffness": k, "peak_force": peak}}, "force_max_N": 10.0,
+           "distribution": {"low": 100.0, "high": 2000.0}}
+    v = violation_by_stiffness(res, "c", bins=2)
+    np.testing.assert_allclose(v["edges_N_per_m"], [100.0, np.sqrt(100.0 * 2000.0), 2000.0])
+    assert v["runs"].tolist() == [2, 4] and v["above"].tolist() == [1, 2]
+    assert v["upper95"][1] == pytest.approx(rate_upper_bound(2, 4))
+    # the rule of three and its exact form
+    assert rate_upper_bound(0, 29956) < 1e-4 < rate_upper_bound(0, 29955) and runs_for_rate(1e-4) == 29956
+    assert "ETA 10 s" in progress_line(50, 100, 1.0, 5.0) and "first chunk" in progress_line(10, 100, 3.0)
+
+
 def test_params_file_round_trip_and_errors(tmp_path):
     sc = fj.paper_scenario("experiment")
     p = sc.params["fcscc_ndob"]
@@ -177,7 +193,28 @@ def test_montecarlo_command_with_a_fixed_belief(tmp_path, capsys):
     assert res["belief"] == "fixed" and res["model_stiffness_N_per_m"] == 450.0
     assert res["exact"] == {"paper": False, "robust": False, "paper_told_K": True}
     assert res["controller"]["barrier"] == "robust" and res["force_margin_N"] == pytest.approx(0.05)
-    assert "one fixed stiffness belief of 450 N/m" in (out / "montecarlo.md").read_text()
+    md = (out / "montecarlo.md").read_text()
+    assert "one fixed stiffness belief of 450 N/m" in md
+    assert md.startswith("NOTE: column(s) paper_told_K: the controller is told the TRUE stiffness")  # its first line
+    assert res["told_truth"] == md.splitlines()[0]
+    runs = np.load(out / "montecarlo_runs.npz")
+    np.testing.assert_array_equal(runs["robust/peak_force"], res["per_run"]["robust"]["peak_force"])
+    assert (out / "montecarlo_safety.png").stat().st_size > 10_000
+    # --from reruns the saved spec, controller and gains: the same runs, to the last bit
+    again = tmp_path / "again"
+    assert fccbf_main(["montecarlo", "--from", str(out / "montecarlo.json"), "--out", str(again)]) == 0
+    res2 = json.loads((again / "montecarlo.json").read_text())
+    assert res2["spec"] == res["spec"] and res2["per_run"] == res["per_run"] and res2["options"] == res["options"]
+    for extra, match in ((["--from", str(out / "montecarlo.json"), "--noise", "0.2"], "--noise cannot be given"),
+                         (["--from", str(tmp_path / "none.json")], "no such file"),
+                         (["--from", str(out / "montecarlo.md")], "not a readable montecarlo.json"),
+                         (["--target-rate", "1e-4", "--n", "5"], "--n and --target-rate"),
+                         (["--target-rate", "2"], "--target-rate")):
+        bad = tmp_path / "bad_from"
+        assert fccbf_main(["montecarlo", *extra, "--out", str(bad)]) == 2, extra
+        err = capsys.readouterr().err
+        assert match in err and err.count("\n") == 1, (extra, err)
+        assert not bad.exists(), extra
     # bad options: exit 2, a one-line message naming the option, nothing written
     for extra, match in ((["--mismatch", "0.1"], "one belief mode"), (["--belief-k-low", "3000"], "low <= high"),
                          (["--steps", "0"], "steps"), (["--steps", "-5"], "steps"), (["--noise", "nan"], "--noise"),

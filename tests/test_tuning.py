@@ -311,6 +311,27 @@ def test_robust_objective_gradient_matches_finite_differences():
         TuningProblem(noise_std=float("nan"))
 
 
+def test_fccbf_tunes_defaults_are_the_honest_problem():
+    """No options: the sensor FCSCC under the robust barrier told the interval, trained and checked with one
+    fixed belief and sensor noise; ``--barrier paper`` is the paper's problem (NDOB, the true stiffness)."""
+    from fccbf_tuning.cli import PAPER_DEFAULTS, build_parser, resolve_defaults, told_truth_line
+
+    a = build_parser().parse_args([])
+    resolve_defaults(a)
+    assert (a.barrier, a.controller, a.noise, a.risk, a.holdout) == ("robust", "fcscc", 0.1, "cvar", 1000)
+    assert a.model_stiffness == pytest.approx(np.sqrt(100.0 * 2000.0)) and told_truth_line(a) == ""
+    assert a.budget > 0 and a.limit_margin > 0 and a.engine == "auto"
+    a = build_parser().parse_args(["--barrier", "paper"])
+    resolve_defaults(a)
+    assert all(getattr(a, k) == v for k, v in PAPER_DEFAULTS.items()) and a.model_stiffness is None
+    assert "TRUE stiffness" in told_truth_line(a)
+    a = build_parser().parse_args(["--controller", "fcscc_ndob", "--fused"])
+    resolve_defaults(a)
+    assert a.noise == 0.0 and a.engine == "fused"      # the observer reads no sensor
+    with pytest.raises(ValidationError, match="--fused and --engine vmap"):
+        resolve_defaults(build_parser().parse_args(["--fused", "--engine", "vmap"]))
+
+
 # -- the commands, end to end ------------------------------------------------------------
 # fccbf-tune on this file's problem (its compiled loss and gradient are shared), then fccbf-jax
 # montecarlo on the params file it wrote
@@ -322,10 +343,16 @@ def test_fccbf_tune_then_montecarlo_commands(tmp_path, capsys):
 
     out = tmp_path / "tune"
     args = ["--out", str(out), "--scenario", "simulation", "--horizon", "300", "--batch", "2", "--steps", "2",
-            "--holdout", "3", "--quiet", "--singular-damping", "0", "--optimizer", "adam"]  # = test_tuning.py's problem
+            "--holdout", "3", "--quiet", "--singular-damping", "0", "--optimizer", "adam",
+            "--barrier", "paper", "--engine", "vmap"]  # = test_tuning.py's problem
     assert tune_main(args) == 0
     doc = json.loads((out / "tuned_params.json").read_text())
     assert doc["format"] == FORMAT and len(doc["history"]) == 2
+    # the paper's problem tells the controller the truth, and every output says so first
+    assert doc["told_truth"].startswith("NOTE: training tells the controller the TRUE stiffness")
+    assert list(doc)[0] == "told_truth" and capsys.readouterr().out.startswith("NOTE: training tells")
+    assert (out / "heldout.md").read_text().startswith("NOTE: training told the controller the TRUE stiffness")
+    assert doc["engine"]["name"] == "vmap"
     assert set(doc["heldout"]["stats"]) == {"paper", "tuned", "random_search"}
     assert doc["initial"]["barrier"]["a"] == 300.0 and doc["params"] != doc["initial"]
     for name in ("loss.png", "heldout.png", "forces_before_after.png", "heldout.md", "checkpoint.npz"):

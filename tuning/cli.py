@@ -38,6 +38,46 @@ def _loop(args):
     return loop_from_args(args, robot)
 
 
+#: ``fccbf-tune``'s defaults with the robust barrier (the honest problem; ``--barrier paper`` keeps the
+#: paper's problem: NDOB, the true stiffness, no noise, the mean cost, 20 steps): the sensor FCSCC, one
+#: fixed belief (the range's geometric mean), sensor noise 0.1 N, the CVaR of the worst quarter of the
+#: batch, the force-limit terms from 0.3 N below F_max, L-BFGS stopped by the budget, 1000 held-out surfaces
+ROBUST_DEFAULTS = {"controller": "fcscc", "noise": 0.1, "risk": "cvar", "limit_margin": 0.3, "budget": 150.0,
+                   "steps": 1000, "holdout": 1000}
+PAPER_DEFAULTS = {"controller": "fcscc_ndob", "noise": 0.0, "risk": "mean", "limit_margin": 0.0, "budget": None,
+                  "steps": 20, "holdout": 128}
+
+
+def resolve_defaults(args):
+    """The options left at ``None`` filled from :data:`ROBUST_DEFAULTS` or :data:`PAPER_DEFAULTS` (by
+    ``--barrier``), and the fixed belief of the robust problem; returns the names so filled."""
+    table = ROBUST_DEFAULTS if args.barrier == "robust" else PAPER_DEFAULTS
+    filled = [k for k, v in table.items() if getattr(args, k) is None]
+    for k in filled:
+        setattr(args, k, table[k])
+    if args.noise and args.controller == "fcscc_ndob" and "noise" in filled:
+        args.noise = 0.0        # the observer reads no force sensor
+    if args.barrier == "robust" and args.model_stiffness is None and args.mismatch == 0:
+        args.model_stiffness = float(abs(args.k_low) ** 0.5 * abs(args.k_high) ** 0.5)   # checked with the range
+        filled.append("model_stiffness")
+    if args.fused:
+        if args.engine not in ("auto", "fused"):
+            from fccbf_jax import ValidationError
+
+            raise ValidationError(f"--fused and --engine {args.engine}: give one")
+        args.engine = "fused"
+    return filled
+
+
+def told_truth_line(args) -> str:
+    """The first line of fccbf-tune's outputs where the training controller is given each surface's true
+    stiffness ("" where it is not)."""
+    if args.model_stiffness is None and args.mismatch == 0:
+        return ("NOTE: training tells the controller the TRUE stiffness of every surface (--barrier paper without "
+                "--model-stiffness); the held-out check uses one fixed belief")
+    return ""
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="fccbf-tune", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -52,16 +92,23 @@ def build_parser() -> argparse.ArgumentParser:
                         "package) or a URDF file (with --tool)")
     p.add_argument("--tool", default=None, metavar="FRAME",
                    help="tool link of the URDF (default: the packaged arm's flange or TCP; required with a URDF file)")
-    p.add_argument("--controller", choices=("fcscc_ndob", "fcscc"), default="fcscc_ndob",
-                   help="fcscc_ndob: force from the observer; fcscc: force sensor (default: %(default)s)")
+    p.add_argument("--controller", choices=("fcscc_ndob", "fcscc"), default=None,
+                   help="fcscc_ndob: force from the observer; fcscc: force sensor (default: fcscc with the robust "
+                        "barrier, fcscc_ndob with --barrier paper)")
     p.add_argument("--metric", choices=("task", "torque"), default="task")
     p.add_argument("--tune", default=None,
                    help="groups to tune: poles (a, b), observer_gain, mass, damping, stiffness, margin (the robust "
                         "barrier's force margin) (default: all but margin; with --barrier robust all)")
-    p.add_argument("--barrier", choices=("paper", "robust"), default="paper",
-                   help="the paper's barrier (told a stiffness) or the robust one (told an interval) (default: %(default)s)")
-    b = p.add_argument_group("what the controller is told during training (default: the true stiffness)")
-    b.add_argument("--model-stiffness", type=float, default=None, help="one fixed stiffness belief, N/m")
+    p.add_argument("--barrier", choices=("paper", "robust"), default="robust",
+                   help="robust (default): the robust barrier told the interval --k-low..--k-high, trained and "
+                        "checked with one fixed stiffness belief and sensor noise (the honest problem); paper: the "
+                        "paper's barrier, trained told the TRUE stiffness of every surface unless --model-stiffness "
+                        "is given (the paper's problem; said in the first line of every output)")
+    b = p.add_argument_group("what the controller is told during training (default: one fixed belief with the "
+                             "robust barrier, the true stiffness with --barrier paper)")
+    b.add_argument("--model-stiffness", type=float, default=None,
+                   help="one fixed stiffness belief, N/m (default: the geometric mean of --k-low and --k-high with "
+                        "the robust barrier; the true stiffness with --barrier paper)")
     b.add_argument("--belief-k-low", type=float, default=None, help="robust barrier's interval (default: --k-low..--k-high)")
     b.add_argument("--belief-k-high", type=float, default=None)
     b.add_argument("--surface-offset-std", type=float, default=0.0, help="training surfaces' position error std, m")
@@ -72,7 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                           "along the slide")
     b.add_argument("--slide-speed", type=float, default=0.0, help="the reference slides along the believed surface "
                                                                 "at this speed during training, m/s")
-    b.add_argument("--noise", type=float, default=0.0, help="force-sensor noise std during training, N")
+    b.add_argument("--noise", type=float, default=None,
+                   help="force-sensor noise std during training and in the held-out check, N (default: 0.1 for "
+                        "the sensor with the robust barrier, else 0)")
     b.add_argument("--bias", type=float, default=0.0, help="force-sensor bias bound during training, N")
     b.add_argument("--force-margin", type=float, default=None,
                    help="robust barrier's starting force margin, N (default: 0.5 x --noise + --bias with a "
@@ -91,7 +140,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reference", choices=("per_stiffness", "fixed"), default="per_stiffness")
     p.add_argument("--mismatch", type=float, default=0.0, help="controller's stiffness = plant's x (1 + U(-m, m))")
     p.add_argument("--horizon", type=int, default=3000, help="steps at 1 kHz (default: %(default)s)")
-    p.add_argument("--steps", type=int, default=20, help="optimiser steps (default: %(default)s)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="optimiser steps (default: 1000 with the robust barrier, stopped by --budget; 20 with "
+                        "--barrier paper)")
     p.add_argument("--optimizer", choices=("adam", "lbfgs"), default="lbfgs",
                    help="L-BFGS with a zoom line search (default: it won the comparison at equal wall-clock on the "
                         "robust problem and is within 25 %% of the best on the default one, docs/tuning.md) or Adam")
@@ -101,19 +152,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-delta", type=float, default=None,
                    help="Adam: trust region, log units any parameter may move per step (default: off)")
     p.add_argument("--budget", type=float, default=None,
-                   help="wall-clock seconds for the optimiser (stops before --steps if reached; default: none)")
+                   help="wall-clock seconds for the optimiser (stops before --steps if reached; default: "
+                        f"{ROBUST_DEFAULTS['budget']:g} with the robust barrier, none with --barrier paper)")
     p.add_argument("--clip", type=float, default=1.0, help="global gradient-norm clip, 0 = off (default: %(default)s)")
-    p.add_argument("--risk", choices=("mean", "cvar", "max"), default="mean",
-                   help="risk measure over the batch's run costs (default: %(default)s)")
+    p.add_argument("--risk", choices=("mean", "cvar", "max"), default=None,
+                   help="risk measure over the batch's run costs (default: cvar with the robust barrier, mean with "
+                        "--barrier paper)")
     p.add_argument("--cvar-alpha", type=float, default=0.25, help="fraction of worst runs in the CVaR (default: %(default)s)")
-    p.add_argument("--limit-margin", type=float, default=0.0,
-                   help="N below F_max where the cost's force-limit terms start (default: %(default)s)")
+    p.add_argument("--limit-margin", type=float, default=None,
+                   help="N below F_max where the cost's force-limit terms start (default: "
+                        f"{ROBUST_DEFAULTS['limit_margin']:g} with the robust barrier, 0 with --barrier paper)")
     p.add_argument("--weights", default="", help="cost weights on top of the defaults, e.g. 'tracking=1,excess=1e4'")
     p.add_argument("--smoothing", type=float, default=0.05,
                    help="projection smoothing for the gradient, m/s^2 (results use the exact projection)")
     p.add_argument("--contact-smoothing", type=float, default=0.0, help="contact smoothing for the gradient, m")
     p.add_argument("--seed", type=int, default=0, help="seed of the training batch")
-    p.add_argument("--holdout", type=int, default=128, help="held-out runs for the final check (0 = skip)")
+    p.add_argument("--holdout", type=int, default=None,
+                   help="held-out runs for the final check, one fixed belief (0 = skip; default: 1000 with the "
+                        "robust barrier, 128 with --barrier paper)")
     p.add_argument("--holdout-seed", type=int, default=12345)
     p.add_argument("--baseline", choices=("random", "cmaes", "none"), default="random",
                    help="derivative-free baseline given the same wall-clock seconds as the optimiser (compiled "
@@ -125,9 +181,12 @@ def build_parser() -> argparse.ArgumentParser:
     from fccbf_jax.apps.loop_options import add_loop_args
 
     add_loop_args(p)
-    p.add_argument("--fused", action="store_true",
-                   help="run each training batch and its gradient as generated C loops (CPU; the first build "
-                        "takes minutes, then cached): fccbf_jax.jaxc.fused.fused_loop")
+    p.add_argument("--engine", choices=("auto", "fused", "vmap"), default="auto",
+                   help="fused: each training batch and its gradient, and the held-out check, as generated C "
+                        "loops (CPU, a C compiler; the first build takes minutes, then cached); vmap: jax.vmap of "
+                        "the XLA loop; auto (default): fused where it runs (the ideal loop, one device, constant "
+                        "gains), with the reason printed and saved where not")
+    p.add_argument("--fused", action="store_true", help="the same as --engine fused (kept for old scripts)")
     p.add_argument("--no-remat", action="store_true", help="do not checkpoint the scan body (more memory)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -158,6 +217,7 @@ def _main(args) -> int:
 
     log = lambda s: print(s, flush=True)  # noqa: E731
     try:   # every option, the problem and the checkpoint checked before anything is compiled or written
+        resolve_defaults(args)
         if args.holdout < 0:
             raise ValidationError(f"--holdout (runs): accepted range is >= 0 (0 skips the check), got {args.holdout}")
         if not 0 <= args.seed < 2**32 or not 0 <= args.holdout_seed < 2**32:
@@ -174,6 +234,10 @@ def _main(args) -> int:
             args.belief_k_high if args.belief_k_high is not None else args.k_high)
         margin = (args.force_margin if args.force_margin is not None
                   else default_force_margin(fj_controllers[args.controller].force_source, args.noise, args.bias))
+        from .problem import resolve_tune_engine
+
+        loop = _loop(args)
+        engine, engine_reason = resolve_tune_engine(args.engine, loop, args.devices)
         problem = TuningProblem(
             scenario=args.scenario, robot=args.robot, tool=args.tool, controller=args.controller, metric=args.metric,
             distribution=StiffnessDistribution(args.k_low, args.k_high, args.k_dist), batch_size=args.batch,
@@ -186,7 +250,7 @@ def _main(args) -> int:
             tilt_std=args.tilt_std, slope=args.slope, slide_speed=args.slide_speed,
             noise_std=args.noise, bias=args.bias, force_margin=margin, risk=args.risk, cvar_alpha=args.cvar_alpha,
             limit_margin=args.limit_margin, devices=args.devices,
-            fused=args.fused, loop=_loop(args))
+            fused=engine == "fused", loop=loop)
         heldout_k = (args.heldout_model_stiffness if args.heldout_model_stiffness is not None
                      else args.model_stiffness if args.model_stiffness is not None
                      else float(np.sqrt(args.k_low) * np.sqrt(args.k_high)))
@@ -202,10 +266,10 @@ def _main(args) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     with claim as out:
-        return _run(args, out, problem, theta0, heldout_k, log)
+        return _run(args, out, problem, theta0, heldout_k, log, (engine, engine_reason))
 
 
-def _run(args, out, problem, theta0, heldout_k, log) -> int:
+def _run(args, out, problem, theta0, heldout_k, log, engine) -> int:
     import numpy as np
 
     from fccbf_jax import ValidationError
@@ -221,9 +285,19 @@ def _run(args, out, problem, theta0, heldout_k, log) -> int:
     t_all = time.perf_counter()
     cfg = problem.config
     p0 = problem.initial_params
+    truth = told_truth_line(args)
+    if truth:
+        log(truth)
     log(f"fccbf-tune: {problem.scenario} scenario, {cfg.label}, K {problem.distribution.kind} on "
         f"[{problem.distribution.low:g}, {problem.distribution.high:g}] N/m, batch {problem.batch_size}, "
-        f"horizon {problem.horizon} steps, {args.optimizer} x {args.steps} steps; writing {out}")
+        f"horizon {problem.horizon} steps, {args.optimizer} x {args.steps} steps"
+        + (f" or {args.budget:g} s" if args.budget else "") + f"; writing {out}")
+    if cfg.barrier == "robust":
+        lo, hi = problem.belief_interval
+        log(f"what the controller is told: the robust barrier's interval [{lo:g}, {hi:g}] N/m, "
+            + (f"one fixed belief of {problem.model_stiffness:g} N/m" if problem.model_stiffness is not None
+               else "the true stiffness") + f"; sensor noise {problem.noise_std:g} N")
+    log(f"engine: {engine[0]} ({engine[1]})")
     log(f"start (paper's gains): a = {float(p0.barrier.a):g}, b = {float(p0.barrier.b):g}, "
         f"Lambda = {np.asarray(p0.observer.gain).round(3).tolist()}")
     log("compiling the rollout's loss, gradient step and the baseline's population loss (a few minutes on 2 cores; "
@@ -270,13 +344,16 @@ def _run(args, out, problem, theta0, heldout_k, log) -> int:
         cands = {n: (p, cfg) for n, p in params.items()}
         if cfg.barrier != "paper":
             cands["paper_barrier"] = (params["paper"], cfg.replace(barrier="paper"))
-        heldout = monte_carlo(problem.scene, cands, args.holdout, seed=args.holdout_seed,
+        heldout = monte_carlo(problem.scene, cands, args.holdout, seed=args.holdout_seed, engine=engine[0],
+                              chunk=1000 if engine[0] == "fused" else 256,
                               distribution=problem.distribution, model_stiffness=heldout_k,
                               reference=problem.reference, steps=problem.horizon, progress=None,
                               belief_interval=problem.belief_interval, surface_offset_std=problem.surface_offset_std,
                               belief_offset=problem.belief_offset, noise_std=problem.noise_std, bias=problem.bias,
                               tilt_std=problem.tilt_std, slope=problem.slope, slide_speed=problem.slide_speed)
         table = format_table(heldout)
+        if truth:
+            table = truth.replace("training tells", "training told") + "\n\n" + table
         write_text_atomic(out / "heldout.md", table)
         log(table)
         plot_monte_carlo(heldout, out / "heldout.png", title=f"held-out stiffness, {cfg.label}")
@@ -285,7 +362,9 @@ def _run(args, out, problem, theta0, heldout_k, log) -> int:
               baseline_name={"random": "random search", "cmaes": "CMA-ES"}.get(args.baseline, ""))
 
     doc = {
+        **({"told_truth": truth} if truth else {}),
         "format": FORMAT, "version": VERSION, "scenario": problem.scenario, "robot": problem.robot,
+        "engine": {"name": engine[0], "reason": engine[1]},
         "controller": config_to_dict(cfg),
         "params": params_to_dict(params["tuned"]),
         "initial": params_to_dict(params["paper"]),

@@ -322,7 +322,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch", type=int, default=None, help="override the problem's batch size")
     p.add_argument("--out", default="fccbf-out/compare", help="output folder (default: %(default)s)")
     p.add_argument("--force", action="store_true", help="write into an existing non-empty --out")
+    p.add_argument("--engine", choices=("auto", "fused", "vmap"), default="auto",
+                   help="fused: each batch and its gradient as generated C loops (CPU, a C compiler); vmap: "
+                        "jax.vmap of the XLA loop; auto (default): fused where it runs (not the schedule "
+                        "problem), with the reason printed and saved")
     return p
+
+
+def truth_line(problem) -> str:
+    """The first line of the outputs of a problem whose controller is given each surface's true stiffness."""
+    if problem.model_stiffness is None and float(problem.mismatch) == 0:
+        return "NOTE: this problem tells the controller the TRUE stiffness of every surface (training and held-out)"
+    return ""
 
 
 def main(argv=None) -> int:
@@ -336,7 +347,10 @@ def main(argv=None) -> int:
     log = lambda s: print(s, flush=True)  # noqa: E731
     try:
         over = {k: v for k, v in (("horizon", args.horizon), ("batch_size", args.batch)) if v is not None}
-        problem = make_problem(args.problem, **over)
+        from .problem import resolve_tune_engine
+
+        engine = resolve_tune_engine(args.engine, None, 1, SCHEDULE_KNOTS if args.problem == "schedule" else 0)
+        problem = make_problem(args.problem, fused=engine[0] == "fused", **over)
         methods = tuple(s.strip() for s in args.methods.split(",") if s.strip())
         check_compare(problem, methods, budget_s=args.budget, seeds=args.seeds, heldout=args.heldout)
         claim = OutputFolder(args.out, args.force)
@@ -346,15 +360,19 @@ def main(argv=None) -> int:
     from fccbf_jax.apps.cli import run_command
 
     with claim as out:
-        return run_command(lambda a: _run(a, out, problem, methods, log), args)
+        return run_command(lambda a: _run(a, out, problem, methods, log, engine), args)
 
 
-def _run(args, out, problem, methods, log) -> int:
+def _run(args, out, problem, methods, log, engine=("vmap", "")) -> int:
     import jax
 
     from fccbf_jax.files import write_text_atomic
 
     t_all = time.perf_counter()
+    truth = truth_line(problem)
+    if truth:
+        log(truth)
+    log(f"engine: {engine[0]} ({engine[1]})")
     log(f"tuning.compare: problem {args.problem}, {methods}, {args.budget:g} s each, seeds 0..{args.seeds - 1}, "
         f"{jax.local_device_count()} {jax.default_backend()} device(s); writing {out}")
     partial = out / "partial.json"   # the finished runs so far; removed once compare.json is written
@@ -365,6 +383,9 @@ def _run(args, out, problem, methods, log) -> int:
     doc = compare(problem, methods, budget_s=args.budget, seeds=tuple(range(args.seeds)), heldout=args.heldout,
                   heldout_seed=args.heldout_seed, log=log, on_run=save_partial)
     doc["problem_name"] = args.problem
+    doc["engine"] = {"name": engine[0], "reason": engine[1]}
+    if truth:
+        doc = {"told_truth": truth, **doc}
     doc["total_s"] = time.perf_counter() - t_all
     import platform
 
@@ -372,7 +393,7 @@ def _run(args, out, problem, methods, log) -> int:
                       "jax": jax.__version__}
     write_text_atomic(out / "compare.json", json.dumps(doc, indent=1) + "\n")
     table = summary_table(doc)
-    write_text_atomic(out / "compare.md", f"# problem {args.problem}\n\n" + table)
+    write_text_atomic(out / "compare.md", (truth + "\n\n" if truth else "") + f"# problem {args.problem}\n\n" + table)
     plot_compare(doc, out / "compare.png", title=f"problem '{args.problem}': held-out objective vs wall-clock")
     files = write_params_files(problem, doc, out)
     partial.unlink(missing_ok=True)

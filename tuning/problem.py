@@ -30,9 +30,32 @@ from fccbf_jax.control.controller import ControllerConfig
 from .costs import TERMS, CostWeights, cost_terms, total_cost
 from .params import DEFAULT_GROUPS, GROUPS, decode, decode_schedule, encode
 
-__all__ = ["TuningProblem", "RISKS"]
+__all__ = ["TuningProblem", "RISKS", "resolve_tune_engine"]
 
 RISKS = ("mean", "cvar", "max")
+
+
+def resolve_tune_engine(engine: str = "auto", loop=None, devices: int = 1, knots: int = 0) -> tuple:
+    """``(engine, reason)`` for a tuning run (``fccbf-tune --engine``): as the Monte Carlo's
+    (:func:`fccbf_jax.apps.montecarlo.resolve_engine`: the fused C loop on a CPU with a C compiler and the
+    ideal loop), and the fused loop also needs one device and constant gains (no ``knots``)."""
+    from fccbf_jax import ValidationError
+    from fccbf_jax.apps.montecarlo import resolve_engine
+
+    import jax
+
+    name, why = resolve_engine(engine, loop)
+    if name == "fused" and jax.default_backend() != "cpu":
+        why = "the fused gradient is generated C for the CPU (the CUDA kernel has no reverse mode)"
+        if engine == "fused":
+            raise ValidationError(f"--engine fused: cannot run here: {why}")
+        return "vmap", f"fused not available: {why}"
+    if name == "fused" and (int(devices) != 1 or int(knots) != 0):
+        why = f"the fused C loop runs one device and constant gains; this run has devices={devices}, knots={knots}"
+        if engine == "fused":
+            raise ValidationError(f"--engine fused: cannot run here: {why}")
+        return "vmap", f"fused not available: {why}"
+    return name, why
 
 
 @dataclasses.dataclass(frozen=True)

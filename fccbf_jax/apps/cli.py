@@ -167,7 +167,7 @@ def spec_from_args(args, robot=None):
     return MonteCarloSpec(loop=loop_from_args(args, robot),
         n=256 if args.n is None else args.n, seed=args.seed, steps=args.steps, k_low=args.k_low, k_high=args.k_high, k_dist=args.k_dist,
         contact=args.contact, surface_offset_std=args.surface_offset_std, tilt_std=args.tilt_std, slope=args.slope,
-        slide_speed=args.slide_speed, noise=args.noise, bias=args.bias, belief=belief,
+        slide_speed=args.slide_speed, noise=0.0 if args.noise is None else args.noise, bias=args.bias, belief=belief,
         model_stiffness=args.model_stiffness, mismatch=args.mismatch, belief_k_low=args.belief_k_low,
         belief_k_high=args.belief_k_high, belief_surface_offset=args.belief_surface_offset,
         law_exponent=args.law_exponent, reference=args.reference, reference_depth=args.reference_depth)
@@ -211,7 +211,7 @@ def _cmd_montecarlo(args) -> int:
                   "if none of them violates")
         _check_common(args)
         spec = spec_from_args(args, None)      # checked once here, again with the arm's joints below
-        if args.chunk < 1:
+        if args.chunk is not None and args.chunk < 1:
             raise ValidationError(f"--chunk: accepted range is >= 1, got {args.chunk}")
         if args.devices is not None:
             from ..sim.sharding import batch_mesh
@@ -245,10 +245,12 @@ def _cmd_montecarlo(args) -> int:
                                       f"{'it' if len(given) == 1 else 'them'} (this run's barrier is {barrier}; add "
                                       "--barrier robust or drop the option)")
         scenario = paper_scenario(scenario_name, robot=_robot(args))
+        if args.noise is None and doc is not None:   # the tuned gains checked under the noise they were tuned for
+            args.noise = float((doc.get("problem") or {}).get("noise_std", 0.0) or 0.0)
         spec = spec_from_args(args, scenario.robot)
         from .montecarlo import resolve_engine
 
-        resolve_engine(args.engine, spec.loop)      # refuses --engine fused behind a loop before anything is written
+        resolve_engine(args.engine, spec.loop, spec.noise > 0 or spec.bias > 0)   # refused before anything is written
         key = "fcscc_ndob" if config.force_source == "observer" else "fcscc"
         paper_params = scenario.params[key]
         if params is None:
@@ -358,7 +360,7 @@ def _montecarlo_run(args, out, spec, scenario, config, params, paper_params, bar
         print(f"  the world breaks the statement: {line}")
     from .montecarlo import resolve_engine
 
-    engine, why = resolve_engine(args.engine, spec.loop)
+    engine, why = resolve_engine(args.engine, spec.loop, spec.noise > 0 or spec.bias > 0)
     if spec.loop is not None:
         told = "not told" if args.untold_delay else "told"
         print(f"  {spec.loop.describe()} (the controller is {told} its delays and filters)")
@@ -368,6 +370,10 @@ def _montecarlo_run(args, out, spec, scenario, config, params, paper_params, bar
     if told_truth:
         table = told_truth + "\n\n" + table
     print(table)
+    for nm, t in res["engine"]["timing"].items():
+        rate = "" if t.get("steps_per_s") is None else f"; then {t['steps_per_s']:.3g} steps/s"
+        print(f"  {nm}: {spec.n} runs in {t['seconds']:.1f} s with the {engine} engine (first chunk, build included, "
+              f"{t['first_chunk_s']:.1f} s{rate})")
     keys = ("spec", "statement_breaks", "engine", "n", "seed", "steps", "reference", "reference_depth_m", "belief", "model_stiffness_N_per_m", "mismatch",
             "noise_std_N", "bias_N", "surface_offset_std_m", "belief_interval_N_per_m", "belief_surface_offset_m",
             "contact_law", "law_exponent", "force_max_N", "distribution", "exact", "barrier", "stats", "devices",
@@ -441,7 +447,7 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--n", type=int, default=None, help="held-out runs (default: 256, or --target-rate's)")
     mc.add_argument("--target-rate", type=float, default=None, metavar="RATE",
                     help="run as many surfaces as bound the violation rate below RATE (95 %%, exact) if none "
-                         "violates: 29957 for 1e-4 (instead of --n)")
+                         "violates: 29956 for 1e-4 (instead of --n)")
     mc.add_argument("--from", dest="from_file", default=None, metavar="MONTECARLO_JSON",
                     help="rerun the Monte Carlo saved in this montecarlo.json (its draws, belief, loop, "
                          "controller and gains); only --n/--target-rate, --engine, --chunk, --devices, --out and "
@@ -478,8 +484,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the robust barrier's bound p_max on d log F / d log s (default: 1 for spring, 1.5 otherwise)")
     mc.add_argument("--surface-offset-std", type=float, default=0.0,
                     help="true surface position error along the normal, std in m (default: 0)")
-    mc.add_argument("--noise", type=float, default=0.0, help="force-sensor noise std, N per axis per sample "
-                    "(affects sensor-based controllers only)")
+    mc.add_argument("--noise", type=float, default=None, help="force-sensor noise std, N per axis per sample "
+                    "(default: the training noise of a --params file from fccbf-tune, else 0; it affects "
+                    "sensor-based controllers only)")
     mc.add_argument("--bias", type=float, default=0.0, help="force-sensor bias: each run's is U(-B, B) N per axis")
     mc.add_argument("--force-margin", type=float, default=None,
                     help="the robust barrier's force margin, N (default: 0.5 x --noise + --bias with a sensor, "
@@ -502,10 +509,13 @@ def build_parser() -> argparse.ArgumentParser:
                          "never clips the command after a lost one, at the cost of half the slew rate "
                          "(docs/real_loop.md; default: %(default)s)")
     mc.add_argument("--engine", choices=("auto", "fused", "vmap"), default="auto",
-                    help="fused: each chunk as one generated C loop (CPU, a C compiler; built once and cached); "
-                         "vmap: jax.vmap of the XLA loop; auto (default): fused where it runs, with the reason "
-                         "printed and saved where not")
-    mc.add_argument("--chunk", type=int, default=256, help="runs per compiled call")
+                    help="fused: each chunk as one generated loop, built once and cached (a CPU with a C compiler: "
+                         "the C loop; a CUDA GPU with nvcc: one CUDA kernel, without sensor noise); vmap: jax.vmap "
+                         "of the XLA loop; auto (default): fused where it runs, with the reason printed and saved "
+                         "where not")
+    mc.add_argument("--chunk", type=int, default=None,
+                    help="runs per compiled call (default: 1024 with the fused engine on a CPU, 32768 on a GPU, 256 "
+                         "with vmap)")
     mc.add_argument("--devices", type=int, default=None,
                     help="split each chunk over this many of JAX's devices (default: all; GPUs, or hosts after "
                          "jax.distributed.initialize)")

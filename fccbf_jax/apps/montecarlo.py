@@ -41,6 +41,7 @@ from ..sim.batch import (
     REFERENCE_MODES,
     StiffnessDistribution,
     batch_measures,
+    batch_measures_on_the_fly,
     batch_rollout,
     contact_batch,
     mismatched_stiffness,
@@ -94,22 +95,36 @@ class Conditions(NamedTuple):
 ENGINES = ("auto", "fused", "vmap")
 
 _CHUNK_FNS: dict = {}
+#: runs per compiled call by engine (``--chunk``'s default)
+DEFAULT_CHUNK = {"fused": 1024, "vmap": 256, "cuda": 32768}
 
 
-def resolve_engine(engine: str = "auto", loop=None) -> tuple:
-    """``(engine, reason)``: the engine a Monte Carlo runs with here, and why (``auto`` falls back to
-    ``vmap`` with the reason where the fused C loop cannot run: no compiler, a GPU, or a robot's loop
-    ``loop`` other than the ideal one)."""
+def resolve_engine(engine: str = "auto", loop=None, noisy: bool = False) -> tuple:
+    """``(engine, reason)``: the engine a Monte Carlo runs with here, and why. ``fused`` is one generated
+    loop per chunk: on a CPU with a C compiler the C loop (every run's trajectory, then its measures), on
+    a CUDA GPU with nvcc one CUDA kernel that sums each run's measures on the fly
+    (:func:`~fccbf_jax.sim.batch.batch_measures_on_the_fly`; it takes no per-sample input, so not with
+    ``noisy``, sensor noise or bias). ``auto`` falls back to ``vmap`` with the reason where the fused
+    loop cannot run: no compiler, or a robot's loop ``loop`` other than the ideal one."""
     if engine not in ENGINES:
         raise ValidationError(f"--engine: accepted values are {ENGINES}, got {engine!r}")
     if engine == "vmap":
         return "vmap", "asked for (--engine vmap)"
     why = None
     if loop is not None and not loop.is_ideal:
-        why = f"the fused C loop runs the ideal loop only; this run's robot loop is {loop.name!r}"
+        why = f"the fused loop runs the ideal loop only; this run's robot loop is {loop.name!r}"
     elif jax.default_backend() != "cpu":
-        why = (f"the fused Monte Carlo is generated C for the CPU; JAX's backend here is {jax.default_backend()} "
-               "(the CUDA kernel reduces only peak, last force and status: fccbf_jax.jaxc.fused.monte_carlo_summary)")
+        from ..jaxc import cuda
+
+        if jax.default_backend() != "gpu" or not cuda.available():
+            why = (f"JAX's backend here is {jax.default_backend()}, and the fused loop's CUDA kernel needs a CUDA GPU "
+                   "and nvcc (not found)")
+        elif noisy:
+            why = ("the fused CUDA kernel takes no per-sample input, so no sensor noise or bias (this run has them); "
+                   "jax.vmap runs on the GPU")
+        else:
+            return "fused", "a CUDA GPU with nvcc: each chunk runs as one generated CUDA kernel, its measures summed " \
+                            "on the fly"
     else:
         from ..jaxc import CodegenError, compiler_command
 
@@ -141,6 +156,12 @@ def _chunk_fn(robot, config, steps, n_traces, noisy, engine, dt, loop=None):
             dtype = q0.dtype
             white = jax.vmap(lambda i: jax.random.normal(jax.random.fold_in(noise_key, i), (steps, 3), dtype))(runs)
             noise = noise_std * white + bias[:, None, :]
+        if engine == "fused" and jax.default_backend() != "cpu":    # the CUDA kernel: no trajectory kept
+            meas = batch_measures_on_the_fly(robot, params, batch, q0, qd0, config=config, steps=steps, dt=dt)
+            few = jax.tree_util.tree_map(lambda x: x[:n_traces], batch)
+            traj = batch_rollout(robot, params, few, q0, qd0, config=config, steps=steps, dt=dt,
+                                 fields=("force_normal",))
+            return meas, traj.force_normal[:, ::TRACE_EVERY]
         traj = batch_rollout(robot, params, batch, q0, qd0, config=config, steps=steps, force_noise=noise, dt=dt,
                              fused=engine == "fused", fields=fields, loop=loop, loop_seeds=loop_seeds)
         meas = batch_measures(traj, batch, params.barrier.force_max, dt)
@@ -419,7 +440,7 @@ def belief_mode(cond: Conditions) -> str:
 
 
 def evaluate(scenario, params, config, cond: Conditions, *, exact=False, steps=None, chunk=256, n_traces=24,
-             progress=None, mesh=None, engine="vmap", loop=None, loop_seed=0):
+             progress=None, mesh=None, engine="vmap", loop=None, loop_seed=0, timing=None):
     """Measures of ``params`` on the draws ``cond``, in chunks of ``chunk``.
 
     ``exact``: give this candidate's controller the true stiffness and
@@ -428,7 +449,10 @@ def evaluate(scenario, params, config, cond: Conditions, *, exact=False, steps=N
     multiple of its devices) is then split over them, with the same results.
     ``engine``: ``"vmap"`` or ``"fused"`` (:data:`ENGINES`; resolve ``"auto"`` with :func:`resolve_engine`
     first). ``loop``: the robot's loop around every run (:class:`~fccbf_jax.sim.loop.LoopSpec`; the
-    ``vmap`` engine only), its dropped commands drawn from ``loop_seed`` and the run's index. Returns ``(measures as dict of NumPy arrays, force traces (n_traces, steps // 10))``.
+    ``vmap`` engine only), its dropped commands drawn from ``loop_seed`` and the run's index. ``timing``: a
+    dict that receives ``first_chunk_s`` (its build included), ``rest_s`` and ``rest_runs`` (the other
+    chunks) and ``steps_per_s`` (theirs: the speed once built; ``None`` with one chunk). Returns
+    ``(measures as dict of NumPy arrays, force traces (n_traces, steps // 10))``.
     """
     from ..validation import check_controller_params, check_observer_stability
 
@@ -444,6 +468,7 @@ def evaluate(scenario, params, config, cond: Conditions, *, exact=False, steps=N
     noisy = cond.noise_std > 0 or bool(np.any(np.asarray(cond.bias) != 0))
     out, traces = [], None
     n_chunks, logged, after_first = -(-n // chunk), -1, None
+    first_s, rest_s = 0.0, 0.0
     for start in range(0, n, chunk):
         stop = min(start + chunk, n)
         # pad the last chunk to the chunk size (same shapes: no second compile)
@@ -457,6 +482,10 @@ def evaluate(scenario, params, config, cond: Conditions, *, exact=False, steps=N
         m, tr = fn(params, batch, scenario.q0, scenario.qd0, runs, cond.noise_key, cond.noise_std, bias, seeds)
         m = jax.tree_util.tree_map(lambda x: np.asarray(x)[: stop - start], jax.block_until_ready(m))
         out.append(m)
+        if start == 0:
+            first_s = time.perf_counter() - t0
+        else:
+            rest_s += time.perf_counter() - t0
         if traces is None:
             traces = np.asarray(tr)[: stop - start]
         if progress:   # every chunk where there are few, else every tenth of the runs; the first chunk compiles
@@ -468,6 +497,10 @@ def evaluate(scenario, params, config, cond: Conditions, *, exact=False, steps=N
                 progress(progress_line(stop, n, now - t0, rate))
             if after_first is None:
                 after_first = (stop, time.perf_counter())
+    if timing is not None:
+        rest_runs = n - min(chunk, n)
+        timing.update(first_chunk_s=first_s, rest_s=rest_s, rest_runs=rest_runs,
+                      steps_per_s=rest_runs * steps / rest_s if rest_runs and rest_s > 0 else None)
     meas = {k: np.concatenate([getattr(m, k) for m in out]) for k in out[0]._fields}
     meas["plant_stiffness"] = np.asarray(cond.plant_stiffness)
     meas["model_stiffness"] = np.asarray(cond.plant_stiffness if exact else cond.model_stiffness)
@@ -569,7 +602,7 @@ def statistics(meas: dict, force_max: float, alpha: float = 0.95, mask=None) -> 
     return res
 
 
-def monte_carlo(scenario, candidates: dict, spec, *, chunk=256, progress=print, devices=None, engine="vmap",
+def monte_carlo(scenario, candidates: dict, spec, *, chunk=None, progress=print, devices=None, engine="vmap",
                 **draws) -> dict:
     """Every candidate ``name -> (params, config)`` or ``(params, config, exact)``
     on the same held-out draws of ``spec`` (a :class:`MonteCarloSpec`, or the number of runs with the
@@ -586,7 +619,9 @@ def monte_carlo(scenario, candidates: dict, spec, *, chunk=256, progress=print, 
         spec = spec_from_draws(spec, **draws)
     elif draws:
         raise ValidationError(f"monte_carlo: a MonteCarloSpec takes no other keywords, got {sorted(draws)}")
-    engine, engine_reason = resolve_engine(engine, spec.loop)
+    engine, engine_reason = resolve_engine(engine, spec.loop, noisy=spec.noise > 0 or spec.bias > 0)
+    if chunk is None:     # the fused loops run a larger batch as fast per run; jax.vmap's memory grows with it
+        chunk = DEFAULT_CHUNK[engine if jax.default_backend() == "cpu" or engine == "vmap" else "cuda"]
     if engine == "fused" and devices not in (None, 1) and len(jax.devices()) > 1:
         raise ValidationError("--engine fused runs each chunk as one C loop on this host; --devices takes 1 with it")
     n, seed, distribution = spec.n, spec.seed, spec.distribution
@@ -594,22 +629,25 @@ def monte_carlo(scenario, candidates: dict, spec, *, chunk=256, progress=print, 
     cond = draw_conditions(spec, dtype=scenario.q0.dtype)
     mesh = batch_mesh(1 if engine == "fused" else devices)
     mesh = None if mesh.devices.size == 1 else mesh
-    per, traces, exact_of = {}, {}, {}
+    per, traces, exact_of, timing = {}, {}, {}, {}
     for name, cand in candidates.items():
         params, config = cand[0], cand[1]
         exact_of[name] = bool(cand[2]) if len(cand) > 2 else False
         if progress:
             progress(f"[{name}] {n} rollouts of {steps} steps")
+        timing[name] = {}
+        t0 = time.perf_counter()
         per[name], traces[name] = evaluate(scenario, params, config, cond, exact=exact_of[name], steps=steps,
                                            chunk=chunk, progress=progress, mesh=mesh, engine=engine,
-                                           loop=spec.loop, loop_seed=spec.seed)
+                                           loop=spec.loop, loop_seed=spec.seed, timing=timing[name])
+        timing[name]["seconds"] = time.perf_counter() - t0
     common = np.logical_and.reduce([~m["diverged"].astype(bool) for m in per.values()])
     f_max = float(next(iter(candidates.values()))[0].barrier.force_max)
     stats = {name: statistics(m, f_max, mask=common) for name, m in per.items()}
     configs = {name: cand[1] for name, cand in candidates.items()}
     return {
         "spec": spec.to_dict(), "statement_breaks": spec.statement_breaks(),
-        "engine": {"name": engine, "reason": engine_reason},
+        "engine": {"name": engine, "reason": engine_reason, "chunk": int(chunk), "timing": timing},
         "n": int(n), "seed": int(seed), "steps": steps, "reference": cond.reference,
         "reference_depth_m": cond.reference_depth, "belief": spec.belief,
         "model_stiffness_N_per_m": spec.fixed_stiffness if spec.belief == "fixed" else None,
@@ -764,7 +802,7 @@ def plot_safety(result: dict, path, title=None, max_dots: int = 200_000):
         k, peak = np.asarray(m["plant_stiffness"]), np.asarray(m["peak_force"], float)
         step = max(1, -(-k.size // max_dots))
         label = nm if step == 1 else f"{nm} (every {step}th run)"
-        ax[0].scatter(k[::step], peak[::step], s=2, color=c, alpha=0.5, lw=0, label=label, rasterized=True)
+        ax[0].scatter(k[::step], peak[::step], s=6 if k.size < 2000 else 2, color=c, alpha=0.5, lw=0, label=label, rasterized=True)
         v = violation_by_stiffness(result, nm)
         centres = np.sqrt(v["edges_N_per_m"][:-1] * v["edges_N_per_m"][1:])
         shift = 1.0 + 0.03 * (i - (len(names) - 1) / 2)

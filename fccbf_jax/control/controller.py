@@ -150,7 +150,10 @@ class ControllerConfig(Struct):
     the report, so the observer compares the model with what acted (a lost command included), libfranka's
     low-pass starts from it as libfranka's does, and the rate box is around it (the robot's own check) where
     it is the last command (one sample of actuation delay and none of measurement, Franka's loop); a lost
-    command then costs nothing, and ``command_drops`` is not needed. ``force_delay`` (samples)
+    command then costs nothing, and ``command_drops`` is not needed. Where the report is older than the last
+    command (a joint state ``measurement_delay`` samples old) it cannot say whether the last command arrived,
+    and ``command_drops`` still holds the box around the one before (:func:`drops_in_box`; it halves the slew
+    rate the filter can ask for, docs/real_loop.md). ``force_delay`` (samples)
     and ``force_filter_hz`` / ``force_filter_order`` (the sensor's low-pass):
     the robust barrier with a sensor bounds what the force can have grown
     above the late, filtered reading it gets

@@ -42,6 +42,7 @@ __all__ = [
     "BATCH_STATIC_ARGNAMES",
     "mismatched_stiffness",
     "batch_measures",
+    "batch_measures_on_the_fly",
 ]
 
 DISTRIBUTIONS = ("log-uniform", "uniform")
@@ -389,6 +390,60 @@ def _fused_batch_rollout(robot, params, batch, q0, qd0, *, config, steps, force_
 
 #: :data:`~fccbf_jax.sim.rollout.STATIC_ARGNAMES` with :func:`batch_rollout`'s own static arguments
 BATCH_STATIC_ARGNAMES = ("config", "steps", "integrator", "substeps", "remat", "fused", "block", "fields", "loop", "fused_options")
+
+
+def batch_measures_on_the_fly(robot, params, batch: ContactBatch, q0, qd0, *, config, steps: int, dt=1e-3,
+                              fused: bool = True, backend=None, block=None):
+    """:func:`batch_measures` of the closed loop of every run of ``batch`` without its trajectory: each
+    run's :class:`~fccbf_jax.sim.metrics.MeasureSums` ride in the loop's carry
+    (:func:`~fccbf_jax.sim.metrics.measures_step` after every sample), so memory does not grow with
+    ``steps``. ``fused=True`` runs the batch as one fused loop (:func:`fccbf_jax.jaxc.fused_scan`: one
+    generated CUDA kernel on a GPU with nvcc, C on a CPU; ``backend``/``block`` as there), ``False``
+    as ``jax.vmap`` of ``lax.fori_loop`` (the reference). The ideal loop, no sensor noise, no schedule:
+    a fused scan takes no per-sample input. Returns batch-major :class:`~fccbf_jax.sim.metrics.Measures`."""
+    from ..jaxc import fused_scan
+    from .metrics import measure_sums_init, measures_of_sums, measures_step
+    from .plant import AnalyticPlant
+    from .rollout import joint_arrays, loop_init, loop_step
+    from ..validation import check_rollout_inputs
+
+    if int(steps) < 1:
+        raise ValidationError(f"steps must be >= 1, got steps={steps}")
+    n = batch.size
+    q0, qd0 = joint_arrays(q0, qd0)
+    first = jax.tree_util.tree_map(lambda x: x[0], batch)
+    check_rollout_inputs(robot, params, first.belief, first.plant, first.reference, q0, qd0, dt, config)
+    dtype = jnp.result_type(q0, qd0, params.barrier.a, float)
+    q0, qd0 = jnp.asarray(q0, dtype), jnp.asarray(qd0, dtype)
+
+    def plant_of(contact):
+        return AnalyticPlant(robot=robot, contact=contact, dt=jnp.asarray(dt, dtype))
+
+    def minor(tree):
+        return jax.tree_util.tree_map(lambda x: jnp.moveaxis(jnp.asarray(x), 0, -1), tree)
+
+    loop0 = jax.vmap(lambda plane, ref: loop_init(plant_of(plane), params, config, ref, q0, qd0),
+                     out_axes=-1)(batch.plant, batch.reference)
+    gains = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x, dtype)[..., None], jnp.shape(x) + (n,)),
+                                   params)
+    sums0 = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,)), measure_sums_init(dtype))
+    args = (gains, minor(batch.plant), minor(batch.belief), minor(batch.reference),
+            jnp.asarray(batch.force_desired, dtype))
+    c0 = (args, loop0, sums0, jnp.zeros((n,), jnp.int32))
+
+    def body(c):
+        (p, plane, belief, ref, f_d), lc, sums, k = c
+        lc, rec = loop_step(plant_of(plane), p, belief, config, ref, lc, k)
+        sums = measures_step(sums, k, rec.force_normal, rec.pose, rec.gamma, rec.status, f_d, p.barrier.force_max,
+                             ref.pose[:3], plane.normal, dt, ref.velocity[:3])
+        return (c[0], lc, sums, k + 1)
+
+    if fused:
+        c = fused_scan(body, c0, int(steps), backend=backend, block=block)
+    else:
+        c = jax.vmap(lambda c: jax.lax.fori_loop(0, int(steps), lambda _, x: body(x), c),
+                     in_axes=-1, out_axes=-1)(c0)
+    return jax.vmap(lambda s: measures_of_sums(s, dt))(jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), c[2]))
 
 
 def batch_measures(traj: Trajectory, batch: ContactBatch, force_max, dt):

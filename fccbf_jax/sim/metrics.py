@@ -17,7 +17,8 @@ import numpy as np
 from ..status import BELIEF_VIOLATED, LOOP_STOPPED, TORQUE_CLIPPED
 from .rollout import JOINT_LIMIT, NONFINITE, SINGULAR_JACOBIAN
 
-__all__ = ["summarize", "settling_time", "Measures", "rollout_measures", "MEASURE_FIELDS"]
+__all__ = ["summarize", "settling_time", "Measures", "rollout_measures", "MEASURE_FIELDS", "MeasureSums",
+           "measure_sums_init", "measures_step", "measures_of_sums"]
 
 #: The :class:`~fccbf_jax.sim.rollout.Trajectory` fields :func:`rollout_measures` reads (what a
 #: ``batch_rollout(fields=...)`` for tuning or a Monte Carlo needs to record)
@@ -104,6 +105,86 @@ def rollout_measures(traj, force_desired, force_max, reference_position, normal,
         clipped=jnp.any((traj.status & TORQUE_CLIPPED) != 0),
         stopped=jnp.any((traj.status & LOOP_STOPPED) != 0),
     )
+
+
+class MeasureSums(NamedTuple):
+    """What :func:`measures_step` carries through a run to give its :class:`Measures` at the end
+    (:func:`measures_of_sums`) without keeping the trajectory: running maxima, sums and indices, all
+    scalars (a fused loop keeps them in registers)."""
+
+    peak: jax.Array
+    excess: jax.Array
+    overshoot: jax.Array
+    tracking_abs: jax.Array
+    tracking_sq: jax.Array
+    itae: jax.Array
+    untouched_abs: jax.Array  # the three tracking sums over the samples before the first contact (the
+    untouched_sq: jax.Array   # window of a run that never touches is the whole run)
+    untouched_itae: jax.Array
+    tangential: jax.Array
+    effort: jax.Array
+    first: jax.Array          # first contact sample (int32), -1 before it
+    last_out: jax.Array       # last sample outside the 2 % band (int32), -1 if none
+    out_now: jax.Array        # whether the last sample was outside it
+    final_force: jax.Array
+    bits: jax.Array           # every sample's status bits, or-ed
+
+
+def measure_sums_init(dtype) -> MeasureSums:
+    z = jnp.zeros((), dtype)
+    return MeasureSums(peak=jnp.asarray(-jnp.inf, dtype), excess=z, overshoot=z, tracking_abs=z, tracking_sq=z,
+                       itae=z, untouched_abs=z, untouched_sq=z, untouched_itae=z, tangential=z, effort=z,
+                       first=jnp.int32(-1), last_out=jnp.int32(-1), out_now=jnp.zeros((), bool), final_force=z,
+                       bits=jnp.int32(0))
+
+
+def measures_step(acc: MeasureSums, k, force_normal, pose, gamma, status, force_desired, force_max,
+                  reference_position, normal, dt, reference_velocity=None) -> MeasureSums:
+    """:class:`MeasureSums` after sample ``k`` (its record's ``force_normal``, ``pose``, ``gamma`` and
+    ``status``): the same figures as :func:`rollout_measures`, summed in the same order."""
+    f = force_normal
+    k = jnp.asarray(k, jnp.int32)
+    first = jnp.where((acc.first < 0) & (f > 0), k, acc.first)
+    in_window = first >= 0
+    err = f - force_desired
+    abs_err = jnp.abs(err)
+    relu = lambda x: jnp.maximum(x, 0.0)  # noqa: E731
+    ref_at = reference_position if reference_velocity is None else reference_position + (k * dt) * reference_velocity
+    dev = pose[:3] - ref_at
+    tang = dev - jnp.dot(dev, normal) * normal
+    outside = abs_err > 0.02 * jnp.abs(force_desired)
+    w = in_window.astype(f.dtype)
+    t_rel = (k - jnp.maximum(first, 0)) * dt
+    return MeasureSums(
+        peak=jnp.maximum(acc.peak, f),
+        excess=acc.excess + relu(f - force_max) ** 2,
+        overshoot=acc.overshoot + relu(f - force_desired) ** 2,
+        tracking_abs=acc.tracking_abs + w * abs_err,
+        tracking_sq=acc.tracking_sq + w * err * err,
+        itae=acc.itae + w * t_rel * abs_err,
+        untouched_abs=acc.untouched_abs + (1 - w) * abs_err,
+        untouched_sq=acc.untouched_sq + (1 - w) * err * err,
+        untouched_itae=acc.untouched_itae + (1 - w) * (k * dt) * abs_err,
+        tangential=acc.tangential + jnp.sum(tang * tang),
+        effort=acc.effort + jnp.sum(gamma * gamma),
+        first=first, last_out=jnp.where(outside, k, acc.last_out), out_now=outside, final_force=f,
+        bits=acc.bits | status)
+
+
+def measures_of_sums(acc: MeasureSums, dt) -> Measures:
+    """The :class:`Measures` of a run from its :class:`MeasureSums`. A run that never touches has its
+    tracking window from sample 0, as in :func:`rollout_measures`."""
+    touched = acc.first >= 0
+    return Measures(
+        peak_force=acc.peak, excess=dt * acc.excess, overshoot=dt * acc.overshoot,
+        tracking_abs=dt * jnp.where(touched, acc.tracking_abs, acc.untouched_abs),
+        tracking_sq=dt * jnp.where(touched, acc.tracking_sq, acc.untouched_sq),
+        itae=dt * jnp.where(touched, acc.itae, acc.untouched_itae),
+        tangential=dt * acc.tangential, effort=dt * acc.effort,
+        settling_time=jnp.where(acc.out_now, jnp.inf, (acc.last_out + 1) * dt),
+        contact_time=jnp.where(touched, acc.first * dt, jnp.inf), final_force=acc.final_force,
+        diverged=(acc.bits & NONFINITE) != 0, flagged=(acc.bits & BELIEF_VIOLATED) != 0,
+        clipped=(acc.bits & TORQUE_CLIPPED) != 0, stopped=(acc.bits & LOOP_STOPPED) != 0)
 
 
 def settling_time(time, signal, target, band=0.02):
