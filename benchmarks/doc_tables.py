@@ -182,7 +182,14 @@ def _arms_reproduce() -> list[str]:
 
 
 #: name -> the block's lines, from results files alone
+def _safety() -> list[str]:
+    from .safety_runs import render_lines
+
+    return render_lines()
+
+
 TABLES = {
+    "safety": _safety,
     "reproduce-simulation": lambda: _reproduce("simulation"),
     "reproduce-experiment": lambda: _reproduce("experiment"),
     "robust-inside": lambda: _robust("inside"),

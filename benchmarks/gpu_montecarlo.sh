@@ -27,3 +27,5 @@ for run in "auto $n" "fused 4096" "vmap 4096"; do
     tail -12 "$out/mc_$1_$2.log"
 done
 python3 -m benchmarks.compare_montecarlo "$out/mc_fused_4096" "$out/mc_vmap_4096" --out "$out/compare.json"
+python3 -m benchmarks.safety_runs record "$out/mc_auto_$n" "gpu_fcscc_robust_vi_$n" --compare "$out/compare.json"
+cp benchmarks/results/safety/gpu_fcscc_robust_vi_$n.json "$out/"
