@@ -108,11 +108,12 @@ CONFIGS = {
     "panda_v_franka_fd5": ("Panda, sec.-V-like task, --loop franka and the force read 5 samples late, told",
                            ["--robot", "panda", "--scenario", "simulation", "--loop", "franka", "--force-delay", "5"],
                            "loop"),
-    "panda_v_franka_md2": ("Panda, sec.-V-like task, --loop franka and the joint state 2 samples old, told",
+    "panda_v_franka_md2": ("Panda, sec.-V-like task, --loop franka and the joint state 2 samples old, told, "
+                           "NOT told that commands may be lost (--told-drops off)",
                            ["--robot", "panda", "--scenario", "simulation", "--loop", "franka",
-                            "--measurement-delay", "2"], "loop"),
+                            "--measurement-delay", "2", "--told-drops", "off"], "loop"),
     "panda_v_franka_md2_drops": ("Panda, sec.-V-like task, --loop franka and the joint state 2 samples old, told, "
-                                 "and told that commands may be lost (--told-drops on)",
+                                 "and told that commands may be lost (--told-drops on, the default there)",
                                  ["--robot", "panda", "--scenario", "simulation", "--loop", "franka",
                                   "--measurement-delay", "2", "--told-drops", "on"], "loop"),
     # the sec.-VI-like task on the Panda (gains a Franka can follow), the same loop

@@ -268,6 +268,8 @@ def _cmd_montecarlo(args) -> int:
                 raise ValidationError("--told-drops on: this run's loop loses no command or has no rate limit (give "
                                       "--drop-rate and --torque-rate-limit, or --loop franka)")
             config = config.replace(command_drops=True)
+        elif args.told_drops == "off":
+            config = config.replace(command_drops=False)
         if barrier == "robust" and not file_margin:
             params = params.replace(barrier=params.barrier.replace(force_margin=jnp.asarray(margin, params.barrier.a.dtype)))
         if barrier == "robust" and float(params.barrier.contact_force) == 0:   # a threshold from the stated noise
@@ -503,11 +505,12 @@ def build_parser() -> argparse.ArgumentParser:
     from .loop_options import add_loop_args
 
     add_loop_args(mc)
-    mc.add_argument("--told-drops", choices=("on", "off"), default="off",
+    mc.add_argument("--told-drops", choices=("auto", "on", "off"), default="auto",
                     help="tell the filter that a command may be lost (ControllerConfig.command_drops): its rate box "
                          "then also holds around the command before the last, so that the robot's rate limiter "
-                         "never clips the command after a lost one, at the cost of half the slew rate "
-                         "(docs/real_loop.md; default: %(default)s)")
+                         "does not clip the command after a lost one, at the cost of half the slew rate; auto "
+                         "(default): on where the loop loses commands and reports the executed torque late (a "
+                         "joint state older than the command), off elsewhere (docs/real_loop.md)")
     mc.add_argument("--engine", choices=("auto", "fused", "vmap"), default="auto",
                     help="fused: each chunk as one generated loop, built once and cached (a CPU with a C compiler: "
                          "the C loop; a CUDA GPU with nvcc: one CUDA kernel, without sensor noise); vmap: jax.vmap "

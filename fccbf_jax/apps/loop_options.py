@@ -13,6 +13,7 @@ from ..sim.loop import LOOP_PRESETS, loop_preset
 from ..validation import ValidationError
 
 __all__ = ["add_loop_args", "loop_from_args", "loop_options_given", "told_config", "joint_limit_fields",
+           "late_report_loses_commands",
            "loop_record", "loop_banner", "LOOP_OPTIONS"]
 
 #: option -> LoopSpec field, for the options that map one to one
@@ -190,4 +191,18 @@ def told_config(config, loop, untold=False, robot=None):
     if config.barrier == "robust" and config.force_source == "sensor":
         config = config.replace(force_delay=int(loop.force_delay), force_filter_hz=float(loop.force_filter_hz),
                                 force_filter_order=int(loop.force_filter_order))
+    if late_report_loses_commands(loop):
+        config = config.replace(command_drops=True)
     return config
+
+
+def late_report_loses_commands(loop) -> bool:
+    """Whether ``loop`` loses commands under a rate limit and reports the executed torque late (a joint state
+    ``measurement_delay`` samples old, or more than one sample of actuation delay): then :func:`told_config`
+    tells the filter that a command may be lost (``ControllerConfig.command_drops``), since the report
+    cannot say whether the last one arrived. Measured on the Panda behind ``--loop franka`` with the joint
+    state 2 samples old (1000 surfaces, docs/real_loop.md): the robot's rate limiter clipped a command in
+    11 (sensor) and 0 (NDOB) runs instead of 151 and 134, with peaks of 1.0007 and 1.0041 F_max against
+    1.0003 and 1.0081. Without a report it stays opt-in (it halves the slew rate the filter can ask for)."""
+    return bool(loop is not None and loop.drop_rate > 0 and np.isfinite(loop.torque_rate_limit)
+                and loop.reports_torque and int(loop.measurement_delay) + max(int(loop.actuation_delay), 1) > 1)
