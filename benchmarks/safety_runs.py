@@ -43,9 +43,9 @@ def render_lines() -> list[str]:
     files = sorted(RESULTS.glob("*.json"))
     if not files:
         raise FileNotFoundError(f"no results in {RESULTS}; run fccbf-jax montecarlo and record it first")
-    out = ["| run | machine | engine | runs | column | above F_max (95 % upper bound) | above 1.02 F_max (95 % "
+    out = ["| run | machine | engine | runs | sensor noise (N) | column | above F_max (95 % upper bound) | above 1.02 F_max (95 % "
            "upper bound) | peak max / F_max | seconds (first chunk, build included) | steps/s once built |",
-           "|---|---|---|---|---|---|---|---|---|---|"]
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
     for f in files:
         d = json.loads(f.read_text())
         m = d["machine"]
@@ -56,7 +56,7 @@ def render_lines() -> list[str]:
             sps = t.get("steps_per_s")
             out.append(
                 f"| {d['name'] if first else ''} | {where if first else ''} | {d['engine']['name'] if first else ''} "
-                f"| {d['n'] if first else ''} | {col} | {st['runs_above_fmax']} ({_sci(st['upper95_fmax'])}) "
+                f"| {d['n'] if first else ''} | {d['spec']['noise'] if first else ''} | {col} | {st['runs_above_fmax']} ({_sci(st['upper95_fmax'])}) "
                 f"| {st['runs_above_1.02fmax']} ({_sci(st['upper95_1.02fmax'])}) "
                 f"| {st['peak_max_N'] / d['force_max_N']:.4f} | {t['seconds']:.1f} ({t['first_chunk_s']:.1f}) "
                 f"| {'-' if sps is None else f'{sps:.3g}'} |")

@@ -278,3 +278,35 @@ def test_the_observers_first_late_reading_is_taken_where_the_tool_starts():
     assert float(new[CONTACT_VIOLATED]) == 0.0
     wrong, _ = contact_update(bp, bel, ts, zero, zero, contact_init(q.dtype), late=True)   # the old start
     assert float(wrong[CONTACT_VIOLATED]) == 1.0
+
+
+def test_the_robust_half_space_has_a_finite_gradient_where_no_room_is_left():
+    """Above the limit (``h <= 0``: no penetration room left) the brake is the stop within a sample. Its
+    division by the room was taken anyway and its derivative, about ``1 / room^2``, overflowed: the
+    gradient through the half-space came out NaN (a zero cotangent times infinity), and from the first
+    training run to reach ``h <= 0`` fccbf-tune's robust problem had a NaN gradient in every group
+    (found by its default run, 2026-12-22). The gradient is now finite, in and out of the brake."""
+    from fccbf_jax.control.robust import contact_init, robust_constraint
+    from fccbf_jax.control.task import task_state
+
+    sc = fj.paper_scenario("simulation")
+    q = jnp.asarray(sc.q0)
+    bel = sc.interval_belief(100.0, 2000.0)
+    mass_solve = None
+    for qd_scale, force in ((0.05, 60.0), (-0.05, 60.0), (0.05, 49.0)):
+        ts = task_state(sc.robot, q, qd_scale * jnp.ones_like(q), jnp.diag(jnp.asarray([1.0, -1.0, -1.0])))
+        b = bel.replace(surface=bel.surface.replace(origin=ts.pose[:3] - 0.005 * bel.normal))
+        mass_solve = lambda v, ts=ts: jnp.linalg.solve(ts.mass, v)  # noqa: E731
+        ev = contact_init(q.dtype).at[0].set(1.0)
+        for i in (1, 4, 10):
+            ev = ev.at[i:i + 3].set(ts.pose[:3])
+        tau_ext = ts.jacobian[:3].T @ (force * b.normal)
+
+        def offset(x, ts=ts, b=b, ev=ev, tau_ext=tau_ext, mass_solve=mass_solve, force=force):
+            bp = sc.params["fcscc"].barrier.replace(a=x[0], b=x[1], force_margin=x[2])
+            hs, *_ = robust_constraint(bp, b, ts, jnp.asarray(force), jnp.zeros(()), tau_ext, mass_solve, ev, sc.dt)
+            return hs.offset
+
+        x = jnp.asarray([float(sc.params["fcscc"].barrier.a), float(sc.params["fcscc"].barrier.b), 0.5])
+        g = jax.grad(offset)(x)
+        assert np.all(np.isfinite(np.asarray(g))), (qd_scale, force, g)

@@ -55,6 +55,8 @@ def resolve_tune_engine(engine: str = "auto", loop=None, devices: int = 1, knots
         if engine == "fused":
             raise ValidationError(f"--engine fused: cannot run here: {why}")
         return "vmap", f"fused not available: {why}"
+    if name == "fused":
+        why = "a C compiler is found: each training batch and its gradient run as generated C loops"
     return name, why
 
 

@@ -114,9 +114,9 @@ def resolve_engine(engine: str = "auto", loop=None, noisy: bool = False) -> tupl
     if loop is not None and not loop.is_ideal:
         why = f"the fused loop runs the ideal loop only; this run's robot loop is {loop.name!r}"
     elif jax.default_backend() != "cpu":
-        from ..jaxc import cuda
+        from ..jaxc import default_backend
 
-        if jax.default_backend() != "gpu" or not cuda.available():
+        if default_backend() != "cuda":
             why = (f"JAX's backend here is {jax.default_backend()}, and the fused loop's CUDA kernel needs a CUDA GPU "
                    "and nvcc (not found)")
         elif noisy:

@@ -68,6 +68,10 @@ __all__ = ["fast_root", "stiffness_bound", "robust_constraint", "lag_bound_updat
 CONTACT_FIELDS = ("established", "anchor_x", "anchor_y", "anchor_z", "free_x", "free_y", "free_z",
                   "free_force_ub", "stiffness_proven", "belief_violated", "last_x", "last_y", "last_z")
 
+#: the penetration room (m) below which the robust barrier's brake is the stop within a sample
+#: (:func:`robust_constraint`; 1e-12 m: far below any room at which the two differ)
+ROOM_MIN = 1e-12
+
 
 def contact_threshold(bp: BarrierParams):
     """The force reading (N) above which contact is certain: ``bp.contact_force``, or where that is 0,
@@ -308,9 +312,14 @@ def robust_constraint(
     # stated; by more than one reading's error f_c can move the limit): slow to the limit within the
     # penetration the limit leaves at K_bar, h / K_bar, but no faster than stopping within a sample
     room = jnp.maximum(h, 0.0) / k_bar
-    tiny = jnp.finfo(room.dtype).tiny
     v_pos, cap_pos = jnp.maximum(v, 0.0), jnp.maximum(v_cap, 0.0)
-    brake = jnp.minimum((v_pos * v_pos - cap_pos * cap_pos) / (2.0 * jnp.maximum(room, tiny)), v_pos / dt)
+    # where no room is left the brake is the stop within a sample; the division is not taken there at all,
+    # so that its derivative (about 1 / room^2) cannot make a NaN of the gradient through a zero cotangent
+    # (found by fccbf-tune's robust problem: every gradient NaN from the first run that reached h <= 0)
+    has_room = room > ROOM_MIN
+    stop = v_pos / dt
+    brake = jnp.where(has_room, jnp.minimum((v_pos * v_pos - cap_pos * cap_pos)
+                                            / (2.0 * jnp.where(has_room, room, 1.0)), stop), stop)
     # engaged from one to two readings' errors above the limit, continuously (no jump in the torque)
     far = jnp.clip((v - v_cap) * k_bar / (lam * contact_threshold(bp)) - 1.0, 0.0, 1.0)
     beta = beta + far * (jnp.minimum(beta, -brake) - beta)
