@@ -157,8 +157,6 @@ def spec_from_args(args, robot=None):
 
     saved = getattr(args, "saved_spec", None)
     if saved is not None:      # --from: the saved spec, with the runs of --n / --target-rate if given
-        from .montecarlo import MonteCarloSpec
-
         spec = MonteCarloSpec.from_dict(saved)
         return spec if args.n is None else spec.replace(n=args.n)
     belief = args.belief or ("mismatch" if args.mismatch > 0 else "fixed")
