@@ -19,7 +19,9 @@ def test_reproduce_writes_summary_and_figures_and_never_overwrites(tmp_path, cap
     assert summary["fcscc"]["max_violation_N"] < 1e-4
     for name in ("fig4a_force.png", "fig4b_position.png", "fig5_control.png", "metric_comparison.png"):
         assert (out / name).stat().st_size > 10_000
-    assert "| fcscc |" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "| fcscc |" in printed
+    assert printed.startswith("NOTE: the paper's set-up: the controller is told the TRUE stiffness")
     # a second run into the same folder is refused and leaves the files alone
     before = (out / "summary.json").stat().st_mtime_ns
     assert main(["reproduce", "--scenario", "simulation", "--out", str(out)]) == 2

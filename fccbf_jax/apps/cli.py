@@ -74,6 +74,10 @@ def _cmd_reproduce(args) -> int:
         claim = OutputFolder(args.out, args.force)
     except (ValidationError, OSError) as exc:
         return _refuse(exc)
+    if args.barrier == "paper" or args.k_interval is None:
+        print("NOTE: the paper's set-up: the controller is told the TRUE stiffness and position of the surface"
+              + ("" if args.barrier == "paper" else " (the robust barrier's interval is that one stiffness)")
+              + "; surfaces it does not know: fccbf-jax montecarlo")
     with claim as out:
         for name in scenarios:
             sub = out if len(scenarios) == 1 else out / name
@@ -121,6 +125,9 @@ def _cmd_mjx(args) -> int:
         return _refuse(exc)
     from .reproduce_mjx import run_mjx, run_mjx_arm
 
+    if args.barrier == "paper":
+        print("NOTE: the controllers are told the TRUE stiffness and position of each plant's surface (the paper's "
+              "barrier); --barrier robust tells an interval")
     print(f"MJX plants, {args.steps} steps at 1 kHz, {args.barrier} barrier, writing {claim.path} "
           "(MJX on a CPU takes minutes)")
     if loop is not None:
