@@ -157,6 +157,9 @@ def _chunk_fn(robot, config, steps, n_traces, noisy, engine, dt, loop=None):
             white = jax.vmap(lambda i: jax.random.normal(jax.random.fold_in(noise_key, i), (steps, 3), dtype))(runs)
             noise = noise_std * white + bias[:, None, :]
         if engine == "fused" and jax.default_backend() != "cpu":    # the CUDA kernel: no trajectory kept
+            if noisy or (loop is not None and not loop.is_ideal):
+                raise ValidationError("engine 'fused' on a GPU: the CUDA kernel takes no sensor noise or bias and "
+                                      "runs the ideal loop only (resolve_engine says so); use engine='vmap'")
             meas = batch_measures_on_the_fly(robot, params, batch, q0, qd0, config=config, steps=steps, dt=dt)
             few = jax.tree_util.tree_map(lambda x: x[:n_traces], batch)
             traj = batch_rollout(robot, params, few, q0, qd0, config=config, steps=steps, dt=dt,
