@@ -297,7 +297,8 @@ def write_params_files(problem, doc, out) -> list:
         best = min(runs, key=lambda r: r["heldout"][-1])
         theta = {k: jnp.asarray(v) for k, v in best["best_theta"].items()}
         params = problem.params_of(theta)
-        body = {"format": FORMAT, "version": 1, "scenario": problem.scenario,
+        truth = truth_line(problem)
+        body = {**({"told_truth": truth} if truth else {}), "format": FORMAT, "version": 1, "scenario": problem.scenario,
                 "controller": config_to_dict(problem.config.replace(observer_checks=True)),
                 "params": params_to_dict(params), "initial": params_to_dict(problem.exact(problem.initial_params)),
                 "source": {"command": "tuning.compare", "method": m, "seed": best["seed"],
