@@ -292,7 +292,6 @@ def test_the_robust_half_space_has_a_finite_gradient_where_no_room_is_left():
     sc = fj.paper_scenario("simulation")
     q = jnp.asarray(sc.q0)
     bel = sc.interval_belief(100.0, 2000.0)
-    mass_solve = None
     for qd_scale, force in ((0.05, 60.0), (-0.05, 60.0), (0.05, 49.0)):
         ts = task_state(sc.robot, q, qd_scale * jnp.ones_like(q), jnp.diag(jnp.asarray([1.0, -1.0, -1.0])))
         b = bel.replace(surface=bel.surface.replace(origin=ts.pose[:3] - 0.005 * bel.normal))
