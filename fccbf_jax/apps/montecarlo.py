@@ -731,15 +731,7 @@ def describe_conditions(result: dict) -> str:
 
 def plot_monte_carlo(result: dict, path, title=None):
     """Force traces, peak-force histogram and tracking error vs stiffness, candidates side by side."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    names = list(result["stats"])
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    f_max = result["force_max_N"]
-    fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
+    plt, fig, ax, names, colors, f_max = _candidates_figure(result, 3, (15, 4.2))
     for i, nm in enumerate(names):
         tr = result["traces"][nm]
         t = np.arange(tr.shape[1]) * result["dt"] * TRACE_EVERY
@@ -757,6 +749,22 @@ def plot_monte_carlo(result: dict, path, title=None):
     finite = any((~result["measures"][nm]["diverged"].astype(bool)).any() for nm in result["stats"])
     ax[2].set(xscale="log" if finite else "linear", xlabel="plant stiffness (N/m)", ylabel="tracking IAE (N s)",
               title="force-tracking error" + ("" if finite else " (every run diverged)"))
+    _finish_candidates(plt, fig, ax, path, title)
+
+
+def _candidates_figure(result: dict, ncols: int, figsize):
+    """A row of ``ncols`` panels for the candidates of a Monte Carlo ``result``: ``(plt, fig, axes,
+    candidate names, colours, F_max)``."""
+    from .plotting import _plt
+
+    plt = _plt()
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    fig, ax = plt.subplots(1, ncols, figsize=figsize)
+    return plt, fig, ax, list(result["stats"]), colors, result["force_max_N"]
+
+
+def _finish_candidates(plt, fig, ax, path, title=None):
+    """Legends, grids and the title of :func:`_candidates_figure`'s panels; the figure saved and closed."""
     for a in ax:
         a.legend(fontsize=8)
         a.grid(alpha=0.3)
@@ -792,13 +800,7 @@ def plot_safety(result: dict, path, title=None, max_dots: int = 200_000):
     the rates always count every run."""
     import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    names = list(result["stats"])
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    f_max = result["force_max_N"]
-    fig, ax = plt.subplots(1, 2, figsize=(13, 4.4))
+    plt, fig, ax, names, colors, f_max = _candidates_figure(result, 2, (13, 4.4))
     for i, nm in enumerate(names):
         c = colors[i % len(colors)]
         m = result["measures"][nm]
@@ -820,11 +822,4 @@ def plot_safety(result: dict, path, title=None, max_dots: int = 200_000):
               title="violation rate per stiffness bin (bar: exact 95 % upper bound)")
     ax[1].set_ylim(0, 1)
     ax[1].yaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda y, _: f"{y:g}"))
-    for a in ax:
-        a.legend(fontsize=8)
-        a.grid(alpha=0.3)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    save_figure_atomic(fig, path, dpi=120)
-    plt.close(fig)
+    _finish_candidates(plt, fig, ax, path, title)

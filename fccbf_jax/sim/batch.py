@@ -340,17 +340,14 @@ def _only(traj, fields):
     return traj._replace(**{f: None for f in Trajectory._fields if f not in fields})
 
 
-def _fused_batch_rollout(robot, params, batch, q0, qd0, *, config, steps, force_noise, block, fields, dt=1e-3,
-                         integrator="euler", substeps=1, remat=False, schedule=None, options=None):
-    from ..jaxc import fused_loop
+def _fused_batch_setup(robot, params, batch, q0, qd0, config, steps, dt, integrator="euler", substeps=1):
+    """What a fused loop over ``batch`` starts from (batch-minor): ``(n, dtype, plant_of, minor, carry0,
+    gains)``, the inputs checked first. The gains ride in the carry, one copy per run: their cotangents
+    accumulate there (and sum over the runs through the broadcast)."""
     from .plant import AnalyticPlant
-    from .rollout import check_integration, joint_arrays, loop_init, loop_step
+    from .rollout import joint_arrays, loop_init
     from ..validation import check_rollout_inputs
 
-    del remat  # the fused reverse pass recomputes each sample from its carry anyway
-    if schedule is not None:
-        raise ValidationError("batch_rollout(fused=True) takes no schedule; use fused=False for scheduled gains")
-    check_integration(integrator, substeps)
     if int(steps) < 1:
         raise ValidationError(f"steps must be >= 1, got steps={steps}")
     n = batch.size
@@ -359,8 +356,6 @@ def _fused_batch_rollout(robot, params, batch, q0, qd0, *, config, steps, force_
     check_rollout_inputs(robot, params, first.belief, first.plant, first.reference, q0, qd0, dt, config)
     dtype = jnp.result_type(q0, qd0, params.barrier.a, float)
     q0, qd0 = jnp.asarray(q0, dtype), jnp.asarray(qd0, dtype)
-    if force_noise is not None and tuple(jnp.shape(force_noise)) != (n, int(steps), 3):
-        raise ValidationError(f"force_noise: expected shape {(n, int(steps), 3)}, got {tuple(jnp.shape(force_noise))}")
 
     def plant_of(contact):
         return AnalyticPlant(robot=robot, contact=contact, dt=jnp.asarray(dt, dtype), integrator=integrator,
@@ -371,9 +366,23 @@ def _fused_batch_rollout(robot, params, batch, q0, qd0, *, config, steps, force_
 
     carry0 = jax.vmap(lambda plane, ref: loop_init(plant_of(plane), params, config, ref, q0, qd0),
                       out_axes=-1)(batch.plant, batch.reference)
-    # the gains ride in the carry, one copy per run: their cotangents accumulate there (and sum over
-    # the runs through the broadcast)
     gains = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x)[..., None], jnp.shape(x) + (n,)), params)
+    return n, dtype, plant_of, minor, carry0, gains
+
+
+def _fused_batch_rollout(robot, params, batch, q0, qd0, *, config, steps, force_noise, block, fields, dt=1e-3,
+                         integrator="euler", substeps=1, remat=False, schedule=None, options=None):
+    from ..jaxc import fused_loop
+    from .rollout import check_integration, loop_step
+
+    del remat  # the fused reverse pass recomputes each sample from its carry anyway
+    if schedule is not None:
+        raise ValidationError("batch_rollout(fused=True) takes no schedule; use fused=False for scheduled gains")
+    check_integration(integrator, substeps)
+    n, dtype, plant_of, minor, carry0, gains = _fused_batch_setup(robot, params, batch, q0, qd0, config, steps, dt,
+                                                                  integrator, substeps)
+    if force_noise is not None and tuple(jnp.shape(force_noise)) != (n, int(steps), 3):
+        raise ValidationError(f"force_noise: expected shape {(n, int(steps), 3)}, got {tuple(jnp.shape(force_noise))}")
     xs = (jnp.broadcast_to(jnp.arange(int(steps), dtype=jnp.int32)[:, None], (int(steps), n)),
           None if force_noise is None else jnp.moveaxis(jnp.asarray(force_noise, dtype), 0, -1))
 
@@ -403,29 +412,9 @@ def batch_measures_on_the_fly(robot, params, batch: ContactBatch, q0, qd0, *, co
     a fused scan takes no per-sample input. Returns batch-major :class:`~fccbf_jax.sim.metrics.Measures`."""
     from ..jaxc import fused_scan
     from .metrics import measure_sums_init, measures_of_sums, measures_step
-    from .plant import AnalyticPlant
-    from .rollout import joint_arrays, loop_init, loop_step
-    from ..validation import check_rollout_inputs
+    from .rollout import loop_step
 
-    if int(steps) < 1:
-        raise ValidationError(f"steps must be >= 1, got steps={steps}")
-    n = batch.size
-    q0, qd0 = joint_arrays(q0, qd0)
-    first = jax.tree_util.tree_map(lambda x: x[0], batch)
-    check_rollout_inputs(robot, params, first.belief, first.plant, first.reference, q0, qd0, dt, config)
-    dtype = jnp.result_type(q0, qd0, params.barrier.a, float)
-    q0, qd0 = jnp.asarray(q0, dtype), jnp.asarray(qd0, dtype)
-
-    def plant_of(contact):
-        return AnalyticPlant(robot=robot, contact=contact, dt=jnp.asarray(dt, dtype))
-
-    def minor(tree):
-        return jax.tree_util.tree_map(lambda x: jnp.moveaxis(jnp.asarray(x), 0, -1), tree)
-
-    loop0 = jax.vmap(lambda plane, ref: loop_init(plant_of(plane), params, config, ref, q0, qd0),
-                     out_axes=-1)(batch.plant, batch.reference)
-    gains = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x, dtype)[..., None], jnp.shape(x) + (n,)),
-                                   params)
+    n, dtype, plant_of, minor, loop0, gains = _fused_batch_setup(robot, params, batch, q0, qd0, config, steps, dt)
     sums0 = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,)), measure_sums_init(dtype))
     args = (gains, minor(batch.plant), minor(batch.belief), minor(batch.reference),
             jnp.asarray(batch.force_desired, dtype))
