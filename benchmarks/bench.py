@@ -92,7 +92,7 @@ def bench_dtype(dtype_name, batches, steps, reps, log):
     def one(k, p=params, remat=False):
         plant = sc.plant.replace(stiffness=jnp.stack([0 * k, 0 * k, k]))
         return fj.rollout(sc.robot, p, fj.exact_belief(plant), plant, sc.reference, sc.q0, sc.qd0,
-                          config=cfg, steps=steps, remat=remat)
+                          config=cfg, steps=steps, remat=remat, engine="vmap")
 
     def summary(k):
         tr = one(k)
@@ -381,7 +381,7 @@ def bench_batch_grad_xla(dtype_name, batch, steps, reps, log):
 
     def loss(p, remat):
         tr = fj.batch_rollout(sc.robot, p, contacts, sc.q0, sc.qd0, config=cfg, steps=steps, dt=sc.dt,
-                              remat=remat, fields=("force_normal",))
+                              remat=remat, fields=("force_normal",), engine="vmap")
         f = tr.force_normal
         return jnp.mean(jnp.maximum(f - f_max, 0.0) ** 2) + jnp.mean(jnp.where(late, (f - f_d) ** 2, 0.0))
 
@@ -543,7 +543,7 @@ def bench_sharding(total_batch, per_device, steps, dtype_name, tune_batch, log):
     def summary(k):
         plant = sc.plant.replace(stiffness=jnp.stack([0 * k, 0 * k, k]))
         tr = fj.rollout(sc.robot, params, fj.exact_belief(plant), plant, sc.reference, sc.q0, sc.qd0,
-                        config=cfg, steps=steps)
+                        config=cfg, steps=steps, engine="vmap")
         return tr.force_normal.max(), tr.status[-1]
 
     run = jax.jit(jax.vmap(summary))

@@ -82,7 +82,10 @@ _EXPORTS = {
     "sim.rollout": (
         "INTEGRATORS", "STATIC_ARGNAMES", "LOOP_STATIC_ARGNAMES", "JOINT_LIMIT", "NONFINITE",
         "SINGULAR_JACOBIAN", "Trajectory", "closed_loop", "rollout", "rollout_jit", "LoopCarry", "loop_init",
-        "loop_step",
+        "loop_step", "closed_loop_configs", "rollout_configs",
+    ),
+    "sim.engine": (
+        "ENGINES", "choose_engine",
     ),
     "jaxc": (
         "RolloutSummary", "fused_loop", "fused_scan", "monte_carlo_summary", "batch_minor",
@@ -95,7 +98,7 @@ _EXPORTS = {
     ),
     "sim.batch": (
         "ContactBatch", "StiffnessDistribution", "batch_rollout", "contact_batch", "mismatched_stiffness",
-        "BATCH_STATIC_ARGNAMES",
+        "BATCH_STATIC_ARGNAMES", "batch_rollout_jit", "fused_rollout",
     ),
     "scenarios": (
         "CONTROLLERS", "SCENARIOS", "Scenario", "downward_reference", "make_params", "paper_scenario", "simulate",

@@ -42,7 +42,11 @@ needs_erd = pytest.mark.skipif(not installed("example-robot-data"),
 
 #: One jitted rollout shared by every test (and by fccbf_jax.apps.reproduce), so each
 #: static configuration compiles once per session.
-from fccbf_jax.apps.reproduce import _run as RUN  # noqa: E402,F401
+from fccbf_jax.apps.reproduce import _run  # noqa: E402
+
+#: the XLA loop (engine="vmap"): what these tests were written against; the engine switch and the fused
+#: loop behind the default have their own tests (test_engine.py)
+RUN = functools.partial(_run, engine="vmap")
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -329,9 +329,9 @@ def test_batch_rollout_fields_keep_the_measures_and_bad_options_are_refused():
     from fccbf_jax.sim.metrics import MEASURE_FIELDS
 
     def both(p):
-        full = fj.batch_rollout(sc.robot, p, batch, sc.q0, sc.qd0, config=cfg, steps=40, dt=sc.dt)
+        full = fj.batch_rollout(sc.robot, p, batch, sc.q0, sc.qd0, config=cfg, steps=40, dt=sc.dt, engine="vmap")
         some = fj.batch_rollout(sc.robot, p, batch, sc.q0, sc.qd0, config=cfg, steps=40, dt=sc.dt,
-                                fields=MEASURE_FIELDS)
+                                fields=MEASURE_FIELDS, engine="vmap")
         return full, some, batch_measures(full, batch, 50.0, sc.dt), batch_measures(some, batch, 50.0, sc.dt)
 
     full, some, m_full, m_some = jax.jit(both)(params)
@@ -419,7 +419,7 @@ def test_measures_summed_on_the_fly_equal_those_of_the_trajectory():
     steps = 300
 
     def both(p):
-        tr = fj.batch_rollout(sc.robot, p, batch, sc.q0, sc.qd0, config=cfg, steps=steps, dt=sc.dt)
+        tr = fj.batch_rollout(sc.robot, p, batch, sc.q0, sc.qd0, config=cfg, steps=steps, dt=sc.dt, engine="vmap")
         return (batch_measures(tr, batch, p.barrier.force_max, sc.dt),
                 batch_measures_on_the_fly(sc.robot, p, batch, sc.q0, sc.qd0, config=cfg, steps=steps, dt=sc.dt,
                                           fused=False))

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import dataclasses
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -246,7 +248,7 @@ def sim():
 def _run_delayed(sc, d, told, steps):
     cfg = fj.CONTROLLERS["fcscc_ndob"].replace(barrier="robust", singular_damping=0.05,
                                                actuation_delay=d if told else 0)
-    run = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)
+    run = jax.jit(functools.partial(fj.rollout, engine="vmap"), static_argnames=fj.STATIC_ARGNAMES)
     return run(sc.robot, sc.params["fcscc_ndob"], sc.interval_belief(100.0, 2000.0), sc.plant, sc.reference,
                sc.q0, sc.qd0, config=cfg, steps=steps, loop=LoopSpec(actuation_delay=d))
 
@@ -312,7 +314,7 @@ def test_the_ndob_told_a_joint_state_delay_stays_stable(d):
     loop = LoopSpec(actuation_delay=1, command_filter_hz=100.0, drop_rate=1e-3, measurement_delay=d, name="md")
     cfg = told_config(fj.CONTROLLERS["fcscc_ndob"], loop)
     assert cfg.measurement_delay == d
-    tr = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)(
+    tr = jax.jit(functools.partial(fj.rollout, engine="vmap"), static_argnames=fj.STATIC_ARGNAMES)(
         sc.robot, sc.params["fcscc_ndob"], sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg,
         steps=1500, loop=loop, loop_seed=1)
     f = np.asarray(tr.force_normal)
@@ -391,7 +393,7 @@ def test_the_real_time_step_keeps_its_commands_and_sensor_lag_like_the_rollout(r
     p = sc.params["fcscc"]
     steps = 600
     tr = jax.jit(lambda: fj.rollout(sc.robot, p, belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg,
-                                    steps=steps, loop=loop))()
+                                    steps=steps, loop=loop, engine="vmap"))()
     f = np.asarray(tr.force_normal)
     assert f.max() > 1.0 and f.max() <= float(p.barrier.force_max) + 1e-6
     ctrl = RealtimeController(p, belief, cfg, sc.reference, robot=sc.robot, dt=sc.dt)
@@ -492,7 +494,7 @@ def test_the_ndob_behind_the_franka_loop(told):
                                                             joint_velocity_limit=None, name="fci-timing")
     cfg = fj.CONTROLLERS["fcscc_ndob"].replace(barrier="robust")
     cfg = told_config(cfg, loop) if told else cfg
-    run = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)
+    run = jax.jit(functools.partial(fj.rollout, engine="vmap"), static_argnames=fj.STATIC_ARGNAMES)
     tr = run(sc.robot, sc.params["fcscc_ndob"], sc.interval_belief(100.0, 2000.0), sc.plant, sc.reference, sc.q0,
              sc.qd0, config=cfg, steps=1500, loop=loop, loop_seed=3)
     f = np.asarray(tr.force_normal)
@@ -532,7 +534,7 @@ def test_the_filter_holds_the_told_torque_and_rate_limits(told):
     assert cfg.limits_in_filter and not cfg.command_drops     # opt-in: it costs slew rate (docstring)
     assert cfg.reported_torque == (told == "reported")
     cfg = cfg.replace(command_drops=told == "drops")
-    tr = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)(
+    tr = jax.jit(functools.partial(fj.rollout, engine="vmap"), static_argnames=fj.STATIC_ARGNAMES)(
         sc.robot, sc.params["fcscc"], sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=1000,
         loop=loop, loop_seed=0)
     status, f = np.asarray(tr.status), np.asarray(tr.force_normal)
@@ -580,7 +582,7 @@ def test_the_panda_behind_the_franka_loop_with_its_joint_limits_in_the_filter(jo
     plant = dataclasses.replace(sc.plant, stiffness=jnp.asarray([0.0, 0.0, k]))
     o = np.asarray(sc.plant.origin)
     ref = downward_reference((o[0], o[1], o[2] - 10.0 / k), 10.0)
-    tr = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)(
+    tr = jax.jit(functools.partial(fj.rollout, engine="vmap"), static_argnames=fj.STATIC_ARGNAMES)(
         sc.robot, sc.params["fcscc"], sc.interval_belief(100.0, 2000.0), plant, ref, sc.q0, sc.qd0, config=cfg,
         steps=2000, dt=sc.dt, loop=loop, loop_seed=0)
     bits = int(np.bitwise_or.reduce(np.asarray(tr.status)))
@@ -597,7 +599,7 @@ def test_the_panda_behind_the_franka_loop_with_its_joint_limits_in_the_filter(jo
         assert bits & JOINT_REFLEX and not bits & NONFINITE, fj.describe_status(bits)
         assert np.argmax(status & JOINT_REFLEX != 0) < 50 and np.all(status[50:] & LOOP_STOPPED)
         free = dataclasses.replace(loop, joint_limits=False, joint_velocity_limit=None)   # no reflex
-        tr = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)(
+        tr = jax.jit(functools.partial(fj.rollout, engine="vmap"), static_argnames=fj.STATIC_ARGNAMES)(
             sc.robot, sc.params["fcscc"], sc.interval_belief(100.0, 2000.0), plant, ref, sc.q0, sc.qd0,
             config=cfg, steps=2000, dt=sc.dt, loop=free, loop_seed=0)
         bits = int(np.bitwise_or.reduce(np.asarray(tr.status)))
@@ -674,7 +676,7 @@ def test_the_tuners_gradient_flows_through_the_loop():
     (measured here: 6e-5 relative)."""
     from fccbf_tuning import TuningProblem
 
-    pb = TuningProblem(scenario="simulation", controller="fcscc_ndob", horizon=300, batch_size=2,
+    pb = TuningProblem(engine="vmap", scenario="simulation", controller="fcscc_ndob", horizon=300, batch_size=2,
                        loop=LoopSpec(actuation_delay=1, command_filter_hz=100.0))
     assert pb.config.actuation_delay == 1 and pb.to_dict()["loop"]["command_filter_hz"] == 100.0
     theta, batch = pb.initial_theta(), pb.training_batch()
@@ -719,7 +721,7 @@ def test_delay_untolerated_is_set_where_the_rollout_diverges(gains, tolerated, d
     m, d_, k = gains
     p = sc.params["fcscc"]
     p = p.replace(impedance=p.impedance.replace(mass=jnp.full(6, m), damping=jnp.full(6, d_), stiffness=jnp.full(6, k)))
-    run = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)
+    run = jax.jit(functools.partial(fj.rollout, engine="vmap"), static_argnames=fj.STATIC_ARGNAMES)
     for d, expect in ((tolerated, False), (diverging, True)):
         cfg = fj.CONTROLLERS["impedance"].replace(actuation_delay=d)
         tr = run(sc.robot, p, sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=400,

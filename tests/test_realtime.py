@@ -472,7 +472,7 @@ def test_the_generated_c_step_with_the_limits_in_its_filter(tmp_path):
     sc = fj.paper_scenario("experiment")
     loop = LoopSpec(command_filter_hz=100.0, torque_rate_limit=1000.0, name="rate-1000")
     cfg = told_config(fj.CONTROLLERS["fcscc"], loop)
-    run = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)
+    run = jax.jit(functools.partial(fj.rollout, engine="vmap"), static_argnames=fj.STATIC_ARGNAMES)
     tr = run(sc.robot, sc.params["fcscc"], sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg,
              steps=600, loop=loop, loop_seed=0)
     ctrl = RealtimeController(sc.params["fcscc"], sc.belief, cfg, sc.reference, robot=sc.robot, dt=sc.dt)
@@ -507,7 +507,7 @@ def test_the_ndobs_generated_c_step_behind_the_franka_loop(tmp_path):
     loop = loop_preset("franka", 7)
     cfg = told_config(fj.CONTROLLERS["fcscc_ndob"].replace(barrier="robust"), loop, robot=sc.robot)
     params = sc.params["fcscc_ndob"]
-    tr = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)(
+    tr = jax.jit(functools.partial(fj.rollout, engine="vmap"), static_argnames=fj.STATIC_ARGNAMES)(
         sc.robot, params, belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=300, dt=sc.dt,
         loop=loop, loop_seed=0)
     ctrl = RealtimeController(params, belief, cfg, sc.reference, robot=sc.robot, dt=sc.dt)
@@ -545,7 +545,7 @@ def test_the_franka_torque_callback_host(tmp_path):
     belief = sc.interval_belief(100.0, 2000.0)
     loop = loop_preset("franka", 7)
     cfg = told_config(fj.CONTROLLERS["fcscc"].replace(barrier="robust"), loop, robot=sc.robot)
-    tr = jax.jit(fj.rollout, static_argnames=fj.STATIC_ARGNAMES)(
+    tr = jax.jit(functools.partial(fj.rollout, engine="vmap"), static_argnames=fj.STATIC_ARGNAMES)(
         sc.robot, sc.params["fcscc"], belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=400,
         dt=sc.dt, loop=loop, loop_seed=0)
     assert cfg.reported_torque

@@ -35,7 +35,7 @@ def test_bad_scenario_and_rollout_arguments():
                        config=cfg, **kw)
     with pytest.raises(fj.ValidationError, match="q0"):
         fj.rollout(sc.robot, sc.params["fcscc"], sc.belief, sc.plant, sc.reference, [[0.0, 1.0]] * 6, sc.qd0,
-                   config=cfg, steps=5)
+                   config=cfg, steps=5, engine="vmap")
 
 
 def test_lists_and_float32_states_are_promoted(sim):

@@ -136,7 +136,7 @@ def test_gradients_of_the_robust_barrier_match_finite_differences():
         margin, k_hi, delta, a = x[0], x[1], x[2], x[3]
         p = p0.replace(barrier=p0.barrier.replace(force_margin=margin, a=a))
         bel = b.belief.replace(stiffness_high=k_hi, surface_offset=delta)
-        tr = fj.rollout(sc.robot, p, bel, b.plant, b.reference, sc.q0, sc.qd0, config=cfg, steps=400)
+        tr = fj.rollout(sc.robot, p, bel, b.plant, b.reference, sc.q0, sc.qd0, config=cfg, steps=400, engine="vmap")
         return jnp.mean(tr.force_normal) + 0.1 * jnp.mean(tr.pose[:, 2])
 
     x0 = jnp.asarray([1.0, 2000.0, 0.002, 300.0])
@@ -155,7 +155,7 @@ def test_bad_beliefs_are_refused_and_nan_forces_flagged():
 
     def go(belief, noise=None):
         return fj.rollout(sc.robot, sc.params["fcscc"], belief, sc.plant, sc.reference, sc.q0, sc.qd0,
-                          config=cfg, steps=5, force_noise=noise)
+                          config=cfg, steps=5, force_noise=noise, engine="vmap")
 
     with pytest.raises(fj.ValidationError, match=r"K_lo <= K_hi"):
         go(sc.interval_belief(2000.0, 100.0))
@@ -170,7 +170,7 @@ def test_bad_beliefs_are_refused_and_nan_forces_flagged():
     p = sc.params["fcscc"]
     with pytest.raises(fj.ValidationError, match=r"force_margin.*< F_max"):
         fj.rollout(sc.robot, p.replace(barrier=p.barrier.replace(force_margin=jnp.asarray(60.0))), sc.belief,
-                   sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=5)
+                   sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=5, engine="vmap")
     with pytest.raises(fj.ValidationError, match="K_lo <= K_hi"):
         contact_batch(sc, jnp.asarray([500.0]), belief_interval=(900.0, 400.0))
     with pytest.raises(ValueError, match="barrier must be one of"):

@@ -43,7 +43,7 @@ def test_simulate_takes_a_scenario_whole(experiment):
     """fj.simulate(scenario, controller): the reproduce job's rollout (the same compiled program, the same
     trajectory), without a static-argument tuple; bad input named."""
     sc, trajs, _ = experiment
-    tr = fj.simulate(sc, "fcscc_ndob")
+    tr = fj.simulate(sc, "fcscc_ndob", engine="vmap")
     np.testing.assert_array_equal(np.asarray(tr.force_normal), np.asarray(trajs["fcscc_ndob"].force_normal))
     with pytest.raises(fj.ValidationError, match="controller: accepted values"):
         fj.simulate(sc, "fcscc_robust")
@@ -96,7 +96,7 @@ def test_new_gain_values_do_not_recompile(sim):
     def counted(params, k):
         traces.append(1)
         return fj.rollout(sc.robot, params, sc.belief, sc.plant.replace(stiffness=k), sc.reference, sc.q0, sc.qd0,
-                          config=fj.CONTROLLERS["fcscc_ndob"], steps=50)
+                          config=fj.CONTROLLERS["fcscc_ndob"], steps=50, engine="vmap")
 
     f = jax.jit(counted)
     p = sc.params["fcscc_ndob"]
@@ -137,7 +137,7 @@ def test_nonfinite_state_is_flagged_inside_jit(sim):
 
     @jax.jit
     def go(q0):  # q0 is a tracer: validation cannot see the NaN
-        return fj.rollout(sc.robot, sc.params["fcscc"], sc.belief, sc.plant, sc.reference, q0, sc.qd0, config=cfg, steps=20)
+        return fj.rollout(sc.robot, sc.params["fcscc"], sc.belief, sc.plant, sc.reference, q0, sc.qd0, config=cfg, steps=20, engine="vmap")
 
     tr = go(sc.q0.at[2].set(jnp.nan))
     assert np.all(np.asarray(tr.status) & fj.NONFINITE)
@@ -151,9 +151,9 @@ def test_divergence_is_flagged_not_silent(sim):
     # dt = 5 ms makes the explicit-Euler observer unstable on this arm
     p = sc.params["fcscc_ndob"]
     with pytest.raises(fj.ValidationError, match="observer.gain"):
-        fj.rollout(sc.robot, p, sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=10, dt=0.02)
+        fj.rollout(sc.robot, p, sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=10, dt=0.02, engine="vmap")
     tr = jax.jit(lambda dt: fj.rollout(sc.robot, p, sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg,
-                                       steps=600, dt=dt))(0.005)
+                                       steps=600, dt=dt, engine="vmap"))(0.005)
     st = np.bitwise_or.reduce(np.asarray(tr.status))
     assert st & fj.NONFINITE
     assert np.all(np.isfinite(np.asarray(tr.q)))

@@ -47,7 +47,7 @@ out["mc_peak"] = float(np.max(one["measures"]["ndob"]["peak_force"]))
 
 res = {}
 for d in ((1, 2) if os.environ.get("FCCBF_SHARD_GRAD") else ()):
-    pb = TuningProblem(scenario="simulation", controller="fcscc", horizon=200, batch_size=4, singular_damping=0.0,
+    pb = TuningProblem(engine="vmap", scenario="simulation", controller="fcscc", horizon=200, batch_size=4, singular_damping=0.0,
                        noise_std=0.1, remat=False, devices=d)
     batch = pb.training_batch()
     (loss, aux), g = pb.value_and_grad(pb.initial_theta(), batch)

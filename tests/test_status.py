@@ -143,7 +143,7 @@ def test_observer_bits():
     # the eager check refuses what the bit flags
     with pytest.raises(fj.ValidationError, match="observer.gain"):
         fj.rollout(sc.robot, fast, sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0,
-                   config=fj.CONTROLLERS["fcscc_ndob"], steps=2, dt=3e-3)
+                   config=fj.CONTROLLERS["fcscc_ndob"], steps=2, dt=3e-3, engine="vmap")
     stiff = sc.belief.replace(surface=sc.belief.surface.replace(stiffness=sc.plant.stiffness.at[2].set(1e6)))
     assert int(_first_step("fcscc_ndob", belief=stiff)[1].status) & st.OBSERVER_SLOW
 

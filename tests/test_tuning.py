@@ -25,7 +25,7 @@ from fccbf_tuning.search import random_search
 # contact at ~0.06 s, the barrier active from ~0.1 s: both kinks inside 300 steps. The exact J^-1
 # (singular_damping=0): this path passes the wrist singularity at ~0.13 s, where the damping's
 # lambda would be held constant by the gradient (it is not differentiated), see tuning/problem.py.
-PB = TuningProblem(scenario="simulation", horizon=300, batch_size=2, barrier_smoothing=0.05, singular_damping=0.0)
+PB = TuningProblem(scenario="simulation", horizon=300, batch_size=2, barrier_smoothing=0.05, singular_damping=0.0, engine="vmap")
 RNG = np.random.default_rng(7)
 
 
@@ -173,7 +173,7 @@ def test_problem_and_weights_validate():
         CostWeights(excess=-1.0)
     with pytest.raises(ValidationError, match="unknown term"):
         CostWeights.parse("speed=3")
-    with pytest.raises(ValidationError, match="fused=True.*devices=1 and knots=0"):
+    with pytest.raises(ValidationError, match="fused.*devices=1 and knots=0"):
         TuningProblem(fused=True, knots=4)
     w = CostWeights.parse("tracking=2, tracking_norm=squared")
     assert w.tracking == 2.0 and w.tracking_norm == "squared" and w.excess == CostWeights().excess
@@ -255,7 +255,7 @@ def test_gradient_at_3000_steps_matches_central_differences():
     groups, 2.8e-5 for the observer gain; asserted 1e-4."""
     from fccbf_tuning.gradcheck import gradient_check
 
-    pb = TuningProblem(scenario="experiment", horizon=3000, batch_size=1)
+    pb = TuningProblem(scenario="experiment", horizon=3000, batch_size=1, engine="vmap")
     res = gradient_check(pb)
     assert res["max_rel_error"] <= 1e-4, res
 
@@ -267,7 +267,7 @@ def test_robust_objective_gradient_matches_finite_differences():
     and two-knot gain schedules: its margin, poles and stiffness groups
     against central differences. A constant schedule costs what constant
     gains cost."""
-    pb = TuningProblem(scenario="simulation", controller="fcscc", barrier="robust", horizon=300, batch_size=2,
+    pb = TuningProblem(engine="vmap", scenario="simulation", controller="fcscc", barrier="robust", horizon=300, batch_size=2,
                        singular_damping=0.0, model_stiffness=250.0, noise_std=0.1, bias=0.05, force_margin=0.2,
                        tune=("poles", "margin", "stiffness"), risk="cvar", cvar_alpha=0.5, limit_margin=0.5,
                        knots=2)

@@ -15,7 +15,7 @@ def sc():
 def _go(sc, params=None, plant=None, q0=None, qd0=None, dt=1e-3, ref=None, belief=None):
     cfg = fj.CONTROLLERS["fcscc"]
     return fj.rollout(sc.robot, params or sc.params["fcscc"], belief or sc.belief, plant or sc.plant, ref or sc.reference,
-                      sc.q0 if q0 is None else q0, sc.qd0 if qd0 is None else qd0, config=cfg, steps=1, dt=dt)
+                      sc.q0 if q0 is None else q0, sc.qd0 if qd0 is None else qd0, config=cfg, steps=1, dt=dt, engine="vmap")
 
 
 def _with(p, **kw):

@@ -51,7 +51,7 @@ def world_runs(request):
     if key == "fcscc":
         noise = NOISE * jax.random.normal(jax.random.key(3), (len(ROWS), STEPS, 3))
     tr = jax.jit(lambda b, nz: batch_rollout(sc.robot, p, b, sc.q0, sc.qd0, config=cfg, steps=STEPS, force_noise=nz,
-                                             fields=("force_normal", "status")))(b, noise)
+                                             fields=("force_normal", "status"), engine="vmap"))(b, noise)
     return key, sc, np.asarray(tr.force_normal), np.asarray(tr.status)
 
 
@@ -97,7 +97,7 @@ def test_the_real_time_step_gives_the_rollouts_torques_and_bits_on_a_surface_out
     steps = 700
     noise = NOISE * jax.random.normal(jax.random.key(5), (steps, 3))
     tr = jax.jit(lambda n: fj.rollout(sc.robot, p, one.belief, one.plant, one.reference, sc.q0, sc.qd0, config=cfg,
-                                      steps=steps, force_noise=n))(noise)
+                                      steps=steps, force_noise=n, engine="vmap"))(noise)
     bits = np.asarray(tr.status)
     assert np.any(bits & fj.status.BELIEF_VIOLATED) and not np.all(bits & fj.status.BELIEF_VIOLATED)
     ctrl = RealtimeController(p, one.belief, cfg, one.reference, robot=sc.robot, dt=sc.dt)

@@ -35,7 +35,8 @@ __all__ = ["TuningProblem", "RISKS", "resolve_tune_engine"]
 RISKS = ("mean", "cvar", "max")
 
 
-def resolve_tune_engine(engine: str = "auto", loop=None, devices: int = 1, knots: int = 0) -> tuple:
+def resolve_tune_engine(engine: str = "auto", loop=None, devices: int = 1, knots: int = 0,
+                        what: str = "--engine") -> tuple:
     """``(engine, reason)`` for a tuning run (``fccbf-tune --engine``): as the Monte Carlo's
     (:func:`fccbf_jax.apps.montecarlo.resolve_engine`: the fused C loop on a CPU with a C compiler and the
     ideal loop), and the fused loop also needs one device and constant gains (no ``knots``)."""
@@ -44,16 +45,16 @@ def resolve_tune_engine(engine: str = "auto", loop=None, devices: int = 1, knots
 
     import jax
 
-    name, why = resolve_engine(engine, loop)
+    name, why = resolve_engine(engine, loop, what=what)
     if name == "fused" and jax.default_backend() != "cpu":
         why = "the fused gradient is generated C for the CPU (the CUDA kernel has no reverse mode)"
         if engine == "fused":
-            raise ValidationError(f"--engine fused: cannot run here: {why}")
+            raise ValidationError(f"{what} fused: cannot run here: {why}")
         return "vmap", f"fused not available: {why}"
     if name == "fused" and (int(devices) != 1 or int(knots) != 0):
         why = f"the fused C loop runs one device and constant gains; this run has devices={devices}, knots={knots}"
         if engine == "fused":
-            raise ValidationError(f"--engine fused: cannot run here: {why}")
+            raise ValidationError(f"{what} fused: cannot run here: {why}")
         return "vmap", f"fused not available: {why}"
     if name == "fused":
         why = "a C compiler is found: each training batch and its gradient run as generated C loops"
@@ -74,9 +75,12 @@ class TuningProblem:
     controller assumes ``K (1 + U(-m, m))``. ``horizon``: steps at 1 kHz.
     ``barrier_smoothing`` (m/s^2) and ``contact_smoothing`` (m) are used for
     the gradient only. ``remat``: ``jax.checkpoint`` the scan body (less
-    memory, a little more time). ``fused``: each batch and its gradient as
-    generated C loops on the CPU (``batch_rollout(fused=True)``; no
-    ``knots``, one device). ``singular_damping``, ``singular_rcond``:
+    memory, a little more time). ``engine`` (:mod:`fccbf_jax.sim.engine`):
+    ``"auto"`` (default) runs each batch and its gradient as generated C
+    loops on the CPU where they run (``batch_rollout(engine="fused")``: a C
+    compiler, the ideal loop, no ``knots``, one device), else ``jax.vmap``;
+    ``"fused"`` or ``"vmap"`` ask for one. ``fused`` (``True``/``False``) is
+    the older spelling; after construction it holds the choice made. ``singular_damping``, ``singular_rcond``:
     damped least squares near singularities (see
     :class:`fccbf_jax.ControllerConfig`; 0 = the paper's exact ``J^-1``). The
     paper's start pose passes the Puma's wrist singularity; without damping
@@ -142,8 +146,9 @@ class TuningProblem:
     limit_margin: float = 0.0
     knots: int = 0
     devices: int = 1
-    fused: bool = False
+    fused: bool | None = None   # the older spelling of engine="fused" / "vmap"; set to the choice made
     loop: object = None     # the robot's loop around every run (fccbf_jax.sim.loop.LoopSpec; None: ideal), told
+    engine: str = "auto"
 
     def __post_init__(self):
         if self.scenario not in fj.SCENARIOS:
@@ -178,12 +183,16 @@ class TuningProblem:
         from fccbf_jax.sim.loop import as_loop
 
         object.__setattr__(self, "loop", as_loop(self.loop))
-        if self.fused and self.loop is not None:
-            raise ValidationError(f"fused=True (--fused): the fused C loop runs the ideal loop only; the loop "
-                                  f"{self.loop.name!r} runs with the jax.vmap loop (drop --fused)")
-        if self.fused and (int(self.devices) != 1 or int(self.knots) != 0):
-            raise ValidationError(f"fused=True: runs the batch as one C loop on this host; it takes devices=1 and "
-                                  f"knots=0, got devices={self.devices}, knots={self.knots}")
+        if self.fused is not None:     # the older spelling wins where given
+            object.__setattr__(self, "engine", "fused" if self.fused else "vmap")
+        if self.engine == "fused" and self.loop is not None:
+            raise ValidationError(f"engine='fused' (--engine fused): the fused C loop runs the ideal loop only; the "
+                                  f"loop {self.loop.name!r} runs with the jax.vmap loop (--engine vmap)")
+        if self.engine == "fused" and (int(self.devices) != 1 or int(self.knots) != 0):
+            raise ValidationError(f"engine='fused': runs the batch as one C loop on this host; it takes devices=1 "
+                                  f"and knots=0, got devices={self.devices}, knots={self.knots}")
+        name, _ = resolve_tune_engine(self.engine, self.loop, self.devices, self.knots, what="engine")
+        object.__setattr__(self, "fused", name == "fused")
         if self.risk not in RISKS:
             raise ValidationError(f"risk: accepted values are {RISKS}, got {self.risk!r}")
         if not 0 < float(self.cvar_alpha) <= 1:

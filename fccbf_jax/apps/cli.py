@@ -54,6 +54,7 @@ def _cmd_reproduce(args) -> int:
     import jax.numpy as jnp
 
     from ..files import OutputFolder
+    from ..jaxc import caching_on
     from ..validation import ValidationError
     from .reproduce import format_table, reproduce
     from ..scenarios import paper_scenario
@@ -87,7 +88,7 @@ def _cmd_reproduce(args) -> int:
                 print(loop_banner(loop, args.untold_delay))
             res = reproduce(name, sub, force=True, metric=args.metric, dtype=getattr(jnp, args.dtype),
                             barrier=args.barrier, interval=args.k_interval, robot=robot, loop=loop,
-                            untold=args.untold_delay)
+                            untold=args.untold_delay, store=caching_on())
             print(format_table(res["all"]))
             print(f"wrote {res['out']}/summary.json, metrics.json and figures")
     return 0
@@ -543,10 +544,16 @@ def run_command(func, args) -> int:
     """``func(args)`` with the failures a run can meet after its checks as one line each, no traceback:
     a full disk or another OS error while writing (exit 1; a folder the run created is removed), a
     compiler that cannot build the generated code or a build cache that cannot be used safely (exit 1),
-    an interrupt (exit 130)."""
-    from ..jaxc import CacheError, CodegenError
+    an interrupt (exit 130). JAX's persistent compilation cache is on for the run
+    (:func:`fccbf_jax.jaxc.enable_compilation_cache`: a second run loads what the first compiled;
+    ``FCCBF_XLA_CACHE=0`` leaves it off)."""
+    from ..jaxc import CacheError, CodegenError, enable_compilation_cache
     from ..validation import ValidationError
 
+    try:
+        enable_compilation_cache()
+    except CacheError as exc:              # the run goes on, compiling everything itself
+        print(f"warning: no compilation cache: {exc}", file=sys.stderr)
     try:
         return func(args)
     except ValidationError as exc:        # refused inside a library call the command made

@@ -46,6 +46,7 @@ from ..sim.batch import (
     contact_batch,
     mismatched_stiffness,
 )
+from ..sim.engine import ENGINES
 from ..sim.sharding import batch_mesh, padded_size, shard_batch
 from ..validation import ValidationError, check_integer, check_number
 
@@ -89,17 +90,17 @@ class Conditions(NamedTuple):
         return int(self.plant_stiffness.shape[0])
 
 
-#: The Monte Carlo's engines (``--engine``): ``fused`` runs each chunk as one generated C loop
-#: (:func:`fccbf_jax.sim.batch.batch_rollout` with ``fused=True``), ``vmap`` as ``jax.vmap`` of the XLA
-#: loop, ``auto`` picks the fused loop where it runs (a CPU with a C compiler) and says why where not.
-ENGINES = ("auto", "fused", "vmap")
+#: The Monte Carlo's engines (``--engine``; :data:`fccbf_jax.sim.engine.ENGINES`): ``fused`` runs each chunk
+#: as one generated C loop (:func:`fccbf_jax.sim.batch.batch_rollout` with ``engine="fused"``), ``vmap`` as
+#: ``jax.vmap`` of the XLA loop, ``auto`` picks the fused loop where it runs (a CPU with a C compiler) and
+#: says why where not.
 
 _CHUNK_FNS: dict = {}
 #: runs per compiled call by engine (``--chunk``'s default)
 DEFAULT_CHUNK = {"fused": 1024, "vmap": 256, "cuda": 32768}
 
 
-def resolve_engine(engine: str = "auto", loop=None, noisy: bool = False) -> tuple:
+def resolve_engine(engine: str = "auto", loop=None, noisy: bool = False, what: str = "--engine") -> tuple:
     """``(engine, reason)``: the engine a Monte Carlo runs with here, and why. ``fused`` is one generated
     loop per chunk: on a CPU with a C compiler the C loop (every run's trajectory, then its measures), on
     a CUDA GPU with nvcc one CUDA kernel that sums each run's measures on the fly
@@ -107,9 +108,9 @@ def resolve_engine(engine: str = "auto", loop=None, noisy: bool = False) -> tupl
     ``noisy``, sensor noise or bias). ``auto`` falls back to ``vmap`` with the reason where the fused
     loop cannot run: no compiler, or a robot's loop ``loop`` other than the ideal one."""
     if engine not in ENGINES:
-        raise ValidationError(f"--engine: accepted values are {ENGINES}, got {engine!r}")
+        raise ValidationError(f"{what}: accepted values are {ENGINES}, got {engine!r}")
     if engine == "vmap":
-        return "vmap", "asked for (--engine vmap)"
+        return "vmap", f"asked for ({what} vmap)"
     why = None
     if loop is not None and not loop.is_ideal:
         why = f"the fused loop runs the ideal loop only; this run's robot loop is {loop.name!r}"
@@ -126,16 +127,13 @@ def resolve_engine(engine: str = "auto", loop=None, noisy: bool = False) -> tupl
             return "fused", "a CUDA GPU with nvcc: each chunk runs as one generated CUDA kernel, its measures summed " \
                             "on the fly"
     else:
-        from ..jaxc import CodegenError, compiler_command
+        from ..sim.engine import fused_unavailable
 
-        try:
-            compiler_command()
-        except CodegenError as exc:
-            why = str(exc)
+        why = fused_unavailable()           # the API's switch (fccbf_jax.sim.engine) decides the CPU's case
     if why is None:
         return "fused", "a C compiler is found: each chunk runs as one generated C loop"
     if engine == "fused":
-        raise ValidationError(f"--engine fused: cannot run here: {why}")
+        raise ValidationError(f"{what} fused: cannot run here: {why}")
     return "vmap", f"fused not available: {why}"
 
 
@@ -163,7 +161,7 @@ def _chunk_fn(robot, config, steps, n_traces, noisy, engine, dt, loop=None):
             meas = batch_measures_on_the_fly(robot, params, batch, q0, qd0, config=config, steps=steps, dt=dt)
             few = jax.tree_util.tree_map(lambda x: x[:n_traces], batch)
             traj = batch_rollout(robot, params, few, q0, qd0, config=config, steps=steps, dt=dt,
-                                 fields=("force_normal",))
+                                 fields=("force_normal",), engine="vmap")
             return meas, traj.force_normal[:, ::TRACE_EVERY]
         traj = batch_rollout(robot, params, batch, q0, qd0, config=config, steps=steps, force_noise=noise, dt=dt,
                              fused=engine == "fused", fields=fields, loop=loop, loop_seeds=loop_seeds)

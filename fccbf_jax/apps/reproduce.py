@@ -10,13 +10,14 @@ from __future__ import annotations
 import json
 import os
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
 
 from ..files import prepare_output_dir, write_text_atomic
 from ..sim.metrics import summarize
-from ..sim.rollout import rollout_jit
+from ..sim.rollout import rollout_configs, rollout_jit
 from .loop_options import loop_record, told_config
 from ..scenarios import CONTROLLERS, paper_scenario
 
@@ -30,8 +31,37 @@ FIGURES = {
 _run = rollout_jit   # shared with fccbf_jax.simulate: one compiled program per configuration
 
 
+def _program(sc, configs, loop):
+    """The scenario's controllers as one jitted program (:func:`~fccbf_jax.sim.rollout.rollout_configs`):
+    the arm, its start and ``dt`` closed over (constants XLA folds), the gains, belief, surface and
+    reference its arguments."""
+    key = (id(sc.robot), configs, sc.steps, float(sc.dt), loop)
+    hit = _PROGRAMS.get(key)
+    if hit is None or hit[0] is not sc.robot:
+        fn = jax.jit(lambda params, belief, plant, reference: rollout_configs(
+            sc.robot, params, belief, plant, reference, sc.q0, sc.qd0, configs=configs, steps=sc.steps, dt=sc.dt,
+            loop=loop))
+        hit = _PROGRAMS[key] = (sc.robot, fn)
+    return hit[1]
+
+
+_PROGRAMS: dict = {}
+
+
+def _constants_digest(sc) -> str:
+    """The SHA-256 of what :func:`_program` closes over: the arm (its tree and arrays), its start, ``dt``."""
+    import hashlib
+
+    leaves, tree = jax.tree_util.tree_flatten((sc.robot, sc.q0, sc.qd0, sc.dt))
+    h = hashlib.sha256(str(tree).encode())
+    for x in leaves:
+        x = np.asarray(x)
+        h.update(f"{x.dtype}{x.shape}".encode() + x.tobytes())
+    return h.hexdigest()
+
+
 def run_scenario(name: str, metric: str = "task", dtype=None, progress=print, barrier: str = "paper",
-                 interval=None, robot="puma560", loop=None, untold=False):
+                 interval=None, robot="puma560", loop=None, untold=False, store: bool = False):
     """Roll out the three controllers (and the other metric) of one scenario.
 
     ``barrier``: the FCSCC runs' barrier (``"paper"``: the reproduction);
@@ -39,7 +69,9 @@ def run_scenario(name: str, metric: str = "task", dtype=None, progress=print, ba
     true stiffness at both ends). The plant is always the paper's.
     ``robot``: the arm (:func:`~fccbf_jax.apps.scenarios.paper_scenario`). ``loop``: the robot's loop
     (:class:`~fccbf_jax.sim.loop.LoopSpec`, default the ideal one), told to every controller unless
-    ``untold`` (:func:`~fccbf_jax.apps.loop_options.told_config`).
+    ``untold`` (:func:`~fccbf_jax.apps.loop_options.told_config`). Every run is one lane of one
+    compiled program (:func:`_program`); ``store``: that program is kept in the user's cache and loaded from
+    it by the next process (:func:`fccbf_jax.jaxc.cached_executable`; the command does this).
     """
     sc = paper_scenario(name, dtype=dtype, robot=robot)
     belief = sc.belief if interval is None else sc.interval_belief(*interval)
@@ -48,17 +80,23 @@ def run_scenario(name: str, metric: str = "task", dtype=None, progress=print, ba
             for key, cfg in CONTROLLERS.items()}
     for key in ("fcscc", "fcscc_ndob"):
         runs[f"{key}_{other}_metric"] = CONTROLLERS[key].replace(metric=other, barrier=barrier)
-    trajs, timing = {}, {}
-    for key, cfg in runs.items():
-        params = sc.params[key.replace(f"_{other}_metric", "")]
-        t0 = time.perf_counter()
-        cfg = told_config(cfg, loop, untold, robot=sc.robot)
-        tr = _run(sc.robot, params, belief, sc.plant, sc.reference, sc.q0, sc.qd0, config=cfg, steps=sc.steps,
-                  dt=sc.dt, loop=loop)
-        tr = jax.tree_util.tree_map(np.asarray, jax.block_until_ready(tr))
-        timing[key] = time.perf_counter() - t0
-        trajs[key] = tr
-        progress(f"  {name}/{key:<24s} metric={cfg.metric:<6s} {timing[key]:6.2f} s (compile + {sc.steps} steps)")
+    keys = list(runs)
+    configs = tuple(told_config(runs[k], loop, untold, robot=sc.robot) for k in keys)
+    params = tuple(sc.params[k.replace(f"_{other}_metric", "")] for k in keys)
+    t0 = time.perf_counter()
+    program = _program(sc, configs, loop)
+    args = (params, belief, sc.plant, sc.reference)
+    if store:
+        from ..jaxc import cached_executable, source_digest
+
+        program = cached_executable(program, args, name=f"reproduce_{name}", key_parts=[
+            source_digest(Path(__file__).parents[1]), name, _constants_digest(sc), repr(configs), sc.steps,
+            repr(loop)])
+    tr = jax.tree_util.tree_map(np.asarray, jax.block_until_ready(program(*args)))
+    timing = {"program_s": time.perf_counter() - t0, "runs": len(keys), "steps": sc.steps}
+    trajs = {k: jax.tree_util.tree_map(lambda x, i=i: x[i], tr) for i, k in enumerate(keys)}
+    progress(f"  {name}: {len(keys)} runs ({', '.join(keys)}) as one program: {timing['program_s']:.2f} s "
+             f"(compile + {sc.steps} steps)")
     summ = {
         key: summarize(tr, sc.force_desired, sc.force_max, np.asarray(sc.reference.pose[:3]), np.asarray(sc.plant.normal))
         for key, tr in trajs.items()
@@ -82,7 +120,8 @@ def format_table(summ: dict, keys=None) -> str:
 
 
 def reproduce(scenario: str, out, force: bool = False, metric: str = "task", dtype=None, progress=print,
-              barrier: str = "paper", interval=None, robot="puma560", loop=None, untold=False) -> dict:
+              barrier: str = "paper", interval=None, robot="puma560", loop=None, untold=False,
+              store: bool = False) -> dict:
     from .plotting import (
         plot_control,
         plot_forces,
@@ -91,7 +130,8 @@ def reproduce(scenario: str, out, force: bool = False, metric: str = "task", dty
     )
 
     out = prepare_output_dir(out, force)
-    sc, trajs, summ, timing = run_scenario(scenario, metric, dtype, progress, barrier, interval, robot, loop, untold)
+    sc, trajs, summ, timing = run_scenario(scenario, metric, dtype, progress, barrier, interval, robot, loop, untold,
+                                           store)
     main = {k: trajs[k] for k in CONTROLLERS}
     f_force, f_pos, f_ctrl = FIGURES[scenario]
     tag = "sec. V simulation" if scenario == "simulation" else "sec. VI experiment (simulated)"
@@ -123,7 +163,8 @@ def reproduce(scenario: str, out, force: bool = False, metric: str = "task", dty
         "loop": loop_record(loop, untold),
         "machine": _machine(),
         "dtype": str(np.asarray(sc.q0).dtype),
-        "runs": {k: {**summ[k], "wall_time_s": timing[k]} for k in summ},
+        "timing": {**timing, "note": "every run of the table in one compiled program (compile + run)"},
+        "runs": summ,
     }
     write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
     return {"summary": summary, "all": summ, "out": str(out)}

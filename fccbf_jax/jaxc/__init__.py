@@ -14,10 +14,12 @@ It imports nothing of the physics (``control``, ``robots``, ``sim``, ``deploy``,
 * :mod:`.fused`: :func:`fused_loop` and :func:`fused_scan`, a batched scan as one generated C loop (CPU),
   CUDA kernel (run on one H200 so far, jax 0.11.2: docs/performance.md) or Pallas kernel; :mod:`.ffi` calls the C loop
   as an XLA FFI custom call, :mod:`.cuda` builds the kernel;
-* :mod:`.cache`: the per-user build cache that verifies a library before it is loaded.
+* :mod:`.cache`: the per-user build cache that verifies a library before it is loaded, and JAX's persistent
+  compilation cache in the same folder (:func:`enable_compilation_cache`), and whole compiled programs stored
+  and verified the same way (:func:`cached_executable`).
 """
 
-from .cache import CacheError
+from .cache import CacheError, cached_executable, caching_on, enable_compilation_cache, source_digest
 from .codegen import (
     CFunction,
     CodegenError,
@@ -41,5 +43,5 @@ __all__ = [
     "c_module", "c_header", "jaxpr_to_c", "CFunction", "CodegenError", "build_library", "load_library",
     "compiler_command", "c_type", "c_literal",
     # the build cache
-    "CacheError",
+    "CacheError", "enable_compilation_cache", "cached_executable", "source_digest", "caching_on",
 ]

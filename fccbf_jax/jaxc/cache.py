@@ -43,7 +43,8 @@ import tempfile
 import time
 from pathlib import Path
 
-__all__ = ["CacheError", "cache_dir", "cached_build", "verified_library"]
+__all__ = ["CacheError", "cache_dir", "cached_build", "verified_library", "enable_compilation_cache", "XLA_CACHE_MAX_BYTES",
+           "cached_executable", "source_digest", "caching_on", "EXECUTABLE_CACHE_MAX_BYTES"]
 
 log = logging.getLogger("fccbf_jax")
 
@@ -222,3 +223,165 @@ def cached_build(source: str, command, *, key: str, compiler: str, build_dir=Non
     if not verified_library(lib, full_key):
         raise error(f"building {what}: {lib} does not verify after its build (is the disk full?)")
     return lib
+
+
+def caching_on() -> bool:
+    """Whether the commands keep compiled programs between runs: ``$FCCBF_XLA_CACHE`` is not ``0``/``off``."""
+    return os.environ.get("FCCBF_XLA_CACHE", "1").strip().lower() not in ("0", "off", "false", "no")
+
+
+#: the persistent XLA cache's default bound (bytes): the least recently used programs go first past it
+XLA_CACHE_MAX_BYTES = 1 << 30
+
+
+def enable_compilation_cache(max_bytes: int | None = None) -> Path | None:
+    """Switch on JAX's persistent compilation cache in the ``xla`` folder of the user's cache
+    (:func:`cache_dir`, checked as the build cache is: a compiled program is code this process runs), bounded
+    to ``max_bytes`` (default :data:`XLA_CACHE_MAX_BYTES`, or ``$FCCBF_XLA_CACHE_MAX_BYTES``; least recently
+    used evicted first), for programs whose compile took a second or more. The commands call it at start, so
+    that a second run on the same machine loads what the first compiled. ``$FCCBF_XLA_CACHE=0`` leaves it
+    off; so does a folder JAX was already told (``jax_compilation_cache_dir`` set by the user), and so does
+    a missing ``filelock`` (a dependency: JAX bounds the cache's size only with it). Returns the folder, or
+    ``None`` where it stays off."""
+    import jax
+
+    if not caching_on():
+        return None
+    try:
+        import filelock  # noqa: F401  (JAX's size bound needs it; unbounded is not offered)
+    except ImportError:
+        return None
+    if jax.config.jax_compilation_cache_dir:                 # the user's own choice stands
+        return Path(jax.config.jax_compilation_cache_dir)
+    if max_bytes is None:
+        env = os.environ.get("FCCBF_XLA_CACHE_MAX_BYTES")
+        try:
+            max_bytes = XLA_CACHE_MAX_BYTES if env is None else int(env)
+        except ValueError:
+            raise CacheError(f"FCCBF_XLA_CACHE_MAX_BYTES: an integer number of bytes, got {env!r}") from None
+    if int(max_bytes) < 1:
+        raise CacheError(f"the XLA cache's size bound (bytes): accepted is >= 1, got {max_bytes}")
+    where = _private_dir(cache_dir() / "xla")
+    jax.config.update("jax_compilation_cache_dir", str(where))
+    jax.config.update("jax_compilation_cache_max_size", int(max_bytes))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return where
+
+
+EXECUTABLE_FORMAT = "fccbf-jax-executable/1"
+#: the stored executables' bound (bytes, ``$FCCBF_EXECUTABLE_CACHE_MAX_BYTES``): the least recently used
+#: go first past it
+EXECUTABLE_CACHE_MAX_BYTES = 256 << 20
+
+
+def source_digest(root) -> str:
+    """The SHA-256 of every ``.py`` file under ``root`` (names and bytes): a stored program's key holds it, so
+    that a changed line of the code it was traced from makes a new one."""
+    root = Path(root)
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(str(path.relative_to(root)).encode() + b"\0")
+        h.update(path.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def _runtime_identity() -> list:
+    """What a compiled program depends on besides its own code and inputs: JAX, jaxlib and XLA's flags, the
+    backend and its devices, this machine's CPU (XLA compiles for the host's features), float64 on or off."""
+    import jax
+    import jaxlib
+
+    dev = jax.devices()[0]
+    return [jax.__version__, jaxlib.__version__, dev.platform, dev.client.platform_version, dev.device_kind,
+            _host_identity(), bool(jax.config.jax_enable_x64), os.environ.get("XLA_FLAGS", "")]
+
+
+def cached_executable(jitted, args: tuple, *, name: str, key_parts):
+    """``jitted`` (a ``jax.jit``-ed function) compiled for ``args``, stored in the user's cache and loaded
+    from it the next time: a second process skips the tracing, lowering and compiling alike.
+
+    The key: ``key_parts`` (JSON; the caller names what its program closes over: the code's
+    :func:`source_digest`, the constants, the static choices), the arguments' tree and every leaf's shape
+    and dtype, and :func:`_runtime_identity`. An executable is code this process runs, so it is stored as
+    the libraries are: in the user's private folder (:func:`cache_dir`), with a manifest of its key and
+    the SHA-256 of its bytes, which are read once and checked before anything is loaded; an entry that
+    does not verify is replaced, never loaded. Where JAX cannot serialise the executable, it is only
+    compiled. Returns a ``jax.stages.Compiled``, called with ``args``' structure."""
+    import pickle
+
+    import jax
+    import numpy as np
+    from jax.experimental import serialize_executable
+
+    leaves, in_tree = jax.tree_util.tree_flatten(args)
+    avals = [[list(np.shape(x)), str(jax.numpy.result_type(x))] for x in leaves]
+    key = json.dumps([EXECUTABLE_FORMAT, name, key_parts, str(in_tree), avals, _runtime_identity()], default=str)
+    digest = hashlib.sha256(key.encode()).hexdigest()[:32]
+    where = _private_dir(cache_dir() / "executables")
+    path, manifest = where / f"{name}_{digest}.bin", where / f"{name}_{digest}.json"
+    data = _verified_bytes(path, manifest, key)
+    if data is not None:
+        try:
+            payload, trees = pickle.loads(data)
+            compiled = serialize_executable.deserialize_and_load(payload, *pickle.loads(trees))
+            os.utime(path)                                  # recently used: pruned last
+            return compiled
+        except Exception as exc:                           # noqa: BLE001  (a JAX that cannot load it: compile)
+            log.warning("fccbf-jax: stored program %s does not load (%s); compiling it", path.name, exc)
+    lowered = jitted.trace(*args).lower()
+    before = jax.config.jax_persistent_cache_min_compile_time_secs
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float("inf"))   # stored here, not twice
+    try:
+        compiled = lowered.compile()
+    finally:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", before)
+    try:
+        payload, in_t, out_t = serialize_executable.serialize(compiled)
+        data = pickle.dumps((payload, pickle.dumps((in_t, out_t))))
+    except Exception as exc:                               # noqa: BLE001  (not serialisable here: not stored)
+        log.info("fccbf-jax: program %s not stored (%s)", name, exc)
+        return compiled
+    with _locked(where / f".{name}_{digest}.lock"):
+        _write_private(path, data)
+        _write_private(manifest, json.dumps({"format": EXECUTABLE_FORMAT, "key": key,
+                                             "sha256": hashlib.sha256(data).hexdigest()}).encode())
+    _prune(where, _executable_bound())
+    return compiled
+
+
+def _verified_bytes(path: Path, manifest: Path, key: str) -> bytes | None:
+    """``path``'s bytes where they are what ``manifest`` records under ``key`` (read once, then hashed), else
+    ``None``."""
+    if not (_own_regular_file(path) and _own_regular_file(manifest)):
+        return None
+    try:
+        doc = json.loads(manifest.read_text())
+        data = path.read_bytes()
+    except (OSError, ValueError, UnicodeDecodeError):
+        return None
+    ok = (isinstance(doc, dict) and doc.get("format") == EXECUTABLE_FORMAT and doc.get("key") == key
+          and doc.get("sha256") == hashlib.sha256(data).hexdigest())
+    if not ok:
+        log.warning("fccbf-jax: stored program %s did not verify (changed, truncated or another key); "
+                    "replacing it", path.name)
+    return data if ok else None
+
+
+def _executable_bound() -> int:
+    env = os.environ.get("FCCBF_EXECUTABLE_CACHE_MAX_BYTES")
+    try:
+        return EXECUTABLE_CACHE_MAX_BYTES if env is None else max(int(env), 0)
+    except ValueError:
+        raise CacheError(f"FCCBF_EXECUTABLE_CACHE_MAX_BYTES: an integer number of bytes, got {env!r}") from None
+
+
+def _prune(where: Path, max_bytes: int) -> None:
+    """Delete the least recently used stored programs (and their manifests) past ``max_bytes`` in all."""
+    entries = sorted(where.glob("*.bin"), key=lambda p: p.stat().st_mtime, reverse=True)
+    total = 0
+    for p in entries:
+        total += p.stat().st_size
+        if total > max_bytes:
+            for q in (p, p.with_suffix(".json")):
+                with contextlib.suppress(OSError):
+                    q.unlink()

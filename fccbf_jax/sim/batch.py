@@ -39,6 +39,8 @@ __all__ = [
     "ContactBatch",
     "contact_batch",
     "batch_rollout",
+    "batch_rollout_jit",
+    "fused_rollout",
     "BATCH_STATIC_ARGNAMES",
     "mismatched_stiffness",
     "batch_measures",
@@ -271,7 +273,8 @@ def batch_rollout(
     config: ControllerConfig,
     steps: int,
     force_noise=None,
-    fused: bool = False,
+    engine: str = "auto",
+    fused: bool | None = None,
     block: int | None = None,
     fields: tuple | None = None,
     loop=None,
@@ -284,15 +287,20 @@ def batch_rollout(
     ``(B, steps, 3)``. Other keywords go to ``rollout`` (a ``schedule`` of
     gains is shared by every run).
 
-    ``fused=True`` (CPU) runs the whole batch as one generated C loop
+    ``engine`` (:mod:`fccbf_jax.sim.engine`): ``"auto"`` (default) runs the
+    whole batch as one generated C loop where that runs (the CPU with a C
+    compiler, the ideal loop, no ``schedule``, no limits' QP), else as
+    ``jax.vmap`` of the XLA loop; ``"fused"`` asks for the C loop (an error
+    says why where it cannot run), ``"vmap"`` for XLA's. The C loop
     (:func:`fccbf_jax.jaxc.fused.fused_loop`, ``block`` examples per vector;
-    the same numbers to rounding), and its reverse mode as two more: the
+    the same numbers to rounding) has its reverse mode as two more: the
     gradient of a tuning loss costs a fraction of the ``jax.vmap`` one's. Its
-    three C loops are built once per controller and dtype (minutes) and cached.
-    It takes no ``schedule``, and ``remat`` has no effect on it (its reverse
-    pass always recomputes one sample at a time). ``fused_options``: a
-    :class:`fccbf_jax.jaxc.FusedOptions` (the C loop's vector width, vector
-    math, FFI; static).
+    three C loops are built once per controller, arm and dtype (the first
+    call takes seconds to minutes) and cached. ``remat`` has no effect on it
+    (its reverse pass always recomputes one sample at a time). ``fused``
+    (``True``/``False``): the older spelling of ``engine="fused"``/``"vmap"``.
+    ``fused_options``: a :class:`fccbf_jax.jaxc.FusedOptions` (the C loop's
+    vector width, vector math, FFI; static).
 
     ``fields``: the :class:`Trajectory` fields to record (default all); the
     others come back ``None``. The fused loop computes only what they need
@@ -311,14 +319,20 @@ def batch_rollout(
         unknown = sorted(set(fields) - set(Trajectory._fields))
         if unknown or not fields:
             raise ValidationError(f"fields: a non-empty subset of {Trajectory._fields}, got {fields!r}")
-    if fused and not ideal:
-        raise ValidationError(f"batch_rollout(fused=True) runs the ideal loop; the loop {loop.name!r} runs with "
-                              "fused=False (the jax.vmap loop; fccbf-jax montecarlo --engine vmap)")
-    if fused and limits_in_filter(config):
-        raise ValidationError("config: batch_rollout(fused=True) runs no filter QP (told torque, rate or joint "
+    if fused is not None:                 # the older spelling
+        engine = "fused" if fused else "vmap"
+    if engine == "fused" and not ideal:
+        raise ValidationError(f"batch_rollout(engine='fused') runs the ideal loop; the loop {loop.name!r} runs with "
+                              "engine='vmap' (the jax.vmap loop; fccbf-jax montecarlo --engine vmap)")
+    if engine == "fused" and limits_in_filter(config):
+        raise ValidationError("config: batch_rollout(engine='fused') runs no filter QP (told torque, rate or joint "
                               "limits with limits_in_filter: a while loop the fused lanes do not evaluate); use "
-                              "fused=False (the jax.vmap loop) or limits_in_filter=False")
-    if fused:
+                              "engine='vmap' (the jax.vmap loop) or limits_in_filter=False")
+    from .engine import choose_engine, log_choice
+
+    name, why = choose_engine(engine, loop=loop, schedule=kwargs.get("schedule"), config=config)
+    log_choice(name, why, "batch_rollout")
+    if name == "fused":
         return _fused_batch_rollout(robot, params, batch, q0, qd0, config=config, steps=steps,
                                     force_noise=force_noise, block=block, fields=fields, options=fused_options,
                                     **kwargs)
@@ -329,11 +343,37 @@ def batch_rollout(
         loop_seeds = jnp.arange(batch.size, dtype=jnp.int32)
 
     def one(plant, belief, ref, noise, seed):
-        tr = rollout(robot, params, belief, plant, ref, q0, qd0,
-                     config=config, steps=steps, force_noise=noise, loop=loop, loop_seed=seed, **kwargs)
+        tr = rollout(robot, params, belief, plant, ref, q0, qd0, config=config, steps=steps, force_noise=noise,
+                     loop=loop, loop_seed=seed, engine="vmap", **kwargs)
         return tr if fields is None else _only(tr, fields)
 
     return jax.vmap(one)(batch.plant, batch.belief, batch.reference, force_noise, jnp.asarray(loop_seeds, jnp.int32))
+
+
+def _traced_arm(robot, dt, dtype, n):
+    """``None`` where the arm and ``dt`` are constants (closed over: the C code folds the arm's fixed
+    geometry), else ``(robot, dt)`` with every leaf repeated for each of the ``n`` runs (batch-minor): a
+    fused loop's body may close over constants only, so traced ones (``jax.jit`` over the arm) ride in
+    its carry."""
+    from ..validation import _concrete
+
+    if all(_concrete(x) is not None for x in jax.tree_util.tree_leaves((robot, dt))):
+        return None
+    arm = (robot, jnp.asarray(dt, dtype))
+    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x)[..., None], jnp.shape(x) + (n,)), arm)
+
+
+def fused_rollout(robot, params, belief, plant, reference, q0, qd0, *, config, steps, dt=1e-3,
+                  integrator="euler", substeps=1, force_noise=None, fused_options=None) -> Trajectory:
+    """One rollout as the fused C loop (a batch of one, scalar C): what
+    :func:`~fccbf_jax.sim.rollout.rollout` runs with ``engine="fused"``."""
+    one = lambda tree: jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], tree)  # noqa: E731
+    batch = ContactBatch(plant=one(plant), belief=one(belief), reference=one(reference))
+    noise = None if force_noise is None else jnp.asarray(force_noise)[None]
+    tr = _fused_batch_rollout(robot, params, batch, q0, qd0, config=config, steps=steps, force_noise=noise,
+                              block=None, fields=None, dt=dt, integrator=integrator, substeps=substeps,
+                              options=fused_options)
+    return jax.tree_util.tree_map(lambda x: x[0], tr)
 
 
 def _only(traj, fields):
@@ -343,7 +383,8 @@ def _only(traj, fields):
 def _fused_batch_setup(robot, params, batch, q0, qd0, config, steps, dt, integrator="euler", substeps=1):
     """What a fused loop over ``batch`` starts from (batch-minor): ``(n, dtype, plant_of, minor, carry0,
     gains)``, the inputs checked first. The gains ride in the carry, one copy per run: their cotangents
-    accumulate there (and sum over the runs through the broadcast)."""
+    accumulate there (and sum over the runs through the broadcast). ``plant_of(contact, arm)``: the plant of
+    one run, ``arm`` the ``(robot, dt)`` of :func:`_traced_arm` (``None``: the constants closed over)."""
     from .plant import AnalyticPlant
     from .rollout import joint_arrays, loop_init
     from ..validation import check_rollout_inputs
@@ -357,8 +398,9 @@ def _fused_batch_setup(robot, params, batch, q0, qd0, config, steps, dt, integra
     dtype = jnp.result_type(q0, qd0, params.barrier.a, float)
     q0, qd0 = jnp.asarray(q0, dtype), jnp.asarray(qd0, dtype)
 
-    def plant_of(contact):
-        return AnalyticPlant(robot=robot, contact=contact, dt=jnp.asarray(dt, dtype), integrator=integrator,
+    def plant_of(contact, arm=None):
+        r, h = (robot, dt) if arm is None else arm
+        return AnalyticPlant(robot=r, contact=contact, dt=jnp.asarray(h, dtype), integrator=integrator,
                              substeps=int(substeps))
 
     def minor(tree):  # batch-major to batch-minor
@@ -386,19 +428,26 @@ def _fused_batch_rollout(robot, params, batch, q0, qd0, *, config, steps, force_
     xs = (jnp.broadcast_to(jnp.arange(int(steps), dtype=jnp.int32)[:, None], (int(steps), n)),
           None if force_noise is None else jnp.moveaxis(jnp.asarray(force_noise, dtype), 0, -1))
 
+    arm = _traced_arm(robot, dt, dtype, n)
+
     def body(c, x):
-        (p, plane, belief, ref), lc = c
+        (p, plane, belief, ref, a), lc = c
         k, noise = x
-        lc, rec = loop_step(plant_of(plane), p, belief, config, ref, lc, k, noise)
+        lc, rec = loop_step(plant_of(plane, a), p, belief, config, ref, lc, k, noise)
         return (c[0], lc), rec if fields is None else _only(rec, fields)
 
-    carry = ((gains, minor(batch.plant), minor(batch.belief), minor(batch.reference)), carry0)
+    carry = ((gains, minor(batch.plant), minor(batch.belief), minor(batch.reference), arm), carry0)
     _, recs = fused_loop(body, carry, xs, block=block, options=options)
     return jax.tree_util.tree_map(lambda y: jnp.moveaxis(y, -1, 0), recs)
 
 
 #: :data:`~fccbf_jax.sim.rollout.STATIC_ARGNAMES` with :func:`batch_rollout`'s own static arguments
-BATCH_STATIC_ARGNAMES = ("config", "steps", "integrator", "substeps", "remat", "fused", "block", "fields", "loop", "fused_options")
+BATCH_STATIC_ARGNAMES = ("config", "steps", "integrator", "substeps", "remat", "engine", "fused", "block", "fields", "loop",
+                         "fused_options")
+
+#: :func:`batch_rollout` compiled, its static arguments (:data:`BATCH_STATIC_ARGNAMES`) already chosen: call it
+#: as ``batch_rollout``; the arm, the batch and the gains are traced arguments (new values never recompile).
+batch_rollout_jit = jax.jit(batch_rollout, static_argnames=BATCH_STATIC_ARGNAMES)
 
 
 def batch_measures_on_the_fly(robot, params, batch: ContactBatch, q0, qd0, *, config, steps: int, dt=1e-3,

@@ -50,12 +50,12 @@ from .plant import INTEGRATORS, AnalyticPlant, Plant
 from ..status import JOINT_LIMIT, NONFINITE, SINGULAR_JACOBIAN, STATUS_BITS
 from ..validation import ValidationError, check_rollout_inputs
 
-__all__ = ["Trajectory", "rollout", "rollout_jit", "closed_loop", "LoopCarry", "loop_init", "loop_step", "STATIC_ARGNAMES",
+__all__ = ["Trajectory", "rollout", "rollout_jit", "closed_loop", "closed_loop_configs", "rollout_configs", "LoopCarry", "loop_init", "loop_step", "STATIC_ARGNAMES",
            "LOOP_STATIC_ARGNAMES", "STATUS_BITS",
            "NONFINITE", "SINGULAR_JACOBIAN", "JOINT_LIMIT", "INTEGRATORS"]
 
 #: The arguments of :func:`rollout` that must be static under ``jax.jit``.
-STATIC_ARGNAMES = ("config", "steps", "integrator", "substeps", "remat", "loop")
+STATIC_ARGNAMES = ("config", "steps", "integrator", "substeps", "remat", "loop", "engine")
 #: The arguments of :func:`closed_loop` that must be static under ``jax.jit``.
 LOOP_STATIC_ARGNAMES = ("config", "steps", "remat")
 
@@ -114,6 +114,7 @@ def rollout(
     schedule: ControllerParams | None = None,
     loop=None,
     loop_seed=0,
+    engine: str = "auto",
 ) -> Trajectory:
     """Simulate ``steps`` control samples from ``(q0, qd0)`` on the analytic plant.
 
@@ -136,10 +137,26 @@ def rollout(
     ``loop``: a :class:`~fccbf_jax.sim.loop.LoopSpec` (static): the robot's loop between the controller
     and the arm (delays, filters, limits, dropped commands; default the ideal loop); ``loop_seed`` draws
     its dropped commands.
+
+    ``engine`` (:mod:`fccbf_jax.sim.engine`; static): ``"auto"`` (default) runs the loop as generated C
+    where that runs (the CPU with a C compiler, the ideal loop, no ``schedule``, no limits' QP;
+    :func:`~fccbf_jax.sim.batch.fused_rollout`: the same numbers to rounding, its first call builds the C
+    loop, later ones run tens of times faster than XLA's), else XLA's ``lax.scan`` loop; ``"fused"`` and
+    ``"vmap"`` (XLA's loop) ask for one. :func:`~fccbf_jax.sim.engine.choose_engine` says which runs and
+    why; the ``fccbf_jax`` logger says it at INFO. ``remat`` has no effect on the fused loop.
     """
     check_integration(integrator, substeps)
     q0, qd0 = joint_arrays(q0, qd0)
     check_rollout_inputs(robot, params, belief, plant, reference, q0, qd0, dt, config)
+    from .engine import choose_engine, log_choice
+
+    name, why = choose_engine(engine, loop=loop, schedule=schedule, config=config)
+    log_choice(name, why, "rollout")
+    if name == "fused":
+        from .batch import fused_rollout
+
+        return fused_rollout(robot, params, belief, plant, reference, q0, qd0, config=config, steps=steps, dt=dt,
+                             integrator=integrator, substeps=substeps, force_noise=force_noise)
     # one dtype for the loop's state: the state's and the parameters' promoted together
     # (a float32 state with float64 gains runs in float64)
     dtype = jnp.result_type(q0, qd0, params.barrier.a, float)
@@ -148,6 +165,28 @@ def rollout(
     return closed_loop(with_loop(analytic, loop, loop_seed, reference), params, belief, reference,
                        jnp.asarray(q0, dtype), jnp.asarray(qd0, dtype), config=config, steps=steps, remat=remat,
                        force_noise=force_noise, schedule=schedule)
+
+
+def rollout_configs(robot, params, belief: EnvironmentBelief, plant: PlaneContact, reference: Reference, q0, qd0, *,
+                    configs: tuple, steps: int, dt=1e-3, integrator: str = "euler", substeps: int = 1, loop=None,
+                    loop_seed=0) -> Trajectory:
+    """:func:`rollout` of several controllers (``configs[i]`` with gains ``params[i]``) on the same
+    analytic plant, as one program (:func:`closed_loop_configs`): what ``fccbf-jax reproduce`` compiles.
+    The arguments as :func:`rollout`'s (``configs`` and ``steps`` static); the leaves of the returned
+    :class:`Trajectory` have a leading axis of ``len(configs)``. Jitted with ``robot`` and ``dt`` closed
+    over (constants: XLA folds the arm's fixed geometry away), it compiles in less than half the time."""
+    check_integration(integrator, substeps)
+    q0, qd0 = joint_arrays(q0, qd0)
+    configs, params = tuple(configs), tuple(params)
+    if not configs or len(params) != len(configs):
+        raise ValidationError(f"params: one ControllerParams per config, got {len(params)} for {len(configs)} configs")
+    for p, c in zip(params, configs):
+        check_rollout_inputs(robot, p, belief, plant, reference, q0, qd0, dt, c)
+    dtype = jnp.result_type(q0, qd0, *[p.barrier.a for p in params], float)
+    analytic = AnalyticPlant(robot=robot, contact=plant, dt=jnp.asarray(dt, dtype), integrator=integrator,
+                             substeps=int(substeps))
+    return closed_loop_configs(with_loop(analytic, loop, loop_seed, reference), params, belief, reference,
+                               jnp.asarray(q0, dtype), jnp.asarray(qd0, dtype), configs=configs, steps=steps)
 
 
 #: :func:`rollout` compiled, with its static arguments (:data:`STATIC_ARGNAMES`) already chosen: call it as
@@ -225,6 +264,56 @@ def closed_loop(
     return traj
 
 
+def closed_loop_configs(
+    plant: Plant,
+    params,
+    belief: EnvironmentBelief,
+    reference: Reference,
+    q0: jax.Array,
+    qd0: jax.Array,
+    *,
+    configs: tuple,
+    steps: int,
+) -> Trajectory:
+    """Several controllers, each on its own copy of one plant, as one program: :func:`closed_loop` of each
+    ``configs[i]`` with gains ``params[i]``, from the same ``(q0, qd0)``, believing ``belief``.
+
+    The plant's code (its dynamics, contact and record) is traced once and runs on every controller's copy
+    at once (``jax.vmap`` over the copies); each controller is traced once, on its own copy. A program of
+    all the controllers a scenario compares then compiles in about the time of one or two rollouts
+    (``fccbf-jax reproduce``), and every copy's numbers are those of its own :func:`closed_loop`
+    (``tests/test_rollout_configs.py``). ``configs`` and ``steps`` are static. Returns a
+    :class:`Trajectory` whose leaves have a leading axis of ``len(configs)``.
+    """
+    configs = tuple(configs)
+    params = tuple(params)
+    if not configs or len(params) != len(configs):
+        raise ValidationError(f"params: one ControllerParams per config, got {len(params)} for {len(configs)} configs")
+    if int(steps) < 1:
+        raise ValidationError(f"steps must be >= 1, got steps={steps}")
+    state0 = plant.init(q0, qd0)
+    task0 = plant.observe(state0, reference.orientation_frame).task       # loop_init's, traced once
+    ctrl0 = tuple(controller_init(p, c, task0) for p, c in zip(params, configs))
+    lanes = len(configs)
+    states0 = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (lanes,) + jnp.shape(x)), state0)
+    lane = lambda tree, i: jax.tree_util.tree_map(lambda x: x[i], tree)  # noqa: E731
+
+    def body(carry, k):
+        states, ctrls, failed = carry
+        ref, obs, sensed = jax.vmap(lambda s: _sense(plant, reference, s, k, None))(states)
+        steps_ = [_control(plant, p, belief, c, ctrl, lane(ref, i), lane(obs, i), sensed[i])
+                  for i, (p, c, ctrl) in enumerate(zip(params, configs, ctrls))]
+        outs = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[o for _, o in steps_])
+        ok = jnp.stack([_controller_finite(c) for c, _ in steps_])
+        states_next, failed_next, records = jax.vmap(
+            lambda s, f, o, out, fin: _advance(plant, s, f, o, out, fin, k))(states, failed, obs, outs, ok)
+        ctrls_next = tuple(_keep(failed_next[i], c, old) for i, ((c, _), old) in enumerate(zip(steps_, ctrls)))
+        return (states_next, ctrls_next, failed_next), records
+
+    _, traj = jax.lax.scan(body, (states0, ctrl0, jnp.zeros((lanes,), bool)), jnp.arange(int(steps)))
+    return jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, 1), traj)
+
+
 class LoopCarry(NamedTuple):
     """What the closed loop carries from one sample to the next."""
 
@@ -250,45 +339,63 @@ def loop_step(plant: Plant, params: ControllerParams, belief: EnvironmentBelief,
     the sample's record (a :class:`Trajectory` without the time axis). Pure:
     :func:`fccbf_jax.jaxc.fused.fused_scan` runs it in one GPU kernel.
     """
-    dt = plant.dt
-    frame = reference.orientation_frame
-    reference = reference.at(k * dt)     # a sliding reference moves; one at rest is unchanged
     state, ctrl, failed = carry
-    q, qd = plant.joints(state)
-    obs = plant.observe(state, frame)
-    ts, force = obs.task, obs.force
-    raw = force if noise is None else force + noise
+    ref, obs, sensed = _sense(plant, reference, state, k, noise)
+    ctrl_next, out = _control(plant, params, belief, config, ctrl, ref, obs, sensed)
+    state_next, failed_next, record = _advance(plant, state, failed, obs, out, _controller_finite(ctrl_next), k)
+    return LoopCarry(state_next, _keep(failed_next, ctrl_next, ctrl), failed_next), record
+
+
+# loop_step in its parts, so that several controllers can share one plant's code (closed_loop_configs):
+# what the plant reports, the controller, and the plant's step with the NaN guard and the record.
+
+def _sense(plant, reference, state, k, noise):
+    """The sample's reference (a sliding one moves), the plant's observation and the force the controller
+    is given (the true one, plus ``noise``, through the plant's sensor where it has one)."""
+    obs = plant.observe(state, reference.orientation_frame)
+    raw = obs.force if noise is None else obs.force + noise
     obs = obs._replace(reading=raw)
     sensed = plant.read(obs, state) if hasattr(plant, "read") else raw
+    return reference.at(k * plant.dt), obs, sensed
+
+
+def _control(plant, params, belief, config, ctrl, reference, obs, sensed):
     if config.reported_torque and obs.applied is None:
         raise ValidationError("config.reported_torque: this plant reports no executed torque (a RobotLoop whose "
                               "LoopSpec has reports_torque=True does, e.g. the franka loop)")
-    ctrl_next, out = controller_step(params, belief, config, ctrl, ts, reference, sensed, dt,
-                                     obs.applied if config.reported_torque else None)
+    return controller_step(params, belief, config, ctrl, obs.task, reference, sensed, plant.dt,
+                           obs.applied if config.reported_torque else None)
+
+
+def _controller_finite(ctrl):
+    return jnp.all(jnp.isfinite(ctrl.observer.z)) & jnp.all(jnp.isfinite(ctrl.lag_bound))
+
+
+def _keep(failed, new, old):
+    """``new`` where nothing failed, else ``old`` (the state frozen at its last finite value)."""
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(failed, b, a), new, old)
+
+
+def _advance(plant, state, failed, obs, out: ControlOutput, controller_finite, k):
+    """The plant's step under ``out.tau``, the NaN guard and the sample's status and record."""
+    q, qd = plant.joints(state)
     state_next = plant.step(state, obs, out.tau)
     q_next, qd_next = plant.joints(state_next)
-
     finite = (
         jnp.all(jnp.isfinite(q_next))
         & jnp.all(jnp.isfinite(qd_next))
         & jnp.all(jnp.isfinite(out.tau))
-        & jnp.all(jnp.isfinite(ctrl_next.observer.z))
-        & jnp.all(jnp.isfinite(ctrl_next.lag_bound))
+        & controller_finite
     )
     failed_next = failed | ~finite
-    keep = lambda new, old: jax.tree_util.tree_map(  # noqa: E731
-        lambda a, b: jnp.where(failed_next, b, a), new, old
-    )
-    state_next, ctrl_next = keep((state_next, ctrl_next), (state, ctrl))
-
     status = (
         jnp.where(failed_next, NONFINITE, 0)
         | out.status
         | obs.status
         | jnp.where(jnp.any((q < plant.q_min) | (q > plant.q_max)), JOINT_LIMIT, 0)
     ).astype(jnp.int32)
-    record = _record(k, q, qd, ts, force, out, plant.normal, status, dt)._replace(applied=obs.applied)
-    return LoopCarry(state_next, ctrl_next, failed_next), record
+    record = _record(k, q, qd, obs.task, obs.force, out, plant.normal, status, plant.dt)._replace(applied=obs.applied)
+    return _keep(failed_next, state_next, state), failed_next, record
 
 
 def _record(k, q, qd, ts: TaskState, force, out: ControlOutput, n, status, dt):
