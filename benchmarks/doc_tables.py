@@ -188,8 +188,16 @@ def _safety() -> list[str]:
     return render_lines()
 
 
+def _first_minutes(which: str) -> list[str]:
+    from . import first_minutes
+
+    return first_minutes.render_setup() if which == "setup" else first_minutes.render_engine()
+
+
 TABLES = {
     "safety": _safety,
+    "first-minutes-setup": lambda: _first_minutes("setup"),
+    "first-minutes-engine": lambda: _first_minutes("engine"),
     "reproduce-simulation": lambda: _reproduce("simulation"),
     "reproduce-experiment": lambda: _reproduce("experiment"),
     "robust-inside": lambda: _robust("inside"),
@@ -238,7 +246,8 @@ def render_page(text: str) -> str:
 
 
 def pages():
-    return sorted(DOCS.glob("*.md"))
+    """The pages with generated blocks: the front page and ``docs/``."""
+    return [ROOT / "README.md", *sorted(DOCS.glob("*.md"))]
 
 
 def check() -> list[str]:
