@@ -88,7 +88,7 @@ def _cmd_reproduce(args) -> int:
                 print(loop_banner(loop, args.untold_delay))
             res = reproduce(name, sub, force=True, metric=args.metric, dtype=getattr(jnp, args.dtype),
                             barrier=args.barrier, interval=args.k_interval, robot=robot, loop=loop,
-                            untold=args.untold_delay, store=caching_on())
+                            untold=args.untold_delay, store=caching_on(), built=first if name == scenarios[0] else None)
             print(format_table(res["all"]))
             print(f"wrote {res['out']}/summary.json, metrics.json and figures")
     return 0

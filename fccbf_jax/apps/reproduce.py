@@ -61,7 +61,7 @@ def _constants_digest(sc) -> str:
 
 
 def run_scenario(name: str, metric: str = "task", dtype=None, progress=print, barrier: str = "paper",
-                 interval=None, robot="puma560", loop=None, untold=False, store: bool = False):
+                 interval=None, robot="puma560", loop=None, untold=False, store: bool = False, built=None):
     """Roll out the three controllers (and the other metric) of one scenario.
 
     ``barrier``: the FCSCC runs' barrier (``"paper"``: the reproduction);
@@ -71,9 +71,10 @@ def run_scenario(name: str, metric: str = "task", dtype=None, progress=print, ba
     (:class:`~fccbf_jax.sim.loop.LoopSpec`, default the ideal one), told to every controller unless
     ``untold`` (:func:`~fccbf_jax.apps.loop_options.told_config`). Every run is one lane of one
     compiled program (:func:`_program`); ``store``: that program is kept in the user's cache and loaded from
-    it by the next process (:func:`fccbf_jax.jaxc.cached_executable`; the command does this).
+    it by the next process (:func:`fccbf_jax.jaxc.cached_executable`; the command does this). ``built``:
+    the scenario already built from these arguments (the command's checks build it), else it is built here.
     """
-    sc = paper_scenario(name, dtype=dtype, robot=robot)
+    sc = built if built is not None else paper_scenario(name, dtype=dtype, robot=robot)
     belief = sc.belief if interval is None else sc.interval_belief(*interval)
     other = "torque" if metric == "task" else "task"
     runs = {key: (cfg if not cfg.safety_filter else cfg.replace(metric=metric, barrier=barrier))
@@ -121,7 +122,7 @@ def format_table(summ: dict, keys=None) -> str:
 
 def reproduce(scenario: str, out, force: bool = False, metric: str = "task", dtype=None, progress=print,
               barrier: str = "paper", interval=None, robot="puma560", loop=None, untold=False,
-              store: bool = False) -> dict:
+              store: bool = False, built=None) -> dict:
     from .plotting import (
         plot_control,
         plot_forces,
@@ -131,7 +132,7 @@ def reproduce(scenario: str, out, force: bool = False, metric: str = "task", dty
 
     out = prepare_output_dir(out, force)
     sc, trajs, summ, timing = run_scenario(scenario, metric, dtype, progress, barrier, interval, robot, loop, untold,
-                                           store)
+                                           store, built)
     main = {k: trajs[k] for k in CONTROLLERS}
     f_force, f_pos, f_ctrl = FIGURES[scenario]
     tag = "sec. V simulation" if scenario == "simulation" else "sec. VI experiment (simulated)"
