@@ -133,20 +133,23 @@ def engine(args) -> None:
     key = "fcscc_ndob"
     cfg, p = fj.CONTROLLERS[key], sc.params[key]
     call = (sc.robot, p, sc.belief, sc.plant, sc.reference, sc.q0, sc.qd0)
-    out, trajs = {}, {}
+    out, trajs, runs = {}, {}, {}
     for label, kw in (("vmap", {"engine": "vmap"}), ("default", {})):
+        runs[label] = lambda kw=kw: jax.block_until_ready(fj.rollout_jit(*call, config=cfg, steps=sc.steps,
+                                                                           dt=sc.dt, **kw))
         t0 = time.perf_counter()
-        tr = jax.block_until_ready(fj.rollout_jit(*call, config=cfg, steps=sc.steps, dt=sc.dt, **kw))
-        first = time.perf_counter() - t0
-        best = float("inf")
-        for _ in range(args.repeat):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fj.rollout_jit(*call, config=cfg, steps=sc.steps, dt=sc.dt, **kw))
-            best = min(best, time.perf_counter() - t0)
+        tr = runs[label]()
         name, why = fj.choose_engine(kw.get("engine", "auto"), config=cfg)
-        out[label] = {"engine": name, "reason": why, "first_call_s": first, "best_s": best,
-                      "steps_per_s": sc.steps / best}
+        out[label] = {"engine": name, "reason": why, "first_call_s": time.perf_counter() - t0}
         trajs[label] = jax.tree_util.tree_map(np.asarray, tr)
+    best = {label: float("inf") for label in runs}
+    for _ in range(args.repeat):              # alternated, so that a slow spell of the machine hits both
+        for label, run in runs.items():
+            t0 = time.perf_counter()
+            run()
+            best[label] = min(best[label], time.perf_counter() - t0)
+    for label in runs:
+        out[label].update(best_s=best[label], steps_per_s=sc.steps / best[label])
         print(label, out[label])
     diffs = {}
     for f in fj.Trajectory._fields:

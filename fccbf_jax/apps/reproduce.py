@@ -48,6 +48,21 @@ def _program(sc, configs, loop):
 _PROGRAMS: dict = {}
 
 
+def _load_plotting() -> None:
+    """Matplotlib and the figures' module loaded (run beside the compile: its second or so costs nothing
+    there). A failure here is left to the plotting itself to report."""
+    try:
+        from .plotting import _plt
+
+        plt = _plt()                          # the Agg backend: no display, no GUI thread
+        fig = plt.figure()
+        fig.text(0.5, 0.5, "fccbf-jax")       # the fonts loaded too
+        fig.canvas.draw()
+        plt.close(fig)
+    except Exception:  # noqa: BLE001
+        pass
+
+
 def _constants_digest(sc) -> str:
     """The SHA-256 of what :func:`_program` closes over: the arm (its tree and arrays), its start, ``dt``."""
     import hashlib
@@ -92,7 +107,7 @@ def run_scenario(name: str, metric: str = "task", dtype=None, progress=print, ba
 
         program = cached_executable(program, args, name=f"reproduce_{name}", key_parts=[
             source_digest(Path(__file__).parents[1]), name, _constants_digest(sc), repr(configs), sc.steps,
-            repr(loop)])
+            repr(loop)], while_compiling=_load_plotting)
     tr = jax.tree_util.tree_map(np.asarray, jax.block_until_ready(program(*args)))
     timing = {"program_s": time.perf_counter() - t0, "runs": len(keys), "steps": sc.steps}
     trajs = {k: jax.tree_util.tree_map(lambda x, i=i: x[i], tr) for i, k in enumerate(keys)}
@@ -164,7 +179,9 @@ def reproduce(scenario: str, out, force: bool = False, metric: str = "task", dty
         "loop": loop_record(loop, untold),
         "machine": _machine(),
         "dtype": str(np.asarray(sc.q0).dtype),
-        "timing": {**timing, "note": "every run of the table in one compiled program (compile + run)"},
+        "engine": "vmap: XLA's lax.scan loop, every run of the table one lane of one compiled program "
+                  "(fccbf_jax.sim.rollout.rollout_configs)",
+        "timing": {**timing, "note": "the program's first call here: built or loaded, then run"},
         "runs": summ,
     }
     write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")

@@ -296,7 +296,7 @@ def _runtime_identity() -> list:
             _host_identity(), bool(jax.config.jax_enable_x64), os.environ.get("XLA_FLAGS", "")]
 
 
-def cached_executable(jitted, args: tuple, *, name: str, key_parts):
+def cached_executable(jitted, args: tuple, *, name: str, key_parts, while_compiling=None):
     """``jitted`` (a ``jax.jit``-ed function) compiled for ``args``, stored in the user's cache and loaded
     from it the next time: a second process skips the tracing, lowering and compiling alike.
 
@@ -306,7 +306,9 @@ def cached_executable(jitted, args: tuple, *, name: str, key_parts):
     the libraries are: in the user's private folder (:func:`cache_dir`), with a manifest of its key and
     the SHA-256 of its bytes, which are read once and checked before anything is loaded; an entry that
     does not verify is replaced, never loaded. Where JAX cannot serialise the executable, it is only
-    compiled. Returns a ``jax.stages.Compiled``, called with ``args``' structure."""
+    compiled. ``while_compiling``: a function of no arguments run in a thread while XLA compiles (which
+    holds no Python lock), e.g. imports the caller needs next; it is waited for. Returns a
+    ``jax.stages.Compiled``, called with ``args``' structure."""
     import pickle
 
     import jax
@@ -331,10 +333,18 @@ def cached_executable(jitted, args: tuple, *, name: str, key_parts):
     lowered = jitted.trace(*args).lower()
     before = jax.config.jax_persistent_cache_min_compile_time_secs
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float("inf"))   # stored here, not twice
+    side = None
+    if while_compiling is not None:
+        import threading
+
+        side = threading.Thread(target=while_compiling, name=f"{name}-beside-compile", daemon=True)
+        side.start()
     try:
         compiled = lowered.compile()
     finally:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", before)
+        if side is not None:
+            side.join()
     try:
         payload, in_t, out_t = serialize_executable.serialize(compiled)
         data = pickle.dumps((payload, pickle.dumps((in_t, out_t))))
