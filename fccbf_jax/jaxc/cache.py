@@ -331,8 +331,10 @@ def cached_executable(jitted, args: tuple, *, name: str, key_parts, while_compil
         except Exception as exc:                           # noqa: BLE001  (a JAX that cannot load it: compile)
             log.warning("fccbf-jax: stored program %s does not load (%s); compiling it", path.name, exc)
     lowered = jitted.trace(*args).lower()
-    before = jax.config.jax_persistent_cache_min_compile_time_secs
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", float("inf"))   # stored here, not twice
+    # compiled here, not read from JAX's persistent cache (an executable loaded from there serialises
+    # without its code: "Function ... not found" when loaded again) and not written to it (stored here)
+    before = jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_enable_compilation_cache", False)
     side = None
     if while_compiling is not None:
         import threading
@@ -342,7 +344,7 @@ def cached_executable(jitted, args: tuple, *, name: str, key_parts, while_compil
     try:
         compiled = lowered.compile()
     finally:
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", before)
+        jax.config.update("jax_enable_compilation_cache", before)
         if side is not None:
             side.join()
     try:

@@ -3,7 +3,8 @@
 * ``"fused"``: the closed loop as one generated C loop on the CPU
   (:func:`fccbf_jax.jaxc.fused_loop`; its reverse mode is two more C loops), every run of a batch one
   lane of it. Built once per controller, arm structure and dtype (seconds to minutes, kept in the user's
-  build cache), then tens of times faster than XLA's loop on a CPU.
+  build cache), then many times faster than XLA's loop on a CPU (about 20x for one sec. V rollout,
+  docs/library.md; more for batches, docs/performance.md).
 * ``"vmap"``: the ``jax.lax.scan`` loop compiled by XLA (``jax.vmap`` over a batch); every backend, every
   option.
 * ``"auto"`` (the default of :func:`~fccbf_jax.sim.rollout.rollout`,

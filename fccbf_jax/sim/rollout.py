@@ -141,7 +141,7 @@ def rollout(
     ``engine`` (:mod:`fccbf_jax.sim.engine`; static): ``"auto"`` (default) runs the loop as generated C
     where that runs (the CPU with a C compiler, the ideal loop, no ``schedule``, no limits' QP;
     :func:`~fccbf_jax.sim.batch.fused_rollout`: the same numbers to rounding, its first call builds the C
-    loop, later ones run tens of times faster than XLA's), else XLA's ``lax.scan`` loop; ``"fused"`` and
+    loop, later ones run about twenty times as fast as XLA's on the sec. V rollout: docs/library.md), else XLA's ``lax.scan`` loop; ``"fused"`` and
     ``"vmap"`` (XLA's loop) ask for one. :func:`~fccbf_jax.sim.engine.choose_engine` says which runs and
     why; the ``fccbf_jax`` logger says it at INFO. ``remat`` has no effect on the fused loop.
     """
@@ -282,7 +282,7 @@ def closed_loop_configs(
     at once (``jax.vmap`` over the copies); each controller is traced once, on its own copy. A program of
     all the controllers a scenario compares then compiles in about the time of one or two rollouts
     (``fccbf-jax reproduce``), and every copy's numbers are those of its own :func:`closed_loop`
-    (``tests/test_rollout_configs.py``). ``configs`` and ``steps`` are static. Returns a
+    (``tests/test_rollout.py::test_simulate_takes_a_scenario_whole``: equal bit for bit). ``configs`` and ``steps`` are static. Returns a
     :class:`Trajectory` whose leaves have a leading axis of ``len(configs)``.
     """
     configs = tuple(configs)
