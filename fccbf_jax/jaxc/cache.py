@@ -306,7 +306,10 @@ def cached_executable(jitted, args: tuple, *, name: str, key_parts, while_compil
     the libraries are: in the user's private folder (:func:`cache_dir`), with a manifest of its key and
     the SHA-256 of its bytes, which are read once and checked before anything is loaded; an entry that
     does not verify is replaced, never loaded. Where JAX cannot serialise the executable, it is only
-    compiled. ``while_compiling``: a function of no arguments run in a thread while XLA compiles (which
+    compiled. A loaded program is not traced, so whatever checks run while tracing (the library's input
+    checks) do not run: the caller checks its inputs first, or stores only programs of its own inputs
+    (``fccbf-jax reproduce``'s scenario). ``while_compiling``: a function of no arguments run in a thread
+    while XLA compiles (which
     holds no Python lock), e.g. imports the caller needs next; it is waited for. Returns a
     ``jax.stages.Compiled``, called with ``args``' structure."""
     import pickle
