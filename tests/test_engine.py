@@ -179,22 +179,27 @@ def test_the_commands_compilation_cache_is_bounded_private_and_can_be_turned_off
             jax.config.update(n, v)
 
 
-def test_a_program_in_jaxs_own_cache_is_compiled_afresh_before_it_is_stored(tmp_path, monkeypatch):
-    """An executable JAX read back from its persistent cache serialises without its code (loaded again,
-    it fails with "Function ... not found"): cached_executable compiles its own, so what it stores runs."""
+def test_a_program_read_back_from_jaxs_own_cache_is_not_stored(tmp_path, monkeypatch):
+    """An executable JAX read back from its persistent cache serialises without its code (loaded again, it
+    fails with "Function ... not found"): cached_executable stores only what it compiled itself."""
     if not jax.config.jax_compilation_cache_dir:
         pytest.skip("JAX's persistent compilation cache is off in this session (FCCBF_TEST_COMPILE_CACHE=0)")
     monkeypatch.setenv("FCCBF_CACHE_DIR", str(tmp_path / "cache"))
     f = jax.jit(lambda x: jnp.cumsum(jnp.cos(x) * x) + jnp.flip(x))
     x = jnp.linspace(0.0, 1.0, 37)
+    want = np.cumsum(np.cos(np.asarray(x)) * np.asarray(x)) + np.asarray(x)[::-1]
     before = jax.config.jax_persistent_cache_min_compile_time_secs
     try:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)   # f lands in JAX's cache
         f.trace(x).lower().compile()
         jax.clear_caches()
-        jcache.cached_executable(f, (x,), name="own", key_parts=["1"])
+        out = jcache.cached_executable(f, (x,), name="own", key_parts=["1"])
     finally:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", before)
-    loaded = jcache.cached_executable(_Untraceable(f), (x,), name="own", key_parts=["1"])
-    np.testing.assert_allclose(np.asarray(loaded(x)), np.cumsum(np.cos(np.asarray(x)) * np.asarray(x))
-                               + np.asarray(x)[::-1], rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(out(x)), want, rtol=1e-12)
+    assert not list((tmp_path / "cache" / "executables").glob("own_*.bin"))     # read back: not stored
+    g = jax.jit(lambda x: jnp.cumsum(jnp.sin(x) * x) - jnp.flip(x))             # never in JAX's cache
+    jcache.cached_executable(g, (x,), name="own", key_parts=["2"])
+    loaded = jcache.cached_executable(_Untraceable(g), (x,), name="own", key_parts=["2"])
+    np.testing.assert_allclose(np.asarray(loaded(x)), np.cumsum(np.sin(np.asarray(x)) * np.asarray(x))
+                               - np.asarray(x)[::-1], rtol=1e-12)

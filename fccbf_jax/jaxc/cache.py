@@ -238,7 +238,8 @@ def enable_compilation_cache(max_bytes: int | None = None) -> Path | None:
     """Switch on JAX's persistent compilation cache in the ``xla`` folder of the user's cache
     (:func:`cache_dir`, checked as the build cache is: a compiled program is code this process runs), bounded
     to ``max_bytes`` (default :data:`XLA_CACHE_MAX_BYTES`, or ``$FCCBF_XLA_CACHE_MAX_BYTES``; least recently
-    used evicted first), for programs whose compile took a second or more. The commands call it at start, so
+    used evicted first), for every program, the small ones of eager operations too (loading one takes a
+    fraction of the tens of milliseconds its compile does). The commands call it at start, so
     that a second run on the same machine loads what the first compiled. ``$FCCBF_XLA_CACHE=0`` leaves it
     off; so does a folder JAX was already told (``jax_compilation_cache_dir`` set by the user), and so does
     a missing ``filelock`` (a dependency: JAX bounds the cache's size only with it). Returns the folder, or
@@ -264,7 +265,7 @@ def enable_compilation_cache(max_bytes: int | None = None) -> Path | None:
     where = _private_dir(cache_dir() / "xla")
     jax.config.update("jax_compilation_cache_dir", str(where))
     jax.config.update("jax_compilation_cache_max_size", int(max_bytes))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return where
 
 
@@ -333,23 +334,36 @@ def cached_executable(jitted, args: tuple, *, name: str, key_parts, while_compil
             return compiled
         except Exception as exc:                           # noqa: BLE001  (a JAX that cannot load it: compile)
             log.warning("fccbf-jax: stored program %s does not load (%s); compiling it", path.name, exc)
+    import threading
+
     lowered = jitted.trace(*args).lower()
-    # compiled here, not read from JAX's persistent cache (an executable loaded from there serialises
-    # without its code: "Function ... not found" when loaded again) and not written to it (stored here)
-    before = jax.config.jax_enable_compilation_cache
-    jax.config.update("jax_enable_compilation_cache", False)
+    # Not written to JAX's persistent cache (it is stored here); and where JAX reads it back from there
+    # all the same (a program someone compiled without this function), not stored: an executable loaded
+    # from JAX's cache serialises without its code ("Function ... not found" when loaded again). JAX says
+    # which through its monitoring events (its switch of the cache is read once per process).
+    before = jax.config.jax_persistent_cache_min_compile_time_secs
+    here, hits = threading.get_ident(), []
+
+    def on_event(event, **_):
+        if event == "/jax/compilation_cache/cache_hits" and threading.get_ident() == here:
+            hits.append(event)
+
+    jax.monitoring.register_event_listener(on_event)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float("inf"))
     side = None
     if while_compiling is not None:
-        import threading
-
         side = threading.Thread(target=while_compiling, name=f"{name}-beside-compile", daemon=True)
         side.start()
     try:
         compiled = lowered.compile()
     finally:
-        jax.config.update("jax_enable_compilation_cache", before)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", before)
+        jax.monitoring.unregister_event_listener(on_event)
         if side is not None:
             side.join()
+    if hits:
+        log.info("fccbf-jax: program %s came from JAX's persistent cache; not stored", name)
+        return compiled
     try:
         payload, in_t, out_t = serialize_executable.serialize(compiled)
         data = pickle.dumps((payload, pickle.dumps((in_t, out_t))))
