@@ -49,12 +49,12 @@ def resolve_tune_engine(engine: str = "auto", loop=None, devices: int = 1, knots
     if name == "fused" and jax.default_backend() != "cpu":
         why = "the fused gradient is generated C for the CPU (the CUDA kernel has no reverse mode)"
         if engine == "fused":
-            raise ValidationError(f"{what} fused: cannot run here: {why}")
+            raise ValidationError(f"{what}=fused cannot run here: {why}; use {what}=vmap (or auto)")
         return "vmap", f"fused not available: {why}"
     if name == "fused" and (int(devices) != 1 or int(knots) != 0):
         why = f"the fused C loop runs one device and constant gains; this run has devices={devices}, knots={knots}"
         if engine == "fused":
-            raise ValidationError(f"{what} fused: cannot run here: {why}")
+            raise ValidationError(f"{what}=fused cannot run here: {why}; use {what}=vmap (or auto)")
         return "vmap", f"fused not available: {why}"
     if name == "fused":
         why = "a C compiler is found: each training batch and its gradient run as generated C loops"

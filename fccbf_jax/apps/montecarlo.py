@@ -107,34 +107,23 @@ def resolve_engine(engine: str = "auto", loop=None, noisy: bool = False, what: s
     (:func:`~fccbf_jax.sim.batch.batch_measures_on_the_fly`; it takes no per-sample input, so not with
     ``noisy``, sensor noise or bias). ``auto`` falls back to ``vmap`` with the reason where the fused
     loop cannot run: no compiler, or a robot's loop ``loop`` other than the ideal one."""
-    if engine not in ENGINES:
-        raise ValidationError(f"{what}: accepted values are {ENGINES}, got {engine!r}")
-    if engine == "vmap":
-        return "vmap", f"asked for ({what} vmap)"
-    why = None
-    if loop is not None and not loop.is_ideal:
-        why = f"the fused loop runs the ideal loop only; this run's robot loop is {loop.name!r}"
-    elif jax.default_backend() != "cpu":
+    from ..sim.engine import choose_engine
+
+    gpu_why = None
+    if engine in ENGINES and engine != "vmap" and (loop is None or loop.is_ideal) and jax.default_backend() != "cpu":
         from ..jaxc import default_backend
 
         if default_backend() != "cuda":
-            why = (f"JAX's backend here is {jax.default_backend()}, and the fused loop's CUDA kernel needs a CUDA GPU "
-                   "and nvcc (not found)")
+            gpu_why = (f"JAX's backend here is {jax.default_backend()}, and the fused loop's CUDA kernel needs a "
+                       "CUDA GPU and nvcc (not found)")
         elif noisy:
-            why = ("the fused CUDA kernel takes no per-sample input, so no sensor noise or bias (this run has them); "
-                   "jax.vmap runs on the GPU")
+            gpu_why = ("the fused CUDA kernel takes no per-sample input, so no sensor noise or bias (this run has "
+                       "them); jax.vmap runs on the GPU")
         else:
             return "fused", "a CUDA GPU with nvcc: each chunk runs as one generated CUDA kernel, its measures summed " \
                             "on the fly"
-    else:
-        from ..sim.engine import fused_unavailable
-
-        why = fused_unavailable()           # the API's switch (fccbf_jax.sim.engine) decides the CPU's case
-    if why is None:
-        return "fused", "a C compiler is found: each chunk runs as one generated C loop"
-    if engine == "fused":
-        raise ValidationError(f"{what} fused: cannot run here: {why}")
-    return "vmap", f"fused not available: {why}"
+    name, why = choose_engine(engine, loop=loop, what=what, unavailable=gpu_why)   # the API's switch decides the rest
+    return name, ("a C compiler is found: each chunk runs as one generated C loop" if name == "fused" else why)
 
 
 def _chunk_fn(robot, config, steps, n_traces, noisy, engine, dt, loop=None):

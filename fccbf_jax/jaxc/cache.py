@@ -139,15 +139,22 @@ def _own_regular_file(path: Path) -> bool:
 def verified_library(lib: Path, key: str) -> bool:
     """Whether ``lib`` is the intact output of the build keyed ``key``: its manifest names that key and
     the SHA-256 of exactly its bytes, and both files are this user's regular files."""
-    manifest = lib.with_suffix(".json")
-    if not (_own_regular_file(lib) and _own_regular_file(manifest)):
-        return False
+    sha = _recorded_sha256(lib, lib.with_suffix(".json"), MANIFEST_FORMAT, key)
+    return sha is not None and sha == _sha256_file(lib)
+
+
+def _recorded_sha256(path: Path, manifest: Path, fmt: str, key: str) -> str | None:
+    """The SHA-256 that ``manifest`` records for ``path``, where both are this user's regular files and the
+    manifest is of format ``fmt`` and names ``key``; else ``None``."""
+    if not (_own_regular_file(path) and _own_regular_file(manifest)):
+        return None
     try:
         doc = json.loads(manifest.read_text())
     except (OSError, ValueError, UnicodeDecodeError):
-        return False
-    return (isinstance(doc, dict) and doc.get("format") == MANIFEST_FORMAT and doc.get("key") == key
-            and doc.get("sha256") == _sha256_file(lib))
+        return None
+    if not (isinstance(doc, dict) and doc.get("format") == fmt and doc.get("key") == key):
+        return None
+    return doc.get("sha256")
 
 
 @contextlib.contextmanager
@@ -382,14 +389,13 @@ def _verified_bytes(path: Path, manifest: Path, key: str) -> bytes | None:
     """``path``'s bytes where they are what ``manifest`` records under ``key`` (read once, then hashed), else
     ``None``."""
     if not (_own_regular_file(path) and _own_regular_file(manifest)):
-        return None
+        return None                                          # nothing stored (or not a file of ours)
+    sha = _recorded_sha256(path, manifest, EXECUTABLE_FORMAT, key)
     try:
-        doc = json.loads(manifest.read_text())
         data = path.read_bytes()
-    except (OSError, ValueError, UnicodeDecodeError):
-        return None
-    ok = (isinstance(doc, dict) and doc.get("format") == EXECUTABLE_FORMAT and doc.get("key") == key
-          and doc.get("sha256") == hashlib.sha256(data).hexdigest())
+    except OSError:
+        data = None
+    ok = sha is not None and data is not None and sha == hashlib.sha256(data).hexdigest()
     if not ok:
         log.warning("fccbf-jax: stored program %s did not verify (changed, truncated or another key); "
                     "replacing it", path.name)

@@ -50,14 +50,16 @@ def fused_unavailable() -> str | None:
     return None
 
 
-def choose_engine(engine: str = "auto", *, loop=None, schedule=None, config=None, what: str = "engine") -> tuple:
+def choose_engine(engine: str = "auto", *, loop=None, schedule=None, config=None, what: str = "engine",
+                  unavailable: str | None = None) -> tuple:
     """``(name, reason)``: ``"fused"`` or ``"vmap"`` for a rollout with these options, and why.
 
     ``engine``: one of :data:`ENGINES`; ``loop`` (a :class:`~fccbf_jax.sim.loop.LoopSpec`), ``schedule``
     (gains per sample) and ``config`` (a :class:`~fccbf_jax.control.controller.ControllerConfig`) are the
     rollout's. ``"fused"`` asked for where it cannot run raises a :class:`ValidationError` that says why
     and what to use; ``"auto"`` then gives ``"vmap"`` with the reason. ``what``: the argument's name in
-    messages (``"--engine"`` for a command)."""
+    messages (``"--engine"`` for a command). ``unavailable``: a caller's own reason the fused loop cannot
+    run here, in place of :func:`fused_unavailable` (the Monte Carlo's, on a GPU)."""
     if engine not in ENGINES:
         raise ValidationError(f"{what}: accepted values are {ENGINES}, got {engine!r}")
     if engine == "vmap":
@@ -74,7 +76,7 @@ def choose_engine(engine: str = "auto", *, loop=None, schedule=None, config=None
             why = ("the fused loop runs no filter QP (told torque, rate or joint limits with limits_in_filter: "
                    "a while loop the generated C does not evaluate)")
     if why is None:
-        why = fused_unavailable()
+        why = fused_unavailable() if unavailable is None else unavailable
     if why is None:
         return "fused", "the CPU and a C compiler: the loop runs as generated C"
     if engine == "fused":
