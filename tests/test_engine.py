@@ -40,10 +40,13 @@ def test_the_switch_names_its_choice_and_refuses_what_cannot_run():
 
 
 def test_without_a_compiler_auto_runs_xla_and_says_why(monkeypatch):
+    """No C compiler (or, on a GPU, JAX's backend, which the switch reads first): auto runs XLA's loop and
+    says why; fused asked for is refused with the same reason."""
     monkeypatch.setenv("CC", "/nonexistent/cc")
     name, why = choose_engine("auto")
-    assert name == "vmap" and "CC=" in why
-    with pytest.raises(fj.ValidationError, match="fused cannot run here: CC="):
+    expected = "CC=" if jax.default_backend() == "cpu" else f"JAX's backend here is {jax.default_backend()}"
+    assert name == "vmap" and expected in why
+    with pytest.raises(fj.ValidationError, match=f"fused cannot run here: {expected}"):
         choose_engine("fused")
 
 

@@ -29,6 +29,7 @@ results differ from the XLA loop in the last bits.
 from __future__ import annotations
 
 import ctypes
+import glob
 import hashlib
 import os
 import shutil
@@ -49,7 +50,7 @@ def nvcc_path() -> str | None:
     """The ``nvcc`` the CUDA backend builds with, or None."""
     for cand in (os.environ.get("NVCC"),
                  os.environ.get("CUDA_HOME") and os.path.join(os.environ["CUDA_HOME"], "bin", "nvcc"),
-                 shutil.which("nvcc"), "/usr/local/cuda/bin/nvcc"):
+                 shutil.which("nvcc"), "/usr/local/cuda/bin/nvcc", *sorted(glob.glob("/usr/local/cuda-*/bin/nvcc"))[::-1]):
         if cand and os.path.isfile(cand) and os.access(cand, os.X_OK):
             return cand
     return None
