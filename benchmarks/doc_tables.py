@@ -39,6 +39,18 @@ def _reproduce(scenario: str) -> list[str]:
             *format_table(d["runs"]).split("\n")]
 
 
+def _mjx(barrier: str) -> list[str]:
+    from .mjx_runs import render_lines
+
+    return render_lines(barrier)
+
+
+def _delay_stability() -> list[str]:
+    from .delay_stability import render_lines
+
+    return render_lines()
+
+
 def _robust(group: str) -> list[str]:
     from .robust_runs import render_lines
 
@@ -115,6 +127,49 @@ def _latency_c() -> list[str]:
     d = json.loads((RESULTS / "cpu_epyc_2core_latency_c.json").read_text())
     return [_provenance(d, "`benchmarks/results/cpu_epyc_2core_latency_c.json`"), "",
             *latency_markdown(d["latency"], {})[1:]]
+
+
+def _xeon_latency(part: str) -> list[str]:
+    """The Intel Xeon VM's latency (``part="latency"``) or paced-loop (``"paced"``, ``"paced-spin"``) table;
+    those files predate the commit and date fields."""
+    from .latency import latency_markdown
+
+    name = "cpu_xeon_2core_paced_spin" if part == "paced-spin" else "cpu_xeon_2core_latency_c"
+    d = json.loads((RESULTS / f"{name}.json").read_text())
+    m = d["machine"]
+    head = (f"Run on {m['cpu']} ({m['cores']} cores), jax {m['jax']}, one core pinned "
+            f"(`--pin-cpu {d['setup']['pin_cpu']}`), async dispatch {'on' if d['setup']['async_dispatch'] else 'off'}; "
+            f"an older commit (the file records none); `benchmarks/results/{name}.json`.")
+    body = latency_markdown(d["latency"], {}) if part == "latency" else latency_markdown({}, d["paced"])
+    return [head, *body]
+
+
+_OPTIMIZERS = {"lbfgs": "L-BFGS", "adam": "Adam", "gd": "gradient descent"}
+
+
+def _tune_default() -> list[str]:
+    """``fccbf-tune``'s held-out check (``benchmarks/results/tune_default.json``)."""
+    d = json.loads((RESULTS / "tune_default.json").read_text())
+    st = d["heldout"]["stats"]
+    method = _OPTIMIZERS.get(d["optimizer"]["name"], d["optimizer"]["name"])
+    cols = [("paper", "paper gains, robust barrier"), ("tuned", f"tuned ({method})"),
+            ("random_search", "random search"), ("paper_barrier", "paper gains, paper barrier")]
+
+    def row(label, f):
+        return f"| {label} | " + " | ".join(f(st[k]) for k, _ in cols) + " |"
+
+    def iae(s):   # the maximum beside a mean it dwarfs
+        far = s["tracking_iae_max_Ns"] > 10 * s["tracking_iae_mean_Ns"]
+        return f"{s['tracking_iae_mean_Ns']:.3f}" + (f" (max {s['tracking_iae_max_Ns']:.1f})" if far else "")
+
+    command = f"`{d['command']}`".replace(" (no options)`", "` with no options")
+    return [_provenance(d, f"{command}, {d['heldout']['n']} held-out surfaces; "
+                           "`benchmarks/results/tune_default.json`"), "",
+            "| | " + " | ".join(h for _, h in cols) + " |", "|---|" + "---|" * len(cols),
+            row("peak force max (N)", lambda s: f"{s['peak_max_N']:.3f}"),
+            row("runs above 1.02 F_max", lambda s: f"{s['runs_above_1.02fmax']}"),
+            row("tracking IAE mean (N s)", iae),
+            row("runs outside 2 % of F_d at the end", lambda s: f"{s['unsettled_runs']}")]
 
 
 def _arms_speed() -> list[str]:
@@ -203,11 +258,19 @@ TABLES = {
     "robust-inside": lambda: _robust("inside"),
     "robust-outside": lambda: _robust("outside"),
     "robust-loop": lambda: _robust("loop"),
+    "robust-arms": lambda: _robust("arms"),
+    "delay-stability": _delay_stability,
+    "mjx-paper": lambda: _mjx("paper"),
+    "mjx-robust": lambda: _mjx("robust"),
     "gpu-h200": _gpu,
     "latency-limits": _latency_limits,
     "fused-cpu": _fused_cpu,
     "fused-grad-cpu": _fused_grad_cpu,
     "latency-c": _latency_c,
+    "latency-xeon": lambda: _xeon_latency("latency"),
+    "paced-xeon": lambda: _xeon_latency("paced"),
+    "paced-spin-xeon": lambda: _xeon_latency("paced-spin"),
+    "tune-default": _tune_default,
     "arms-speed": _arms_speed,
     "arms-reproduce": _arms_reproduce,
     "xla-cpu": lambda: _xla([("float64", "cpu_xeon_2core", "float64"), ("float32", "cpu_xeon_2core", "float32")],

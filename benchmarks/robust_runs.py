@@ -1,7 +1,7 @@
 """The robust barrier's Monte Carlo tables, run and rendered from their results files.
 
     python -m benchmarks.robust_runs run [--n 1000] [--n-loop 256] [--only NAME,...] [--controller C,...] [--out DIR]   # an hour
-    python -m benchmarks.robust_runs render [--group inside|outside|loop]           # the tables, from JSON
+    python -m benchmarks.robust_runs render [--group inside|outside|loop|arms]      # the tables, from JSON
 
 ``run`` calls ``fccbf-jax montecarlo`` once per configuration below (sensor and NDOB), into
 ``DIR/<name>_<controller>/`` (default ``fccbf-out/robust``), and keeps a compact summary of each in
@@ -10,7 +10,7 @@ broke the statement, the engine, the machine, the date and the commit; for the c
 stated interval also each run's stiffness, peak and flag). ``render`` prints the markdown tables that
 ``docs/robust_barrier.md`` (groups ``inside`` and ``outside``) and ``docs/real_loop.md`` (group ``loop``: the
 robot's loop, run with the ``jax.vmap`` engine on ``--n-loop`` surfaces) hold, from those files only, so a
-figure there cannot drift from its run.
+figure there cannot drift from its run; group ``arms``, ``docs/arms.md``.
 """
 
 from __future__ import annotations
@@ -100,6 +100,21 @@ CONFIGS = {
                             "reported, told",
                             ["--scenario", "simulation", "--actuation-delay", "1", "--command-filter-hz", "100",
                              "--drop-rate", "0.001", "--reported-torque", "on"], "loop"),
+    # the force late and the joint state old, with the executed torque reported (2026-12-25)
+    "vi_fci_timing_fd5_report": ("sec. VI, the same with the torque reported and the force read 5 samples late, told",
+                                 ["--scenario", "experiment", "--actuation-delay", "1", "--command-filter-hz", "100",
+                                  "--drop-rate", "0.001", "--reported-torque", "on", "--force-delay", "5"], "loop"),
+    "v_fci_timing_fd5_report": ("sec. V, the same with the torque reported and the force read 5 samples late, told",
+                                ["--scenario", "simulation", "--actuation-delay", "1", "--command-filter-hz", "100",
+                                 "--drop-rate", "0.001", "--reported-torque", "on", "--force-delay", "5"], "loop"),
+    "vi_fci_timing_md2_report": ("sec. VI, the same with the torque reported and the joint state 2 samples old, told",
+                                 ["--scenario", "experiment", "--actuation-delay", "1", "--command-filter-hz", "100",
+                                  "--drop-rate", "0.001", "--reported-torque", "on", "--measurement-delay", "2"],
+                                 "loop"),
+    "v_fci_timing_md2_report": ("sec. V, the same with the torque reported and the joint state 2 samples old, told",
+                                ["--scenario", "simulation", "--actuation-delay", "1", "--command-filter-hz", "100",
+                                 "--drop-rate", "0.001", "--reported-torque", "on", "--measurement-delay", "2"],
+                                "loop"),
     # the Panda behind --loop franka (its torque and rate limits too), the sec.-V-like task
     "panda_v_ideal": ("Panda, sec.-V-like task, the ideal loop", ["--robot", "panda", "--scenario", "simulation"],
                       "loop"),
@@ -123,10 +138,13 @@ CONFIGS = {
                         ["--robot", "panda", "--scenario", "experiment", "--loop", "franka"], "loop"),
     "v_act_delay1_untold": ("sec. V, actuation delay 1 sample, NOT told",
                             ["--scenario", "simulation", "--actuation-delay", "1", "--untold-delay"], "loop"),
+    # other arms (docs/arms.md): the Panda on the sec.-VI-like task, the ideal loop, --n surfaces
+    "panda_vi_k100-2000": ("Panda, sec.-VI-like task, K 100-2000 N/m", ["--robot", "panda", "--scenario", "experiment"],
+                           "arms"),
 }
 CONTROLLERS = ("fcscc", "fcscc_ndob")
 #: a configuration's group (its CONFIGS entry's third element) by name (``render --group``)
-GROUP_NAMES = {True: "inside", False: "outside", "loop": "loop"}
+GROUP_NAMES = {True: "inside", False: "outside", "loop": "loop", "arms": "arms"}
 
 
 def _commit() -> str:
@@ -187,14 +205,15 @@ def render_lines(group=None) -> list[str]:
     out = []
     for ctrl, title in (("fcscc", "Force sensor (FCSCC, sec. VI gains a = 300, b = 35; sec. V the same poles)"),
                         ("fcscc_ndob", "Sensorless (NDOB-FCSCC, the paper's gains of each section)")):
-        for inside in (True, False, "loop"):
+        for inside in (True, False, "loop", "arms"):
             if group and GROUP_NAMES[inside] != group:
                 continue
             rows = [docs[(n, ctrl)] for n in CONFIGS if (n, ctrl) in docs and CONFIGS[n][2] == inside]
             if not rows:
                 continue
             where = {True: "inside the statement", False: "outside the statement",
-                     "loop": "behind a robot's loop, inside the statement"}[inside]
+                     "loop": "behind a robot's loop, inside the statement",
+                     "arms": "another arm, inside the statement"}[inside]
             out += ["", f"{title}, {where}:", ""]
             out.append("| conditions | column | divergent | flagged | peak max / F_max | P(peak > 1.02 F_max) (95 % upper) "
                        "| tracking IAE mean (N s) | 2 % settling median (s) |" + (" clipped | stopped |" if inside == "loop" else ""))
@@ -203,7 +222,9 @@ def render_lines(group=None) -> list[str]:
                 for i, (col, st) in enumerate(d["stats"].items()):
                     told = " (**told the true K**)" if d["exact"].get(col) else ""
                     peak = st.get("peak_max_N")
-                    label = (d['label'] + (f" ({d['n']} runs, {d['commit']})" if inside == "loop" else "")) if i == 0 else ""
+                    where = "" if d["machine"].get("backend", "cpu") == "cpu" else f", {d['machine']['device']}"
+                    label = (d['label'] + (f" ({d['n']} runs, {d['commit']}{where})" if inside == "loop" else "")) \
+                        if i == 0 else ""
                     out.append(f"| {label} | {col}{told} | {st['divergent']} | "
                                f"{_fmt(st.get('flagged'), '{:d}')} | {_fmt(None if peak is None else peak / d['force_max_N'], '{:.4f}')} | "
                                f"{_fmt(st.get('p_exceed_1.02fmax'), '{:.3f}')} ({_fmt(st.get('upper95_1.02fmax'), '{:.1e}')}) | "
@@ -211,9 +232,12 @@ def render_lines(group=None) -> list[str]:
                                + (f" {_fmt(st.get('clipped'), '{:d}')} | {_fmt(st.get('stopped'), '{:d}')} |"
                                   if inside == "loop" else ""))
     shown = [d for d in docs.values() if not group or group == GROUP_NAMES[CONFIGS[d["name"]][2]]]
-    m = shown[0]["machine"]
-    out += ["", f"{sorted({d['n'] for d in shown})} held-out surfaces a row; {m['cpu']}, {m['cores']} cores, jax "
-            f"{m['jax']}, engines {sorted({d['engine']['name'] for d in shown})}; commits "
+    machines = sorted({(f"{m['cpu']}, {m['cores']} cores" if m.get("backend", "cpu") == "cpu" else
+                        f"{m['device']} ({m['cores']} CPU cores)") + f", jax {m['jax']}"
+                       for m in (d["machine"] for d in shown)})
+    out += ["", f"{sorted({d['n'] for d in shown})} held-out surfaces a row; {'; '.join(machines)}"
+            + (" (a row run on a GPU names it)" if len(machines) > 1 else "")
+            + f", engines {sorted({d['engine']['name'] for d in shown})}; commits "
             f"{sorted({d['commit'] for d in shown})}, dates {sorted({d['date'] for d in shown})}; results in "
             "benchmarks/results/robust/."]
     return out
@@ -240,7 +264,7 @@ def main(argv=None) -> int:
     r.add_argument("--only", default="")
     r.add_argument("--out", default="fccbf-out/robust")
     rd = sub.add_parser("render")
-    rd.add_argument("--group", choices=("inside", "outside", "loop"), default=None)
+    rd.add_argument("--group", choices=tuple(GROUP_NAMES.values()), default=None)
     args = ap.parse_args(argv)
     return run(args) if args.cmd == "run" else render(args)
 

@@ -714,7 +714,7 @@ def test_delay_untolerated_is_set_where_the_rollout_diverges(gains, tolerated, d
     command acting d samples late, told): no bit and a converging run at ``tolerated`` samples, the bit at
     ``diverging``, where the run diverges (measured for every d from 0 to 8 in docs/real_loop.md). The bit
     is conservative: it also counts the surface's 1000 N/m on the translational axes, so (1, 120, 1e4)
-    is flagged from 6 samples, one before its free-space run diverges."""
+    is flagged from 6 samples, one before its run diverges (``python -m benchmarks.delay_stability``)."""
     from fccbf_jax.status import DELAY_UNTOLERATED
 
     sc = fj.paper_scenario("experiment")

@@ -155,3 +155,22 @@ def test_mjx_runs_behind_the_robots_loop_like_the_analytic_plant(puma_spring):
     assert np.any(sm & fj.status.FILTER_LIMITED) and np.any(sa & fj.status.FILTER_LIMITED)
     assert not np.any((sm | sa) & fj.status.TORQUE_CLIPPED)
     assert not np.any(sm & fj.NONFINITE)
+
+
+def test_the_summary_says_when_a_run_diverged():
+    """``fccbf-jax mjx``'s summary of a run: a run the loop held after a non-finite step (the NONFINITE bit,
+    the pose still finite) counts as diverged, from that sample, with its peak before; a calm run does not."""
+    from types import SimpleNamespace
+
+    from fccbf_jax.apps.reproduce_mjx import _peaks
+    from fccbf_jax.status import NONFINITE
+
+    t = np.arange(5) * 1e-3
+    status = np.array([0, 0, NONFINITE, NONFINITE, NONFINITE], np.int32)
+    run = SimpleNamespace(time=t, pose=np.zeros((5, 6)), force_normal=np.array([1.0, 7.0, 3.0, 0.0, 0.0]),
+                          status=status)
+    p = _peaks(run)
+    assert p["finite"] and p["diverged"] and p["diverged_at_s"] == pytest.approx(2e-3)
+    assert p["peak_before_divergence_N"] == 7.0 and p["final_force_N"] == 0.0
+    calm = _peaks(SimpleNamespace(time=t, pose=np.zeros((5, 6)), force_normal=np.ones(5), status=np.zeros(5, np.int32)))
+    assert not calm["diverged"] and "diverged_at_s" not in calm

@@ -40,9 +40,22 @@ def _rel_diff(x, ref):
 
 
 def _peaks(tr, n=None):
+    """Peak and final contact force; whether the pose stayed finite (``finite``), and whether the run
+    diverged (a non-finite pose or the ``NONFINITE`` bit, after which the loop holds the arm): then when it
+    first did (``diverged_at_s``) and the peak before."""
+    from ..status import NONFINITE
+
     f = np.asarray(tr.force_normal, dtype=float)
-    return {"peak_force_N": float(np.nanmax(f)), "final_force_N": float(f[-1]),
-            "finite": bool(np.all(np.isfinite(np.asarray(tr.pose))))}
+    pose = np.asarray(tr.pose, dtype=float)
+    nonfinite_pose = ~np.all(np.isfinite(pose.reshape(len(pose), -1)), axis=1)
+    bad = nonfinite_pose | ((np.asarray(tr.status) & NONFINITE) != 0)
+    out = {"peak_force_N": float(np.nanmax(f)), "final_force_N": float(f[-1]),
+           "finite": not bool(nonfinite_pose.any()), "diverged": bool(bad.any())}
+    if bad.any():
+        k = int(np.argmax(bad))
+        out["diverged_at_s"] = float(np.asarray(tr.time)[k])
+        out["peak_before_divergence_N"] = float(np.nanmax(f[:k], initial=0.0))
+    return out
 
 
 def run_mjx(out, force=False, steps=3000, progress=print, barrier="paper", interval=(100.0, 1000.0), loop=None,
