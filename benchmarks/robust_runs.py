@@ -1,6 +1,6 @@
 """The robust barrier's Monte Carlo tables, run and rendered from their results files.
 
-    python -m benchmarks.robust_runs run [--n 1000] [--n-loop 256] [--only NAME,...] [--controller C,...] [--out DIR]   # an hour
+    python -m benchmarks.robust_runs run [--n N] [--n-loop N] [--only NAME,...] [--controller C,...] [--out DIR]   # an hour
     python -m benchmarks.robust_runs render [--group inside|outside|loop|arms]      # the tables, from JSON
 
 ``run`` calls ``fccbf-jax montecarlo`` once per configuration below (sensor and NDOB), into
@@ -162,7 +162,8 @@ def run(args) -> int:
     RESULTS.mkdir(parents=True, exist_ok=True)
     for name in names:
         label, extra, inside = CONFIGS[name]
-        n = args.n_loop if inside == "loop" else args.n
+        # --n sets every row; --n-loop the loop rows alone (the jax.vmap engine: 256 unless either is given)
+        n = (args.n_loop or args.n or 256) if inside == "loop" else (args.n or 1000)
         for ctrl in (c for c in CONTROLLERS if not args.controller or c in args.controller.split(",")):
             out = Path(args.out) / f"{name}_{ctrl}"
             argv = ["montecarlo", *COMMON, *extra, "--controller", ctrl, "--n", str(n), "--out", str(out),
@@ -257,8 +258,9 @@ def main(argv=None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run")
-    r.add_argument("--n", type=int, default=1000)
-    r.add_argument("--n-loop", type=int, default=256, help="surfaces of the robot-loop rows (the vmap engine)")
+    r.add_argument("--n", type=int, default=None, help="surfaces a row (default 1000; the loop rows 256)")
+    r.add_argument("--n-loop", type=int, default=None,
+                   help="surfaces of the robot-loop rows (the vmap engine; default: --n, else 256)")
     r.add_argument("--controller", default=None,
                    help=f"comma-separated controllers to run (default: all of {', '.join(CONTROLLERS)})")
     r.add_argument("--only", default="")
