@@ -241,3 +241,34 @@ def test_montecarlo_keeps_a_robust_params_files_tuned_margin(tmp_path):
         assert fccbf_main(["montecarlo", "--params", str(f), "--model-stiffness", "450", "--noise", "0.1", "--n", "2",
                            "--steps", "30", "--out", str(out), *extra]) == 0
         assert json.loads((out / "montecarlo.json").read_text())["force_margin_N"] == pytest.approx(want)
+
+
+def test_a_run_replays_whole_with_its_own_draws(tmp_path, capsys):
+    """``--replay I``: run I of a Monte Carlo behind a robot's loop (sensor noise, lost commands) rolled out
+    whole, its peak force the one the Monte Carlo measured, to the last bit; ``--from`` reads back a loop
+    without a rate limit (JSON writes that infinity as null); a run or column that is not there is refused,
+    nothing written."""
+    from fccbf_jax.status import COMMAND_DROPPED
+
+    out = tmp_path / "mc"
+    args = ["montecarlo", "--scenario", "experiment", "--controller", "fcscc", "--barrier", "paper",
+            "--model-stiffness", "450", "--noise", "0.5", "--n", "3", "--steps", "1500", "--actuation-delay", "1",
+            "--drop-rate", "0.01", "--out", str(out)]
+    assert fccbf_main(args) == 0
+    res = json.loads((out / "montecarlo.json").read_text())
+    assert res["spec"]["loop"]["torque_rate_limit"] is None
+    rep = tmp_path / "rep"
+    assert fccbf_main(["montecarlo", "--from", str(out / "montecarlo.json"), "--replay", "1", "--out", str(rep)]) == 0
+    z = np.load(rep / "replay_1.npz")
+    assert float(z["paper/force_normal"].max()) == res["per_run"]["paper"]["peak_force"][1]
+    assert z["paper/force_normal"].shape == (1500,) and np.any(z["paper/status"] & COMMAND_DROPPED)
+    assert (rep / "replay_1.png").stat().st_size > 10_000
+    capsys.readouterr()
+    for extra, match in ((["--replay", "3"], "--replay: accepted range is an integer 0 .. 2"),
+                         (["--replay", "0", "--candidate", "robust"], "--candidate: one of paper"),
+                         (["--candidate", "paper"], "--candidate: only with --replay")):
+        bad = tmp_path / f"bad{len(extra)}{extra[-1]}"
+        assert fccbf_main(["montecarlo", "--from", str(out / "montecarlo.json"), *extra, "--out", str(bad)]) == 2
+        err = capsys.readouterr().err
+        assert match in err and err.count("\n") == 1, (extra, err)
+        assert not bad.exists(), extra

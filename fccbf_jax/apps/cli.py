@@ -285,6 +285,16 @@ def _cmd_montecarlo(args) -> int:
         if config.force_source == "observer":
             check_observer_stability(scenario.robot, params, scenario.q0, scenario.dt)
         n_cols = 2 + bool(args.exact_baseline)
+        if args.replay is not None:
+            from ..validation import check_integer
+
+            check_integer("--replay", args.replay, 0, spec.n - 1)
+            names = _candidate_names(args, barrier, doc)
+            if args.candidate is not None and args.candidate not in names:
+                raise ValidationError(f"--candidate: one of {', '.join(names)} (this run's columns), got "
+                                      f"{args.candidate!r}")
+        elif args.candidate is not None:
+            raise ValidationError("--candidate: only with --replay (a Monte Carlo runs every column)")
         claim = OutputFolder(args.out, args.force, need_bytes=DEFAULT_NEED_BYTES + 400 * n_cols * spec.n)
     except (ValidationError, OSError) as exc:
         return _refuse(exc)
@@ -296,7 +306,8 @@ def _cmd_montecarlo(args) -> int:
 FROM_OPTIONS = ("scenario", "robot", "tool", "controller", "barrier", "params", "force_margin", "label",
                 "exact_baseline", "singular_damping", "untold_delay", "told_drops")
 #: the options that may be given beside ``--from``
-FROM_FREE = ("n", "target_rate", "engine", "chunk", "devices", "out", "force", "from_file", "func", "command")
+FROM_FREE = ("n", "target_rate", "engine", "chunk", "devices", "out", "force", "from_file", "func", "command", "replay",
+             "candidate")
 #: ``montecarlo.json`` keeps every run's measures in ``per_run`` up to this many runs (all of them are
 #: always in ``montecarlo_runs.npz``)
 JSON_PER_RUN_MAX = 10_000
@@ -345,6 +356,40 @@ def _options_from(args):
     args.saved_spec = dict(doc["spec"], n=doc["spec"]["n"] if args.n is None else args.n)
 
 
+def _candidate_names(args, barrier, doc) -> list:
+    """The Monte Carlo's columns: the paper's barrier, the candidate (``--label``, else ``robust`` or
+    ``tuned``; none for the paper's barrier without a params file), and ``paper_told_K`` with
+    ``--exact-baseline``."""
+    label = args.label or ("robust" if barrier == "robust" and doc is None else ("tuned" if doc is not None else None))
+    return ["paper"] + ([label] if label is not None else []) + (["paper_told_K"] if args.exact_baseline else [])
+
+
+def _replay_run(args, out, spec, scenario, candidates) -> int:
+    """``--replay I``: run I of the draws rolled out whole for each column (or ``--candidate``'s)."""
+    from ..files import write_npz_atomic
+    from ..status import describe_status
+    from .montecarlo import replay
+    from .plotting import plot_forces
+
+    if args.candidate is not None:
+        candidates = {args.candidate: candidates[args.candidate]}
+    print(f"Replay of run {args.replay} of {spec.n} (seed {spec.seed}) on scenario {scenario.name!r}: "
+          f"{', '.join(candidates)}, the jax.vmap loop, writing {out}")
+    trajs = replay(scenario, candidates, spec, args.replay)
+    arrays = {f"{nm}/{field}": np.asarray(v) for nm, tr in trajs.items() for field, v in tr._asdict().items()
+              if v is not None}
+    write_npz_atomic(out / f"replay_{args.replay}.npz", arrays)
+    f_max = float(next(iter(candidates.values()))[0].barrier.force_max)
+    for nm, tr in trajs.items():
+        bits = int(np.bitwise_or.reduce(np.asarray(tr.status)))
+        print(f"  {nm}: peak {float(np.nanmax(tr.force_normal)):.4f} N (F_max {f_max:g}), final "
+              f"{float(tr.force_normal[-1]):.4f} N; status bits seen: {', '.join(describe_status(bits)) or 'none'}")
+    plot_forces(trajs, f_max, out / f"replay_{args.replay}.png",
+                f"{scenario.robot.name}, {scenario.name}: run {args.replay} of {spec.n} (seed {spec.seed})")
+    print(f"wrote {out}/replay_{args.replay}.npz and replay_{args.replay}.png")
+    return 0
+
+
 def _montecarlo_run(args, out, spec, scenario, config, params, paper_params, barrier, doc) -> int:
     import json
 
@@ -353,12 +398,14 @@ def _montecarlo_run(args, out, spec, scenario, config, params, paper_params, bar
     from ..files import write_text_atomic
 
     paper_cfg = config.replace(barrier="paper")
+    names = _candidate_names(args, barrier, doc)
     candidates = {"paper": (paper_params, paper_cfg)}
-    label = args.label or ("robust" if barrier == "robust" and doc is None else ("tuned" if doc is not None else None))
-    if label is not None:
-        candidates[label] = (params, config)
+    if len(names) > 1 and names[1] != "paper_told_K":
+        candidates[names[1]] = (params, config)
     if args.exact_baseline:
         candidates["paper_told_K"] = (paper_params, paper_cfg, True)
+    if args.replay is not None:
+        return _replay_run(args, out, spec, scenario, candidates)
     told_truth = truth_line(spec.belief, [nm for nm, c in candidates.items() if len(c) > 2 and c[2]])
     if told_truth:
         print(told_truth)
@@ -529,6 +576,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="split each chunk over this many of JAX's devices (default: all; GPUs, or hosts after "
                          "jax.distributed.initialize)")
     mc.add_argument("--label", default=None, help="name of the candidate column (default: robust, or tuned with --params)")
+    mc.add_argument("--replay", type=int, default=None, metavar="I",
+                    help="roll out run I (0 .. n-1) of these draws whole, with its own surface, noise and lost "
+                         "commands, instead of the Monte Carlo: replay_I.npz (every trajectory field) and "
+                         "replay_I.png; with --from, a saved run's")
+    mc.add_argument("--candidate", default=None,
+                    help="with --replay: only this column (paper, the candidate's label, paper_told_K)")
     mc.add_argument("--out", default="fccbf-out/montecarlo")
     mc.add_argument("--force", action="store_true", help="write into an existing non-empty --out folder")
     mc.set_defaults(func=_cmd_montecarlo)

@@ -53,7 +53,7 @@ from ..validation import ValidationError, check_integer, check_number
 __all__ = ["BELIEF_MODES", "MonteCarloSpec", "spec_from_draws", "Conditions", "check_draws", "draw_conditions",
            "evaluate", "statistics", "monte_carlo", "format_table", "plot_monte_carlo", "MAX_RUNS", "ENGINES",
            "resolve_engine", "rate_upper_bound", "runs_for_rate", "violation_by_stiffness", "plot_safety",
-           "progress_line"]
+           "progress_line", "replay"]
 
 TRACE_EVERY = 10  # keep every 10th force sample of the traced runs (10 ms at 1 kHz)
 BELIEF_MODES = ("fixed", "mismatch", "exact")
@@ -138,11 +138,7 @@ def _chunk_fn(robot, config, steps, n_traces, noisy, engine, dt, loop=None):
     fields = tuple(dict.fromkeys(MEASURE_FIELDS + ("force_normal",)))
 
     def chunk(params, batch, q0, qd0, runs, noise_key, noise_std, bias, loop_seeds):
-        noise = None
-        if noisy:
-            dtype = q0.dtype
-            white = jax.vmap(lambda i: jax.random.normal(jax.random.fold_in(noise_key, i), (steps, 3), dtype))(runs)
-            noise = noise_std * white + bias[:, None, :]
+        noise = _run_noise(noise_key, runs, noise_std, bias, steps, q0.dtype) if noisy else None
         if engine == "fused" and jax.default_backend() != "cpu":    # the CUDA kernel: no trajectory kept
             if noisy or (loop is not None and not loop.is_ideal):
                 raise ValidationError("engine 'fused' on a GPU: the CUDA kernel takes no sensor noise or bias and "
@@ -160,6 +156,45 @@ def _chunk_fn(robot, config, steps, n_traces, noisy, engine, dt, loop=None):
     fn = jax.jit(chunk)
     _CHUNK_FNS[key] = (robot, fn)
     return fn
+
+
+def _run_noise(noise_key, runs, noise_std, bias, steps: int, dtype):
+    """Each run's sensor noise and bias, ``(len(runs), steps, 3)``: run ``i``'s white noise is drawn from
+    ``fold_in(noise_key, i)``, so it is the same whatever the chunk (and in :func:`replay`)."""
+    white = jax.vmap(lambda i: jax.random.normal(jax.random.fold_in(noise_key, i), (steps, 3), dtype))(runs)
+    return noise_std * white + bias[:, None, :]
+
+
+def replay(scenario, candidates: dict, spec, index: int) -> dict:
+    """Run ``index`` of the Monte Carlo of ``spec`` rolled out whole, for every candidate of
+    :func:`monte_carlo` (``name -> (params, config[, exact])``): the same surface, belief, sensor noise
+    and lost commands as that run had there, through the ``jax.vmap`` loop (whose measures the fused C
+    loop's equal to about 1e-12). Returns ``name -> Trajectory`` (NumPy arrays, every field).
+
+    For looking at one run (the worst, a clipped one) after a Monte Carlo: ``fccbf-jax montecarlo --from
+    montecarlo.json --replay I``."""
+    check_integer("index (--replay)", index, low=0, high=spec.n - 1)
+    steps = int(spec.steps or scenario.steps)
+    cond = draw_conditions(spec, dtype=scenario.q0.dtype)
+    idx = np.array([int(index)])
+    noisy = cond.noise_std > 0 or bool(np.any(np.asarray(cond.bias) != 0))
+    runs = jnp.asarray(idx)
+    seeds = jnp.asarray(idx, jnp.int32) + jnp.int32(spec.seed % 2**30)     # evaluate's loop seeds
+    out = {}
+    for name, cand in candidates.items():
+        params, config = cand[0], cand[1]
+        exact = bool(cand[2]) if len(cand) > 2 else False
+        batch = _batch_of(scenario, cond, idx, exact)
+
+        def one(params, batch, bias, config=config):
+            noise = (_run_noise(cond.noise_key, runs, cond.noise_std, bias, steps, scenario.q0.dtype)
+                     if noisy else None)
+            return batch_rollout(scenario.robot, params, batch, scenario.q0, scenario.qd0, config=config, steps=steps,
+                                 force_noise=noise, dt=scenario.dt, engine="vmap", loop=spec.loop, loop_seeds=seeds)
+
+        traj = jax.jit(one)(params, batch, cond.bias[idx])
+        out[name] = jax.tree_util.tree_map(lambda x: np.asarray(x)[0], traj)
+    return out
 
 
 def _finite_number(name, x, low=None, low_inclusive=True, high=None):

@@ -203,6 +203,9 @@ def as_loop(value, name: str = "loop"):
     """``value`` as a :class:`LoopSpec` or None (the ideal loop): a spec, its ``to_dict()`` (a saved spec),
     or None; anything else is refused."""
     if isinstance(value, dict):
+        value = dict(value)
+        if "torque_rate_limit" in value and value["torque_rate_limit"] is None:   # JSON has no infinity: a saved
+            value["torque_rate_limit"] = float("inf")                            # spec writes "no limit" as null
         value = LoopSpec(**value)
     if value is not None and not isinstance(value, LoopSpec):
         raise ValidationError(f"{name}: expected a LoopSpec (fccbf_jax.sim.loop) or None, got {type(value).__name__}")
