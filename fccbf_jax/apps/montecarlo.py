@@ -168,8 +168,9 @@ def _run_noise(noise_key, runs, noise_std, bias, steps: int, dtype):
 def replay(scenario, candidates: dict, spec, index: int) -> dict:
     """Run ``index`` of the Monte Carlo of ``spec`` rolled out whole, for every candidate of
     :func:`monte_carlo` (``name -> (params, config[, exact])``): the same surface, belief, sensor noise
-    and lost commands as that run had there, through the ``jax.vmap`` loop (whose measures the fused C
-    loop's equal to about 1e-12). Returns ``name -> Trajectory`` (NumPy arrays, every field).
+    and lost commands as that run had there, through the ``jax.vmap`` loop: its peak force is a ``jax.vmap``
+    Monte Carlo's to the last bit, and a fused C one's to rounding (3.4e-14 relative on the sec. VI sensor
+    run tried, noise 0.1 N). Returns ``name -> Trajectory`` (NumPy arrays, every field).
 
     For looking at one run (the worst, a clipped one) after a Monte Carlo: ``fccbf-jax montecarlo --from
     montecarlo.json --replay I``."""
