@@ -12,18 +12,8 @@ out=${1:?usage: benchmarks/gpu_run.sh OUTDIR [SECONDS]}
 budget=${2:-560}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
-start=$(date +%s)
-left() { echo $(( budget - ($(date +%s) - start) )); }
 log="$out/run.log"
-part() {   # part NAME MIN_SECONDS COMMAND...: runs COMMAND with what is left, if at least MIN_SECONDS
-    local name=$1 min=$2; shift 2
-    local t; t=$(left)
-    if (( t < min )); then echo "== $name: not run ($t s left, needs $min)" | tee -a "$log"; return; fi
-    echo "== $name ($t s left) $(date -u +%T)" | tee -a "$log"
-    local t0 rc; t0=$(date +%s)
-    timeout "$t" "$@" >>"$log" 2>&1; rc=$?
-    echo "== $name: exit $rc after $(( $(date +%s) - t0 )) s" | tee -a "$log"
-}
+source "$(dirname "$0")/deadline.sh"
 {
     date -u
     nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv

@@ -13,19 +13,9 @@ out=${1:?usage: benchmarks/upper_jax_check.sh OUTDIR [SECONDS]}
 budget=${2:-540}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
-start=$(date +%s)
-left() { echo $(( budget - ($(date +%s) - start) )); }
 log="$out/check.log"
-part() {   # part NAME MIN_SECONDS COMMAND...: runs COMMAND with what is left, if at least MIN_SECONDS
-    local name=$1 min=$2; shift 2
-    case " ${PARTS:-reproduce gpu-tests cpu-suite} " in *" $name "*) ;; *) return ;; esac
-    local t; t=$(left)
-    if (( t < min )); then echo "== $name: not run ($t s left, needs $min)" | tee -a "$log"; return; fi
-    echo "== $name ($t s left) $(date -u +%T)" | tee -a "$log"
-    local t0 rc; t0=$(date +%s)
-    timeout "$t" "$@" >>"$log" 2>&1; rc=$?
-    echo "== $name: exit $rc after $(( $(date +%s) - t0 )) s" | tee -a "$log"
-}
+PART_FILTER=${PARTS:-reproduce gpu-tests cpu-suite}
+source "$(dirname "$0")/deadline.sh"
 {
     date -u
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>/dev/null

@@ -356,11 +356,16 @@ def _options_from(args):
     args.saved_spec = dict(doc["spec"], n=doc["spec"]["n"] if args.n is None else args.n)
 
 
+def _candidate_label(args, barrier, doc):
+    """The candidate column's name: ``--label``, else ``robust`` or ``tuned`` (a params file); None for the
+    paper's barrier without a params file (its column is the paper's)."""
+    return args.label or ("robust" if barrier == "robust" and doc is None else ("tuned" if doc is not None else None))
+
+
 def _candidate_names(args, barrier, doc) -> list:
-    """The Monte Carlo's columns: the paper's barrier, the candidate (``--label``, else ``robust`` or
-    ``tuned``; none for the paper's barrier without a params file), and ``paper_told_K`` with
-    ``--exact-baseline``."""
-    label = args.label or ("robust" if barrier == "robust" and doc is None else ("tuned" if doc is not None else None))
+    """The Monte Carlo's columns: the paper's barrier, the candidate's (:func:`_candidate_label`), and
+    ``paper_told_K`` with ``--exact-baseline``."""
+    label = _candidate_label(args, barrier, doc)
     return ["paper"] + ([label] if label is not None else []) + (["paper_told_K"] if args.exact_baseline else [])
 
 
@@ -398,10 +403,10 @@ def _montecarlo_run(args, out, spec, scenario, config, params, paper_params, bar
     from ..files import write_text_atomic
 
     paper_cfg = config.replace(barrier="paper")
-    names = _candidate_names(args, barrier, doc)
     candidates = {"paper": (paper_params, paper_cfg)}
-    if len(names) > 1 and names[1] != "paper_told_K":
-        candidates[names[1]] = (params, config)
+    label = _candidate_label(args, barrier, doc)
+    if label is not None:
+        candidates[label] = (params, config)
     if args.exact_baseline:
         candidates["paper_told_K"] = (paper_params, paper_cfg, True)
     if args.replay is not None:

@@ -158,6 +158,16 @@ def _chunk_fn(robot, config, steps, n_traces, noisy, engine, dt, loop=None):
     return fn
 
 
+def _noisy(cond) -> bool:
+    """Whether the draws put sensor noise or a bias on the force reading."""
+    return cond.noise_std > 0 or bool(np.any(np.asarray(cond.bias) != 0))
+
+
+def _loop_seeds(idx, loop_seed):
+    """The robot loop's seeds of runs ``idx``: each run's lost commands are its own draws, whatever the chunk."""
+    return jnp.asarray(idx, jnp.int32) + jnp.int32(loop_seed % 2**30)
+
+
 def _run_noise(noise_key, runs, noise_std, bias, steps: int, dtype):
     """Each run's sensor noise and bias, ``(len(runs), steps, 3)``: run ``i``'s white noise is drawn from
     ``fold_in(noise_key, i)``, so it is the same whatever the chunk (and in :func:`replay`)."""
@@ -178,9 +188,9 @@ def replay(scenario, candidates: dict, spec, index: int) -> dict:
     steps = int(spec.steps or scenario.steps)
     cond = draw_conditions(spec, dtype=scenario.q0.dtype)
     idx = np.array([int(index)])
-    noisy = cond.noise_std > 0 or bool(np.any(np.asarray(cond.bias) != 0))
+    noisy = _noisy(cond)
     runs = jnp.asarray(idx)
-    seeds = jnp.asarray(idx, jnp.int32) + jnp.int32(spec.seed % 2**30)     # evaluate's loop seeds
+    seeds = _loop_seeds(idx, spec.seed)     # what evaluate gives these runs (monte_carlo passes spec.seed)
     out = {}
     for name, cand in candidates.items():
         params, config = cand[0], cand[1]
@@ -491,7 +501,7 @@ def evaluate(scenario, params, config, cond: Conditions, *, exact=False, steps=N
     if mesh is not None:
         chunk = padded_size(chunk, mesh)
     n_traces = min(int(n_traces), chunk)
-    noisy = cond.noise_std > 0 or bool(np.any(np.asarray(cond.bias) != 0))
+    noisy = _noisy(cond)
     out, traces = [], None
     n_chunks, logged, after_first = -(-n // chunk), -1, None
     first_s, rest_s = 0.0, 0.0
@@ -504,7 +514,7 @@ def evaluate(scenario, params, config, cond: Conditions, *, exact=False, steps=N
             batch, runs, bias = shard_batch((batch, runs, bias), mesh)
         t0 = time.perf_counter()
         fn = _chunk_fn(scenario.robot, config, steps, n_traces, noisy, engine, scenario.dt, loop)
-        seeds = jnp.asarray(idx, jnp.int32) + jnp.int32(loop_seed % 2**30)   # each run's drops: its own draws
+        seeds = _loop_seeds(idx, loop_seed)
         m, tr = fn(params, batch, scenario.q0, scenario.qd0, runs, cond.noise_key, cond.noise_std, bias, seeds)
         m = jax.tree_util.tree_map(lambda x: np.asarray(x)[: stop - start], jax.block_until_ready(m))
         out.append(m)
