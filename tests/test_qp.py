@@ -161,7 +161,7 @@ def test_the_filters_box_qp_equals_a_general_solver():
         ref = _box_reference(*x)
         worst = max(worst, float(np.max(np.abs(np.asarray(sol.u[i]) - ref)) / (1.0 + np.max(np.abs(ref)))))
         u, lo, hi = np.asarray(sol.u[i]), x[4], x[5]
-        assert np.all(u >= lo - 1e-12) and np.all(u <= hi + 1e-12)      # the box always holds
+        assert np.all(u >= lo) and np.all(u <= hi)      # the box always holds, exactly (a robot checks it so)
     assert worst <= 1e-9, worst
     assert bool(np.all(sol.converged))
     kinds = np.asarray(kinds)
@@ -322,7 +322,7 @@ def test_the_filters_qp_with_joint_rows_equals_a_general_solver():
         ref = _limits_reference(*x, rows_held[i], held[i])
         u = np.asarray(sol.u[i])
         worst = max(worst, float(np.max(np.abs(u - ref)) / (1.0 + np.max(np.abs(ref)))))
-        assert np.all(u >= x[4] - 1e-12) and np.all(u <= x[5] + 1e-12)
+        assert np.all(u >= x[4]) and np.all(u <= x[5])          # exactly, not to rounding
     assert worst <= 1e-9, worst
     assert np.all(held[kinds == 0]) and np.all(rows_held[kinds == 0])      # nothing gives way needlessly
     assert not np.any(held[kinds == 1]) and np.all(rows_held[kinds == 1])

@@ -171,6 +171,15 @@ def solve_qp(u_d, w, a, b, priority=None, iters=None) -> QPSolution:
 # -- the filter's QP: one half-space and a box (the torque and rate limits), n-sized steps -------------------
 
 
+def _inside_box(u, lo, hi):
+    """``u`` with its value clipped to the box ``[lo, hi]`` and its derivative ``u``'s. The box is the robot's
+    torque and rate limits, which hold first: a bound held with equality comes out of the answer's solve
+    rounded, by up to about 1e-9 N m on an ill-conditioned working set (a Panda run behind the franka loop,
+    2026-12-25), and a robot that checks its rate limit exactly would clip (or abort) on that. At the
+    optimum the clip moves ``u`` by rounding only, so the exact derivative of the working set is kept."""
+    return u + jax.lax.stop_gradient(jnp.clip(u, lo, hi) - u)
+
+
 class BoxProjection(NamedTuple):
     """The answer of :func:`project_box_halfspace`. ``u`` ``(n,)``; ``at_lower`` / ``at_upper`` ``(n,)``
     bool: the box bounds it holds with equality; ``half_active``: the half-space held with equality;
@@ -333,7 +342,7 @@ def project_box_halfspace(u_d, w, g, c, lo, hi, iters=None) -> BoxProjection:
     nu = jnp.where(ok, (jnp.sum(g * (z + p0)) - c_eff) / jnp.where(ok, den, 1.0), 0.0)
     # not converged (the cap reached, or rounding cycling on a very ill-conditioned W): the search's last
     # point, which satisfies every row (the method keeps its iterates feasible), without a derivative
-    u = jnp.where(optimal, z + p0 - nu * wg, u_search)
+    u = _inside_box(jnp.where(optimal, z + p0 - nu * wg, u_search), lo, hi)
     return BoxProjection(u=u, at_lower=at_lo, at_upper=at_hi, half_active=half, held=held, converged=optimal)
 
 
@@ -541,7 +550,7 @@ def project_limits(u_d, w, g, c, lo, hi, a, a_lo, a_hi, iters=None) -> LimitProj
     u_exact = u_t - mtv(wia, lam)
     converged = optimal & ~jnp.any(relaxed[:2 * n])
     u_search = jnp.clip(ud_s + back_substitution_t(ls, x), lo, hi)
-    u = jnp.where(converged, u_exact, u_search)
+    u = _inside_box(jnp.where(converged, u_exact, u_search), lo, hi)
     act = jnp.any(on, axis=0)
     return LimitProjection(u=u, at_upper=act[:n], at_lower=act[n:2 * n], rows_upper=act[2 * n:2 * n + k],
                            rows_lower=act[2 * n + k:2 * n + 2 * k], half_active=act[m - 1],
