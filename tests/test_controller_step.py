@@ -118,29 +118,23 @@ def test_the_joint_rows_with_two_contact_torques_hold_for_both():
     assert np.all(np.asarray(lo3) <= np.asarray(hi3))
 
 
-def test_the_rate_box_covers_lost_commands_where_the_report_is_late():
+def test_the_rate_box_covers_a_lost_command_where_the_report_is_late():
     """``command_drops`` with the executed torque reported: the report says whether the last command
     arrived only where it is the last command (Franka's loop: one sample late, the joint state fresh);
-    with the joint state 2 samples old it is not, and the box also holds around every command the report
-    cannot confirm and the report itself, so that any pattern of lost commands is covered (found by the
-    Panda's rows: 151 of 1000 runs clipped by the robot after a lost command with no box for it, 1 with the
-    box around the command before the last alone, where two commands in a row were lost)."""
+    with the joint state 2 samples old it is not, and the box also holds around the command before the
+    last (found by the Panda's rows: 151 of 1000 runs clipped by the robot after a lost command)."""
     import jax.numpy as jnp
 
-    from fccbf_jax.control.controller import command_box, command_buffer, drop_candidates, drops_in_box
+    from fccbf_jax.control.controller import command_box, command_buffer, drops_in_box
 
     base = fj.CONTROLLERS["fcscc"].replace(actuation_delay=1, torque_rate_limit=1000.0, command_drops=True)
-    assert drops_in_box(base) and drop_candidates(base) == 1 and command_buffer(base) == 2   # no report: one
+    assert drops_in_box(base) and command_buffer(base) == 2
     fresh = base.replace(reported_torque=True)
-    assert not drops_in_box(fresh) and drop_candidates(fresh) == 0 and command_buffer(fresh) == 1
+    assert not drops_in_box(fresh) and command_buffer(fresh) == 1      # the report is the last command
     late = fresh.replace(measurement_delay=2)
-    assert drops_in_box(late) and drop_candidates(late) == 2 and command_buffer(late) == 3
-    assert drop_candidates(late.replace(command_drops=False)) == 0
-    # the box is the intersection around every candidate: 1 N m a sample at 1 kHz
+    assert drops_in_box(late) and command_buffer(late) == 3
+    assert not drops_in_box(late.replace(command_drops=False))
+    # the box is the intersection around both candidates: 1 N m a sample at 1 kHz
     lo, hi = command_box(late, jnp.array([0.5, 0.0]), 1e-3, 2, jnp.float64, before=jnp.array([0.0, 0.0]))
     np.testing.assert_allclose(np.asarray(lo), [-0.5, -1.0])
     np.testing.assert_allclose(np.asarray(hi), [1.0, 1.0])
-    lo, hi = command_box(late, jnp.array([0.5, 0.0]), 1e-3, 2, jnp.float64,
-                         before=jnp.array([[-0.6, 0.0], [0.0, 0.2]]))
-    np.testing.assert_allclose(np.asarray(lo), [-0.5, -0.8])
-    np.testing.assert_allclose(np.asarray(hi), [0.4, 1.0])

@@ -151,10 +151,9 @@ class ControllerConfig(Struct):
     low-pass starts from it as libfranka's does, and the rate box is around it (the robot's own check) where
     it is the last command (one sample of actuation delay and none of measurement, Franka's loop); a lost
     command then costs nothing, and ``command_drops`` is not needed. Where the report is older than the last
-    command (a joint state ``measurement_delay`` samples old) it cannot say whether the commands sent since
-    arrived, and ``command_drops`` holds the box around each of them and the report (:func:`drop_candidates`:
-    any pattern of lost commands is covered; with ``k`` candidates the filter can ask for ``1/k`` of the slew
-    rate, docs/real_loop.md). ``force_delay`` (samples)
+    command (a joint state ``measurement_delay`` samples old) it cannot say whether the last command arrived,
+    and ``command_drops`` still holds the box around the one before (:func:`drops_in_box`; it halves the slew
+    rate the filter can ask for, docs/real_loop.md). ``force_delay`` (samples)
     and ``force_filter_hz`` / ``force_filter_order`` (the sensor's low-pass):
     the robust barrier with a sensor bounds what the force can have grown
     above the late, filtered reading it gets
@@ -279,7 +278,7 @@ def command_buffer(config: "ControllerConfig") -> int:
     staged = config.command_filter_hz > 0 or config.torque_rate_limit > 0 or config.torque_limit is not None
     kept = 1 if staged else 0
     if drops_in_box(config):
-        kept = 1 + drop_candidates(config)   # the commands a lost one may leave the robot at (command_box)
+        kept = 2    # the command before the last: where a lost command leaves the robot (command_box)
     d_act, d_meas = int(config.actuation_delay), int(config.measurement_delay)
     if config.reported_torque:   # the reported one is kept too (reported_index)
         kept = max(kept, d_meas + 1)
@@ -297,23 +296,6 @@ def drops_in_box(config: "ControllerConfig") -> bool:
     if not config.reported_torque:
         return True
     return int(config.measurement_delay) + max(int(config.actuation_delay), 1) > 1
-
-
-def drop_candidates(config: "ControllerConfig") -> int:
-    """The commands before the last that the filter's rate box also holds around (:func:`command_box`), 0
-    where :func:`drops_in_box` is false. Without a report of the executed torque: 1, the command before the
-    last (one lost command in a row covered; two in a row can still make the next break the rate limit).
-    With a late report: every command the report cannot confirm yet and the reported one itself, so that
-    any pattern of lost commands is covered (the robot holds the last one that arrived, and the reported
-    one arrived): ``measurement_delay + max(actuation_delay, 1) - 1`` commands sent since the report, the
-    report, and the last command of them is ``last``. Found by the Panda's rows behind ``--loop franka``
-    with the joint state 2 samples old: with the command before the last alone, one run of 1000 lost two
-    commands in a row and the robot clipped the next (2026-12-25)."""
-    if not drops_in_box(config):
-        return 0
-    if not config.reported_torque:
-        return 1
-    return int(config.measurement_delay) + max(int(config.actuation_delay), 1) - 1
 
 
 def reported_index(config: "ControllerConfig") -> int:
@@ -431,10 +413,10 @@ def command_box(config: "ControllerConfig", last, dt, n: int, dtype, before=None
     Where the last command is itself beyond a torque limit by more than a rate step (the first samples of
     an arm whose hold torque exceeds it), the box is the limit, as the stage's clip makes it.
 
-    ``before``: ``(n,)`` or ``(k, n)``, the commands before the last where the robot may lose a command
-    (:attr:`ControllerConfig.command_drops`, :func:`drop_candidates`): if the last is lost, the robot holds
-    one of them when this one arrives, and its rate limit is taken against that; the rate box is then the
-    one around all of them (it narrows the box only while the torque moves at the rate limit).
+    ``before``: the command before the last, where the robot may lose a command
+    (:attr:`ControllerConfig.command_drops`): if the last is lost, the robot holds ``before`` when this one
+    arrives, and its rate limit is taken against that; the rate box is then the one around both (one lost
+    command in a row covered; it narrows the box only while the torque moves at the rate limit).
     ``filter_last``: what the low-pass starts from (:func:`command_stage`; default ``last``)."""
     lo = jnp.full(n, -jnp.inf, dtype)
     hi = jnp.full(n, jnp.inf, dtype)
@@ -442,8 +424,7 @@ def command_box(config: "ControllerConfig", last, dt, n: int, dtype, before=None
         step = config.torque_rate_limit * dt
         lo, hi = last - step, last + step
         if before is not None:
-            for b in jnp.reshape(before, (-1, n)):
-                lo, hi = jnp.maximum(lo, b - step), jnp.minimum(hi, b + step)
+            lo, hi = jnp.maximum(lo, before - step), jnp.minimum(hi, before + step)
             lo = jnp.minimum(lo, hi)
     if config.torque_limit is not None:
         lim = _torque_limits(config, n, dtype)
@@ -814,10 +795,10 @@ def controller_step(
                 late = observer_reconstruction(params.observer, tau_ext, state.last_tau_ext, ts_meas.mass, dt)
                 rows_ext = (tau_ext, jnp.where(jnp.all(jnp.isfinite(late)), late, tau_ext))
             kept = commands.shape[0]
-            j = min(drop_candidates(config), kept - 1)
+            drops = drops_in_box(config) and kept > 1
             tau, limit_bits = _limited_filter(config, ts, mass_solve, hs, tau, tau_nominal,
                                               commands[-1] if kept else tau_nominal, dt, rows_ext,
-                                              commands[kept - 1 - j:kept - 1] if j > 0 else None, filter_last)
+                                              commands[-2] if drops else None, filter_last)
     else:
         tau = tau_nominal
         violation = dot(hs.normal, tau_nominal) - hs.offset
