@@ -202,7 +202,8 @@ def late_report_loses_commands(loop) -> bool:
     tells the filter that a command may be lost (``ControllerConfig.command_drops``), since the report
     cannot say whether the last one arrived. Measured on the Panda behind ``--loop franka`` with the joint
     state 2 samples old (1000 surfaces, docs/real_loop.md): the robot's rate limiter clipped a command in
-    11 (sensor) and 0 (NDOB) runs instead of 151 and 134, with peaks of 1.0007 and 1.0041 F_max against
-    1.0003 and 1.0081. Without a report it stays opt-in (it halves the slew rate the filter can ask for)."""
+    1 (sensor, two commands lost in a row) and 0 (NDOB) runs instead of 151 and 134, with peaks of 1.0007
+    and 1.0041 F_max against 1.0003 and 1.0081. Without a report it stays opt-in (it halves the slew rate
+    the filter can ask for)."""
     return bool(loop is not None and loop.drop_rate > 0 and np.isfinite(loop.torque_rate_limit)
                 and loop.reports_torque and int(loop.measurement_delay) + max(int(loop.actuation_delay), 1) > 1)
