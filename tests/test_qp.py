@@ -326,11 +326,43 @@ def test_the_filters_qp_with_joint_rows_equals_a_general_solver():
     assert worst <= 1e-9, worst
     assert np.all(held[kinds == 0]) and np.all(rows_held[kinds == 0])      # nothing gives way needlessly
     assert not np.any(held[kinds == 1]) and np.all(rows_held[kinds == 1])
-    assert np.all(np.sum(~rows_held[kinds == 2], axis=1) >= 1)
+    assert np.all(np.sum(~rows_held[kinds == 2], axis=1) == 1)      # that row alone gives way
     n_rows = np.asarray(sol.rows_lower | sol.rows_upper).sum(axis=1)[kinds == 0]
     n_box = np.asarray(sol.at_lower | sol.at_upper).sum(axis=1)[kinds == 0]
     assert n_rows.min() == 0 and n_rows.max() >= 3 and n_box.max() >= 6     # inactive and many active
     assert np.any(np.asarray(sol.half_active)[kinds == 0])
+
+
+def test_a_joint_row_that_cannot_hold_inside_the_box_gives_way_alone():
+    """The Panda's QPs behind the franka loop (24 of the 360 its sec.-V-like run with the robot clipping
+    asked for, ``tests/data/panda_franka_qp.npz``; a joint already past what its torques can stop, the
+    metric's condition number about 5e8): the rows that no torque of the box meets (by the range of each
+    row over the box, computed here) give way, the answer is quadprog's on the rows kept to 1e-8, and
+    no row gives way that could hold (with it put back, quadprog still finds a point: before the rows
+    were given way ahead of the search, 29 of the run's 350 converged QPs gave one such row away)."""
+    import pathlib
+
+    d = np.load(pathlib.Path(__file__).parent / "data" / "panda_franka_qp.npz")
+    names = ("u_d", "w", "g", "c", "lo", "hi", "a", "a_lo", "a_hi")
+    sol = _limits(*(jnp.asarray(d[k]) for k in names))
+    assert bool(np.all(sol.converged))
+    rows_held, held = np.asarray(sol.rows_held), np.asarray(sol.held)
+    for i in range(len(d["index"])):
+        x = [d[k][i] for k in names]
+        a, lo, hi, a_lo, a_hi = x[6], x[4], x[5], x[7], x[8]
+        top = np.sum(np.maximum(a * lo, a * hi), axis=1)
+        bottom = np.sum(np.minimum(a * lo, a * hi), axis=1)
+        alone = (top < a_lo) | (bottom > a_hi)
+        assert np.any(alone) and not np.any(rows_held[i][alone])
+        ref = _limits_reference(*x, rows_held[i], held[i])
+        u = np.asarray(sol.u[i])
+        assert np.max(np.abs(u - ref)) <= 1e-8 * (1.0 + np.max(np.abs(ref)))
+        assert np.all(u >= lo) and np.all(u <= hi)
+        for j in np.flatnonzero(~rows_held[i]):
+            back = rows_held[i].copy()
+            back[j] = True
+            with pytest.raises(ValueError):             # quadprog: the constraints are inconsistent
+                _limits_reference(*x, back, held[i])
 
 
 def test_the_filters_qp_with_joint_rows_without_them_is_the_box_qp():

@@ -466,6 +466,18 @@ _limits_search_impl.__name__ = LIMITS_SEARCH
 _limits_search = jax.jit(_limits_search_impl)
 
 
+def _rows_unheld_in_box(a, a_lo, a_hi, lo, hi):
+    """``(k,)``: the rows ``a_lo <= a u <= a_hi`` that no ``u`` of the box ``[lo, hi]`` meets, by the range
+    of each ``a_i u`` over the box (exact for one row; infinite bounds allowed), less a rounding margin."""
+    pos, neg = a > 0, a < 0
+    lo_r, hi_r = jnp.broadcast_to(lo[None, :], a.shape), jnp.broadcast_to(hi[None, :], a.shape)
+    top = jnp.sum(jnp.where(pos, a * hi_r, jnp.where(neg, a * lo_r, 0.0)), axis=1)
+    bottom = jnp.sum(jnp.where(pos, a * lo_r, jnp.where(neg, a * hi_r, 0.0)), axis=1)
+    tol = 1e3 * jnp.finfo(a.dtype).eps
+    return ((top < a_lo - tol * (1.0 + jnp.abs(top) + jnp.abs(a_lo)))
+            | (bottom > a_hi + tol * (1.0 + jnp.abs(bottom) + jnp.abs(a_hi))))
+
+
 def project_limits(u_d, w, g, c, lo, hi, a, a_lo, a_hi, iters=None) -> LimitProjection:
     """``min 1/2 ||u - u_d||_W^2`` under three kinds of rows, in the order in which they give way:
 
@@ -475,7 +487,12 @@ def project_limits(u_d, w, g, c, lo, hi, a, a_lo, a_hi, iters=None) -> LimitProj
 
     Where they cannot all hold, a row gives way only as the least important member of a set of rows that
     cannot hold together (kind 3 before kind 2; a row of kind 2 before the box), and the ones that gave way
-    are said (``rows_held``, ``held``). Where the half-space gives way, the answer is the point nearest to
+    are said (``rows_held``, ``held``). A row of kind 2 that cannot hold inside the box alone (the range of
+    ``a_i u`` over the box, by interval arithmetic, misses ``[a_lo_i, a_hi_i]``: a joint already past what
+    its torques can stop) gives way before the search, as it must in any order; the search then resolves the
+    rest (without that, its conflict could take a second row with it that can hold, and on a redundant
+    arm's ill-conditioned metric it took up to twice the steps: the Panda behind the franka loop,
+    2026-12-25). Where the half-space gives way, the answer is the point nearest to
     the half-space's projection of ``u_d`` that the box and the rows allow (as in
     :func:`project_box_halfspace`), not the bare ``u_d``. Infinite bounds (an unlimited joint) are allowed;
     ``lo <= hi`` and ``a_lo <= a_hi`` are the caller's (an empty interval is read as its upper end).
@@ -502,6 +519,8 @@ def project_limits(u_d, w, g, c, lo, hi, a, a_lo, a_hi, iters=None) -> LimitProj
     big = jnp.sqrt(jnp.finfo(dtype).max)
     fin = lambda v: jnp.clip(v, -big, big)  # noqa: E731   an infinite bound: a row that never binds
     lo, a_lo = jnp.minimum(lo, hi), jnp.minimum(a_lo, a_hi)
+    alone = sg(_rows_unheld_in_box(a, a_lo, a_hi, lo, hi))     # rows that cannot hold inside the box alone
+    a_lo, a_hi = jnp.where(alone, -jnp.inf, a_lo), jnp.where(alone, jnp.inf, a_hi)
     eye = jnp.eye(n, dtype=dtype)
     normals = jnp.concatenate([eye, -eye, a, -a, g[None, :]], axis=0)                       # (m, n)
     bounds = jnp.concatenate([fin(hi), -fin(lo), fin(a_hi), -fin(a_lo), jnp.reshape(c, (1,))])
@@ -554,5 +573,5 @@ def project_limits(u_d, w, g, c, lo, hi, a, a_lo, a_hi, iters=None) -> LimitProj
     act = jnp.any(on, axis=0)
     return LimitProjection(u=u, at_upper=act[:n], at_lower=act[n:2 * n], rows_upper=act[2 * n:2 * n + k],
                            rows_lower=act[2 * n + k:2 * n + 2 * k], half_active=act[m - 1],
-                           rows_held=~(relaxed[2 * n:2 * n + k] | relaxed[2 * n + k:2 * n + 2 * k]),
+                           rows_held=~(relaxed[2 * n:2 * n + k] | relaxed[2 * n + k:2 * n + 2 * k] | alone),
                            held=~relaxed[m - 1], converged=converged, steps=steps)
