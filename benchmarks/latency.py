@@ -222,7 +222,7 @@ def bench_latency_limits(calls: int, log) -> dict:
     from fccbf_jax.apps.reproduce import _run
     from fccbf_jax.deploy.realtime import RealtimeController, latency_stats
     from fccbf_jax.sim.loop import loop_preset
-    from fccbf_jax.status import FILTER_LIMITED, HOLD
+    from fccbf_jax.status import FILTER_INEXACT, FILTER_LIMITED, HOLD
 
     sc = fj.paper_scenario("simulation", robot="panda")
     belief = sc.interval_belief(100.0, 2000.0)
@@ -258,19 +258,24 @@ def bench_latency_limits(calls: int, log) -> dict:
             out, state = c(state, meas[i])
             limited[i] = bool(int(out[ctrl.n]) & FILTER_LIMITED)
             nonfinite[i] = not np.all(np.isfinite(out[:ctrl.n])) or bool(int(out[ctrl.n]) & HOLD)
-        # the C step against the compiled XLA step on every 10th state: torques and status bits
-        worst, bits_differ = 0.0, 0
-        for i in range(0, m, 10):
+        # the C step against the compiled XLA step on every state: torques and status bits
+        worst, bits_differ, apart, apart_inexact = 0.0, 0, 0, 0
+        for i in range(m):
             want, _ = (np.asarray(x) for x in ctrl(states[i], meas[i]))
             got, _ = c(states[i], meas[i])
-            worst = max(worst, float(np.abs(got[:ctrl.n] - want[:ctrl.n]).max() / (1 + np.abs(want[:ctrl.n]).max())))
+            rel = float(np.abs(got[:ctrl.n] - want[:ctrl.n]).max() / (1 + np.abs(want[:ctrl.n]).max()))
+            worst = max(worst, rel)
             bits_differ += int(got[ctrl.n] != want[ctrl.n])
+            if rel > 1e-6:
+                apart += 1
+                apart_inexact += int(bool((int(got[ctrl.n]) | int(want[ctrl.n])) & FILTER_INEXACT))
         lat = _timed(lambda i: c(states[i % m], meas[i % m]), calls)
         which = limited[np.arange(calls) % m]
         entry = {"all": latency_stats(lat), "limited_fraction": float(limited.mean()),
                  "held_or_nonfinite_samples": int(nonfinite.sum()),
                  "c_vs_xla_max_rel_torque_difference": worst, "c_vs_xla_status_differences": bits_differ,
-                 "c_vs_xla_states_checked": len(range(0, m, 10))}
+                 "c_vs_xla_states_checked": m, "c_vs_xla_states_apart": apart,
+                 "c_vs_xla_states_apart_inexact": apart_inexact}
         if which.any():
             entry["limited"] = latency_stats(lat[which])
         res[name] = entry
@@ -279,7 +284,8 @@ def bench_latency_limits(calls: int, log) -> dict:
             f"p99.9 {s['p999_us']:6.1f}  max {s['max_us']:7.1f}  (limits shaped {100 * limited.mean():.1f} % of the "
             "samples" + (f"; those alone: median {entry['limited']['median_us']:.1f} p99 "
                          f"{entry['limited']['p99_us']:.1f} us)" if "limited" in entry else ")")
-            + f"; C vs XLA: torque {worst:.1e} relative, {bits_differ} status differences")
+            + f"; C vs XLA on {m} states: torque {worst:.1e} relative, {apart} apart by over 1e-6 ({apart_inexact} of "
+            f"them FILTER_INEXACT), {bits_differ} status differences")
     return res
 
 
@@ -313,8 +319,8 @@ def latency_markdown(lat: dict, paced: dict, limits: dict | None = None) -> list
                   "too: the QP with joint rows); the QP runs where the closed form's torque breaks a told limit; "
                   "'limits shaped': a bound held with equality (us):", "",
                   "| controller told | samples | median | p99 | p99.9 | max | limits shaped | those: median | those: p99 "
-                  "| C vs XLA (torque, rel.) |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
+                  "| C vs XLA (torque, rel.) | states apart (> 1e-6) | status differs |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for name in ("ideal", "torque_rate", "franka"):
             e = limits.get(name)
             if not e:
@@ -323,5 +329,8 @@ def latency_markdown(lat: dict, paced: dict, limits: dict | None = None) -> list
             lines.append(f"| {name} | all | {a['median_us']:.1f} | {a['p99_us']:.1f} | {a['p999_us']:.1f} | "
                          f"{a['max_us']:.1f} | {100 * e['limited_fraction']:.1f} % | "
                          + (f"{lim['median_us']:.1f} | {lim['p99_us']:.1f} |" if lim else "- | - |")
-                         + f" {e.get('c_vs_xla_max_rel_torque_difference', float('nan')):.1e} |")
+                         + f" {e.get('c_vs_xla_max_rel_torque_difference', float('nan')):.1e} | "
+                         + (f"{e['c_vs_xla_states_apart']} of {e['c_vs_xla_states_checked']} | "
+                            if "c_vs_xla_states_apart" in e else "- | ")
+                         + f"{e.get('c_vs_xla_status_differences', '-')} of {e.get('c_vs_xla_states_checked', '-')} |")
     return lines
