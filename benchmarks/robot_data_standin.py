@@ -18,13 +18,16 @@ from pathlib import Path
 
 
 def build(out: Path) -> list[str]:
-    from fccbf_jax.robots.registry import _URDFS, example_robot_data_dir
+    from fccbf_jax.robots.registry import ROBOTS, example_robot_data_dir, urdf_path
 
     src = Path(example_robot_data_dir())
     version = metadata.version("example-robot-data")
     prefix = Path("cmeel.prefix/share/example-robot-data/robots")
     files = []
-    for rel, _tool in _URDFS.values():
+    for name in ROBOTS:
+        if name == "puma560":      # the library's own, analytic
+            continue
+        rel = Path(urdf_path(name)).relative_to(src)
         dst = out / prefix / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(src / rel, dst)
