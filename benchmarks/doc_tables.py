@@ -57,6 +57,116 @@ def _robust(group: str) -> list[str]:
     return render_lines(group)[1:]     # without the leading blank line
 
 
+def _e(x, digits=1) -> str:
+    """``6.3e-5`` style (``digits`` after the point; no exponent padding)."""
+    m, e = f"{x:.{digits}e}".split("e")
+    return f"{m}e{int(e)}"
+
+
+def _load(name: str) -> dict:
+    return json.loads((RESULTS / name).read_text())
+
+
+def _machine(d: dict) -> str:
+    m = d["machine"]
+    return m["device"] if m.get("backend") not in (None, "cpu") else f"{m['cores']}-core {m['cpu']}"
+
+
+def _readme_results() -> list[str]:
+    """The front page's results table: each row's figures from the results file named in it."""
+    rows = ["| what | figure | conditions | machine | results file | page |", "|---|---|---|---|---|---|"]
+
+    rep = _load("reproduce_simulation.json")
+    r = rep["runs"]
+    rows.append(f"| the paper reproduced, sec. V | FCSCC {r['fcscc']['peak_force_N']:.4f} N and NDOB-FCSCC "
+                f"{r['fcscc_ndob']['peak_force_N']:.4f} N peak of F_max 50 N; the impedance law "
+                f"{r['impedance']['peak_force_N']:.2f} N | `fccbf-jax reproduce`; told the true surface; ideal loop | "
+                f"{_machine(rep)}, jax {rep['machine']['jax']}, {rep['dtype']} | `reproduce_simulation.json` | "
+                "[reproduce](docs/reproduce.md) |")
+    for ctrl, what, cond in (("fcscc", "sensor", "sec. VI, K log-uniform 100-2000 N/m; one fixed belief 450 N/m, "
+                              "robust barrier told [100, 2000]; noise 0.1 N; ideal loop"),
+                             ("fcscc_ndob", "NDOB", "the same")):
+        f = f"robust/vi_k100-2000_{ctrl}.json"
+        d = _load(f)
+        st = d["stats"]
+        rows.append(f"| unknown surfaces, {what} | worst of {d['n']} runs {st['robust']['peak_max_N']:.4f} N of "
+                    f"{d['force_max_N']:g}; the paper's barrier {st['paper']['peak_max_N']:.2f} N | {cond} | "
+                    f"{_machine(d)} | `{f}` | [robust barrier](docs/robust_overview.md) |")
+
+    f = "safety/cpu_fcscc_robust_vi_noise01_100000.json"
+    d = _load(f)
+    rb, pp = d["stats"]["robust"], d["stats"]["paper"]
+    rows.append(f"| unknown surfaces, sensor, 1e5 runs | {rb['runs_above_1.02fmax']} of {rb['runs']} runs above 1.02 "
+                f"F_max (rate <= {_e(rb['upper95_1.02fmax'])}, 95 %), worst {rb['peak_max_N'] / d['force_max_N']:.4f} "
+                f"F_max, {rb['runs_above_fmax']} above F_max, {rb['flagged']} runs flagged `BELIEF_VIOLATED`; the "
+                f"paper's barrier {pp['runs_above_1.02fmax']} above 1.02 F_max | the same, {rb['runs']} surfaces "
+                f"(`--n {rb['runs']}`) | {_machine(d)} | `{f}` | "
+                "[safety figures](docs/robust_overview.md#safety-figures-with-their-confidence) |")
+
+    loop = {(name, ctrl): _load(f"robust/panda_v_franka{name}_{ctrl}.json")
+            for name in ("", "_fd5", "_md2_drops", "_md2") for ctrl in ("fcscc", "fcscc_ndob")}
+    told = [v for k, v in loop.items() if k[0] != "_md2"]
+    worst = {k: v["stats"]["robust"]["peak_max_N"] / v["force_max_N"] for k, v in loop.items()}
+    clip = {k: v["stats"]["robust"]["clipped"] for k, v in loop.items()}
+    total = {key: sum(v["stats"]["robust"][key] for v in told) for key in ("runs_above_1.02fmax", "divergent", "stopped")}
+    n = {v["n"] for v in told}
+    none = ", ".join(f"{'none' if total[key] == 0 else total[key]} {word}" for key, word in
+                     (("runs_above_1.02fmax", "above 1.02 F_max"), ("divergent", "divergent"), ("stopped", "stopped")))
+    clipped_main = (f"in {clip[('', 'fcscc')]} (sensor) and {clip[('', 'fcscc_ndob')]} (NDOB) runs, with the force 5 "
+                    f"samples late in {clip[('_fd5', 'fcscc')]} / {clip[('_fd5', 'fcscc_ndob')]}, and in "
+                    f"{clip[('_md2_drops', 'fcscc')]} / {clip[('_md2_drops', 'fcscc_ndob')]} with the joint state 2 "
+                    f"samples old (two commands lost in a row; {clip[('_md2', 'fcscc')]} / {clip[('_md2', 'fcscc_ndob')]} "
+                    "before the filter was told that a command may be lost)")
+    machines = " / ".join(sorted({_machine(v) for v in told}))
+    rows.append(f"| behind a robot's loop | worst of {'/'.join(str(x) for x in sorted(n))} runs "
+                f"{worst[('', 'fcscc')]:.4f} F_max (sensor), {worst[('', 'fcscc_ndob')]:.4f} F_max (NDOB); with the "
+                f"joint state 2 samples old {worst[('_md2_drops', 'fcscc')]:.4f} / {worst[('_md2_drops', 'fcscc_ndob')]:.4f}; "
+                f"{none}; a command clipped by the robot {clipped_main} | the Panda's sec.-V-like task behind "
+                "`--loop franka` (one sample late, libfranka's low-pass, torque, rate and joint limits, 1e-3 of "
+                "commands lost, the executed torque `tau_J_d` reported), told the loop; one fixed belief 450 N/m, "
+                "robust barrier told [100, 2000]; the Puma's rows behind the FCI's timing there too | "
+                f"{machines} (float64) | `robust/panda_v_franka*_fcscc*.json` | "
+                "[the robot's loop](docs/real_loop.md#measured-behind-the-loop) |")
+
+    lc, xe = _load("cpu_epyc_2core_latency_c.json"), _load("cpu_xeon_2core_latency_c.json")
+    a, x = lc["latency"]["fcscc_ndob"], xe["latency"]["fcscc_ndob"]
+    rows.append(f"| the generated C step | p99 {a['c_task']['p99_us']:.1f} us (task mode), {a['c_joint']['p99_us']:.1f} us "
+                f"(joint mode), NDOB-FCSCC, `cc -O3` (the Xeon VM at `-O2`, an older commit: {x['c_task']['p99_us']:.1f} / "
+                f"{x['c_joint']['p99_us']:.1f}) | {_e(a['c_task']['n'], 0)} calls, one core pinned | {_machine(lc)} | "
+                "`cpu_epyc_2core_latency_c.json` (the Xeon's: `cpu_xeon_2core_latency_c.json`) | "
+                "[1 kHz step](docs/realtime.md) |")
+
+    ll = _load("cpu_epyc_2core_latency_limits.json")
+    e = ll["latency_limits"]["franka"]
+    rows.append(f"| the generated C step told all of the franka loop | p99 {e['all']['p99_us']:.1f} us, p99.9 "
+                f"{e['all']['p999_us']:.1f} us (the QP with joint rows in {100 * e['limited_fraction']:.1f} % of the "
+                f"samples: p99 {e['limited']['p99_us']:.1f} us there); C and XLA apart on {e['c_vs_xla_states_apart']} "
+                f"of {e['c_vs_xla_states_checked']} states, {e['c_vs_xla_states_apart_inexact']} of them flagged "
+                "`FILTER_INEXACT` by one of the two | the Panda's FCSCC joint step, robust barrier, on "
+                f"{ll['latency_limits']['samples']} recorded states, one run | {_machine(ll)} | "
+                "`cpu_epyc_2core_latency_limits.json` | "
+                "[the robot's loop](docs/real_loop.md#the-torque-and-rate-limits-inside-the-filter) |")
+
+    fu, fg = _load("cpu_epyc_2core_fused.json"), _load("cpu_epyc_2core_fused_grad.json")
+    b4096 = next(r for r in fu["fused"]["dtypes"]["float64"]["batched"] if r["batch"] == 4096)
+    rows.append(f"| the fused C loop | {_sci(b4096['steps_per_s'])} steps/s at batch 4096; value_and_grad "
+                f"{fg['fused_grad']['fused']['ratio']:.2f}x the forward | float64 | {_machine(fu)} | "
+                "`cpu_epyc_2core_fused.json`, `cpu_epyc_2core_fused_grad.json` | [performance](docs/performance.md) |")
+
+    cu = _load("gpu_h200_fused_cuda.json")
+    dt = cu["fused"]["dtypes"]
+    big = {k: max(dt[k]["batched"], key=lambda r: r["batch"]) for k in ("float32", "float64")}
+    small = {k: next(r for r in dt[k]["batched"] if r["batch"] == 4096) for k in ("float32", "float64")}
+    rows.append(f"| the fused CUDA kernel | {_sci(big['float32']['steps_per_s'])} steps/s (float32), "
+                f"{_sci(big['float64']['steps_per_s'])} (float64) at batch {big['float32']['batch']}; "
+                f"{small['float32']['over_vmap']:.1f}x / {small['float64']['over_vmap']:.1f}x the `jax.vmap` loop at 4096; "
+                f"peak force to {_e(small['float32']['max_peak_diff_vs_vmap_N'])} / "
+                f"{_e(small['float64']['max_peak_diff_vs_vmap_N'], 2)} N of it | NDOB-FCSCC on the Puma, "
+                f"{cu['steps']} steps, one run (`benchmarks/gpu_run.sh`) | {_machine(cu)}, jax {cu['machine']['jax']} | "
+                "`gpu_h200_fused_cuda.json` | [performance](docs/performance.md) |")
+    return rows
+
+
 def _provenance(d: dict, files: str) -> str:
     m = d["machine"]
     return (f"Run on {m['device'] if m['backend'] != 'cpu' else m['cpu']} ({m['cores']} cores), jax {m['jax']}, "
@@ -264,6 +374,7 @@ TABLES = {
     "mjx-robust": lambda: _mjx("robust"),
     "gpu-h200": _gpu,
     "latency-limits": _latency_limits,
+    "readme-results": _readme_results,
     "fused-cpu": _fused_cpu,
     "fused-grad-cpu": _fused_grad_cpu,
     "latency-c": _latency_c,
