@@ -190,10 +190,7 @@ def _latency_limits() -> list[str]:
 
 def _sci(x) -> str:
     """``4.27e6`` style (three significant digits), ``-`` for none."""
-    if x is None:
-        return "-"
-    m, e = f"{x:.2e}".split("e")
-    return f"{m}e{int(e)}"
+    return "-" if x is None else _e(x, 2)
 
 
 def _fused_cpu() -> list[str]:
