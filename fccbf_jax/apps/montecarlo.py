@@ -175,6 +175,12 @@ def _run_noise(noise_key, runs, noise_std, bias, steps: int, dtype):
     return noise_std * white + bias[:, None, :]
 
 
+def _candidate(cand):
+    """A candidate of :func:`monte_carlo` (``(params, config)`` or ``(params, config, exact)``) as
+    ``(params, config, exact)``."""
+    return cand[0], cand[1], bool(cand[2]) if len(cand) > 2 else False
+
+
 def replay(scenario, candidates: dict, spec, index: int) -> dict:
     """Run ``index`` of the Monte Carlo of ``spec`` rolled out whole, for every candidate of
     :func:`monte_carlo` (``name -> (params, config[, exact])``): the same surface, belief, sensor noise
@@ -193,8 +199,7 @@ def replay(scenario, candidates: dict, spec, index: int) -> dict:
     seeds = _loop_seeds(idx, spec.seed)     # what evaluate gives these runs (monte_carlo passes spec.seed)
     out = {}
     for name, cand in candidates.items():
-        params, config = cand[0], cand[1]
-        exact = bool(cand[2]) if len(cand) > 2 else False
+        params, config, exact = _candidate(cand)
         batch = _batch_of(scenario, cond, idx, exact)
 
         def one(params, batch, bias, config=config):
@@ -667,8 +672,7 @@ def monte_carlo(scenario, candidates: dict, spec, *, chunk=None, progress=print,
     mesh = None if mesh.devices.size == 1 else mesh
     per, traces, exact_of, timing = {}, {}, {}, {}
     for name, cand in candidates.items():
-        params, config = cand[0], cand[1]
-        exact_of[name] = bool(cand[2]) if len(cand) > 2 else False
+        params, config, exact_of[name] = _candidate(cand)
         if progress:
             progress(f"[{name}] {n} rollouts of {steps} steps")
         timing[name] = {}
