@@ -59,6 +59,7 @@ __all__ = [
     "fccbf_constraint",
     "projection_direction",
     "filter_metric",
+    "NULL_SPACE_WEIGHT",
     "project_halfspace",
     "cbf_coefficients_from_poles",
     "cbf_poles",
@@ -157,13 +158,21 @@ def projection_direction(metric: str, ts: TaskState, model, g: jax.Array, jacobi
     raise ValidationError(f"metric must be one of {METRICS}, got {metric!r}")
 
 
+#: the null-space weight of the QP's ``"task"`` metric, relative to its trace ratio (:func:`filter_metric`)
+NULL_SPACE_WEIGHT = 1e-3
+
+
 def filter_metric(metric: str, ts: TaskState, mass_solve) -> jax.Array:
     """The QP's metric ``W`` ``(n, n)`` as a matrix, for the filter with more rows than the half-space
     (:func:`fccbf_jax.control.qp.project_box_halfspace`): ``I`` (``"torque"``), or (``"task"``)
-    ``M^-1 J^T J M^-1 + eps M^-1`` with ``eps = sqrt(machine eps) tr(M^-1 J^T J M^-1) / tr(M^-1)``: the
+    ``M^-1 J^T J M^-1 + eps M^-1`` with ``eps = NULL_SPACE_WEIGHT tr(M^-1 J^T J M^-1) / tr(M^-1)``: the
     change in task acceleration, made positive definite by a small dynamically consistent term (a
     redundant arm's null space, or a singular ``J``). Its projection on the half-space alone tends to
-    :func:`projection_direction`'s as ``eps -> 0``, so the QP continues the closed form."""
+    :func:`projection_direction`'s as ``eps -> 0``; at ``NULL_SPACE_WEIGHT = 1e-3`` it is within about
+    1e-3 (relative) of it away from singularities, where the QP takes over from the closed form. A smaller
+    weight (it was ``sqrt(machine eps)`` before 2026-12-25) left the metric's condition number at about 5e8 on
+    the 7-joint Panda, where two correct implementations of the QP's search (the generated C step and
+    XLA's) took different paths on rounding; at 1e-3 it is about 2e5 (docs/real_loop.md)."""
     n = ts.jacobian.shape[-1]
     dtype = ts.jacobian.dtype
     eye = jnp.eye(n, dtype=dtype)
@@ -175,7 +184,7 @@ def filter_metric(metric: str, ts: TaskState, mass_solve) -> jax.Array:
     minv = jax.vmap(mass_solve, in_axes=1, out_axes=1)(eye)
     minv = 0.5 * (minv + minv.T)
     w = mm(minv_jt, minv_jt.T)
-    eps = jnp.sqrt(jnp.finfo(dtype).eps) * jnp.trace(w) / jnp.trace(minv)
+    eps = NULL_SPACE_WEIGHT * jnp.trace(w) / jnp.trace(minv)
     return w + eps * minv
 
 
