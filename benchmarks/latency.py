@@ -259,13 +259,17 @@ def bench_latency_limits(calls: int, log) -> dict:
             limited[i] = bool(int(out[ctrl.n]) & FILTER_LIMITED)
             nonfinite[i] = not np.all(np.isfinite(out[:ctrl.n])) or bool(int(out[ctrl.n]) & HOLD)
         # the C step against the compiled XLA step on every state: torques and status bits
-        worst, bits_differ, apart, apart_inexact = 0.0, 0, 0, 0
+        worst, bits_differ, apart, apart_inexact, differing = 0.0, 0, 0, 0, []
         for i in range(m):
             want, _ = (np.asarray(x) for x in ctrl(states[i], meas[i]))
             got, _ = c(states[i], meas[i])
             rel = float(np.abs(got[:ctrl.n] - want[:ctrl.n]).max() / (1 + np.abs(want[:ctrl.n]).max()))
             worst = max(worst, rel)
-            bits_differ += int(got[ctrl.n] != want[ctrl.n])
+            if got[ctrl.n] != want[ctrl.n]:
+                bits_differ += 1
+                if len(differing) < 10:   # the sample, the C step's status bits, XLA's, and their torques' difference
+                    differing.append({"sample": i, "c_status": int(got[ctrl.n]), "xla_status": int(want[ctrl.n]),
+                                      "rel_torque_difference": rel})
             if rel > 1e-6:
                 apart += 1
                 apart_inexact += int(bool((int(got[ctrl.n]) | int(want[ctrl.n])) & FILTER_INEXACT))
@@ -275,7 +279,7 @@ def bench_latency_limits(calls: int, log) -> dict:
                  "held_or_nonfinite_samples": int(nonfinite.sum()),
                  "c_vs_xla_max_rel_torque_difference": worst, "c_vs_xla_status_differences": bits_differ,
                  "c_vs_xla_states_checked": m, "c_vs_xla_states_apart": apart,
-                 "c_vs_xla_states_apart_inexact": apart_inexact}
+                 "c_vs_xla_states_apart_inexact": apart_inexact, "c_vs_xla_status_differing": differing}
         if which.any():
             entry["limited"] = latency_stats(lat[which])
         res[name] = entry
