@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..status import BELIEF_VIOLATED, LOOP_STOPPED, TORQUE_CLIPPED
+from ..status import BELIEF_VIOLATED, FILTER_INEXACT, JOINT_LIMIT_UNHELD, LIMIT_UNHELD, LOOP_STOPPED, TORQUE_CLIPPED
 from .rollout import JOINT_LIMIT, NONFINITE, SINGULAR_JACOBIAN
 
 __all__ = ["summarize", "settling_time", "Measures", "rollout_measures", "MEASURE_FIELDS", "MeasureSums",
@@ -22,6 +22,8 @@ __all__ = ["summarize", "settling_time", "Measures", "rollout_measures", "MEASUR
 
 #: The :class:`~fccbf_jax.sim.rollout.Trajectory` fields :func:`rollout_measures` reads (what a
 #: ``batch_rollout(fields=...)`` for tuning or a Monte Carlo needs to record)
+UNHELD = LIMIT_UNHELD | JOINT_LIMIT_UNHELD   # a told limit of the filter gave way
+
 MEASURE_FIELDS = ("time", "pose", "force_normal", "gamma", "status")
 
 
@@ -40,7 +42,9 @@ class Measures(NamedTuple):
     ``flagged``: the controller's ``BELIEF_VIOLATED`` bit was set (the
     measurements contradicted what it was told). ``clipped``: the robot's loop clipped a command to its
     torque or rate limit (``TORQUE_CLIPPED``; :mod:`fccbf_jax.sim.loop`); ``stopped``: the loop stopped the
-    robot (``LOOP_STOPPED``: too many commands lost in a row).
+    robot (``LOOP_STOPPED``: too many commands lost in a row). ``inexact``: the filter's QP ended a sample
+    without its optimum (``FILTER_INEXACT``); ``unheld``: a limit the filter was told gave way in some sample
+    (``LIMIT_UNHELD`` or ``JOINT_LIMIT_UNHELD``: the limits could not all hold).
     """
 
     peak_force: jax.Array
@@ -58,6 +62,8 @@ class Measures(NamedTuple):
     flagged: jax.Array
     clipped: jax.Array
     stopped: jax.Array
+    inexact: jax.Array
+    unheld: jax.Array
 
 
 def rollout_measures(traj, force_desired, force_max, reference_position, normal, dt,
@@ -104,6 +110,8 @@ def rollout_measures(traj, force_desired, force_max, reference_position, normal,
         flagged=jnp.any((traj.status & BELIEF_VIOLATED) != 0),
         clipped=jnp.any((traj.status & TORQUE_CLIPPED) != 0),
         stopped=jnp.any((traj.status & LOOP_STOPPED) != 0),
+        inexact=jnp.any((traj.status & FILTER_INEXACT) != 0),
+        unheld=jnp.any((traj.status & UNHELD) != 0),
     )
 
 
@@ -184,7 +192,8 @@ def measures_of_sums(acc: MeasureSums, dt) -> Measures:
         settling_time=jnp.where(acc.out_now, jnp.inf, (acc.last_out + 1) * dt),
         contact_time=jnp.where(touched, acc.first * dt, jnp.inf), final_force=acc.final_force,
         diverged=(acc.bits & NONFINITE) != 0, flagged=(acc.bits & BELIEF_VIOLATED) != 0,
-        clipped=(acc.bits & TORQUE_CLIPPED) != 0, stopped=(acc.bits & LOOP_STOPPED) != 0)
+        clipped=(acc.bits & TORQUE_CLIPPED) != 0, stopped=(acc.bits & LOOP_STOPPED) != 0,
+        inexact=(acc.bits & FILTER_INEXACT) != 0, unheld=(acc.bits & UNHELD) != 0)
 
 
 def settling_time(time, signal, target, band=0.02):
