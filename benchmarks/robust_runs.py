@@ -218,8 +218,9 @@ def render_lines(group=None) -> list[str]:
             out += ["", f"{title}, {where}:", ""]
             out.append("| conditions | column | divergent | flagged | peak max / F_max | P(peak > 1.02 F_max) (95 % upper) "
                        "| tracking IAE mean (N s) | 2 % settling median (s) |"
-                       + (" clipped | stopped | QP inexact | limit gave way |" if inside == "loop" else ""))
-            out.append("|---|---|---|---|---|---|---|---|" + ("---|---|---|---|" if inside == "loop" else ""))
+                       + (" clipped | stopped | QP inexact | half-space gave way | joint limit gave way |"
+                          if inside == "loop" else ""))
+            out.append("|---|---|---|---|---|---|---|---|" + ("---|---|---|---|---|" if inside == "loop" else ""))
             for d in rows:
                 for i, (col, st) in enumerate(d["stats"].items()):
                     told = " (**told the true K**)" if d["exact"].get(col) else ""
@@ -233,6 +234,7 @@ def render_lines(group=None) -> list[str]:
                                f"{_fmt(st.get('tracking_iae_mean_Ns'), '{:.3f}')} | {_fmt(st.get('settling_median_s'), '{:.3f}')} |"
                                + (f" {_fmt(st.get('clipped'), '{:d}')} | {_fmt(st.get('stopped'), '{:d}')} |"
                                   f" {_fmt(st.get('inexact'), '{:d}')} | {_fmt(st.get('unheld'), '{:d}')} |"
+                                  f" {_fmt(st.get('joint_unheld'), '{:d}')} |"
                                   if inside == "loop" else ""))
     shown = [d for d in docs.values() if not group or group == GROUP_NAMES[CONFIGS[d["name"]][2]]]
     machines = sorted({(f"{m['cpu']}, {m['cores']} cores" if m.get("backend", "cpu") == "cpu" else

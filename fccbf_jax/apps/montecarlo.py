@@ -615,7 +615,7 @@ def statistics(meas: dict, force_max: float, alpha: float = 0.95, mask=None) -> 
     peak = meas["peak_force"][ok]
     over = peak - force_max
     res = {"runs": int(div.size), "divergent": int(div.sum())}
-    for key in ("flagged", "clipped", "stopped", "inexact", "unheld"):
+    for key in ("flagged", "clipped", "stopped", "inexact", "unheld", "joint_unheld"):
         if key in meas:
             res[key] = int(np.asarray(meas[key]).astype(bool).sum())
     if peak.size:
@@ -710,7 +710,8 @@ def format_table(result: dict) -> str:
         rows += [("runs with a command clipped (TORQUE_CLIPPED)", "clipped", "{:d}"),
                  ("runs the robot stopped (LOOP_STOPPED)", "stopped", "{:d}"),
                  ("runs where the filter's QP ended inexact (FILTER_INEXACT)", "inexact", "{:d}"),
-                 ("runs where a told limit gave way (LIMIT_UNHELD, JOINT_LIMIT_UNHELD)", "unheld", "{:d}")]
+                 ("runs where the force limit's half-space gave way inside the box (LIMIT_UNHELD)", "unheld", "{:d}"),
+                 ("runs where a told joint limit gave way (JOINT_LIMIT_UNHELD)", "joint_unheld", "{:d}")]
     rows += [("peak force mean (N)", "peak_mean_N", "{:.4f}"),
             ("peak force p95 (N)", "peak_p95_N", "{:.4f}"), ("peak force max (N)", "peak_max_N", "{:.4f}"),
             ("runs above F_max", "runs_above_fmax", "{:d}"),

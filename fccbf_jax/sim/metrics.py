@@ -22,8 +22,6 @@ __all__ = ["summarize", "settling_time", "Measures", "rollout_measures", "MEASUR
 
 #: The :class:`~fccbf_jax.sim.rollout.Trajectory` fields :func:`rollout_measures` reads (what a
 #: ``batch_rollout(fields=...)`` for tuning or a Monte Carlo needs to record)
-UNHELD = LIMIT_UNHELD | JOINT_LIMIT_UNHELD   # a told limit of the filter gave way
-
 MEASURE_FIELDS = ("time", "pose", "force_normal", "gamma", "status")
 
 
@@ -43,8 +41,10 @@ class Measures(NamedTuple):
     measurements contradicted what it was told). ``clipped``: the robot's loop clipped a command to its
     torque or rate limit (``TORQUE_CLIPPED``; :mod:`fccbf_jax.sim.loop`); ``stopped``: the loop stopped the
     robot (``LOOP_STOPPED``: too many commands lost in a row). ``inexact``: the filter's QP ended a sample
-    without its optimum (``FILTER_INEXACT``); ``unheld``: a limit the filter was told gave way in some sample
-    (``LIMIT_UNHELD`` or ``JOINT_LIMIT_UNHELD``: the limits could not all hold).
+    without its optimum (``FILTER_INEXACT``); ``unheld``: the force limit's half-space gave way inside the told torque
+    and rate box in some sample (``LIMIT_UNHELD``: the barrier's condition could not hold there, the force
+    itself may still stay below its limit); ``joint_unheld``: a told joint position or velocity limit gave way
+    (``JOINT_LIMIT_UNHELD``).
     """
 
     peak_force: jax.Array
@@ -64,6 +64,7 @@ class Measures(NamedTuple):
     stopped: jax.Array
     inexact: jax.Array
     unheld: jax.Array
+    joint_unheld: jax.Array
 
 
 def rollout_measures(traj, force_desired, force_max, reference_position, normal, dt,
@@ -111,7 +112,8 @@ def rollout_measures(traj, force_desired, force_max, reference_position, normal,
         clipped=jnp.any((traj.status & TORQUE_CLIPPED) != 0),
         stopped=jnp.any((traj.status & LOOP_STOPPED) != 0),
         inexact=jnp.any((traj.status & FILTER_INEXACT) != 0),
-        unheld=jnp.any((traj.status & UNHELD) != 0),
+        unheld=jnp.any((traj.status & LIMIT_UNHELD) != 0),
+        joint_unheld=jnp.any((traj.status & JOINT_LIMIT_UNHELD) != 0),
     )
 
 
@@ -193,7 +195,8 @@ def measures_of_sums(acc: MeasureSums, dt) -> Measures:
         contact_time=jnp.where(touched, acc.first * dt, jnp.inf), final_force=acc.final_force,
         diverged=(acc.bits & NONFINITE) != 0, flagged=(acc.bits & BELIEF_VIOLATED) != 0,
         clipped=(acc.bits & TORQUE_CLIPPED) != 0, stopped=(acc.bits & LOOP_STOPPED) != 0,
-        inexact=(acc.bits & FILTER_INEXACT) != 0, unheld=(acc.bits & UNHELD) != 0)
+        inexact=(acc.bits & FILTER_INEXACT) != 0, unheld=(acc.bits & LIMIT_UNHELD) != 0,
+        joint_unheld=(acc.bits & JOINT_LIMIT_UNHELD) != 0)
 
 
 def settling_time(time, signal, target, band=0.02):
