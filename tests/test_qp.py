@@ -365,6 +365,33 @@ def test_a_joint_row_that_cannot_hold_inside_the_box_gives_way_alone():
                 _limits_reference(*x, back, held[i])
 
 
+def _full_working_set_qps():
+    import pathlib
+
+    d = np.load(pathlib.Path(__file__).parent / "data" / "panda_franka_qp_full_working_set.npz")
+    return [tuple(d[k][i] for k in ("u_d", "w", "g", "c", "lo", "hi", "a", "a_lo", "a_hi"))
+            for i in range(len(d["run"]))]
+
+
+def test_a_full_working_set_takes_no_step_along_rounding():
+    """Three QPs of the Panda behind the franka loop (the joint state 2 samples old, lost commands told;
+    runs 11, 26 and 38 of the 1000-surface row, 2026-12-25, at the sample where the search ran to its step
+    cap): with seven rows in the working set, the part of a new row's normal off them is rounding, and
+    taken as a direction (the jitted search did, the op-by-op one did not) its full step overwrote a
+    working row and let a box bound give way. Now the search converges in 17 steps, every joint row
+    holds, the half-space gives way, and the answer is quadprog's on what the order keeps, to 1e-8,
+    inside the box."""
+    inst = _full_working_set_qps()
+    sol = _limits(*(jnp.asarray(np.stack(x)) for x in zip(*inst)))
+    assert bool(np.all(sol.converged)) and bool(np.all(sol.rows_held)) and not bool(np.any(sol.held))
+    assert int(np.max(sol.steps)) < 4 * (4 * N + 1)
+    for i, x in enumerate(inst):
+        ref = _limits_reference(*x, np.asarray(sol.rows_held[i]), bool(sol.held[i]))
+        u = np.asarray(sol.u[i])
+        assert np.max(np.abs(u - ref)) <= 1e-8 * (1.0 + np.max(np.abs(ref)))
+        assert np.all(u >= x[4]) and np.all(u <= x[5])
+
+
 def test_the_filters_qp_with_joint_rows_without_them_is_the_box_qp():
     """With the rows unlimited, project_limits is project_box_halfspace (two methods, one answer)."""
     rng = np.random.default_rng(31)
@@ -397,7 +424,7 @@ def test_the_filters_qp_with_joint_rows_derivative_against_finite_differences():
 
 def test_the_filters_qp_with_joint_rows_as_generated_c(tmp_path, monkeypatch):
     """project_limits as C (its search the kernel fccbf_limits_search, the step count compared too), 300
-    instances of every kind."""
+    instances of every kind and the three of the Panda whose working set fills."""
 
     def f(u_d, w, g, c, lo, hi, a, a_lo, a_hi):
         s = project_limits(u_d, w, g, c, lo, hi, a, a_lo, a_hi)
@@ -406,7 +433,7 @@ def test_the_filters_qp_with_joint_rows_as_generated_c(tmp_path, monkeypatch):
                                 s.rows_upper.astype(u_d.dtype)])
 
     rng = np.random.default_rng(33)
-    inst = [_limits_instance(rng, trial % 3) for trial in range(300)]
+    inst = [_limits_instance(rng, trial % 3) for trial in range(300)] + _full_working_set_qps()
     _kernel_against_xla_and_translation(f, ((N,), (N, N), (N,), (), (N,), (N,), (N, N), (N,), (N,)),
                                         ("u_d", "w", "g", "c", "lo", "hi", "a", "a_lo", "a_hi"), inst,
                                         "fccbf_limits_search", tmp_path, monkeypatch)

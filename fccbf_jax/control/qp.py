@@ -417,9 +417,12 @@ def _limits_search_impl(gx, hx, gnorm, kind, x_half, x0, cm0, slot0, lam0, iters
         # the step: z, the part of the new row's normal off the working rows; r, its working-row part
         fac = cholesky_factor(mm(cm, cm.T) + jnp.diag(empty.astype(dtype)))
         r = jnp.where(empty, 0.0, cholesky_solve_factored(fac, mv(cm, np_)))
+        # z is zero where the working set is full (n independent rows span the space: what rounding leaves
+        # of it is not a direction, and a full step along it would overwrite a working row)
         z = np_ - mtv(cm, r)
         zn = jnp.sum(z * z)
-        z_zero = zn <= eps * jnp.sum(np_ * np_)
+        z_zero = ~jnp.any(empty) | (zn <= eps * jnp.sum(np_ * np_))
+        z = jnp.where(z_zero, 0.0, z)
         viol_p = jnp.sum(np_ * x) - _pick(oh_p, hx)
         t_full = jnp.where(z_zero, jnp.inf, viol_p / jnp.where(z_zero, 1.0, zn))
         tol_r = eps * (1.0 + jnp.max(jnp.abs(r)))

@@ -149,7 +149,12 @@ static void fccbf_limits_search_@S@(int n, int m, const @T@ *gx, const @T@ *hx, 
             viol_p = viol_p + np_[i] * x[i];
         }
         viol_p = viol_p - hx[pp];
-        const int z_zero = zn <= eps * npn;
+        /* z is zero where the working set is full (n independent rows span the space: what rounding leaves
+           of it is not a direction, and a full step along it would overwrite a working row) */
+        int nfree = 0;
+        for (int s = 0; s < n; s++) nfree += slot[s] < 0;
+        const int z_zero = nfree == 0 || zn <= eps * npn;
+        if (z_zero) for (int i = 0; i < n; i++) z[i] = 0;
         const @T@ t_full = z_zero ? inf : viol_p / zn;
         const @T@ tol_r = eps * ((@T@)1 + rmax);
         int k1 = 0;
