@@ -350,6 +350,12 @@ def _safety() -> list[str]:
     return render_lines()
 
 
+def _compare(problem: str, budget: float) -> list[str]:
+    from .tuning_compare import render_lines
+
+    return render_lines(problem, budget)
+
+
 def _first_minutes(which: str) -> list[str]:
     from . import first_minutes
 
@@ -379,6 +385,7 @@ TABLES = {
     "paced-xeon": lambda: _xeon_latency("paced"),
     "paced-spin-xeon": lambda: _xeon_latency("paced-spin"),
     "tune-default": _tune_default,
+    "compare-robust-180": lambda: _compare("robust", 180),
     "arms-speed": _arms_speed,
     "arms-reproduce": _arms_reproduce,
     "xla-cpu": lambda: _xla([("float64", "cpu_xeon_2core", "float64"), ("float32", "cpu_xeon_2core", "float32")],
