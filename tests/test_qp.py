@@ -306,6 +306,16 @@ def _limits_reference(u_d, w, g, c, lo, hi, a, a_lo, a_hi, rows_held, held):
 
 _limits = jax.jit(jax.vmap(project_limits))
 
+#: project_limits's arguments, in order: the names of the recorded QPs' arrays in tests/data
+_LIMITS_ARGS = ("u_d", "w", "g", "c", "lo", "hi", "a", "a_lo", "a_hi")
+
+
+def _recorded_qps(name):
+    """The QPs recorded from a closed-loop run, ``tests/data/<name>`` (arrays named as :data:`_LIMITS_ARGS`)."""
+    import pathlib
+
+    return np.load(pathlib.Path(__file__).parent / "data" / name)
+
 
 def test_the_filters_qp_with_joint_rows_equals_a_general_solver():
     """1000 instances where everything can hold, 200 where the half-space cannot and 200 where one joint
@@ -340,10 +350,8 @@ def test_a_joint_row_that_cannot_hold_inside_the_box_gives_way_alone():
     row over the box, computed here) give way, the answer is quadprog's on the rows kept to 1e-8, and
     no row gives way that could hold (with it put back, quadprog still finds a point: before the rows
     were given way ahead of the search, 29 of the run's 350 converged QPs gave one such row away)."""
-    import pathlib
-
-    d = np.load(pathlib.Path(__file__).parent / "data" / "panda_franka_qp.npz")
-    names = ("u_d", "w", "g", "c", "lo", "hi", "a", "a_lo", "a_hi")
+    d = _recorded_qps("panda_franka_qp.npz")
+    names = _LIMITS_ARGS
     sol = _limits(*(jnp.asarray(d[k]) for k in names))
     assert bool(np.all(sol.converged))
     rows_held, held = np.asarray(sol.rows_held), np.asarray(sol.held)
@@ -366,11 +374,8 @@ def test_a_joint_row_that_cannot_hold_inside_the_box_gives_way_alone():
 
 
 def _full_working_set_qps():
-    import pathlib
-
-    d = np.load(pathlib.Path(__file__).parent / "data" / "panda_franka_qp_full_working_set.npz")
-    return [tuple(d[k][i] for k in ("u_d", "w", "g", "c", "lo", "hi", "a", "a_lo", "a_hi"))
-            for i in range(len(d["run"]))]
+    d = _recorded_qps("panda_franka_qp_full_working_set.npz")
+    return [tuple(d[k][i] for k in _LIMITS_ARGS) for i in range(len(d["run"]))]
 
 
 def test_a_full_working_set_takes_no_step_along_rounding():
