@@ -1,7 +1,7 @@
 """The robust barrier's Monte Carlo tables, run and rendered from their results files.
 
     python -m benchmarks.robust_runs run [--n N] [--n-loop N] [--only NAME,...] [--controller C,...] [--out DIR]   # an hour
-    python -m benchmarks.robust_runs render [--group inside|outside|loop|arms]      # the tables, from JSON
+    python -m benchmarks.robust_runs render [--group inside|outside|loop|arms|tuned]   # the tables, from JSON
 
 ``run`` calls ``fccbf-jax montecarlo`` once per configuration below (sensor and NDOB), into
 ``DIR/<name>_<controller>/`` (default ``fccbf-out/robust``), and keeps a compact summary of each in
@@ -10,7 +10,8 @@ broke the statement, the engine, the machine, the date and the commit; for the c
 stated interval also each run's stiffness, peak and flag). ``render`` prints the markdown tables that
 ``docs/robust_barrier.md`` (groups ``inside`` and ``outside``) and ``docs/real_loop.md`` (group ``loop``: the
 robot's loop, run with the ``jax.vmap`` engine on ``--n-loop`` surfaces) hold, from those files only, so a
-figure there cannot drift from its run; group ``arms``, ``docs/arms.md``.
+figure there cannot drift from its run; group ``arms``, ``docs/arms.md``; group ``tuned`` (the gains of the
+tuning comparison, ``--params`` files kept in ``benchmarks/results/compare/``), ``docs/tuning.md``.
 """
 
 from __future__ import annotations
@@ -141,10 +142,21 @@ CONFIGS = {
     # other arms (docs/arms.md): the Panda on the sec.-VI-like task, the ideal loop, --n surfaces
     "panda_vi_k100-2000": ("Panda, sec.-VI-like task, K 100-2000 N/m", ["--robot", "panda", "--scenario", "experiment"],
                            "arms"),
+    # tuned gains (docs/tuning.md): each method's held-out-best gains of the robust comparison at 180 s
+    # (benchmarks.tuning_compare keeps them beside its results), on the draws of the sec. VI rows; the sensor
+    # FCSCC only (the gains' controller). The paper's gains under the same barrier are vi_k100-2000.
+    "tuned_robust180_lbfgs": ("sec. VI, K 100-2000 N/m, L-BFGS's gains of the robust comparison (180 s)",
+                              ["--scenario", "experiment", "--params",
+                               "benchmarks/results/compare/robust_180_params_lbfgs.json"], "tuned"),
+    "tuned_robust180_cmaes": ("sec. VI, K 100-2000 N/m, CMA-ES's gains of the robust comparison (180 s)",
+                              ["--scenario", "experiment", "--params",
+                               "benchmarks/results/compare/robust_180_params_cmaes.json"], "tuned"),
 }
 CONTROLLERS = ("fcscc", "fcscc_ndob")
 #: a configuration's group (its CONFIGS entry's third element) by name (``render --group``)
-GROUP_NAMES = {True: "inside", False: "outside", "loop": "loop", "arms": "arms"}
+GROUP_NAMES = {True: "inside", False: "outside", "loop": "loop", "arms": "arms", "tuned": "tuned"}
+#: the configurations of one controller alone (tuned gains: the controller of their params file)
+ONLY_CONTROLLER = {"tuned": "fcscc"}
 
 
 def _commit() -> str:
@@ -164,7 +176,10 @@ def run(args) -> int:
         label, extra, inside = CONFIGS[name]
         # --n sets every row; --n-loop the loop rows alone (the jax.vmap engine: 256 unless either is given)
         n = (args.n_loop or args.n or 256) if inside == "loop" else (args.n or 1000)
-        for ctrl in (c for c in CONTROLLERS if not args.controller or c in args.controller.split(",")):
+        ctrls = [c for c in CONTROLLERS if not args.controller or c in args.controller.split(",")]
+        if inside in ONLY_CONTROLLER:
+            ctrls = [c for c in ctrls if c == ONLY_CONTROLLER[inside]]
+        for ctrl in ctrls:
             out = Path(args.out) / f"{name}_{ctrl}"
             argv = ["montecarlo", *COMMON, *extra, "--controller", ctrl, "--n", str(n), "--out", str(out),
                     "--force"]
@@ -206,7 +221,7 @@ def render_lines(group=None) -> list[str]:
     out = []
     for ctrl, title in (("fcscc", "Force sensor (FCSCC, sec. VI gains a = 300, b = 35; sec. V the same poles)"),
                         ("fcscc_ndob", "Sensorless (NDOB-FCSCC, the paper's gains of each section)")):
-        for inside in (True, False, "loop", "arms"):
+        for inside in (True, False, "loop", "arms", "tuned"):
             if group and GROUP_NAMES[inside] != group:
                 continue
             rows = [docs[(n, ctrl)] for n in CONFIGS if (n, ctrl) in docs and CONFIGS[n][2] == inside]
@@ -214,8 +229,10 @@ def render_lines(group=None) -> list[str]:
                 continue
             where = {True: "inside the statement", False: "outside the statement",
                      "loop": "behind a robot's loop, inside the statement",
-                     "arms": "another arm, inside the statement"}[inside]
-            out += ["", f"{title}, {where}:", ""]
+                     "arms": "another arm, inside the statement",
+                     "tuned": "inside the statement"}[inside]
+            head = "Force sensor (FCSCC), the gains the row names" if inside == "tuned" else title
+            out += ["", f"{head}, {where}:", ""]
             out.append("| conditions | column | divergent | flagged | peak max / F_max | P(peak > 1.02 F_max) (95 % upper) "
                        "| tracking IAE mean (N s) | 2 % settling median (s) |"
                        + (" clipped | stopped | QP inexact | half-space gave way | joint limit gave way |"

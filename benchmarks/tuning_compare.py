@@ -7,8 +7,9 @@
 each, scored on the same held-out draws) into ``--out`` (default ``fccbf-out/compare-<problem>-<budget>``),
 then keeps a compact copy of its ``compare.json`` (every run's held-out scores at the report times, its
 rollouts and training loss, the compile times; not the snapshots) with the machine, the engine, the date
-and the commit in ``benchmarks/results/compare/<problem>_<budget>.json``, and its figure in
-``docs/figures/compare_<problem>_<budget>.png``. ``--cpu N`` pins the run to one core (two comparisons can
+and the commit in ``benchmarks/results/compare/<problem>_<budget>.json``, each method's held-out-best gains
+beside it (``<problem>_<budget>_params_<method>.json``, for ``fccbf-jax montecarlo --params``; constant-gain
+problems), and its figure in ``docs/figures/compare_<problem>_<budget>.png``. ``--cpu N`` pins the run to one core (two comparisons can
 then run side by side on a 2-core machine, each on its own core, as the tables say). ``render`` prints the
 table that ``docs/tuning.md`` holds (``python -m benchmarks.doc_tables``), from that file only.
 """
@@ -30,6 +31,11 @@ FIGURES = ROOT / "docs" / "figures"
 
 def results_path(problem: str, budget: float) -> Path:
     return RESULTS / f"{problem}_{budget:g}.json"
+
+
+def params_path(problem: str, budget: float, method: str) -> Path:
+    """Where ``run`` keeps a method's held-out-best gains (``params_<method>.json`` of the comparison)."""
+    return RESULTS / f"{problem}_{budget:g}_params_{method}.json"
 
 
 def compact(doc: dict) -> dict:
@@ -68,7 +74,11 @@ def run(problem: str, budget: float, methods: str | None, out: Path, cpu: int | 
     dest.write_text(json.dumps(doc, indent=1) + "\n")
     FIGURES.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(out / "compare.png", FIGURES / f"compare_{problem}_{budget:g}.png")
-    print(f"kept {dest.relative_to(ROOT)} and docs/figures/compare_{problem}_{budget:g}.png")
+    kept = [dest, FIGURES / f"compare_{problem}_{budget:g}.png"]
+    for f in sorted(out.glob("params_*.json")):     # each method's held-out-best gains (montecarlo --params)
+        kept.append(params_path(problem, budget, f.stem[len("params_"):]))
+        shutil.copyfile(f, kept[-1])
+    print("kept " + ", ".join(str(k.relative_to(ROOT)) for k in kept))
     return 0
 
 
