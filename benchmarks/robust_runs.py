@@ -202,8 +202,9 @@ def run(args) -> int:
                 summary["per_run"] = {"plant_stiffness": robust["plant_stiffness"],
                                       "peak_force": robust["peak_force"], "flagged": robust["flagged"]}
             (RESULTS / f"{name}_{ctrl}.json").write_text(json.dumps(summary, indent=1) + "\n")
-            st = doc["stats"]["robust"]
-            print(f"   robust: peak max {_fmt(st.get('peak_max_N'), '{:.4f}')} N of {doc['force_max_N']:g}, divergent "
+            col = list(doc["stats"])[-1]       # the candidate: "robust", or "tuned" with --params
+            st = doc["stats"][col]
+            print(f"   {col}: peak max {_fmt(st.get('peak_max_N'), '{:.4f}')} N of {doc['force_max_N']:g}, divergent "
                   f"{st['divergent']}, flagged {st.get('flagged')}, {wall:.0f} s", flush=True)
     return 0
 
