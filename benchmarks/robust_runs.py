@@ -246,7 +246,9 @@ def render_lines(group=None) -> list[str]:
                     where = "" if d["machine"].get("backend", "cpu") == "cpu" else f", {d['machine']['device']}"
                     label = (d['label'] + (f" ({d['n']} runs, {d['commit']}{where})" if inside == "loop" else "")) \
                         if i == 0 else ""
-                    out.append(f"| {label} | {col}{told} | {st['divergent']} | "
+                    shown_col = {"paper": "the paper's gains and barrier", "tuned": "tuned, robust barrier"}.get(
+                        col, col) if inside == "tuned" else col
+                    out.append(f"| {label} | {shown_col}{told} | {st['divergent']} | "
                                f"{_fmt(st.get('flagged'), '{:d}')} | {_fmt(None if peak is None else peak / d['force_max_N'], '{:.4f}')} | "
                                f"{_fmt(st.get('p_exceed_1.02fmax'), '{:.3f}')} ({_fmt(st.get('upper95_1.02fmax'), '{:.1e}')}) | "
                                f"{_fmt(st.get('tracking_iae_mean_Ns'), '{:.3f}')} | {_fmt(st.get('settling_median_s'), '{:.3f}')} |"
