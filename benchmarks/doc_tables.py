@@ -180,12 +180,13 @@ def _gpu() -> list[str]:
     return [_provenance(d, "`benchmarks/results/gpu_h200_{fused_cuda,mjx,grad}.json`"), "", *tables(DEFAULT)]
 
 
-def _latency_limits() -> list[str]:
+def _latency_limits(name: str = "cpu_epyc_2core_latency_limits.json") -> list[str]:
     from .latency import latency_markdown
 
-    d = json.loads((RESULTS / "cpu_epyc_2core_latency_limits.json").read_text())
-    return [_provenance(d, "`benchmarks/results/cpu_epyc_2core_latency_limits.json`"), "",
-            *latency_markdown({}, {}, d["latency_limits"])[1:]]
+    d = json.loads((RESULTS / name).read_text())
+    pin = d.get("setup", {}).get("pin_cpu")
+    return [_provenance(d, f"`benchmarks/results/{name}`") + (f" Pinned to CPU {pin}." if pin is not None else ""),
+            "", *latency_markdown({}, {}, d["latency_limits"])[1:]]
 
 
 def _sci(x) -> str:
@@ -377,6 +378,7 @@ TABLES = {
     "mjx-robust": lambda: _mjx("robust"),
     "gpu-h200": _gpu,
     "latency-limits": _latency_limits,
+    "latency-limits-xeon16": lambda: _latency_limits("cpu_xeon16_gpuhost_latency_limits.json"),
     "readme-results": _readme_results,
     "fused-cpu": _fused_cpu,
     "fused-grad-cpu": _fused_grad_cpu,
@@ -385,7 +387,10 @@ TABLES = {
     "paced-xeon": lambda: _xeon_latency("paced"),
     "paced-spin-xeon": lambda: _xeon_latency("paced-spin"),
     "tune-default": _tune_default,
+    "compare-default-180": lambda: _compare("default", 180),
     "compare-robust-180": lambda: _compare("robust", 180),
+    "compare-schedule-180": lambda: _compare("schedule", 180),
+    "robust-tuned": lambda: _robust("tuned"),
     "arms-speed": _arms_speed,
     "arms-reproduce": _arms_reproduce,
     "xla-cpu": lambda: _xla([("float64", "cpu_xeon_2core", "float64"), ("float32", "cpu_xeon_2core", "float32")],

@@ -181,13 +181,19 @@ def check_loop_inputs(n_joints, params, belief, reference, q0, qd0):
     _check_joint_values(n_joints, q0, qd0, name="plant")
 
 
+@jax.jit
+def _jacobian(robot, q):
+    """``robot.jacobian(q)`` as one compiled program (op by op, a first run compiled some 35 small ones)."""
+    return robot.jacobian(q)
+
+
 def check_state(robot, q, qd, orientation_frame=None, rcond_min=1e-6):
     n = robot.n_joints
     qv = _check_joint_values(n, q, qd, model=robot.name)
     if qv is None or _concrete(robot.mass) is None:
         return
     with jax.ensure_compile_time_eval():
-        jac = np.asarray(robot.jacobian(qv))
+        jac = np.asarray(_jacobian(robot, qv))
     sv = np.linalg.svd(jac, compute_uv=False)
     if sv[-1] <= rcond_min * sv[0]:
         raise ValidationError(

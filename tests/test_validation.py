@@ -98,3 +98,10 @@ def test_batch_rollout_refuses_bad_integrator_options_on_both_paths(sc, fused):
         run(integrator="bogus")
     with pytest.raises(fj.ValidationError, match="substeps must be >= 1"):
         run(substeps=0)
+
+
+def test_a_singular_start_is_refused_and_a_regular_one_is_not(sc):
+    # the Puma 560's wrist at q5 = 0: joints 4 and 6 aligned (the check's Jacobian is one compiled program)
+    with pytest.raises(fj.ValidationError, match="q0: the Jacobian is singular there"):
+        fj.validation.check_state(sc.robot, np.zeros(6), np.zeros(6))
+    fj.validation.check_state(sc.robot, sc.q0, sc.qd0)

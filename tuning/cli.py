@@ -144,8 +144,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="optimiser steps (default: 1000 with the robust barrier, stopped by --budget; 20 with "
                         "--barrier paper)")
     p.add_argument("--optimizer", choices=("adam", "lbfgs"), default="lbfgs",
-                   help="L-BFGS with a zoom line search (default: it won the comparison at equal wall-clock on the "
-                        "robust problem and is within 25 %% of the best on the default one, docs/tuning.md) or Adam")
+                   help="L-BFGS with a zoom line search (default: within about 10 %% of the best held-out "
+                        "objective at equal wall-clock on the constant-gain problems, where CMA-ES is lowest at "
+                        "180 s (--baseline cmaes runs it beside); docs/tuning.md) or Adam")
     p.add_argument("--lr", type=float, default=0.08, help="Adam learning rate in log-parameters (default: %(default)s)")
     p.add_argument("--lr-schedule", choices=("constant", "cosine"), default="constant",
                    help="Adam: constant rate or cosine decay to lr/100 over --steps (default: %(default)s)")

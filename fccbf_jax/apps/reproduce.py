@@ -102,13 +102,21 @@ def run_scenario(name: str, metric: str = "task", dtype=None, progress=print, ba
     t0 = time.perf_counter()
     program = _program(sc, configs, loop)
     args = (params, belief, sc.plant, sc.reference)
+    side = None
     if store:
+        import threading
+
         from ..jaxc import cached_executable, source_digest
 
+        # the figures' imports beside the program's compile or load and its run (neither holds Python's lock)
+        side = threading.Thread(target=_load_plotting, name="reproduce-plotting", daemon=True)
+        side.start()
         program = cached_executable(program, args, name=f"reproduce_{name}", key_parts=[
             source_digest(Path(__file__).parents[1]), name, _constants_digest(sc), repr(configs), sc.steps,
-            repr(loop)], while_compiling=_load_plotting)
+            repr(loop)])
     tr = jax.tree_util.tree_map(np.asarray, jax.block_until_ready(program(*args)))
+    if side is not None:
+        side.join()
     timing = {"program_s": time.perf_counter() - t0, "runs": len(keys), "steps": sc.steps}
     trajs = {k: jax.tree_util.tree_map(lambda x, i=i: x[i], tr) for i, k in enumerate(keys)}
     progress(f"  {name}: {len(keys)} runs ({', '.join(keys)}) as one program: {timing['program_s']:.2f} s "
