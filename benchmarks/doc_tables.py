@@ -3,6 +3,7 @@
     python -m benchmarks.doc_tables check     # exit 1, naming each block that differs from its results files
     python -m benchmarks.doc_tables update    # rewrite every block from its results files
     python -m benchmarks.doc_tables list      # the tables and the pages that hold them
+    python -m benchmarks.doc_tables prose     # paragraphs with measured-looking numbers that name no file
 
 A page marks a generated block with two HTML comments (invisible on the site)::
 
@@ -444,9 +445,47 @@ def check() -> list[str]:
     return stale
 
 
+#: a number with a unit of time, force, memory or rate: what a measured figure in prose looks like
+_MEASURED = re.compile(r"\b\d+(\.\d+)?\s?(us|ms|s|N s|N|GiB|MB|steps/s)\b")
+
+
+def unbacked_prose() -> list[tuple[str, int, str]]:
+    """``(page, line, first words)`` of each paragraph outside the generated blocks and code that holds a
+    measured-looking number (:data:`_MEASURED`) but names no results file (``benchmarks/results``) nor a
+    table: a heuristic list of the figures in prose that a reader cannot trace to a run (the changelog,
+    history by design, left out)."""
+    out = []
+    for page in pages():
+        if page.name == "changelog.md":
+            continue
+        lines, inside, para, start = page.read_text().split("\n") + [""], False, [], 0
+        for i, line in enumerate(lines, 1):
+            if BEGIN.match(line) or line.startswith("```"):
+                inside = not inside if line.startswith("```") else True
+            if line == END:
+                inside = False
+                continue
+            if inside or line.strip() == "":
+                text = " ".join(para)
+                if para and _MEASURED.search(text) and "benchmarks/results" not in text and "table" not in text:
+                    out.append((str(page.relative_to(ROOT)), start, text[:100]))
+                para = []
+                continue
+            if not para:
+                start = i
+            para.append(line)
+    return out
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     cmd = argv[0] if argv else "check"
+    if cmd == "prose":
+        found = unbacked_prose()
+        for page, line, text in found:
+            print(f"{page}:{line}: {text}")
+        print(f"{len(found)} paragraphs", file=sys.stderr)
+        return 0
     if cmd == "list":
         for page in pages():
             for name, _, _ in blocks(page.read_text()):
