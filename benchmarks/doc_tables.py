@@ -465,7 +465,7 @@ def unbacked_prose() -> list[tuple[str, int, str]]:
             if line == END:
                 inside = False
                 continue
-            if inside or line.strip() == "":
+            if inside or line.strip() == "" or line.startswith(("#", "![")):   # headings and figures: not prose
                 text = " ".join(para)
                 if para and _MEASURED.search(text) and "benchmarks/results" not in text and "table" not in text:
                     out.append((str(page.relative_to(ROOT)), start, text[:100]))
