@@ -460,9 +460,11 @@ def unbacked_prose() -> list[tuple[str, int, str]]:
             continue
         lines, inside, para, start = page.read_text().split("\n") + [""], False, [], 0
         for i, line in enumerate(lines, 1):
-            if BEGIN.match(line) or line.startswith("```"):
-                inside = not inside if line.startswith("```") else True
-            if line == END:
+            if line.startswith("```"):
+                inside = not inside
+            elif BEGIN.match(line):
+                inside = True
+            elif line == END:
                 inside = False
                 continue
             if inside or line.strip() == "" or line.startswith(("#", "![")):   # headings and figures: not prose

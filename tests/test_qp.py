@@ -351,12 +351,11 @@ def test_a_joint_row_that_cannot_hold_inside_the_box_gives_way_alone():
     no row gives way that could hold (with it put back, quadprog still finds a point: before the rows
     were given way ahead of the search, 29 of the run's 350 converged QPs gave one such row away)."""
     d = _recorded_qps("panda_franka_qp.npz")
-    names = _LIMITS_ARGS
-    sol = _limits(*(jnp.asarray(d[k]) for k in names))
+    sol = _limits(*(jnp.asarray(d[k]) for k in _LIMITS_ARGS))
     assert bool(np.all(sol.converged))
     rows_held, held = np.asarray(sol.rows_held), np.asarray(sol.held)
     for i in range(len(d["index"])):
-        x = [d[k][i] for k in names]
+        x = [d[k][i] for k in _LIMITS_ARGS]
         a, lo, hi, a_lo, a_hi = x[6], x[4], x[5], x[7], x[8]
         top = np.sum(np.maximum(a * lo, a * hi), axis=1)
         bottom = np.sum(np.minimum(a * lo, a * hi), axis=1)

@@ -304,7 +304,7 @@ def _runtime_identity() -> list:
             _host_identity(), bool(jax.config.jax_enable_x64), os.environ.get("XLA_FLAGS", "")]
 
 
-def cached_executable(jitted, args: tuple, *, name: str, key_parts, while_compiling=None):
+def cached_executable(jitted, args: tuple, *, name: str, key_parts):
     """``jitted`` (a ``jax.jit``-ed function) compiled for ``args``, stored in the user's cache and loaded
     from it the next time: a second process skips the tracing, lowering and compiling alike.
 
@@ -316,9 +316,8 @@ def cached_executable(jitted, args: tuple, *, name: str, key_parts, while_compil
     does not verify is replaced, never loaded. Where JAX cannot serialise the executable, it is only
     compiled. A loaded program is not traced, so whatever checks run while tracing (the library's input
     checks) do not run: the caller checks its inputs first, or stores only programs of its own inputs
-    (``fccbf-jax reproduce``'s scenario). ``while_compiling``: a function of no arguments run in a thread
-    while XLA compiles (which
-    holds no Python lock), e.g. imports the caller needs next; it is waited for. Returns a
+    (``fccbf-jax reproduce``'s scenario). Neither the compile nor the load holds Python's lock: a caller
+    can do other work in a thread meanwhile (``reproduce`` loads Matplotlib). Returns a
     ``jax.stages.Compiled``, called with ``args``' structure."""
     import pickle
 
@@ -357,17 +356,11 @@ def cached_executable(jitted, args: tuple, *, name: str, key_parts, while_compil
 
     jax.monitoring.register_event_listener(on_event)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float("inf"))
-    side = None
-    if while_compiling is not None:
-        side = threading.Thread(target=while_compiling, name=f"{name}-beside-compile", daemon=True)
-        side.start()
     try:
         compiled = lowered.compile()
     finally:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", before)
         jax.monitoring.unregister_event_listener(on_event)
-        if side is not None:
-            side.join()
     if hits:
         log.info("fccbf-jax: program %s came from JAX's persistent cache; not stored", name)
         return compiled
