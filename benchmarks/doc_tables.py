@@ -3,7 +3,7 @@
     python -m benchmarks.doc_tables check     # exit 1, naming each block that differs from its results files
     python -m benchmarks.doc_tables update    # rewrite every block from its results files
     python -m benchmarks.doc_tables list      # the tables and the pages that hold them
-    python -m benchmarks.doc_tables prose     # paragraphs with measured-looking numbers that name no file
+    python -m benchmarks.doc_tables prose     # paragraphs with measured-looking numbers, and images, that name no source
 
 A page marks a generated block with two HTML comments (invisible on the site)::
 
@@ -44,6 +44,12 @@ def _mjx(barrier: str) -> list[str]:
     from .mjx_runs import render_lines
 
     return render_lines(barrier)
+
+
+def _arms_mjx() -> list[str]:
+    from .mjx_runs import render_arm_lines
+
+    return render_arm_lines()
 
 
 def _delay_stability() -> list[str]:
@@ -364,8 +370,42 @@ def _first_minutes(which: str) -> list[str]:
     return first_minutes.render_setup() if which == "setup" else first_minutes.render_engine()
 
 
+def _suite_times() -> list[str]:
+    """The default test suite's time, run by run (``suite_times.json``: recorded from each run's log)."""
+    f = "suite_times.json"
+    d = _load(f)
+    rows = [f"{d['what']}; `benchmarks/results/{f}`.", "",
+            "| date | commit | how | total (s) | the tests (s) | passed | skipped | machine |",
+            "|---|---|---|---|---|---|---|---|"]
+    for r in d["runs"]:
+        rows.append(f"| {r['date']} | {r['commit']} | {r['how']} | {r['total_s']} | {r['tests_s']} | {r['passed']} | "
+                    f"{r['skipped']} | {r['machine']} |")
+    return rows
+
+
+def _realtime_example() -> list[str]:
+    from .realtime_example import render_lines
+
+    return render_lines()
+
+
+def _montecarlo_memory() -> list[str]:
+    """The Monte Carlo's peak resident memory against its number of runs (``montecarlo_memory.json``)."""
+    f = "montecarlo_memory.json"
+    d = _load(f)
+    rows = [f"`{d['command']}` with `--n` below, under `/usr/bin/time -v`; {_machine(d)}, jax {d['machine']['jax']}, "
+            f"the {d['engine']} engine; commit {d['commit']}, {d['date']}; {d['conditions']}; `benchmarks/results/{f}`.",
+            "", "| runs | peak resident memory (GB) | wall-clock (s) | `montecarlo_runs.npz` (MB) |", "|---|---|---|---|"]
+    for r in d["runs"]:
+        rows.append(f"| {r['n']} | {r['max_rss_kb'] / 1e6:.2f} | {r['wall_s']:.0f} | {r['runs_npz_bytes'] / 1e6:.1f} |")
+    return rows
+
+
 TABLES = {
     "safety": _safety,
+    "realtime-mujoco": _realtime_example,
+    "montecarlo-memory": _montecarlo_memory,
+    "suite-times": _suite_times,
     "first-minutes-setup": lambda: _first_minutes("setup"),
     "first-minutes-engine": lambda: _first_minutes("engine"),
     "reproduce-simulation": lambda: _reproduce("simulation"),
@@ -376,6 +416,7 @@ TABLES = {
     "robust-arms": lambda: _robust("arms"),
     "delay-stability": _delay_stability,
     "mjx-paper": lambda: _mjx("paper"),
+    "arms-mjx": _arms_mjx,
     "mjx-robust": lambda: _mjx("robust"),
     "gpu-h200": _gpu,
     "latency-limits": _latency_limits,
@@ -447,18 +488,25 @@ def check() -> list[str]:
 
 #: a number with a unit of time, force, memory or rate: what a measured figure in prose looks like
 _MEASURED = re.compile(r"\b\d+(\.\d+)?\s?(us|ms|s|N s|N|GiB|MB|steps/s)\b")
+#: what ties a paragraph's figures to a run: a results file, a generated table, or the test that measures them
+_SOURCE = re.compile(r"benchmarks/results|\btables?\b|tests/test_\w+\.py")
+#: the comment that says a paragraph's numbers are values given (a scenario's constants, a stated limit)
+#: or computed from them, not measured: ``<!-- stated -->`` on the line above it, or inside it (a bullet)
+STATED = "<!-- stated -->"
 
 
 def unbacked_prose() -> list[tuple[str, int, str]]:
     """``(page, line, first words)`` of each paragraph outside the generated blocks and code that holds a
-    measured-looking number (:data:`_MEASURED`) but names no results file (``benchmarks/results``) nor a
-    table: a heuristic list of the figures in prose that a reader cannot trace to a run (the changelog,
-    history by design, left out)."""
+    measured-looking number (:data:`_MEASURED`) but names no source (:data:`_SOURCE`: a results file in
+    ``benchmarks/results``, a table, a test), is not the caption of the generated table that follows it,
+    and is not marked :data:`STATED`: the figures in prose that a reader cannot trace to a run (the
+    changelog, history by design, left out). ``tests/test_docs.py`` asserts the list is empty."""
     out = []
     for page in pages():
         if page.name == "changelog.md":
             continue
-        lines, inside, para, start = page.read_text().split("\n") + [""], False, [], 0
+        lines = page.read_text().split("\n") + [""]
+        inside, para, start, stated = False, [], 0, False
         for i, line in enumerate(lines, 1):
             if line.startswith("```"):
                 inside = not inside
@@ -467,15 +515,52 @@ def unbacked_prose() -> list[tuple[str, int, str]]:
             elif line == END:
                 inside = False
                 continue
-            if inside or line.strip() == "" or line.startswith(("#", "![")):   # headings and figures: not prose
+            if inside or line.strip() == "" or line.startswith(("#", "![", "<!--")):   # not prose
                 text = " ".join(para)
-                if para and _MEASURED.search(text) and "benchmarks/results" not in text and "table" not in text:
+                caption = BEGIN.match(next((x for x in lines[i - 1:] if x.strip()), ""))
+                if (para and not stated and not caption and _MEASURED.search(text)
+                        and not _SOURCE.search(text) and STATED not in text):
                     out.append((str(page.relative_to(ROOT)), start, text[:100]))
+                if para or line.strip():
+                    stated = line.strip() == STATED
                 para = []
                 continue
+            if para and line.startswith(("* ", "- ")) and not stated:   # each bullet is a paragraph of its own
+                text = " ".join(para)
+                if _MEASURED.search(text) and not _SOURCE.search(text) and STATED not in text:
+                    out.append((str(page.relative_to(ROOT)), start, text[:100]))
+                para = []
             if not para:
                 start = i
             para.append(line)
+    return out
+
+
+def _paragraph_at(lines: list[str], i: int, step: int) -> str:
+    """The text of the paragraph next to line ``i`` in the direction ``step`` (+1 after, -1 before)."""
+    j = i + step
+    while 0 <= j < len(lines) and (not lines[j].strip() or lines[j].startswith("![")):   # a figure beside
+        j += step
+    out = []
+    while 0 <= j < len(lines) and lines[j].strip() and not lines[j].startswith("!["):
+        out.append(lines[j])
+        j += step
+    return " ".join(out)
+
+
+def unbacked_images() -> list[tuple[str, int, str]]:
+    """``(page, line, image)`` of each image of the docs that names no results file (``benchmarks/results``)
+    in its own line, its caption (the paragraph after it) or the paragraph before it, and does not follow
+    the generated table of its run: every plot should say which run it shows. ``tests/test_docs.py``
+    asserts the list is empty."""
+    out = []
+    for page in pages():
+        lines = page.read_text().split("\n")
+        for i, line in enumerate(lines):
+            before = _paragraph_at(lines, i, -1)
+            if line.startswith("![") and not before.startswith(END) and not any("benchmarks/results" in t for t in (
+                    line, _paragraph_at(lines, i, 1), before)):
+                out.append((str(page.relative_to(ROOT)), i + 1, line[:100]))
     return out
 
 
@@ -483,10 +568,10 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     cmd = argv[0] if argv else "check"
     if cmd == "prose":
-        found = unbacked_prose()
-        for page, line, text in found:
+        found, images = unbacked_prose(), unbacked_images()
+        for page, line, text in found + images:
             print(f"{page}:{line}: {text}")
-        print(f"{len(found)} paragraphs", file=sys.stderr)
+        print(f"{len(found)} paragraphs, {len(images)} images", file=sys.stderr)
         return 0
     if cmd == "list":
         for page in pages():

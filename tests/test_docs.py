@@ -118,3 +118,25 @@ def test_the_generated_tables_are_those_of_their_results_files():
     assert used == set(doc_tables.TABLES)
     with pytest.raises(ValueError, match="has no"):
         doc_tables.blocks("<!-- table: gpu-h200 (python -m benchmarks.doc_tables update) -->\n| a |")
+
+
+def test_every_measured_figure_in_prose_names_its_source(tmp_path, monkeypatch):
+    """No paragraph of the docs (the changelog aside) holds a measured-looking figure without naming its
+    results file, a generated table or the test that measures it, or being marked ``<!-- stated -->``
+    (``python -m benchmarks.doc_tables prose`` lists them); no image names no results file; and the check
+    sees such a paragraph."""
+    sys.path.insert(0, str(ROOT))
+    try:
+        from benchmarks import doc_tables
+    finally:
+        sys.path.remove(str(ROOT))
+    assert doc_tables.unbacked_prose() == []
+    assert doc_tables.unbacked_images() == []
+    page = tmp_path / "docs" / "page.md"
+    page.parent.mkdir()
+    page.write_text("A run took 12.5 s here.\n\n<!-- stated -->\nF_max is 10 N.\n\n"
+                    "Its peak was 9.9 N (`benchmarks/results/x.json`).\n\nThe caption, 50 N:\n\n"
+                    "<!-- table: safety (python -m benchmarks.doc_tables update) -->\n<!-- end table -->\n")
+    monkeypatch.setattr(doc_tables, "ROOT", tmp_path)
+    monkeypatch.setattr(doc_tables, "pages", lambda: [page])
+    assert doc_tables.unbacked_prose() == [("docs/page.md", 1, "A run took 12.5 s here.")]

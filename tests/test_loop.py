@@ -707,6 +707,22 @@ def test_the_schur_cohn_test_agrees_with_the_roots():
     assert radius[0] == pytest.approx(0.99490, abs=1e-5) and radius[1] == pytest.approx(1.04308, abs=1e-5)
 
 
+@pytest.mark.parametrize("scenario,longest", [("experiment", 13), ("simulation", 4)])
+def test_the_papers_gains_take_the_delays_the_docs_say(scenario, longest):
+    """docs/real_loop.md: told the robust barrier's K_hi = 2000 N/m, the paper's FCSCC gains (sensor and
+    NDOB) take every actuation delay up to 13 samples in sec. VI and up to 4 in sec. V, and not one more."""
+    from fccbf_jax.control.controller import _delay_status
+    from fccbf_jax.status import DELAY_UNTOLERATED
+
+    sc = fj.paper_scenario(scenario)
+    belief = sc.interval_belief(100.0, 2000.0)
+    for key in ("fcscc", "fcscc_ndob"):
+        cfg = fj.CONTROLLERS[key].replace(barrier="robust")
+        bits = [int(_delay_status(sc.params[key], belief, cfg.replace(actuation_delay=d), sc.dt))
+                for d in (longest, longest + 1)]
+        assert bits == [0, DELAY_UNTOLERATED], (key, bits)
+
+
 @pytest.mark.parametrize("gains,tolerated,diverging", [pytest.param((1.0, 120.0, 1e4), 5, 7, marks=pytest.mark.extended),
                                                       ((1.0, 300.0, 4e4), 2, 3)])
 def test_delay_untolerated_is_set_where_the_rollout_diverges(gains, tolerated, diverging):

@@ -71,10 +71,12 @@ def test_literal_torque_metric_fails_on_the_puma(sim):
 
 
 def test_wrist_singularity_on_the_paper_path_is_flagged(sim):
-    _, trajs, _ = sim
+    sc, trajs, _ = sim
     st = np.asarray(trajs["fcscc"].status)
     flagged = (st & fj.SINGULAR_JACOBIAN) > 0
-    assert 0 < flagged.sum() < 50  # q5 crosses 0 near t = 0.13 s
+    assert 0 < flagged.sum() < 50
+    t = np.nonzero(flagged)[0] * float(sc.dt)      # q5 crosses 0 near t = 0.13 s (docs/conventions.md)
+    assert 0.12 < t.min() and t.max() < 0.14, t
     q5 = np.asarray(trajs["fcscc"].q)[:, 4]
     assert np.abs(q5[flagged]).max() < 0.01
 
