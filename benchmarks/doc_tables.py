@@ -393,7 +393,7 @@ def _montecarlo_memory() -> list[str]:
     """The Monte Carlo's peak resident memory against its number of runs (``montecarlo_memory.json``)."""
     f = "montecarlo_memory.json"
     d = _load(f)
-    rows = [f"`{d['command']}` with `--n` below, under `/usr/bin/time -v`; {_machine(d)}, jax {d['machine']['jax']}, "
+    rows = [f"`{d['command']}` with `--n` below (`python -m benchmarks.montecarlo_memory run`; the peak: the process's `ru_maxrss`); {_machine(d)}, jax {d['machine']['jax']}, "
             f"the {d['engine']} engine; commit {d['commit']}, {d['date']}; {d['conditions']}; `benchmarks/results/{f}`.",
             "", "| runs | peak resident memory (GB) | wall-clock (s) | `montecarlo_runs.npz` (MB) |", "|---|---|---|---|"]
     for r in d["runs"]:

@@ -67,7 +67,7 @@ def render_lines() -> list[str]:
     docs = [json.loads(f.read_text()) for f in files]
     m = docs[0]["machine"]
     head = (f"`python -m benchmarks.realtime_example run`: the example against MuJoCo's C engine at 1 kHz, "
-            f"{docs[0]['controller']}, {docs[0]['barrier']} barrier ({docs[0]['told']}), true stiffness "
+            f"{docs[0]['controller']}, {docs[0]['told']}, true stiffness "
             f"{docs[0]['true_stiffness']:g} N/m, sensor noise {docs[0]['noise_std']:g} N; {m['cores']}-core {m['cpu']}, "
             f"jax {m['jax']}; commits {sorted({d['commit'] for d in docs})}, dates {sorted({d['date'] for d in docs})}; "
             "`benchmarks/results/realtime_mujoco/` (one file a row). A missed deadline: the call ended after the next "
