@@ -393,8 +393,8 @@ def _montecarlo_memory() -> list[str]:
     """The Monte Carlo's peak resident memory against its number of runs (``montecarlo_memory.json``)."""
     f = "montecarlo_memory.json"
     d = _load(f)
-    rows = [f"`{d['command']}` with `--n` below (`python -m benchmarks.montecarlo_memory run`; the peak: the process's `ru_maxrss`); {_machine(d)}, jax {d['machine']['jax']}, "
-            f"the {d['engine']} engine; commit {d['commit']}, {d['date']}; {d['conditions']}; `benchmarks/results/{f}`.",
+    rows = [f"`{d['command']}` with `--n` below (`python -m benchmarks.montecarlo_memory run`; the peak: the "
+            f"process's `ru_maxrss`); {_machine(d)}, jax {d['machine']['jax']}, the {d['engine']} engine; commit {d['commit']}, {d['date']}; {d['conditions']}; `benchmarks/results/{f}`.",
             "", "| runs | peak resident memory (GB) | wall-clock (s) | `montecarlo_runs.npz` (MB) |", "|---|---|---|---|"]
     for r in d["runs"]:
         rows.append(f"| {r['n']} | {r['max_rss_kb'] / 1e6:.2f} | {r['wall_s']:.0f} | {r['runs_npz_bytes'] / 1e6:.1f} |")

@@ -58,18 +58,19 @@ def run(barriers, out: Path, robot=None, steps=None) -> None:
         record(folder, barrier, time.perf_counter() - t0)
 
 
-#: the arms whose MJX-from-URDF runs docs/arms.md shows, and the steps each ran (MJX is slow on the Panda here)
-ARMS = (("panda", 1000), ("ur5", 3000))
+#: the arms whose MJX-from-URDF runs docs/arms.md shows (``run --robot panda --steps 1000``: MJX is slow on
+#: the Panda here; ``run --robot ur5``, the 3000 steps of the task)
+ARMS = ("panda", "ur5")
 
 
 def render_arm_lines(barrier: str = "paper") -> list[str]:
     """MJX from each arm's URDF against the analytic plant (:data:`ARMS`' files; docs/arms.md)."""
-    docs = [json.loads(_path(barrier, name).read_text()) for name, _ in ARMS]
+    docs = [json.loads(_path(barrier, name).read_text()) for name in ARMS]
     m = docs[0]["machine"]
     lines = [f"`fccbf-jax mjx --robot NAME --steps N`, the paper's spring contact, {docs[0]['belief']}, float64; "
              f"{m['cpu']} ({m['cores']} cores), jax {m['jax']}; commits {sorted({d['commit'] for d in docs})}, "
              f"dates {sorted({d['date'] for d in docs})}; "
-             + ", ".join(f"`benchmarks/results/{_path(barrier, n).name}`" for n, _ in ARMS) + ".", "",
+             + ", ".join(f"`benchmarks/results/{_path(barrier, n).name}`" for n in ARMS) + ".", "",
              "| arm | steps | controller | peak, MJX (N) | peak, analytic (N) | peak relative difference | "
              "final, MJX (N) | final, analytic (N) | seconds (both plants) |",
              "|---|---|---|---|---|---|---|---|---|"]
