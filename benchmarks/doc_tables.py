@@ -390,15 +390,9 @@ def _realtime_example() -> list[str]:
 
 
 def _montecarlo_memory() -> list[str]:
-    """The Monte Carlo's peak resident memory against its number of runs (``montecarlo_memory.json``)."""
-    f = "montecarlo_memory.json"
-    d = _load(f)
-    rows = [f"`{d['command']}` with `--n` below (`python -m benchmarks.montecarlo_memory run`; the peak: the "
-            f"process's `ru_maxrss`); {_machine(d)}, jax {d['machine']['jax']}, the {d['engine']} engine; commit {d['commit']}, {d['date']}; {d['conditions']}; `benchmarks/results/{f}`.",
-            "", "| runs | peak resident memory (GB) | wall-clock (s) | `montecarlo_runs.npz` (MB) |", "|---|---|---|---|"]
-    for r in d["runs"]:
-        rows.append(f"| {r['n']} | {r['max_rss_kb'] / 1e6:.2f} | {r['wall_s']:.0f} | {r['runs_npz_bytes'] / 1e6:.1f} |")
-    return rows
+    from .montecarlo_memory import render_lines
+
+    return render_lines()
 
 
 TABLES = {
@@ -495,6 +489,11 @@ _SOURCE = re.compile(r"benchmarks/results|\btables?\b|tests/test_\w+\.py")
 STATED = "<!-- stated -->"
 
 
+def _unbacked(text: str) -> bool:
+    """``text`` holds a measured-looking figure and names no source for it, nor says it is stated."""
+    return bool(_MEASURED.search(text)) and not _SOURCE.search(text) and STATED not in text
+
+
 def unbacked_prose() -> list[tuple[str, int, str]]:
     """``(page, line, first words)`` of each paragraph outside the generated blocks and code that holds a
     measured-looking number (:data:`_MEASURED`) but names no source (:data:`_SOURCE`: a results file in
@@ -517,9 +516,8 @@ def unbacked_prose() -> list[tuple[str, int, str]]:
                 continue
             if inside or line.strip() == "" or line.startswith(("#", "![", "<!--")):   # not prose
                 text = " ".join(para)
-                caption = BEGIN.match(next((x for x in lines[i - 1:] if x.strip()), ""))
-                if (para and not stated and not caption and _MEASURED.search(text)
-                        and not _SOURCE.search(text) and STATED not in text):
+                if para and not stated and _unbacked(text) and not BEGIN.match(   # a caption: its table is the source
+                        next((x for x in lines[i - 1:] if x.strip()), "")):
                     out.append((str(page.relative_to(ROOT)), start, text[:100]))
                 if para or line.strip():
                     stated = line.strip() == STATED
@@ -527,7 +525,7 @@ def unbacked_prose() -> list[tuple[str, int, str]]:
                 continue
             if para and line.startswith(("* ", "- ")) and not stated:   # each bullet is a paragraph of its own
                 text = " ".join(para)
-                if _MEASURED.search(text) and not _SOURCE.search(text) and STATED not in text:
+                if _unbacked(text):
                     out.append((str(page.relative_to(ROOT)), start, text[:100]))
                 para = []
             if not para:
